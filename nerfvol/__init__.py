@@ -1,0 +1,1 @@
+"""nerfvol: emission-absorption volume rendering and NeRF training in JAX."""
