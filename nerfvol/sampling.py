@@ -1,0 +1,203 @@
+"""Samplers along rays: stratified (uniform in depth or disparity) and hierarchical (inverse CDF).
+
+Notation (shared with ``nerfvol.composite``):
+
+- ``t``: fencepost distances ``[..., n + 1]``, sorted, in world units; interval i is
+  ``[t_i, t_{i+1}]`` with length ``delta_i = t_{i+1} - t_i >= 0``.
+- ``s``: sample positions ``[..., n]`` where the field is evaluated, ``t_i <= s_i <= t_{i+1}``.
+- ``near, far``: per-ray bounds ``[...]``.
+- Random keys are explicit first arguments; ``key=None`` means deterministic.
+
+Where the field is evaluated inside an interval is a *placement* choice, independent of how the
+intervals are composited:
+
+- ``"midpoint"``: ``s_i = (t_i + t_{i+1}) / 2`` (the default without a key),
+- ``"left"``: ``s_i = t_i`` (classic NeRF evaluates at jittered fenceposts, i.e. left ends),
+- ``"jitter"``: ``s_i ~ U[t_i, t_{i+1}]``, independently per interval (needs a key).
+
+Fenceposts are computed as ``near + (far - near) * u`` with ``u`` increasing in [0, 1]: every
+rounding step of that expression is monotone, so ``delta >= 0`` holds in float32 even when
+``near`` is 1e4 and the intervals are below the float spacing there.
+"""
+
+from __future__ import annotations
+
+import functools
+
+import jax
+import jax.numpy as jnp
+
+Array = jax.Array
+
+PLACEMENTS = ("midpoint", "left", "jitter")
+SPACINGS = ("depth", "disparity")
+
+
+def _resolve_placement(key, placement: str | None) -> str:
+    if placement is None:
+        return "midpoint" if key is None else "jitter"
+    if placement not in PLACEMENTS:
+        raise ValueError(f"unknown placement {placement!r}; allowed: {', '.join(PLACEMENTS)}")
+    if placement == "jitter" and key is None:
+        raise ValueError("placement='jitter' needs a PRNG key (got key=None)")
+    return placement
+
+
+def place_samples(key, t: Array, placement: str | None = None) -> Array:
+    """Sample positions ``s [..., n]`` inside the intervals of fenceposts ``t [..., n + 1]``.
+
+    ``placement`` is one of ``"midpoint"``, ``"left"``, ``"jitter"``; ``None`` picks
+    ``"jitter"`` when a key is given and ``"midpoint"`` otherwise.
+
+    >>> place_samples(None, jnp.array([0.0, 1.0, 3.0]))
+    Array([0.5, 2. ], dtype=float32)
+    """
+    t = jnp.asarray(t)
+    if t.ndim < 1 or t.shape[-1] < 2:
+        raise ValueError(f"t must have shape [..., n + 1] with n >= 1, got {t.shape}")
+    placement = _resolve_placement(key, placement)
+    lo, hi = t[..., :-1], t[..., 1:]
+    if placement == "left":
+        return lo
+    if placement == "midpoint":
+        return lo + 0.5 * (hi - lo)
+    u = jax.random.uniform(key, lo.shape, dtype=t.dtype)
+    return jnp.clip(lo + (hi - lo) * u, lo, hi)
+
+
+@functools.partial(jax.jit, static_argnames=("n", "spacing", "placement"))
+def stratified(
+    key,
+    near: Array,
+    far: Array,
+    n: int,
+    *,
+    spacing: str = "depth",
+    placement: str | None = None,
+) -> tuple[Array, Array]:
+    """``n`` equal intervals between per-ray ``near`` and ``far`` (both ``[...]``).
+
+    Returns ``(t [..., n + 1], s [..., n])``. With ``spacing="disparity"`` the fenceposts are
+    uniform in ``1 / t`` (needs ``near > 0``), which spends samples near the camera.
+    No gradient flows through the returned positions.
+
+    >>> t, s = stratified(None, jnp.array(2.0), jnp.array(6.0), 2)
+    >>> t, s
+    (Array([2., 4., 6.], dtype=float32), Array([3., 5.], dtype=float32))
+    """
+    if not isinstance(n, int) or n < 1:
+        raise ValueError(f"n must be a positive int, got {n!r}")
+    if spacing not in SPACINGS:
+        raise ValueError(f"unknown spacing {spacing!r}; allowed: {', '.join(SPACINGS)}")
+    near = jax.lax.stop_gradient(jnp.asarray(near))
+    far = jax.lax.stop_gradient(jnp.asarray(far, dtype=near.dtype))
+    if near.shape != far.shape:
+        raise ValueError(f"near and far must have the same shape, got {near.shape} and {far.shape}")
+    if not jnp.issubdtype(near.dtype, jnp.floating):
+        near, far = near.astype(jnp.float32), far.astype(jnp.float32)
+    u = jnp.broadcast_to(jnp.linspace(0.0, 1.0, n + 1, dtype=near.dtype), near.shape + (n + 1,))
+    if spacing == "depth":
+        t = near[..., None] + (far - near)[..., None] * u
+    else:
+        inv_near, inv_far = 1.0 / near, 1.0 / far
+        t = 1.0 / (inv_near[..., None] + (inv_far - inv_near)[..., None] * u)
+        t = jax.lax.cummax(t, axis=t.ndim - 1)  # rounding can break monotonicity of 1/x
+    # Pin the ends exactly so that consecutive passes share bounds.
+    t = t.at[..., 0].set(near).at[..., -1].set(far)
+    s = place_samples(key, t, placement)
+    return t, s
+
+
+def _bin_probabilities(t: Array, weights: Array) -> Array:
+    """Unnormalised bin probabilities with the degenerate cases made explicit.
+
+    Bins of zero width get probability 0 (a sample there would add nothing). If no weight is
+    left, fall back to a PDF uniform in length; if the ray has zero length, uniform over bins.
+    """
+    delta = t[..., 1:] - t[..., :-1]
+    w = jnp.where(delta > 0, jnp.maximum(weights, 0.0), 0.0)
+    w = jnp.where(jnp.isfinite(w), w, 0.0)
+    total_w = jnp.sum(w, axis=-1, keepdims=True)
+    uniform_len = jnp.maximum(delta, 0.0)
+    total_len = jnp.sum(uniform_len, axis=-1, keepdims=True)
+    p = jnp.where(total_w > 0, w, uniform_len)
+    return jnp.where((total_w > 0) | (total_len > 0), p, jnp.ones_like(p))
+
+
+def weights_to_cdf(t: Array, weights: Array) -> Array:
+    """CDF at the fenceposts ``[..., n + 1]`` of the piecewise-constant PDF given by ``weights``.
+
+    Starts at exactly 0 and ends at exactly 1; bins after the last positive one sit at exactly 1.
+    """
+    p = _bin_probabilities(t, weights)
+    c = jnp.cumsum(p, axis=-1)
+    c = c / c[..., -1:]  # x / x == 1 exactly for every bin after the last positive one
+    return jnp.concatenate([jnp.zeros_like(c[..., :1]), jnp.minimum(c, 1.0)], axis=-1)
+
+
+def invert_cdf(u: Array, t: Array, cdf: Array) -> Array:
+    """Positions ``[..., m]`` whose CDF value is ``u [..., m]`` (inverse transform sampling).
+
+    A bin of zero probability is never selected: ``u`` always lands in a bin with
+    ``cdf[i] <= u < cdf[i + 1]``.
+    """
+    eps = jnp.finfo(u.dtype).epsneg
+    u = jnp.clip(u, 0.0, 1.0 - eps)
+    n = t.shape[-1] - 1
+    # Number of interior CDF values <= u: the bin index, in [0, n - 1].
+    idx = jnp.sum(cdf[..., None, 1:n] <= u[..., :, None], axis=-1)
+    lo = jnp.take_along_axis(cdf, idx, axis=-1)
+    hi = jnp.take_along_axis(cdf, idx + 1, axis=-1)
+    t_lo = jnp.take_along_axis(t, idx, axis=-1)
+    t_hi = jnp.take_along_axis(t, idx + 1, axis=-1)
+    frac = jnp.clip((u - lo) / (hi - lo), 0.0, 1.0)  # hi > u >= lo, so hi - lo > 0
+    x = t_lo + (t_hi - t_lo) * frac
+    return jnp.clip(x, t_lo, t_hi)
+
+
+@functools.partial(jax.jit, static_argnames=("n", "merge", "placement"))
+def hierarchical(
+    key,
+    t: Array,
+    weights: Array,
+    n: int,
+    *,
+    merge: bool = False,
+    placement: str | None = None,
+) -> tuple[Array, Array]:
+    """Fine intervals drawn from the piecewise-constant PDF of coarse ``weights [..., n_c]``.
+
+    ``t [..., n_c + 1]`` are the coarse fenceposts. The ``n + 1`` fine fenceposts are the inverse
+    CDF of ``u`` evenly spaced over [0, 1] (``key=None``) or of ``u`` jittered within ``n + 1``
+    strata (with a key), so their density follows the PDF. With ``merge=True`` the coarse and
+    fine fenceposts are merged and sorted into ``t [..., n_c + n + 2]``.
+
+    Returns ``(t_fine, s_fine)``; ``s`` is placed inside the returned intervals by
+    ``placement`` (see ``place_samples``). Degenerate PDFs are handled explicitly: all-zero
+    weights give intervals uniform in length; zero-width bins are never chosen. No gradient
+    flows through the returned positions (nor into ``weights``).
+    """
+    t = jax.lax.stop_gradient(jnp.asarray(t))
+    weights = jax.lax.stop_gradient(jnp.asarray(weights, dtype=t.dtype))
+    if t.ndim < 1 or weights.shape != t.shape[:-1] + (t.shape[-1] - 1,):
+        raise ValueError(
+            f"hierarchical: weights must have shape [..., n_c] = {t.shape[:-1] + (t.shape[-1] - 1,)}"
+            f" for t of shape {t.shape}, got {weights.shape}"
+        )
+    if not isinstance(n, int) or n < 1:
+        raise ValueError(f"n must be a positive int, got {n!r}")
+    if key is None:
+        u = jnp.linspace(0.0, 1.0, n + 1, dtype=t.dtype)
+        u = jnp.broadcast_to(u, t.shape[:-1] + (n + 1,))
+        key_u = key_s = None
+    else:
+        key_u, key_s = jax.random.split(key)
+        jit = jax.random.uniform(key_u, t.shape[:-1] + (n + 1,), dtype=t.dtype)
+        u = (jnp.broadcast_to(jnp.arange(n + 1, dtype=t.dtype), jit.shape) + jit) / (n + 1)
+    cdf = weights_to_cdf(t, weights)
+    t_fine = invert_cdf(u, t, cdf)
+    t_fine = jax.lax.cummax(t_fine, axis=t_fine.ndim - 1)
+    if merge:
+        t_fine = jnp.sort(jnp.concatenate([t, t_fine], axis=-1), axis=-1)
+    s = place_samples(key_s, t_fine, placement if key is not None else (placement or "midpoint"))
+    return t_fine, s
