@@ -1,0 +1,289 @@
+"""Tests of nerfvol.composite against closed forms and a float64 brute-force reference."""
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+import pytest
+from hypothesis import given, settings
+from hypothesis import strategies as st
+from jax.test_util import check_grads
+
+from nerfvol.composite import Composited
+from nerfvol.composite import composite as composite_eager
+
+# Eager calls dispatch the pairwise scan op by op (slow to compile); tests that do not test
+# eager validation use the jitted kernel.
+composite = jax.jit(
+    composite_eager, static_argnames=("rule", "opaque_far", "depth_when_empty", "validate")
+)
+
+
+def brute_force_constant(t, sigma, color, background=0.0):
+    """Float64 loop over intervals: T *= exp(-sigma delta), independent of the kernel."""
+    t, sigma, color = (np.asarray(a, np.float64) for a in (t, sigma, color))
+    batch = t.shape[:-1]
+    out_c = np.zeros(batch + color.shape[-1:])
+    out_w = np.zeros(sigma.shape)
+    for idx in np.ndindex(*batch):
+        trans = 1.0
+        for i in range(sigma.shape[-1]):
+            d = t[idx + (i + 1,)] - t[idx + (i,)]
+            a = 1.0 - np.exp(-sigma[idx + (i,)] * d)
+            out_w[idx + (i,)] = trans * a
+            out_c[idx] += trans * a * color[idx + (i,)]
+            trans *= 1.0 - a
+        out_c[idx] += trans * np.broadcast_to(background, color.shape[-1:])
+    return out_c, out_w
+
+
+def random_inputs(key, batch, n, channels=3, rule="constant", dtype=jnp.float32):
+    k1, k2, k3 = jax.random.split(key, 3)
+    m = n if rule == "constant" else n + 1
+    gaps = jax.random.uniform(k1, batch + (n,), dtype, 0.05, 0.5)
+    t = jnp.concatenate([jnp.full(batch + (1,), 0.5, dtype), 0.5 + jnp.cumsum(gaps, -1)], -1)
+    sigma = jax.random.uniform(k2, batch + (m,), dtype, 0.0, 3.0)
+    color = jax.random.uniform(k3, batch + (m, channels), dtype)
+    return t, sigma, color
+
+
+# --- exactness -------------------------------------------------------------------------
+
+
+@pytest.mark.parametrize("rule", ["constant", "linear"])
+@pytest.mark.parametrize("n", [1, 2, 7, 64])
+def test_homogeneous_medium_is_exact(n, rule):
+    sig, length, near = 1.3, 2.0, 0.25
+    t = near + jnp.linspace(0.0, length, n + 1)
+    m = n if rule == "constant" else n + 1
+    c = jnp.array([0.2, 0.5, 0.9])
+    bg = jnp.array([1.0, 0.0, 0.25])
+    out = composite(t, jnp.full((m,), sig), jnp.broadcast_to(c, (m, 3)), rule=rule, background=bg)
+    trans = np.exp(-sig * length)
+    np.testing.assert_allclose(out.opacity, 1 - trans, rtol=2e-6)
+    np.testing.assert_allclose(out.transmittance, trans, rtol=2e-6)
+    np.testing.assert_allclose(out.color, c * (1 - trans) + bg * trans, rtol=2e-6, atol=1e-7)
+
+
+def test_piecewise_constant_jumps_on_fenceposts_are_exact():
+    t = jnp.array([0.0, 0.5, 0.7, 1.5, 3.0])
+    sigma = jnp.array([0.0, 4.0, 0.5, 2.0])
+    out = composite(t, sigma, jnp.ones((4, 1)))
+    tau = float(np.sum(np.array(sigma) * np.diff(np.array(t))))
+    np.testing.assert_allclose(out.transmittance, np.exp(-tau), rtol=2e-6)
+    np.testing.assert_allclose(out.color[0], 1 - np.exp(-tau), rtol=2e-6)
+
+
+@pytest.mark.parametrize("n", [1, 3, 50])
+def test_linear_rule_is_exact_for_linear_sigma(n):
+    # sigma(t) = a + b t on non-uniform fenceposts; int_near^far sigma = closed form.
+    a, b = 0.3, 1.7
+    u = np.sort(np.random.default_rng(n).uniform(0.5, 2.5, n - 1)) if n > 1 else np.zeros(0)
+    t = np.concatenate([[0.5], u, [2.5]])
+    sigma = a + b * t
+    integral = a * (2.5 - 0.5) + b * (2.5**2 - 0.5**2) / 2
+    c = np.array([0.1, 0.6, 0.8])
+    out = composite(
+        jnp.asarray(t, jnp.float32),
+        jnp.asarray(sigma, jnp.float32),
+        jnp.asarray(np.broadcast_to(c, (n + 1, 3)), jnp.float32),
+        rule="linear",
+    )
+    np.testing.assert_allclose(out.opacity, 1 - np.exp(-integral), rtol=3e-6)
+    np.testing.assert_allclose(out.color, c * (1 - np.exp(-integral)), rtol=3e-6)
+    # The constant rule with the same samples (left ends) is not exact.
+    const = composite(
+        jnp.asarray(t, jnp.float32),
+        jnp.asarray(sigma[:-1], jnp.float32),
+        jnp.ones((n, 3)),
+    )
+    if n < 50:
+        assert abs(float(const.opacity) - (1 - np.exp(-integral))) > 1e-3
+
+
+@pytest.mark.parametrize("rule", ["constant", "linear"])
+def test_depth_of_one_hot_weights_is_interval_centre(rule):
+    t = jnp.array([1.0, 1.5, 2.5, 4.0, 4.25])
+    for k in range(4):
+        if rule == "constant":
+            sigma = jnp.zeros(4).at[k].set(1e4)
+        else:  # a spike at the far end of interval k: the ray terminates inside k
+            sigma = jnp.zeros(5).at[k + 1].set(1e6)
+        m = 4 if rule == "constant" else 5
+        out = composite(t, sigma, jnp.ones((m, 3)), rule=rule, depth_when_empty="zero")
+        one_hot = np.eye(4)[k]
+        np.testing.assert_allclose(out.weights, one_hot, atol=1e-6)
+        np.testing.assert_allclose(out.depth, 0.5 * (t[k] + t[k + 1]), rtol=1e-6)
+
+
+@pytest.mark.parametrize("batch", [(), (5,), (2, 3)])
+def test_against_float64_brute_force(batch):
+    t, sigma, color = random_inputs(jax.random.key(1), batch, 17)
+    bg = jnp.array([0.3, 0.2, 0.1])
+    out = composite(t, sigma, color, background=bg)
+    ref_c, ref_w = brute_force_constant(t, sigma, color, np.asarray(bg))
+    np.testing.assert_allclose(out.color, ref_c, rtol=1e-5, atol=1e-6)
+    np.testing.assert_allclose(out.weights, ref_w, rtol=1e-5, atol=1e-7)
+    np.testing.assert_allclose(out.opacity, ref_w.sum(-1), rtol=1e-5, atol=1e-7)
+
+
+def test_depth_modes():
+    t = jnp.array([1.0, 2.0, 3.0])
+    sigma = jnp.array([0.0, 0.7])
+    out = {
+        m: composite(t, sigma, jnp.ones((2, 3)), depth_when_empty=m)
+        for m in ("far", "zero", "normalized")
+    }
+    w1 = 1 - np.exp(-0.7)
+    np.testing.assert_allclose(out["zero"].depth, w1 * 2.5, rtol=1e-6)
+    np.testing.assert_allclose(out["far"].depth, w1 * 2.5 + (1 - w1) * 3.0, rtol=1e-6)
+    np.testing.assert_allclose(out["normalized"].depth, 2.5, rtol=1e-6)
+
+
+# --- options -----------------------------------------------------------------------------
+
+
+def test_background_scalar_channel_and_per_ray():
+    t, sigma, color = random_inputs(jax.random.key(2), (4,), 5)
+    trans = np.asarray(composite(t, sigma, color).transmittance)
+    base = np.asarray(composite(t, sigma, color).color)
+    s = composite(t, sigma, color, background=0.5).color
+    np.testing.assert_allclose(s, base + 0.5 * trans[:, None], rtol=1e-6)
+    per_channel = np.array([1.0, 0.0, 0.5])
+    c = composite(t, sigma, color, background=per_channel).color
+    np.testing.assert_allclose(c, base + trans[:, None] * per_channel, rtol=1e-6)
+    per_ray = np.arange(12.0).reshape(4, 3)
+    r = composite(t, sigma, color, background=per_ray).color
+    np.testing.assert_allclose(r, base + trans[:, None] * per_ray, rtol=1e-6)
+    with pytest.raises(ValueError, match=r"background has shape \(2, 3\)"):
+        composite(t, sigma, color, background=jnp.zeros((2, 3)))
+
+
+@pytest.mark.parametrize("rule", ["constant", "linear"])
+def test_opaque_far(rule):
+    t, sigma, color = random_inputs(jax.random.key(3), (6,), 4, rule=rule)
+    sigma = sigma * 0.1
+    plain = composite(t, sigma, color, rule=rule)
+    out = composite(t, sigma, color, rule=rule, opaque_far=True, background=7.0)
+    np.testing.assert_allclose(out.weights.sum(-1), 1.0, rtol=1e-6)
+    np.testing.assert_allclose(out.opacity, 1.0, rtol=1e-6)
+    np.testing.assert_array_equal(out.transmittance, 0.0)
+    far_c = color[:, -1]
+    np.testing.assert_allclose(
+        out.color, plain.color + plain.transmittance[:, None] * far_c, rtol=1e-5
+    )
+    np.testing.assert_allclose(
+        out.depth, plain.depth, rtol=1e-5
+    )  # leftover mass at t_far: same as "far"
+    # Empty medium: all weight on the far plane.
+    empty = composite(t, jnp.zeros_like(sigma), color, rule=rule, opaque_far=True)
+    np.testing.assert_allclose(empty.depth, t[:, -1], rtol=1e-6)
+    np.testing.assert_allclose(empty.color, far_c, rtol=1e-6)
+    np.testing.assert_allclose(empty.weights[:, -1], 1.0)
+
+
+# --- errors ------------------------------------------------------------------------------
+
+
+def test_shape_errors_name_the_shapes():
+    with pytest.raises(ValueError, match=r"sigma has shape \(4, 7\) but t has shape \(4, 9\)"):
+        composite_eager(jnp.zeros((4, 9)), jnp.zeros((4, 7)), jnp.zeros((4, 8, 3)))
+    with pytest.raises(ValueError, match=r"expected sigma \[\.\.\., n \+ 1\] = \(4, 9\)"):
+        composite(jnp.zeros((4, 9)), jnp.zeros((4, 8)), jnp.zeros((4, 8, 3)), rule="linear")
+    with pytest.raises(ValueError, match=r"color has shape \(4, 8\)"):
+        composite(jnp.zeros((4, 9)), jnp.zeros((4, 8)), jnp.zeros((4, 8)))
+    with pytest.raises(ValueError, match=r"color has shape \(3, 8, 3\)"):
+        composite(jnp.zeros((4, 9)), jnp.zeros((4, 8)), jnp.zeros((3, 8, 3)))
+    with pytest.raises(ValueError, match=r"t has shape \(1,\)"):
+        composite(jnp.zeros((1,)), jnp.zeros((0,)), jnp.zeros((0, 3)))
+    # Checked at trace time too.
+    with pytest.raises(ValueError, match="sigma has shape"):
+        jax.jit(composite_eager)(jnp.zeros((4, 9)), jnp.zeros((4, 7)), jnp.zeros((4, 8, 3)))
+
+
+def test_unknown_options_list_the_allowed_ones():
+    args = (jnp.zeros(3), jnp.zeros(2), jnp.zeros((2, 3)))
+    with pytest.raises(ValueError, match=r"allowed rules are \('constant', 'linear'\)"):
+        composite(*args, rule="quadratic")
+    with pytest.raises(ValueError, match="allowed values are"):
+        composite(*args, depth_when_empty="nan")
+
+
+def test_validate_unsorted_and_negative_sigma():
+    t = jnp.array([0.0, 2.0, 1.0, 3.0])
+    with pytest.raises(ValueError, match=r"sorted.*t\[1\] = 2.0 > t\[2\] = 1.0"):
+        composite_eager(t, jnp.ones(3), jnp.ones((3, 3)))
+    with pytest.raises(ValueError, match="non-negative"):
+        composite_eager(jnp.sort(t), -jnp.ones(3), jnp.ones((3, 3)))
+    # Under jit the check is skipped and negative intervals count as empty.
+    out = jax.jit(composite)(t, jnp.ones(3), jnp.ones((3, 3)))
+    ok = composite_eager(jnp.array([0.0, 2.0, 2.0, 4.0]), jnp.ones(3), jnp.ones((3, 3)))
+    np.testing.assert_allclose(
+        out.weights[np.array([0, 2])], ok.weights[np.array([0, 2])], rtol=1e-6
+    )
+    assert out.weights[1] == 0
+    composite_eager(t, jnp.ones(3), jnp.ones((3, 3)), validate=False)  # no raise
+
+
+# --- transformations ---------------------------------------------------------------------
+
+
+@pytest.mark.parametrize("rule", ["constant", "linear"])
+def test_check_grads(rule):
+    with jax.enable_x64(True):
+        t, sigma, color = random_inputs(jax.random.key(4), (2,), 5, rule=rule, dtype=jnp.float64)
+        bg = jnp.array([0.2, 0.4, 0.6])
+
+        def f(t, sigma, color, bg):
+            out = composite(t, sigma, color, rule=rule, background=bg, validate=False)
+            return out.color, out.depth, out.opacity, out.weights
+
+        check_grads(f, (t, sigma, color, bg), order=1, modes=("rev", "fwd"))
+
+
+@pytest.mark.parametrize("rule", ["constant", "linear"])
+def test_jit_and_vmap_agree(rule):
+    t, sigma, color = random_inputs(jax.random.key(5), (6,), 9, rule=rule)
+    bg = jnp.linspace(0, 1, 18).reshape(6, 3)
+    f = lambda t, s, c, b: composite_eager(t, s, c, rule=rule, background=b)
+    eager = f(t, sigma, color, bg)
+    jitted = jax.jit(f)(t, sigma, color, bg)
+    vmapped = jax.vmap(f)(t, sigma, color, bg)
+    assert isinstance(jitted, Composited)
+    for a, b, c in zip(eager, jitted, vmapped, strict=True):
+        np.testing.assert_allclose(a, b, rtol=1e-6, atol=1e-7)
+        np.testing.assert_allclose(a, c, rtol=1e-6, atol=1e-7)
+
+
+# --- properties --------------------------------------------------------------------------
+
+_N = 8
+_prop_fn = jax.jit(lambda t, s, c: composite_eager(t, s, c))
+_prop_lin = jax.jit(lambda t, s, c: composite_eager(t, s, c, rule="linear"))
+
+_log_sigma = st.floats(-6.0, 4.0)
+_gap = st.floats(0.0, 3.0)
+
+
+@settings(max_examples=60, deadline=None)
+@given(
+    gaps=st.lists(_gap, min_size=_N, max_size=_N),
+    log_sigma=st.lists(_log_sigma, min_size=_N + 1, max_size=_N + 1),
+    zero_mask=st.lists(st.booleans(), min_size=_N + 1, max_size=_N + 1),
+    linear=st.booleans(),
+)
+def test_weight_properties(gaps, log_sigma, zero_mask, linear):
+    t = jnp.asarray(np.concatenate([[0.0], np.cumsum(gaps)]), jnp.float32)
+    sigma = np.where(zero_mask, 0.0, 10.0 ** np.asarray(log_sigma))
+    if linear:
+        out = _prop_lin(t, jnp.asarray(sigma, jnp.float32), jnp.ones((_N + 1, 3)))
+    else:
+        out = _prop_fn(t, jnp.asarray(sigma[:-1], jnp.float32), jnp.ones((_N, 3)))
+    w = np.asarray(out.weights, np.float64)
+    ft = np.asarray(out.fencepost_transmittance)
+    assert np.all(np.isfinite(w)) and np.all(w >= 0)
+    assert w.sum() <= 1 + 1e-6
+    assert np.all(np.diff(ft) <= 0)
+    assert ft[0] == 1 and ft[-1] == out.transmittance
+    np.testing.assert_allclose(w.sum() + float(out.transmittance), 1.0, atol=1e-6)
+    assert 0 <= float(out.opacity) <= 1 + 1e-6
+    assert float(t[0]) <= float(out.depth) <= float(t[-1]) * (1 + 1e-6)
