@@ -1,0 +1,234 @@
+"""Training configuration: one small frozen dataclass per concern, read from TOML.
+
+A config file has one table per concern (``[scene]``, ``[sampling]``, ``[field]``, ``[optim]``,
+``[train]``, ``[eval]``); every key is optional and defaults to the dataclass field. Command-line
+overrides use dotted keys: ``--set sampling.num_fine=64``. An unknown key fails with the key's
+name and the closest valid keys; an out-of-range value fails with the allowed range.
+
+Values spelled ``"auto"`` are derived from the scene file's declared requirements when the
+run starts (see ``nerfvol.train.resolve``): a scene that declares ``isotropic = true`` gets no
+view-direction branch, a scene with bounds is sampled only inside them.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import difflib
+import json
+from pathlib import Path
+from typing import Any
+
+try:
+    import tomllib
+except ModuleNotFoundError:  # Python 3.10
+    import tomli as tomllib
+
+
+class ConfigError(ValueError):
+    """A bad config file, key or value; the message says what is allowed."""
+
+
+def _spec(default, *, range=None, choices=None, doc=""):
+    return dataclasses.field(
+        default=default, metadata={"range": range, "choices": choices, "doc": doc}
+    )
+
+
+@dataclasses.dataclass(frozen=True)
+class SceneConfig:
+    file: str = _spec("synthetic_scenes/default.toml", doc="scene TOML file")
+    resolution: int = _spec(0, range=(0, 4096), doc="image width/height; 0 = the scene rig's")
+    cache_dir: str = _spec(".cache/datasets", doc="where rendered ground-truth datasets are cached")
+
+
+@dataclasses.dataclass(frozen=True)
+class SamplingConfig:
+    num_samples: int = _spec(64, range=(1, 4096), doc="samples per ray (coarse pass)")
+    num_fine: int = _spec(0, range=(0, 4096), doc="hierarchical fine samples; 0 = single pass")
+    rule: str = _spec("constant", choices=("constant", "linear"), doc="quadrature rule")
+    placement: str = _spec(
+        "jitter",
+        choices=("jitter", "midpoint", "left"),
+        doc="training-time sample placement (eval uses midpoint)",
+    )
+    bounds: str = _spec(
+        "auto",
+        choices=("auto", "box", "global"),
+        doc="per-ray near/far from the scene box, or one global near/far",
+    )
+    near: float = _spec(0.0, range=(0.0, 1e6), doc="global near (bounds = global); 0 = derived")
+    far: float = _spec(0.0, range=(0.0, 1e6), doc="global far (bounds = global); 0 = derived")
+
+
+@dataclasses.dataclass(frozen=True)
+class ModelConfig:
+    width: int = _spec(64, range=(1, 4096))
+    depth: int = _spec(4, range=(1, 32))
+    num_freqs: int = _spec(6, range=(0, 24), doc="positional-encoding frequencies for positions")
+    viewdirs: Any = _spec(
+        "auto",
+        choices=("auto", True, False),
+        doc="view-direction branch; auto = off for isotropic scenes",
+    )
+    num_dir_freqs: int = _spec(4, range=(0, 16))
+    density_bias: float = _spec(0.0, range=(-20.0, 20.0), doc="initial density-head bias")
+
+
+@dataclasses.dataclass(frozen=True)
+class OptimConfig:
+    lr: float = _spec(1e-2, range=(0.0, 1.0), doc="peak Adam learning rate")
+    lr_final: float = _spec(5e-4, range=(0.0, 1.0), doc="learning rate at the last step")
+    warmup_steps: int = _spec(100, range=(0, 10**7))
+    grad_clip: float = _spec(1.0, range=(0.0, 1e6), doc="global-norm clip; 0 = off")
+    b1: float = _spec(0.9, range=(0.0, 1.0))
+    b2: float = _spec(0.99, range=(0.0, 1.0))
+
+
+@dataclasses.dataclass(frozen=True)
+class TrainConfig:
+    steps: int = _spec(3000, range=(1, 10**8))
+    batch_rays: int = _spec(1024, range=(1, 2**22))
+    seed: int = _spec(0, range=(0, 2**31 - 1))
+    log_every: int = _spec(50, range=(1, 10**8))
+    eval_every: int = _spec(
+        1000, range=(0, 10**8), doc="held-out evaluation period; 0 = only at the end"
+    )
+    checkpoint_every: int = _spec(1000, range=(0, 10**8), doc="0 = only at the end")
+    out_dir: str = _spec("runs")
+    name: str = _spec("", doc="run folder name; empty = <config>-<scene>")
+
+
+@dataclasses.dataclass(frozen=True)
+class EvalConfig:
+    chunk: int = _spec(4096, range=(1, 2**22), doc="rays per rendering chunk")
+    num_views: int = _spec(0, range=(0, 10**6), doc="test views to evaluate; 0 = all")
+    periodic_views: int = _spec(2, range=(1, 10**6), doc="test views used by periodic evaluation")
+    gif_frames: int = _spec(24, range=(0, 720), doc="frames of the orbit GIF; 0 = none")
+
+
+@dataclasses.dataclass(frozen=True)
+class Config:
+    scene: SceneConfig = SceneConfig()
+    sampling: SamplingConfig = SamplingConfig()
+    field: ModelConfig = ModelConfig()
+    optim: OptimConfig = OptimConfig()
+    train: TrainConfig = TrainConfig()
+    eval: EvalConfig = EvalConfig()
+
+
+_SECTION_TYPES = {f.name: type(getattr(Config(), f.name)) for f in dataclasses.fields(Config)}
+
+
+def _closest(name: str, options) -> str:
+    close = difflib.get_close_matches(name, list(options), n=3, cutoff=0.5)
+    return f"; did you mean {' or '.join(repr(c) for c in close)}?" if close else ""
+
+
+def _check_value(where: str, f: dataclasses.Field, value):
+    default = f.default
+    choices, rng = f.metadata.get("choices"), f.metadata.get("range")
+    if choices is not None:
+        if not any(value == c and type(value) is type(c) for c in choices):
+            raise ConfigError(
+                f"{where}: {value!r} is not allowed; allowed: {', '.join(json.dumps(c) for c in choices)}"
+            )
+        return value
+    if isinstance(default, bool):
+        if not isinstance(value, bool):
+            raise ConfigError(f"{where}: expected true or false, got {value!r}")
+        return value
+    if isinstance(default, int):
+        if isinstance(value, float) and value.is_integer():
+            value = int(value)
+        if not isinstance(value, int) or isinstance(value, bool):
+            raise ConfigError(f"{where}: expected an integer, got {value!r}")
+    elif isinstance(default, float):
+        if not isinstance(value, int | float) or isinstance(value, bool):
+            raise ConfigError(f"{where}: expected a number, got {value!r}")
+        value = float(value)
+        if value != value:
+            raise ConfigError(f"{where}: NaN is not allowed")
+    elif isinstance(default, str) and not isinstance(value, str):
+        raise ConfigError(f"{where}: expected a string, got {value!r}")
+    if rng is not None and not (rng[0] <= value <= rng[1]):
+        raise ConfigError(
+            f"{where}: {value!r} is out of range; allowed: {rng[0]} <= value <= {rng[1]}"
+        )
+    return value
+
+
+def _update_section(section: str, obj, updates: dict, origin: str):
+    fields = {f.name: f for f in dataclasses.fields(obj)}
+    changes = {}
+    for key, value in updates.items():
+        if key not in fields:
+            raise ConfigError(
+                f"{origin}: unknown key '{section}.{key}'{_closest(key, fields)} (valid: {', '.join(fields)})"
+            )
+        changes[key] = _check_value(f"{origin}: {section}.{key}", fields[key], value)
+    return dataclasses.replace(obj, **changes)
+
+
+def from_dict(data: dict, base: Config | None = None, origin: str = "config") -> Config:
+    """A ``Config`` from nested ``{section: {key: value}}``, validated, on top of ``base``."""
+    cfg = base or Config()
+    for section, values in data.items():
+        if section not in _SECTION_TYPES:
+            raise ConfigError(
+                f"{origin}: unknown section [{section}]{_closest(section, _SECTION_TYPES)} (valid: {', '.join(_SECTION_TYPES)})"
+            )
+        if not isinstance(values, dict):
+            raise ConfigError(f"{origin}: [{section}] must be a table of keys, got {values!r}")
+        cfg = dataclasses.replace(
+            cfg, **{section: _update_section(section, getattr(cfg, section), values, origin)}
+        )
+    return cfg
+
+
+def load(path: str | Path, overrides: list[str] | tuple[str, ...] = ()) -> Config:
+    """Read a TOML config file and apply ``section.key=value`` overrides."""
+    path = Path(path)
+    if not path.is_file():
+        raise ConfigError(f"config file not found: {path}")
+    try:
+        data = tomllib.loads(path.read_text())
+    except tomllib.TOMLDecodeError as e:
+        raise ConfigError(f"{path}: not valid TOML: {e}") from None
+    return apply_overrides(from_dict(data, origin=str(path)), overrides)
+
+
+def parse_override(text: str) -> tuple[str, str, Any]:
+    """``"sampling.num_fine=64"`` -> ``("sampling", "num_fine", 64)`` (value parsed as TOML)."""
+    if "=" not in text or "." not in text.split("=", 1)[0]:
+        raise ConfigError(
+            f"override {text!r} must look like section.key=value, e.g. sampling.num_fine=64"
+        )
+    lhs, rhs = text.split("=", 1)
+    section, key = lhs.strip().split(".", 1)
+    try:
+        value = tomllib.loads(f"v = {rhs.strip()}")["v"]
+    except tomllib.TOMLDecodeError:
+        value = rhs.strip()  # a bare word: treat as a string
+    return section, key, value
+
+
+def apply_overrides(cfg: Config, overrides) -> Config:
+    for text in overrides:
+        section, key, value = parse_override(text)
+        cfg = from_dict({section: {key: value}}, cfg, origin=f"--set {text}")
+    return cfg
+
+
+def to_dict(cfg: Config) -> dict:
+    return dataclasses.asdict(cfg)
+
+
+def to_toml(cfg: Config) -> str:
+    """The resolved config as TOML (every key written out), for the run folder."""
+    lines = []
+    for section, values in to_dict(cfg).items():
+        lines.append(f"[{section}]")
+        for key, value in values.items():
+            lines.append(f"{key} = {json.dumps(value)}")
+        lines.append("")
+    return "\n".join(lines)

@@ -1,0 +1,234 @@
+"""The main job, end to end: scene -> cached exact dataset -> training -> evaluation -> run folder.
+
+``run(cfg)`` is what ``scripts/train.py`` calls. A run folder holds
+
+- ``config.toml``: the resolved config (every key, "auto" values decided),
+- ``metrics.jsonl``: one line per log step and per periodic evaluation,
+- ``metrics.json``: final ``test_psnr``, ``test_ssim``, ``depth_rmse``, ``opacity_rmse``,
+  ``train_seconds``, ``steps`` (+ the derived model choices and time-to-PSNR),
+- ``test_XXX.png`` (prediction | ground truth | error x4) and ``depth_XXX.png``
+  (prediction | ground truth) per test view, ``orbit.gif``,
+- ``checkpoints/step_XXXXXXX.npz`` (atomic; the newest two are kept).
+"""
+
+from __future__ import annotations
+
+import json
+import time
+from pathlib import Path
+
+import imageio.v3 as iio
+import numpy as np
+
+from nerfvol import config as config_lib
+from nerfvol import data as data_lib
+from nerfvol import field as field_lib
+from nerfvol import train as T
+from nerfvol.rays import orbit_poses
+from nerfvol.render import render_image
+from nerfvol.scenes import load_scene
+
+
+def _to_u8(img):
+    return (np.clip(np.asarray(img), 0.0, 1.0) * 255.0 + 0.5).astype(np.uint8)
+
+
+def _depth_to_rgb(depth, lo, hi):
+    """Depth as a grey ramp (near = bright); pixels with no density are black."""
+    x = np.clip((np.asarray(depth) - lo) / max(hi - lo, 1e-12), 0.0, 1.0)
+    return np.repeat((1.0 - x)[..., None], 3, axis=-1) * (np.asarray(depth)[..., None] > 0)
+
+
+def write_view_images(run_dir: Path, index: int, out, gt_color, gt_depth, depth_range):
+    err = np.clip(4.0 * np.abs(np.asarray(out.color) - gt_color), 0, 1)
+    iio.imwrite(
+        run_dir / f"test_{index:03d}.png",
+        _to_u8(np.concatenate([out.color, gt_color, err], axis=1)),
+    )
+    if gt_depth is not None:
+        op = np.maximum(out.opacity, 1e-6)
+        pred_d = np.where(out.opacity > 1e-3, out.depth / op, 0.0)
+        panels = [_depth_to_rgb(pred_d, *depth_range), _depth_to_rgb(gt_depth, *depth_range)]
+        iio.imwrite(run_dir / f"depth_{index:03d}.png", _to_u8(np.concatenate(panels, axis=1)))
+
+
+def write_orbit_gif(run_dir: Path, params, renderer, camera, scene, frames: int, chunk: int):
+    rig = scene.rig
+    elev = float(np.mean(rig.elevation_deg))
+    poses = orbit_poses(frames, rig.radius, (elev, elev), rig.target)
+    az = np.linspace(0.0, 2 * np.pi, frames, endpoint=False)
+    # Evenly spaced azimuths (orbit_poses uses the golden angle): rotate one pose about z.
+    base = poses[0]
+    imgs = []
+    for a in az:
+        c, s = np.cos(a), np.sin(a)
+        rz = np.array([[c, -s, 0, 0], [s, c, 0, 0], [0, 0, 1, 0], [0, 0, 0, 1]])
+        imgs.append(_to_u8(render_image(params, renderer, camera, rz @ base, chunk).color))
+    iio.imwrite(run_dir / "orbit.gif", np.stack(imgs), duration=80, loop=0)
+
+
+class _Checkpointer:
+    def __init__(self, run_dir: Path, config: dict, keep: int = 2):
+        self.dir = run_dir / "checkpoints"
+        self.config = config
+        self.keep = keep
+
+    def __call__(self, state):
+        path = T.save_checkpoint(self.dir / f"step_{int(state.step):07d}.npz", state, self.config)
+        for old in sorted(self.dir.glob("step_*.npz"))[: -self.keep]:
+            old.unlink()
+        return path
+
+
+def time_to_psnr(evals: list, thresholds=(25.0, 30.0, 35.0)) -> dict:
+    """First training time at which the periodic evaluation reached each PSNR (None: never)."""
+    out = {}
+    for th in thresholds:
+        hit = [e["train_seconds"] for e in evals if e["test_psnr"] >= th]
+        out[f"{th:g}"] = hit[0] if hit else None
+    return out
+
+
+def run(
+    cfg: config_lib.Config,
+    *,
+    run_dir: str | Path | None = None,
+    resume: bool = False,
+    progress: bool = True,
+    write_images: bool = True,
+    log=print,
+) -> dict:
+    """Train ``cfg`` and write its run folder; returns the final metrics dict."""
+    wall0 = time.perf_counter()
+    scene = load_scene(cfg.scene.file)
+    dataset_dir = data_lib.ensure_dataset(
+        cfg.scene.file,
+        cfg.scene.cache_dir,
+        resolution=cfg.scene.resolution or None,
+        progress=progress,
+    )
+    train_split = data_lib.load_split(dataset_dir, "train")
+    test_split = data_lib.load_split(dataset_dir, "test")
+    renderer, field_cfg = T.resolve(cfg, scene)
+    name = cfg.train.name or f"{scene.name}"
+    run_dir = Path(run_dir) if run_dir is not None else Path(cfg.train.out_dir) / name
+    run_dir.mkdir(parents=True, exist_ok=True)
+    (run_dir / "config.toml").write_text(config_lib.to_toml(cfg))
+    derived = {
+        "viewdirs": field_cfg.viewdirs,
+        "use_box_bounds": renderer.use_box_bounds,
+        "near": renderer.near,
+        "far": renderer.far,
+        "background": renderer.background,
+    }
+    log(
+        f"scene {scene.name}: {len(train_split.poses)} train / {len(test_split.poses)} test views at {train_split.camera.width}x{train_split.camera.height}; derived {derived}"
+    )
+
+    data = T.rays_from_views(train_split.camera, train_split.poses, train_split.color, renderer)
+    optimizer = T.make_optimizer(cfg.optim, cfg.train.steps)
+    state = T.init_state(cfg.train.seed, field_cfg, optimizer)
+    checkpoint = _Checkpointer(run_dir, config_lib.to_dict(cfg))
+    metrics_log = run_dir / "metrics.jsonl"
+    if resume:
+        latest = T.latest_checkpoint(run_dir)
+        if latest is None:
+            raise FileNotFoundError(f"--resume: no checkpoint in {run_dir / 'checkpoints'}")
+        state, _ = T.load_checkpoint(latest, state)
+        log(f"resumed from {latest} at step {int(state.step)}")
+    elif metrics_log.exists():
+        metrics_log.unlink()
+    log(
+        f"field: {field_lib.num_params(state.params)} parameters, {renderer.samples_per_ray} samples/ray, {data.origins.shape[0]} training rays"
+    )
+
+    truth = {"color": test_split.color, "depth": test_split.depth, "opacity": test_split.opacity}
+    k = cfg.eval.periodic_views
+    periodic_truth = {key: (v[:k] if v is not None else None) for key, v in truth.items()}
+
+    def eval_fn(params):
+        ev = T.evaluate(
+            params,
+            renderer,
+            test_split.camera,
+            test_split.poses[:k],
+            periodic_truth,
+            cfg.eval.chunk,
+        )
+        return {key: ev[key] for key in ("test_psnr", "test_ssim", "depth_rmse", "opacity_rmse")}
+
+    def on_log(rec):
+        with open(metrics_log, "a") as fh:
+            fh.write(json.dumps(rec) + "\n")
+
+    step_fn = T.make_step(renderer, optimizer, cfg.train.batch_rays)
+    result = T.fit(
+        state,
+        step_fn,
+        data,
+        cfg.train.steps,
+        log_every=cfg.train.log_every,
+        eval_every=cfg.train.eval_every,
+        eval_fn=eval_fn,
+        checkpoint_every=cfg.train.checkpoint_every,
+        checkpoint_fn=checkpoint,
+        on_log=on_log,
+        progress=progress,
+    )
+    checkpoint(result.state)
+
+    n_views = cfg.eval.num_views or len(test_split.poses)
+    final = T.evaluate(
+        result.state.params,
+        renderer,
+        test_split.camera,
+        test_split.poses[:n_views],
+        {key: (v[:n_views] if v is not None else None) for key, v in truth.items()},
+        cfg.eval.chunk,
+        keep_images=write_images,
+    )
+    images = final.pop("images", [])
+    evals = [
+        *result.evals,
+        {"test_psnr": final["test_psnr"], "train_seconds": result.train_seconds},
+    ]
+    summary = {
+        "test_psnr": final["test_psnr"],
+        "test_ssim": final["test_ssim"],
+        "depth_rmse": final["depth_rmse"],
+        "opacity_rmse": final["opacity_rmse"],
+        "train_seconds": result.train_seconds,
+        "steps": int(result.state.step),
+        "per_view_psnr": final["per_view_psnr"],
+        "time_to_psnr": time_to_psnr(evals),
+        "samples_per_ray": renderer.samples_per_ray,
+        "num_params": field_lib.num_params(result.state.params),
+        "derived": derived,
+        "scene": scene.name,
+    }
+    if write_images:
+        gt_depth = [None] * len(images)
+        lo_hi = (0.0, 1.0)
+        if test_split.depth is not None:
+            op = test_split.opacity[:n_views]
+            gt_depth = np.where(op > 1e-3, test_split.depth[:n_views] / np.maximum(op, 1e-6), 0.0)
+            valid = gt_depth[gt_depth > 0]
+            lo_hi = (float(valid.min()), float(valid.max())) if valid.size else lo_hi
+        for i, out in enumerate(images):
+            write_view_images(run_dir, i, out, test_split.color[i], gt_depth[i], lo_hi)
+        if cfg.eval.gif_frames:
+            write_orbit_gif(
+                run_dir,
+                result.state.params,
+                renderer,
+                test_split.camera,
+                scene,
+                cfg.eval.gif_frames,
+                cfg.eval.chunk,
+            )
+    summary["wall_seconds"] = time.perf_counter() - wall0
+    (run_dir / "metrics.json").write_text(json.dumps(summary, indent=2))
+    log(
+        f"test PSNR {summary['test_psnr']:.2f} dB, SSIM {summary['test_ssim']:.4f}, depth RMSE {summary['depth_rmse']}, opacity RMSE {summary['opacity_rmse']}, {summary['steps']} steps in {summary['train_seconds']:.1f} s of training -> {run_dir}"
+    )
+    return summary

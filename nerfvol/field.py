@@ -1,0 +1,114 @@
+"""A small MLP radiance field: ``init(key, cfg) -> params`` and ``apply(params, x, d=None)``.
+
+``x [..., 3]`` are positions in the *normalised* scene box (the renderer maps the scene's
+bounding box to [-1, 1]^3), ``d [..., 3]`` unit view directions. ``apply`` returns
+``(sigma [...], rgb [..., 3])``: density in 1/world-length (``>= 0``) and linear radiance in
+[0, 1].
+
+Architecture: positional encoding -> ``depth`` dense layers of ``width`` (ReLU) -> a linear
+density head and either
+
+- a colour head straight from the trunk (isotropic emission: no view input at all), or, when
+  ``cfg.viewdirs`` is on, a bottleneck concatenated with the encoded direction and one more
+  hidden layer of ``width // 2`` (NeRF's view-dependent branch).
+
+Everything the ``apply`` function needs is in the parameter pytree's shapes (the number of
+frequencies follows from the first layer's fan-in; the view branch exists iff its weights do),
+so ``apply`` takes no config and cannot disagree with ``init``.
+
+Density activation: ``numerics.density_activation`` (a shifted softplus: never flat, so no
+"dead density" collapse where ReLU outputs 0 everywhere and gradients vanish); the density
+head's bias is initialised to ``cfg.density_bias`` so the initial field is a faint fog through
+which every sample receives gradient.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+
+import jax
+import jax.numpy as jnp
+
+from nerfvol.encoding import encode, encoded_size
+from nerfvol.numerics import color_activation, density_activation
+
+
+@dataclasses.dataclass(frozen=True)
+class FieldConfig:
+    """Shape of the MLP field. ``viewdirs`` adds the view-direction branch (opt-in)."""
+
+    width: int = 64
+    depth: int = 4
+    num_freqs: int = 6
+    viewdirs: bool = False
+    num_dir_freqs: int = 4
+    density_bias: float = 0.0
+
+
+def _dense_init(key, fan_in: int, fan_out: int, dtype) -> dict:
+    # He-uniform for ReLU layers; biases 0.
+    lim = jnp.sqrt(6.0 / fan_in).astype(dtype)
+    w = jax.random.uniform(key, (fan_in, fan_out), dtype, -lim, lim)
+    return {"w": w, "b": jnp.zeros((fan_out,), dtype)}
+
+
+def init(key, cfg: FieldConfig, dtype=jnp.float32) -> dict:
+    """Parameters of a fresh field (a pytree of arrays)."""
+    if cfg.width < 1 or cfg.depth < 1:
+        raise ValueError(f"field width and depth must be >= 1, got {cfg.width} x {cfg.depth}")
+    keys = jax.random.split(key, cfg.depth + 4)
+    trunk = []
+    fan_in = encoded_size(3, cfg.num_freqs)
+    for i in range(cfg.depth):
+        trunk.append(_dense_init(keys[i], fan_in, cfg.width, dtype))
+        fan_in = cfg.width
+    sigma = _dense_init(keys[cfg.depth], cfg.width, 1, dtype)
+    sigma["w"] = sigma["w"] * 0.1
+    sigma["b"] = jnp.full((1,), cfg.density_bias, dtype)
+    params = {"trunk": trunk, "sigma": sigma}
+    if cfg.viewdirs:
+        half = max(1, cfg.width // 2)
+        params["bottleneck"] = _dense_init(keys[cfg.depth + 1], cfg.width, cfg.width, dtype)
+        params["view"] = _dense_init(
+            keys[cfg.depth + 2], cfg.width + encoded_size(3, cfg.num_dir_freqs), half, dtype
+        )
+        params["rgb"] = _dense_init(keys[cfg.depth + 3], half, 3, dtype)
+    else:
+        params["rgb"] = _dense_init(keys[cfg.depth + 3], cfg.width, 3, dtype)
+    return params
+
+
+def _freqs_from_fan_in(fan_in: int) -> int:
+    return (fan_in // 3 - 1) // 2
+
+
+def _dense(p: dict, h: jax.Array) -> jax.Array:
+    y = h @ p["w"]
+    return y + jnp.broadcast_to(p["b"], y.shape)
+
+
+def apply(params: dict, x: jax.Array, d: jax.Array | None = None) -> tuple[jax.Array, jax.Array]:
+    """Density ``[...]`` and radiance ``[..., 3]`` at normalised positions ``x [..., 3]``."""
+    if x.shape[-1:] != (3,):
+        raise ValueError(f"field.apply: x must have shape [..., 3], got {x.shape}")
+    has_view = "view" in params
+    if has_view and d is None:
+        raise ValueError("field.apply: this field has a view-direction branch; pass d [..., 3]")
+    if has_view and d.shape != x.shape:
+        raise ValueError(f"field.apply: d must have the shape of x {x.shape}, got {d.shape}")
+    trunk = params["trunk"]
+    h = encode(x, _freqs_from_fan_in(trunk[0]["w"].shape[0]))
+    for layer in trunk:
+        h = jax.nn.relu(_dense(layer, h))
+    sigma = density_activation(_dense(params["sigma"], h)[..., 0])
+    if has_view:
+        b = _dense(params["bottleneck"], h)
+        n_dir = _freqs_from_fan_in(params["view"]["w"].shape[0] - b.shape[-1])
+        h = jax.nn.relu(_dense(params["view"], jnp.concatenate([b, encode(d, n_dir)], axis=-1)))
+    rgb = color_activation(_dense(params["rgb"], h))
+    return sigma, rgb
+
+
+def num_params(params) -> int:
+    """Total number of scalars in a parameter pytree."""
+    return sum(int(p.size) for p in jax.tree_util.tree_leaves(params))

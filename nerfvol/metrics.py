@@ -1,0 +1,45 @@
+"""Image and geometry metrics against exact ground truth (numpy in, Python floats out).
+
+- ``psnr``: ``-10 log10(MSE)`` for images in [0, 1] (data range 1).
+- ``ssim``: scikit-image's structural similarity (Gaussian-free 7x7 window, colour channels
+  averaged), data range 1.
+- ``rmse``: root-mean-square error, used for depth (world units) and opacity.
+"""
+
+from __future__ import annotations
+
+import numpy as np
+from skimage.metrics import structural_similarity
+
+
+def mse(pred, target) -> float:
+    pred, target = np.asarray(pred, np.float64), np.asarray(target, np.float64)
+    if pred.shape != target.shape:
+        raise ValueError(f"prediction {pred.shape} and target {target.shape} shapes differ")
+    return float(np.mean((pred - target) ** 2))
+
+
+def psnr(pred, target) -> float:
+    """Peak signal-to-noise ratio in dB for data range 1 (inf for identical images)."""
+    m = mse(pred, target)
+    return float("inf") if m == 0 else float(-10.0 * np.log10(m))
+
+
+def psnr_from_mse(m: float) -> float:
+    return float("inf") if m == 0 else float(-10.0 * np.log10(m))
+
+
+def ssim(pred, target) -> float:
+    """Mean SSIM of two ``[H, W, 3]`` images in [0, 1] (scikit-image, data_range=1)."""
+    pred, target = np.asarray(pred, np.float64), np.asarray(target, np.float64)
+    if pred.shape != target.shape or pred.ndim != 3:
+        raise ValueError(
+            f"ssim needs two [H, W, C] images of one shape, got {pred.shape} and {target.shape}"
+        )
+    win = min(7, *pred.shape[:2])
+    win -= 1 - win % 2  # odd window no larger than the image
+    return float(structural_similarity(pred, target, channel_axis=-1, data_range=1.0, win_size=win))
+
+
+def rmse(pred, target) -> float:
+    return float(np.sqrt(mse(pred, target)))

@@ -1,0 +1,354 @@
+"""Training: state, one jitted step, evaluation against exact ground truth, checkpoints.
+
+The pieces are small and pure where they can be:
+
+- ``resolve(cfg, scene)`` turns a config plus the scene's declared requirements into the static
+  ``Renderer`` and ``FieldConfig`` (the "auto" values are decided here, and only here);
+- ``init_state`` / ``make_step`` are an init/update pair over a ``TrainState`` NamedTuple; the
+  step draws its ray batch and sample jitter from ``fold_in(key, step)``, so a resumed run
+  replays exactly the batches an uninterrupted run would have drawn (bit-for-bit equal
+  parameters);
+- ``save_checkpoint`` writes atomically (temporary file, flush, fsync, rename): a crash in the
+  middle of a save leaves the previous checkpoint loadable;
+- ``fit`` is the loop (progress, periodic evaluation, checkpoints, non-finite-loss stop).
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import json
+import os
+import time
+from collections.abc import Callable
+from pathlib import Path
+from typing import NamedTuple
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+import optax
+
+from nerfvol import field as field_lib
+from nerfvol import metrics
+from nerfvol.config import Config, ConfigError
+from nerfvol.field import FieldConfig
+from nerfvol.rays import camera_rays, intersect_box
+from nerfvol.render import Renderer, render_image, render_rays
+
+
+class TrainingError(RuntimeError):
+    """Training cannot go on (non-finite loss, unusable data); the message says why."""
+
+
+class TrainState(NamedTuple):
+    params: dict
+    opt_state: optax.OptState
+    step: jax.Array  # int32 scalar
+    key: jax.Array  # PRNG key the step keys are folded from
+
+
+class RayData(NamedTuple):
+    """Training rays, flattened across all training views: ``[N, 3]`` each."""
+
+    origins: jax.Array
+    directions: jax.Array
+    colors: jax.Array
+
+
+# ----------------------------------------------------------------------------- resolution
+
+
+def resolve(cfg: Config, scene) -> tuple[Renderer, FieldConfig]:
+    """Static renderer and field shape for ``cfg`` on ``scene`` ("auto" values decided here).
+
+    - ``field.viewdirs = "auto"``: a view-direction branch only if the scene is not isotropic.
+    - ``sampling.bounds = "auto"``: sample per ray inside the scene's bounds box.
+      ``"global"`` uses one near/far for every ray: ``sampling.near/far`` if set, else the
+      camera rig's distance to the box (radius -/+ half the box diagonal).
+    """
+    s, f = cfg.sampling, cfg.field
+    viewdirs = (not scene.requirements.isotropic) if f.viewdirs == "auto" else bool(f.viewdirs)
+    box_min, box_max = (tuple(float(v) for v in b) for b in scene.bounds)
+    use_box = s.bounds in ("auto", "box")
+    near, far = s.near, s.far
+    if not use_box and far <= 0:
+        half_diag = 0.5 * float(np.linalg.norm(np.subtract(box_max, box_min)))
+        near, far = max(scene.rig.radius - half_diag, 0.0), scene.rig.radius + half_diag
+    if not use_box and not near < far:
+        raise ConfigError(
+            f"sampling.near ({near}) must be < sampling.far ({far}) for global bounds"
+        )
+    renderer = Renderer(
+        box_min=box_min,
+        box_max=box_max,
+        background=tuple(float(v) for v in scene.background),
+        num_samples=s.num_samples,
+        num_fine=s.num_fine,
+        rule=s.rule,
+        use_box_bounds=use_box,
+        near=float(near),
+        far=float(far),
+        train_placement=s.placement,
+    )
+    field_cfg = FieldConfig(
+        width=f.width,
+        depth=f.depth,
+        num_freqs=f.num_freqs,
+        viewdirs=viewdirs,
+        num_dir_freqs=f.num_dir_freqs,
+        density_bias=f.density_bias,
+    )
+    return renderer, field_cfg
+
+
+# ----------------------------------------------------------------------------- data
+
+
+def rays_from_views(camera, poses, images, renderer: Renderer | None = None) -> RayData:
+    """Flatten views into training rays. With box bounds, rays that miss the box are dropped:
+    they render the background exactly whatever the parameters, so they carry no gradient."""
+    rays = jax.vmap(lambda p: camera_rays(camera, p))(jnp.asarray(poses, jnp.float32))
+    o = rays.origins.reshape(-1, 3)
+    d = rays.directions.reshape(-1, 3)
+    c = jnp.asarray(images, jnp.float32).reshape(-1, 3)
+    if renderer is not None and renderer.use_box_bounds:
+        _, _, hit = intersect_box(o, d, renderer.box_min, renderer.box_max)
+        keep = np.asarray(hit)
+        o, d, c = o[keep], d[keep], c[keep]
+    if o.shape[0] == 0:
+        raise TrainingError(
+            "no training ray hits the scene bounds: check the scene's rig and bounds"
+        )
+    return RayData(o, d, c)
+
+
+# ----------------------------------------------------------------------------- optimisation
+
+
+def make_optimizer(cfg, steps: int) -> optax.GradientTransformation:
+    """Adam with linear warm-up then log-linear (exponential) decay to ``lr_final``."""
+    warm = min(cfg.warmup_steps, max(steps - 1, 0))
+    decay_steps = max(steps - warm, 1)
+    schedule = optax.join_schedules(
+        [
+            optax.linear_schedule(cfg.lr * 1e-2, cfg.lr, max(warm, 1)),
+            optax.exponential_decay(
+                cfg.lr, decay_steps, max(cfg.lr_final, 1e-12) / cfg.lr if cfg.lr > 0 else 1.0
+            ),
+        ],
+        [warm],
+    )
+    parts = [optax.clip_by_global_norm(cfg.grad_clip)] if cfg.grad_clip > 0 else []
+    parts.append(optax.adam(schedule, b1=cfg.b1, b2=cfg.b2))
+    return optax.chain(*parts)
+
+
+def init_state(seed: int, field_cfg: FieldConfig, optimizer) -> TrainState:
+    key = jax.random.PRNGKey(seed)
+    k_init, k_train = jax.random.split(key)
+    params = field_lib.init(k_init, field_cfg)
+    return TrainState(params, optimizer.init(params), jnp.asarray(0, jnp.int32), k_train)
+
+
+def loss_fn(params, renderer: Renderer, origins, directions, colors, key):
+    """Mean squared colour error (fine + coarse when hierarchical). Returns (loss, fine mse)."""
+    out = render_rays(params, renderer, origins, directions, key)
+    fine = jnp.mean((out.color - colors) ** 2)
+    loss = fine + jnp.mean((out.coarse_color - colors) ** 2) if renderer.num_fine else fine
+    return loss, fine
+
+
+def make_step(renderer: Renderer, optimizer, batch_rays: int) -> Callable:
+    """A jitted ``step(state, data) -> (state, {"loss", "mse"})``.
+
+    The batch (uniform over all training rays, with replacement) and the sample jitter come
+    from ``fold_in(state.key, state.step)``: the step is a pure function of its inputs.
+    """
+
+    def step(state: TrainState, data: RayData):
+        key = jax.random.fold_in(state.key, state.step)
+        k_batch, k_render = jax.random.split(key)
+        idx = jax.random.randint(k_batch, (batch_rays,), 0, data.origins.shape[0])
+        grad_fn = jax.value_and_grad(loss_fn, has_aux=True)
+        (loss, mse), grads = grad_fn(
+            state.params,
+            renderer,
+            data.origins[idx],
+            data.directions[idx],
+            data.colors[idx],
+            k_render,
+        )
+        updates, opt_state = optimizer.update(grads, state.opt_state, state.params)
+        params = optax.apply_updates(state.params, updates)
+        return TrainState(params, opt_state, state.step + 1, state.key), {"loss": loss, "mse": mse}
+
+    return jax.jit(step, donate_argnums=(0,))
+
+
+# ----------------------------------------------------------------------------- evaluation
+
+
+def evaluate(
+    params, renderer: Renderer, camera, poses, truth, chunk: int = 4096, keep_images: bool = False
+) -> dict:
+    """Render ``poses`` and compare with exact ground truth.
+
+    ``truth`` is a dict of float arrays: ``color [N, H, W, 3]`` and, where known,
+    ``depth [N, H, W]`` (unnormalised expected termination distance) and ``opacity``.
+    Returns mean PSNR (of per-view PSNRs), SSIM, depth and opacity RMSE over all pixels.
+    """
+    psnrs, ssims, d_err, a_err, images = [], [], [], [], []
+    for i, pose in enumerate(poses):
+        out = render_image(params, renderer, camera, pose, chunk)
+        gt = np.asarray(truth["color"][i])
+        psnrs.append(metrics.psnr(np.clip(out.color, 0, 1), gt))
+        ssims.append(metrics.ssim(np.clip(out.color, 0, 1), np.clip(gt, 0, 1)))
+        if truth.get("depth") is not None:
+            d_err.append(metrics.mse(out.depth, truth["depth"][i]))
+        if truth.get("opacity") is not None:
+            a_err.append(metrics.mse(out.opacity, truth["opacity"][i]))
+        if keep_images:
+            images.append(out)
+    result = {
+        "test_psnr": float(np.mean(psnrs)),
+        "test_ssim": float(np.mean(ssims)),
+        "per_view_psnr": psnrs,
+    }
+    result["depth_rmse"] = float(np.sqrt(np.mean(d_err))) if d_err else None
+    result["opacity_rmse"] = float(np.sqrt(np.mean(a_err))) if a_err else None
+    if keep_images:
+        result["images"] = images
+    return result
+
+
+# ----------------------------------------------------------------------------- checkpoints
+
+
+def save_checkpoint(path: str | Path, state: TrainState, config: dict) -> Path:
+    """Write ``state`` atomically: temp file in the same folder, flush + fsync, then rename."""
+    path = Path(path)
+    path.parent.mkdir(parents=True, exist_ok=True)
+    leaves = jax.tree_util.tree_leaves(jax.device_get(state))
+    arrays = {f"leaf_{i:04d}": np.asarray(x) for i, x in enumerate(leaves)}
+    arrays["meta"] = np.frombuffer(
+        json.dumps({"config": config, "num_leaves": len(leaves)}).encode(), np.uint8
+    )
+    tmp = path.with_name(f".{path.name}.tmp-{os.getpid()}")
+    with open(tmp, "wb") as fh:
+        np.savez(fh, **arrays)
+        fh.flush()
+        os.fsync(fh.fileno())
+    os.replace(tmp, path)
+    try:  # make the rename itself durable
+        dir_fd = os.open(path.parent, os.O_RDONLY)
+        os.fsync(dir_fd)
+        os.close(dir_fd)
+    except OSError:
+        pass
+    return path
+
+
+def load_checkpoint(path: str | Path, template: TrainState) -> tuple[TrainState, dict]:
+    """Restore a state saved by ``save_checkpoint`` into the structure of ``template``."""
+    path = Path(path)
+    if not path.is_file():
+        raise FileNotFoundError(f"checkpoint not found: {path}")
+    with np.load(path) as z:
+        meta = json.loads(bytes(z["meta"]).decode())
+        leaves = [z[f"leaf_{i:04d}"] for i in range(meta["num_leaves"])]
+    treedef = jax.tree_util.tree_structure(template)
+    ref = jax.tree_util.tree_leaves(template)
+    if len(ref) != len(leaves) or any(
+        np.shape(a) != np.shape(b) for a, b in zip(ref, leaves, strict=True)
+    ):
+        raise TrainingError(
+            f"checkpoint {path} does not match this config's model/optimiser shapes"
+        )
+    restored = [jnp.asarray(x, dtype=np.asarray(r).dtype) for x, r in zip(leaves, ref, strict=True)]
+    return jax.tree_util.tree_unflatten(treedef, restored), meta
+
+
+def latest_checkpoint(run_dir: str | Path) -> Path | None:
+    ckpts = sorted(Path(run_dir, "checkpoints").glob("step_*.npz"))
+    return ckpts[-1] if ckpts else None
+
+
+# ----------------------------------------------------------------------------- loop
+
+
+@dataclasses.dataclass
+class FitResult:
+    state: TrainState
+    train_seconds: float
+    history: list  # per-log-step dicts
+    evals: list  # periodic evaluation dicts (step, seconds, psnr)
+
+
+def fit(
+    state: TrainState,
+    step_fn,
+    data: RayData,
+    steps: int,
+    *,
+    log_every: int = 50,
+    eval_every: int = 0,
+    eval_fn: Callable | None = None,
+    checkpoint_every: int = 0,
+    checkpoint_fn: Callable | None = None,
+    on_log: Callable | None = None,
+    progress: bool = True,
+) -> FitResult:
+    """Run ``step_fn`` until ``state.step == steps``.
+
+    Wall time spent in evaluation and checkpointing is excluded from ``train_seconds`` (and
+    from the times recorded with each evaluation), so time-to-PSNR is the time of training.
+    A non-finite loss raises ``TrainingError`` naming the step; the last checkpoint written
+    stays as it was.
+    """
+    from tqdm.auto import tqdm
+
+    start = int(state.step)
+    history, evals = [], []
+    train_time = 0.0
+    bar = tqdm(total=steps, initial=start, disable=not progress, dynamic_ncols=True, desc="train")
+    window_t, window_steps = 0.0, 0
+    while int(state.step) < steps:
+        t0 = time.perf_counter()
+        state, m = step_fn(state, data)
+        loss = float(m["loss"])  # one sync per step: cheap next to the step, and exact
+        dt = time.perf_counter() - t0
+        train_time += dt
+        window_t += dt
+        window_steps += 1
+        step = int(state.step)
+        if not np.isfinite(loss):
+            bar.close()
+            raise TrainingError(
+                f"non-finite loss ({loss}) at step {step}; the last checkpoint is kept"
+            )
+        bar.update(1)
+        if step % log_every == 0 or step == steps:
+            mse = float(m["mse"])
+            rec = {
+                "step": step,
+                "loss": loss,
+                "psnr": metrics.psnr_from_mse(mse),
+                "steps_per_s": window_steps / window_t,
+                "train_seconds": train_time,
+            }
+            history.append(rec)
+            bar.set_postfix(
+                loss=f"{loss:.2e}", psnr=f"{rec['psnr']:.2f}", it_s=f"{rec['steps_per_s']:.1f}"
+            )
+            window_t, window_steps = 0.0, 0
+            if on_log:
+                on_log(rec)
+        if eval_fn and eval_every and step % eval_every == 0 and step != steps:
+            ev = dict(eval_fn(state.params), step=step, train_seconds=train_time)
+            evals.append(ev)
+            if on_log:
+                on_log({"eval": ev})
+        if checkpoint_fn and checkpoint_every and step % checkpoint_every == 0:
+            checkpoint_fn(state)
+    bar.close()
+    return FitResult(state, train_time, history, evals)

@@ -1,0 +1,65 @@
+"""Train a field on a synthetic scene (the main job).
+
+    python scripts/train.py                                  # configs/default.toml
+    python scripts/train.py --config configs/quick.toml --set sampling.num_fine=32
+    python scripts/train.py --resume runs/default            # continue from the last checkpoint
+
+Bad input (a config key, a value out of range, a missing scene file) is one line on stderr and
+exit status 2; a non-finite loss stops with status 3 and keeps the last checkpoint.
+"""
+
+from __future__ import annotations
+
+import argparse
+import sys
+from pathlib import Path
+
+sys.path.insert(0, str(Path(__file__).resolve().parents[1]))  # run from a clone without install
+
+
+def main(argv=None) -> int:
+    parser = argparse.ArgumentParser(
+        description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter
+    )
+    parser.add_argument("--config", default="configs/default.toml", help="TOML config file")
+    parser.add_argument(
+        "--set",
+        action="append",
+        default=[],
+        metavar="SECTION.KEY=VALUE",
+        help="override a config value (repeatable)",
+    )
+    parser.add_argument(
+        "--resume", metavar="RUN_DIR", help="continue the run in RUN_DIR from its newest checkpoint"
+    )
+    parser.add_argument(
+        "--out",
+        metavar="RUN_DIR",
+        help="run folder (default: train.out_dir / train.name or scene name)",
+    )
+    parser.add_argument("--no-progress", action="store_true", help="no progress bars")
+    args = parser.parse_args(argv)
+
+    from nerfvol import config as config_lib
+    from nerfvol.experiment import run
+    from nerfvol.scenes import SceneError
+    from nerfvol.train import TrainingError
+
+    try:
+        if args.resume:
+            cfg = config_lib.load(Path(args.resume) / "config.toml", args.set)
+            run(cfg, run_dir=args.resume, resume=True, progress=not args.no_progress)
+        else:
+            cfg = config_lib.load(args.config, args.set)
+            run(cfg, run_dir=args.out, progress=not args.no_progress)
+    except (config_lib.ConfigError, SceneError, FileNotFoundError) as e:
+        print(f"error: {e}", file=sys.stderr)
+        return 2
+    except TrainingError as e:
+        print(f"training stopped: {e}", file=sys.stderr)
+        return 3
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())

@@ -1,0 +1,107 @@
+"""Field, encoding and renderer: shapes, the isotropic default, exact background for misses."""
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+import pytest
+
+from nerfvol import field
+from nerfvol.encoding import encode, encoded_size
+from nerfvol.render import Renderer, render_flat, render_rays
+
+
+def test_encoding_layout_and_size():
+    x = jnp.array([[0.25, -0.5, 1.0]])
+    e = encode(x, 3)
+    assert e.shape == (1, encoded_size(3, 3)) == (1, 21)
+    np.testing.assert_allclose(e[0, :3], x[0])
+    np.testing.assert_allclose(e[0, 3:6], np.sin(np.pi * np.asarray(x[0])), atol=1e-6)
+    np.testing.assert_allclose(e[0, 6:9], np.cos(np.pi * np.asarray(x[0])), atol=1e-6)
+    np.testing.assert_allclose(e[0, 9:12], np.sin(2 * np.pi * np.asarray(x[0])), atol=1e-6)
+    assert encode(x, 0) is x
+
+
+@pytest.mark.parametrize("viewdirs", [False, True])
+def test_field_shapes_ranges_and_structure(viewdirs):
+    cfg = field.FieldConfig(width=32, depth=3, num_freqs=4, viewdirs=viewdirs, num_dir_freqs=2)
+    params = field.init(jax.random.PRNGKey(0), cfg)
+    assert ("view" in params) == viewdirs
+    x = jax.random.uniform(jax.random.PRNGKey(1), (5, 7, 3), minval=-1, maxval=1)
+    d = x / jnp.linalg.norm(x, axis=-1, keepdims=True)
+    sigma, rgb = field.apply(params, x, d if viewdirs else None)
+    assert sigma.shape == (5, 7) and rgb.shape == (5, 7, 3)
+    assert bool(jnp.all(sigma >= 0)) and bool(jnp.all((rgb >= 0) & (rgb <= 1)))
+    if viewdirs:
+        _, rgb2 = field.apply(params, x, -d)
+        assert not bool(jnp.allclose(rgb, rgb2))  # the branch is really used
+        with pytest.raises(ValueError, match="view-direction"):
+            field.apply(params, x)
+
+
+def test_isotropic_field_is_smaller():
+    iso = field.num_params(field.init(jax.random.PRNGKey(0), field.FieldConfig()))
+    view = field.num_params(field.init(jax.random.PRNGKey(0), field.FieldConfig(viewdirs=True)))
+    assert iso < view
+
+
+def test_field_gradients_finite_at_extreme_inputs():
+    params = field.init(jax.random.PRNGKey(0), field.FieldConfig(width=16, depth=2))
+    x = jnp.array([[0.0, 0.0, 0.0], [1e6, -1e6, 3.0]])
+    g = jax.grad(lambda p: jnp.sum(field.apply(p, x)[0]) + jnp.sum(field.apply(p, x)[1]))(params)
+    assert all(bool(jnp.all(jnp.isfinite(v))) for v in jax.tree_util.tree_leaves(g))
+
+
+def _renderer(**kw):
+    return Renderer(
+        box_min=(-1.0, -1.0, -1.0), box_max=(1.0, 1.0, 1.0), background=(0.2, 0.4, 0.6), **kw
+    )
+
+
+def test_rays_missing_the_box_return_background_exactly():
+    params = field.init(
+        jax.random.PRNGKey(0), field.FieldConfig(width=16, depth=2, density_bias=5.0)
+    )
+    o = jnp.array([[-3.0, 2.0, 0.0], [-3.0, 0.0, 0.0]])
+    d = jnp.array([[1.0, 0.0, 0.0], [1.0, 0.0, 0.0]])
+    for r in (_renderer(num_samples=8), _renderer(num_samples=8, num_fine=8, rule="linear")):
+        out = render_rays(params, r, o, d, jax.random.PRNGKey(1))
+        np.testing.assert_array_equal(out.color[0], np.float32([0.2, 0.4, 0.6]))
+        assert float(out.opacity[0]) == 0.0
+        assert float(out.opacity[1]) > 0.5  # the dense field is seen by the hitting ray
+
+
+def test_samples_stay_inside_the_box():
+    # A field that is infinitely dense outside the box would show through if sampled there.
+    r = _renderer(num_samples=16)
+    seen = []
+
+    def spy(params, x, d=None):
+        seen.append(x)
+        return jnp.zeros(x.shape[:-1]), jnp.zeros(x.shape)
+
+    orig = field.apply
+    field.apply = spy
+    try:
+        o = jax.random.normal(jax.random.PRNGKey(0), (64, 3)) * 3
+        d = -o / jnp.linalg.norm(o, axis=-1, keepdims=True)
+        render_rays({}, r, o, d, jax.random.PRNGKey(2))
+    finally:
+        field.apply = orig
+    assert float(jnp.max(jnp.abs(seen[0]))) <= 1.0 + 1e-5
+
+
+def test_render_flat_chunking_matches_direct():
+    params = field.init(jax.random.PRNGKey(0), field.FieldConfig(width=16, depth=2))
+    r = _renderer(num_samples=8, num_fine=4)
+    o = jnp.broadcast_to(jnp.array([0.0, 0.0, 3.0]), (37, 3))
+    d = jnp.stack([jnp.linspace(-0.2, 0.2, 37), jnp.zeros(37), -jnp.ones(37)], -1)
+    d = d / jnp.linalg.norm(d, axis=-1, keepdims=True)
+    a = render_flat(params, r, o, d, chunk=8)
+    b = render_rays(params, r, o, d)
+    np.testing.assert_allclose(a.color, b.color, atol=1e-6)
+    assert a.color.shape == (37, 3)
+
+
+def test_global_bounds_need_valid_range():
+    with pytest.raises(ValueError, match="near"):
+        _renderer(use_box_bounds=False, near=2.0, far=1.0)

@@ -1,0 +1,172 @@
+"""Training machinery: derived defaults, determinism, resume, atomic checkpoints, NaN stop."""
+
+import dataclasses
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+import pytest
+
+from nerfvol import config as C
+from nerfvol import train as T
+from nerfvol.rays import camera_rays
+from nerfvol.scenes import Requirements, Rig, Scene, Sphere, solve
+
+SCENE = Scene(
+    primitives=[Sphere((0.0, 0.0, 0.0), 0.6, 5.0, (0.8, 0.3, 0.2))],
+    background=(0.1, 0.1, 0.1),
+    bounds=((-1.0, -1.0, -1.0), (1.0, 1.0, 1.0)),
+    rig=Rig(train=3, val=0, test=1, width=12, height=12, fov_x_deg=40.0, radius=3.0),
+)
+TINY = C.apply_overrides(
+    C.Config(),
+    [
+        "field.width=16",
+        "field.depth=2",
+        "field.num_freqs=2",
+        "sampling.num_samples=8",
+        "train.batch_rays=64",
+        "optim.warmup_steps=2",
+    ],
+)
+
+
+def _data(scene=SCENE, renderer=None):
+    cam = scene.rig.camera()
+    poses = scene.rig.poses("train")
+    cols = []
+    for p in poses:
+        r = camera_rays(cam, jnp.asarray(p))
+        cols.append(
+            solve(
+                scene, np.asarray(r.origins).reshape(-1, 3), np.asarray(r.directions).reshape(-1, 3)
+            ).color
+        )
+    images = np.stack(cols).reshape(len(poses), cam.height, cam.width, 3)
+    return T.rays_from_views(cam, poses, images, renderer)
+
+
+def _setup(cfg=TINY, steps=20):
+    renderer, fcfg = T.resolve(cfg, SCENE)
+    opt = T.make_optimizer(cfg.optim, steps)
+    state = T.init_state(cfg.train.seed, fcfg, opt)
+    return (
+        renderer,
+        opt,
+        state,
+        T.make_step(renderer, opt, cfg.train.batch_rays),
+        _data(renderer=renderer),
+    )
+
+
+def _leaves_equal(a, b):
+    la, lb = jax.tree_util.tree_leaves(a), jax.tree_util.tree_leaves(b)
+    return len(la) == len(lb) and all(
+        np.array_equal(np.asarray(x), np.asarray(y)) for x, y in zip(la, lb)
+    )
+
+
+def test_derived_defaults_follow_the_scene():
+    renderer, fcfg = T.resolve(C.Config(), SCENE)
+    assert fcfg.viewdirs is False  # isotropic scene: no view branch
+    assert renderer.use_box_bounds and renderer.box_min == (-1.0, -1.0, -1.0)
+    assert renderer.background == (0.1, 0.1, 0.1)
+    aniso = dataclasses.replace(SCENE, requirements=Requirements(isotropic=False))
+    assert T.resolve(C.Config(), aniso)[1].viewdirs is True
+    forced = C.apply_overrides(C.Config(), ["field.viewdirs=true", "sampling.bounds=global"])
+    r2, f2 = T.resolve(forced, SCENE)
+    assert f2.viewdirs is True and not r2.use_box_bounds
+    half_diag = np.sqrt(3.0)
+    assert r2.near == pytest.approx(3.0 - half_diag) and r2.far == pytest.approx(3.0 + half_diag)
+
+
+def test_missed_rays_are_dropped_from_training_data():
+    renderer, _ = T.resolve(C.Config(), SCENE)
+    all_rays = _data()
+    kept = _data(renderer=renderer)
+    assert kept.origins.shape[0] < all_rays.origins.shape[0]
+    global_r, _ = T.resolve(C.apply_overrides(C.Config(), ["sampling.bounds=global"]), SCENE)
+    assert _data(renderer=global_r).origins.shape[0] == all_rays.origins.shape[0]
+
+
+def test_loss_falls_and_same_seed_same_result():
+    _, _, state, step, data = _setup()
+    res = T.fit(state, step, data, 20, log_every=5, progress=False)
+    losses = [h["loss"] for h in res.history]
+    assert losses[-1] < losses[0]
+    _, _, state2, step2, _ = _setup()
+    res2 = T.fit(state2, step2, data, 20, log_every=5, progress=False)
+    assert _leaves_equal(res.state.params, res2.state.params)
+    assert [h["loss"] for h in res2.history] == losses
+
+
+def test_resume_is_bit_for_bit(tmp_path):
+    _, _, state, step, data = _setup()
+    straight = T.fit(state, step, data, 20, progress=False).state
+    _, _, state, step, _ = _setup()
+    half = T.fit(state, step, data, 10, progress=False).state
+    path = T.save_checkpoint(tmp_path / "step_0000010.npz", half, C.to_dict(TINY))
+    _, _, template, step, _ = _setup()
+    restored, meta = T.load_checkpoint(path, template)
+    assert int(restored.step) == 10 and meta["config"]["train"]["batch_rays"] == 64
+    resumed = T.fit(restored, step, data, 20, progress=False).state
+    assert _leaves_equal(straight.params, resumed.params)
+    assert _leaves_equal(straight.opt_state, resumed.opt_state)
+
+
+def test_crash_during_save_keeps_previous_checkpoint(tmp_path, monkeypatch):
+    _, _, state, step, data = _setup()
+    state = T.fit(state, step, data, 3, progress=False).state
+    good = T.save_checkpoint(tmp_path / "checkpoints" / "step_0000003.npz", state, {})
+    state = T.fit(state, step, data, 6, progress=False).state
+
+    real_savez = np.savez
+
+    def dying_savez(fh, **arrays):
+        real_savez(fh, **dict(list(arrays.items())[:2]))  # part of the file is written...
+        raise KeyboardInterrupt("killed mid-save")  # ...then the process dies
+
+    monkeypatch.setattr(np, "savez", dying_savez)
+    with pytest.raises(KeyboardInterrupt):
+        T.save_checkpoint(tmp_path / "checkpoints" / "step_0000006.npz", state, {})
+    monkeypatch.undo()
+    assert T.latest_checkpoint(tmp_path) == good
+    _, _, template, _, _ = _setup()
+    restored, _ = T.load_checkpoint(good, template)
+    assert int(restored.step) == 3
+
+
+def test_non_finite_loss_stops_with_step_and_keeps_checkpoint(tmp_path):
+    _, _, state, step, data = _setup()
+    saved = []
+
+    def poisoned(state, data):
+        new, m = step(state, data)
+        if int(new.step) == 4:
+            m = dict(m, loss=jnp.float32(np.nan))
+        return new, m
+
+    with pytest.raises(T.TrainingError, match="at step 4"):
+        T.fit(
+            state,
+            poisoned,
+            data,
+            10,
+            checkpoint_every=2,
+            checkpoint_fn=lambda s: saved.append(
+                T.save_checkpoint(tmp_path / f"step_{int(s.step):07d}.npz", s, {})
+            ),
+            progress=False,
+        )
+    assert [p.name for p in saved] == ["step_0000002.npz"]
+
+
+def test_checkpoint_shape_mismatch_is_clear(tmp_path):
+    _, _, state, _, _ = _setup()
+    path = T.save_checkpoint(tmp_path / "c.npz", state, {})
+    bigger = C.apply_overrides(TINY, ["field.width=32"])
+    _, opt, template, _, _ = _setup(bigger)
+    with pytest.raises(T.TrainingError, match="does not match"):
+        T.load_checkpoint(path, template)
+    with pytest.raises(FileNotFoundError):
+        T.load_checkpoint(tmp_path / "missing.npz", template)
