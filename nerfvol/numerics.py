@@ -43,7 +43,8 @@ def max_optical_depth(dtype) -> float:
     without changing any result: ``exp(-tau)`` and its derivative are already exactly zero
     there, and a finite cap keeps every intermediate (and every cumulative sum of at most
     ``finfo.max / cap`` intervals) finite, so no backward pass meets ``inf * 0``.
-    About 105 for float32 and 746 for float64.
+    About 105 for float32 and 746 for float64 (conservative where denormals are flushed,
+    as XLA on the CPU does for both).
     """
     fi = jnp.finfo(dtype)
     return float(np.ceil(-np.log(float(fi.smallest_subnormal)))) + 1.0
@@ -83,7 +84,10 @@ def safe_exp(x: jax.Array) -> jax.Array:
     gradient past the clip is exactly 0 instead.
     """
     x = jnp.asarray(x, _float_dtype(x))
-    return jnp.exp(jnp.minimum(x, np.log(jnp.finfo(x.dtype).max)))
+    fi = jnp.finfo(x.dtype)
+    # A few ulp below log(max): log(max) itself may round up in x.dtype and overflow.
+    x_max = float(np.log(fi.max)) * (1 - 16 * float(fi.eps))
+    return jnp.exp(jnp.minimum(x, x_max))
 
 
 def safe_div(x: jax.Array, y: jax.Array) -> jax.Array:
