@@ -27,6 +27,7 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 import optax
+from jax.sharding import Mesh, NamedSharding, PartitionSpec
 
 from nerfvol import field as field_lib
 from nerfvol import metrics
@@ -158,31 +159,47 @@ def loss_fn(params, renderer: Renderer, origins, directions, colors, key):
     return loss, fine
 
 
-def make_step(renderer: Renderer, optimizer, batch_rays: int) -> Callable:
-    """A jitted ``step(state, data) -> (state, {"loss", "mse"})``.
+def data_mesh(devices=None) -> Mesh:
+    """A 1-D mesh (axis ``"data"``) over ``devices`` (default: every visible device)."""
+    return Mesh(np.asarray(devices if devices is not None else jax.devices()), ("data",))
+
+
+def make_step(renderer: Renderer, optimizer, batch_rays: int, mesh: Mesh | None = None) -> Callable:
+    """A jitted ``step(state, data) -> (state, {"loss", "mse"})``, data-parallel over ``mesh``.
 
     The batch (uniform over all training rays, with replacement) and the sample jitter come
-    from ``fold_in(state.key, state.step)``: the step is a pure function of its inputs.
+    from ``fold_in(state.key, state.step)``: the step is a pure function of its inputs, and the
+    batch does not depend on the number of devices. Parameters, optimiser state and the
+    training rays are replicated; the ray batch is split across the mesh's ``"data"`` axis and
+    XLA inserts the gradient all-reduce. One device is the same program on a mesh of one.
     """
+    mesh = mesh if mesh is not None else data_mesh()
+    n_dev = mesh.devices.size
+    if batch_rays % n_dev:
+        raise ConfigError(
+            f"train.batch_rays = {batch_rays} does not divide by the {n_dev} devices of the mesh; "
+            f"use a multiple of {n_dev} (e.g. {batch_rays + (-batch_rays) % n_dev})"
+        )
+    replicated = NamedSharding(mesh, PartitionSpec())
+    split = NamedSharding(mesh, PartitionSpec("data"))
 
     def step(state: TrainState, data: RayData):
         key = jax.random.fold_in(state.key, state.step)
         k_batch, k_render = jax.random.split(key)
         idx = jax.random.randint(k_batch, (batch_rays,), 0, data.origins.shape[0])
+        o, d, c = (jax.lax.with_sharding_constraint(x[idx], split) for x in data)
         grad_fn = jax.value_and_grad(loss_fn, has_aux=True)
-        (loss, mse), grads = grad_fn(
-            state.params,
-            renderer,
-            data.origins[idx],
-            data.directions[idx],
-            data.colors[idx],
-            k_render,
-        )
+        (loss, mse), grads = grad_fn(state.params, renderer, o, d, c, k_render)
         updates, opt_state = optimizer.update(grads, state.opt_state, state.params)
         params = optax.apply_updates(state.params, updates)
         return TrainState(params, opt_state, state.step + 1, state.key), {"loss": loss, "mse": mse}
 
-    return jax.jit(step, donate_argnums=(0,))
+    return jax.jit(
+        step,
+        in_shardings=(replicated, replicated),
+        out_shardings=(replicated, replicated),
+        donate_argnums=(0,),
+    )
 
 
 # ----------------------------------------------------------------------------- evaluation
