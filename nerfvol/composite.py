@@ -50,9 +50,11 @@ class Composited(NamedTuple):
       weights: ``[..., n]`` per-interval termination probabilities ``w_i``.
       transmittance: ``[...]`` final transmittance ``T(near, far)`` that the background is
         seen through (0 with ``opaque_far``).
-      fencepost_transmittance: ``[..., n + 1]`` ``T(near, t_i)`` of the medium alone,
-        non-increasing, first entry 1 (the opaque far plane is not included, so the last
-        entry is the transmittance just in front of it).
+      fencepost_transmittance: ``[..., n + 1]`` ``T(near, t_i)`` of the medium alone, first
+        entry 1 (the opaque far plane is not included, so the last entry is the
+        transmittance just in front of it).  Non-increasing up to rounding: prefix sums
+        from the tree-shaped cumulative sum may step down by ~log2(n) ulp, so T can rise by a relative
+        ~log2(n) eps tau; the weights are non-negative regardless.
     """
 
     color: jax.Array
@@ -134,7 +136,7 @@ def composite(
     Rule ``"constant"`` (NeRF): sigma_i and c_i constant on interval i,
 
         tau_i   = sigma_i delta_i,                   delta_i = t_{i+1} - t_i
-        T_i     = exp(-sum_{j<i} tau_j)              (exclusive cumulative sum, pairwise)
+        T_i     = exp(-sum_{j<i} tau_j)              (exclusive cumulative sum, tree-shaped)
         alpha_i = 1 - exp(-tau_i) = -expm1(-tau_i)   (exact for tiny tau)
         w_i     = T_i alpha_i,      C = sum_i w_i c_i + T_n L_bg.
 
@@ -156,7 +158,8 @@ def composite(
       the far plane.  Smooth in the inputs; equals ``t_far`` for an empty ray.
     - ``"zero"``: ``sum_i w_i m_i`` (NeRF's depth map); 0 for an empty ray.
     - ``"normalized"``: ``sum_i w_i m_i / opacity``, the mean depth *given* termination in
-      [near, far]; ``t_far`` where opacity is exactly 0 (guarded, finite gradient).
+      [near, far]; ``t_far`` where opacity is exactly 0 (guarded, finite gradient).  Its
+      gradient genuinely scales like 1/opacity, so it can overflow for nearly empty rays.
 
     Numerics: per-interval optical depths are saturated at
     :func:`nerfvol.numerics.max_optical_depth` (about 105 in float32), where ``exp(-tau)``
@@ -245,7 +248,7 @@ Array(0.75, dtype=float32))
     # Saturate where exp(-tau) is exactly 0 already: same values, no inf downstream.
     tau = jnp.minimum(tau, max_optical_depth(dtype))
 
-    # T(near, t_i) for i = 0..n from a pairwise cumulative sum (no cumprod, no epsilon).
+    # T(near, t_i) for i = 0..n from a tree-shaped cumulative sum (no cumprod, no epsilon).
     zero = jnp.zeros(batch + (1,), dtype)
     cum_tau = jnp.concatenate([zero, cumsum(tau, axis=-1)], axis=-1)
     fence_trans = jnp.exp(-cum_tau)

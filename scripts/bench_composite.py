@@ -67,15 +67,18 @@ def fwdbwd(fn):
     return jax.grad(loss, argnums=(0, 1))
 
 
-def timeit(fn, args, repeats):
-    jax.block_until_ready(fn(*args))  # compile + warm up
-    jax.block_until_ready(fn(*args))
-    times = []
+def timeit_interleaved(fns, args, repeats):
+    """Median seconds per call of each jitted fn, timed round-robin so load drift hits all."""
+    for fn, a in zip(fns, args, strict=True):
+        jax.block_until_ready(fn(*a))  # compile + warm up
+        jax.block_until_ready(fn(*a))
+    times = [[] for _ in fns]
     for _ in range(repeats):
-        t0 = time.perf_counter()
-        jax.block_until_ready(fn(*args))
-        times.append(time.perf_counter() - t0)
-    return float(np.median(times))
+        for k, (fn, a) in enumerate(zip(fns, args, strict=True)):
+            t0 = time.perf_counter()
+            jax.block_until_ready(fn(*a))
+            times[k].append(time.perf_counter() - t0)
+    return [float(np.median(t)) for t in times]
 
 
 def make_inputs(rays, n, key=0):
@@ -90,10 +93,13 @@ def make_inputs(rays, n, key=0):
 def bench(rays, n, repeats):
     args = make_inputs(rays, n)
     samples = rays * n
-    res = {}
-    for name, fn in [("ours", ours), ("classic", classic_nerf), ("roofline", roofline)]:
-        res[f"{name}_fwd_s"] = timeit(jax.jit(fn), args, repeats)
-        res[f"{name}_fwdbwd_s"] = timeit(jax.jit(fwdbwd(fn)), (args[1], args[2], args[0]), repeats)
+    names = ["ours", "classic", "roofline"]
+    impls = [ours, classic_nerf, roofline]
+    fwd = timeit_interleaved([jax.jit(f) for f in impls], [args] * 3, repeats)
+    grad_args = (args[1], args[2], args[0])
+    bwd = timeit_interleaved([jax.jit(fwdbwd(f)) for f in impls], [grad_args] * 3, repeats)
+    res = {f"{k}_fwd_s": v for k, v in zip(names, fwd, strict=True)}
+    res |= {f"{k}_fwdbwd_s": v for k, v in zip(names, bwd, strict=True)}
     nbytes = sum(a.size * a.dtype.itemsize for a in args) + rays * 5 * 4
     return {
         "n": n,
@@ -137,6 +143,7 @@ def main():
             "platform": platform.platform(),
             "jax": jax.__version__,
             "dtype": "float32",
+            "load_average_1min_at_end": __import__("os").getloadavg()[0],
         },
     }
     a.out.mkdir(parents=True, exist_ok=True)
@@ -154,6 +161,33 @@ def main():
             f"| {r['ratio_vs_classic_fwdbwd']:.2f} | {r['fraction_of_copy_bandwidth']:.2f} "
             f"| {r['fraction_of_copy_bandwidth_fwdbwd']:.2f} |"
         )
+    load = result["machine"]["load_average_1min_at_end"]
+    notes = [
+        "# composite benchmark",
+        "",
+        f"`python scripts/bench_composite.py` on {result['machine']['device']}, "
+        f"{result['machine']['cpu_count']} cores, jax {jax.__version__}, float32, "
+        f"{a.rays} rays; median of {a.repeats} interleaved repeats, jitted, warm, "
+        f"`block_until_ready`. 1-min load average at the end: {load:.1f}.",
+        "",
+        "- *classic*: NeRF 2020 `raw2outputs` (1e10 last delta, exclusive "
+        "`cumprod(1 - alpha + 1e-10)`), same inputs, same outputs (colour, depth, opacity).",
+        "- *roofline*: one fused reduction reading t, sigma, colour once (memory-bound); "
+        "*fraction* = roofline time / our time. fwd+bwd: grad of sum(colour) w.r.t. sigma, "
+        "colour for every column.",
+        "",
+        *rows,
+        "",
+        "What limits it: per sample the kernel evaluates two transcendentals (exp of the "
+        "cumulative optical depth and expm1 of the interval's), where the classic one has "
+        "one, and a log-depth cumulative sum that XLA on the CPU runs as several passes "
+        "over the data, so it is compute/pass-bound rather than at the single-pass "
+        "roofline; its backward is a second scan plus re-reads, hence the lower fwd+bwd "
+        "fraction. The tree-shaped cumulative sum is kept on purpose (accuracy, see "
+        "nerfvol/numerics.py). Ratios near 1 are within the noise of a shared 2-core "
+        "machine: rerun on an idle machine before reading more than +-15% into them.",
+    ]
+    (a.out / "composite.md").write_text("\n".join(notes) + "\n")
     print("\n".join(rows))
     return result, rows
 

@@ -282,7 +282,10 @@ def test_weight_properties(gaps, log_sigma, zero_mask, linear):
     ft = np.asarray(out.fencepost_transmittance)
     assert np.all(np.isfinite(w)) and np.all(w >= 0)
     assert w.sum() <= 1 + 1e-6
-    assert np.all(np.diff(ft) <= 0)
+    # Non-increasing up to the rounding of the pairwise optical-depth sum.
+    assert np.all(
+        np.diff(ft) <= 1e-6 * np.maximum(1, -np.log(np.maximum(ft[:-1], 1e-30))) * ft[:-1]
+    )
     assert ft[0] == 1 and ft[-1] == out.transmittance
     np.testing.assert_allclose(w.sum() + float(out.transmittance), 1.0, atol=1e-6)
     assert 0 <= float(out.opacity) <= 1 + 1e-6

@@ -71,7 +71,7 @@ def assert_conservation(out, tol=1e-6):
 
 
 def assert_non_increasing(ft):
-    """T(near, t_i) is non-increasing up to the rounding of the pairwise optical depth sum.
+    """T(near, t_i) is non-increasing up to the rounding of the tree-shaped optical depth sum.
 
     Prefix sums from a tree are not exactly monotone: S_{i+1} can round ~log2(n) ulp below
     S_i, so T may rise by a relative ~log2(n) eps S.  Enforcing exact monotonicity
@@ -159,8 +159,8 @@ def test_one_dense_interval_is_one_hot(dtype):
 def test_many_thin_intervals_do_not_drift(dtype):
     """4096 intervals with sigma delta = 1e-3: T_final = exp(-4.096) to 1e-5 relative.
 
-    A sequential float32 running sum of 4096 terms drifts by up to ~n eps; the pairwise
-    scan in nerfvol.numerics.cumsum keeps the error O(log n eps).
+    A sequential float32 running sum of 4096 terms drifts by up to ~n eps; the tree-shaped
+    sum in nerfvol.numerics.cumsum keeps the error O(log n eps).
     """
     n = 4096
     with precision(dtype) as dt:

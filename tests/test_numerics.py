@@ -35,10 +35,13 @@ def test_exclusive_cumsum_no_cancellation():
     )
 
 
-def test_cumsum_pairwise_accuracy_float32():
-    x = jnp.full((4096,), 1e-3, jnp.float32)
-    ref = np.cumsum(np.full(4096, np.float32(1e-3), np.float64))
-    np.testing.assert_allclose(cumsum(x), ref, rtol=1e-6)
+@pytest.mark.parametrize("method", ["xla", "pairwise"])
+def test_cumsum_accuracy_float32(method):
+    x = jnp.asarray(10.0 ** np.random.default_rng(0).uniform(-6, 2, (8, 4096)), jnp.float32)
+    ref = np.cumsum(np.asarray(x, np.float64), axis=-1)
+    np.testing.assert_allclose(cumsum(x, method=method), ref, rtol=1e-6)
+    with pytest.raises(ValueError, match="allowed"):
+        cumsum(x, method="sequential")
 
 
 def test_safe_div():
