@@ -18,6 +18,7 @@ import time
 from pathlib import Path
 
 import imageio.v3 as iio
+import jax
 import numpy as np
 
 from nerfvol import config as config_lib
@@ -125,7 +126,17 @@ def run(
         f"scene {scene.name}: {len(train_split.poses)} train / {len(test_split.poses)} test views at {train_split.camera.width}x{train_split.camera.height}; derived {derived}"
     )
 
-    data = T.rays_from_views(train_split.camera, train_split.poses, train_split.color, renderer)
+    mesh = T.data_mesh()
+    n_proc, proc = jax.process_count(), jax.process_index()
+    if n_proc > 1:  # multi-host: this host keeps only its share of the training views
+        share = slice(proc, None, n_proc)
+        local = T.rays_from_views(
+            train_split.camera, train_split.poses[share], train_split.color[share], renderer
+        )
+        data = T.shard_training_rays(local, mesh)
+    else:
+        data = T.rays_from_views(train_split.camera, train_split.poses, train_split.color, renderer)
+    writer = proc == 0  # one process writes the run folder
     optimizer = T.make_optimizer(cfg.optim, cfg.train.steps)
     state = T.init_state(cfg.train.seed, field_cfg, optimizer)
     checkpoint = _Checkpointer(run_dir, config_lib.to_dict(cfg))
@@ -161,7 +172,7 @@ def run(
         with open(metrics_log, "a") as fh:
             fh.write(json.dumps(rec) + "\n")
 
-    step_fn = T.make_step(renderer, optimizer, cfg.train.batch_rays)
+    step_fn = T.make_step(renderer, optimizer, cfg.train.batch_rays, mesh, sharded_data=n_proc > 1)
     result = T.fit(
         state,
         step_fn,
@@ -169,12 +180,14 @@ def run(
         cfg.train.steps,
         log_every=cfg.train.log_every,
         eval_every=cfg.train.eval_every,
-        eval_fn=eval_fn,
+        eval_fn=eval_fn if writer else None,
         checkpoint_every=cfg.train.checkpoint_every,
-        checkpoint_fn=checkpoint,
-        on_log=on_log,
+        checkpoint_fn=checkpoint if writer else None,
+        on_log=on_log if writer else None,
         progress=progress,
     )
+    if not writer:
+        return {"steps": int(result.state.step), "train_seconds": result.train_seconds}
     checkpoint(result.state)
 
     n_views = cfg.eval.num_views or len(test_split.poses)

@@ -24,6 +24,7 @@ from pathlib import Path
 from typing import NamedTuple
 
 import jax
+import jax.experimental.multihost_utils
 import jax.numpy as jnp
 import numpy as np
 import optax
@@ -164,7 +165,14 @@ def data_mesh(devices=None) -> Mesh:
     return Mesh(np.asarray(devices if devices is not None else jax.devices()), ("data",))
 
 
-def make_step(renderer: Renderer, optimizer, batch_rays: int, mesh: Mesh | None = None) -> Callable:
+def make_step(
+    renderer: Renderer,
+    optimizer,
+    batch_rays: int,
+    mesh: Mesh | None = None,
+    *,
+    sharded_data: bool = False,
+) -> Callable:
     """A jitted ``step(state, data) -> (state, {"loss", "mse"})``, data-parallel over ``mesh``.
 
     The batch (uniform over all training rays, with replacement) and the sample jitter come
@@ -172,6 +180,10 @@ def make_step(renderer: Renderer, optimizer, batch_rays: int, mesh: Mesh | None 
     batch does not depend on the number of devices. Parameters, optimiser state and the
     training rays are replicated; the ray batch is split across the mesh's ``"data"`` axis and
     XLA inserts the gradient all-reduce. One device is the same program on a mesh of one.
+
+    ``sharded_data=True`` (multi-host, see ``shard_training_rays``): the training rays are a
+    global array split across the mesh, each host holding only its share; the same global
+    indices are drawn and XLA gathers the selected rows across hosts.
     """
     mesh = mesh if mesh is not None else data_mesh()
     n_dev = mesh.devices.size

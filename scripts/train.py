@@ -11,6 +11,7 @@ exit status 2; a non-finite loss stops with status 3 and keeps the last checkpoi
 from __future__ import annotations
 
 import argparse
+import os
 import sys
 from pathlib import Path
 
@@ -38,7 +39,24 @@ def main(argv=None) -> int:
         help="run folder (default: train.out_dir / train.name or scene name)",
     )
     parser.add_argument("--no-progress", action="store_true", help="no progress bars")
+    dist = parser.add_argument_group(
+        "multi-host (all three, or the JAX_COORDINATOR_ADDRESS, JAX_NUM_PROCESSES, JAX_PROCESS_ID environment variables)"
+    )
+    dist.add_argument(
+        "--coordinator", default=os.environ.get("JAX_COORDINATOR_ADDRESS"), metavar="HOST:PORT"
+    )
+    dist.add_argument("--num-processes", type=int, default=os.environ.get("JAX_NUM_PROCESSES"))
+    dist.add_argument("--process-id", type=int, default=os.environ.get("JAX_PROCESS_ID"))
     args = parser.parse_args(argv)
+
+    if args.coordinator or args.num_processes or args.process_id is not None:
+        if not (args.coordinator and args.num_processes and args.process_id is not None):
+            parser.error(
+                "multi-host needs --coordinator, --num-processes and --process-id together"
+            )
+        import jax
+
+        jax.distributed.initialize(args.coordinator, int(args.num_processes), int(args.process_id))
 
     from nerfvol import config as config_lib
     from nerfvol.experiment import run

@@ -39,6 +39,15 @@ SCRIPT = textwrap.dedent(
         res = T.fit(state, step, data, 15, log_every=1, progress=False)
         out[n] = {"loss": [h["loss"] for h in res.history],
                   "params": [np.asarray(x).ravel().tolist() for x in jax.tree_util.tree_leaves(res.state.params)]}
+    # Multi-host layout (each host's share as one global array split over the mesh), run here
+    # with one process: 500 rays divide by 4 devices, so no padding and the same batches.
+    mesh = T.data_mesh()
+    sharded = T.shard_training_rays(data, mesh)
+    assert len(sharded.origins.sharding.device_set) == 4
+    state = T.init_state(0, fcfg, opt)
+    step = T.make_step(renderer, opt, 64, mesh, sharded_data=True)
+    res = T.fit(state, step, sharded, 15, log_every=1, progress=False)
+    out["sharded"] = {"loss": [h["loss"] for h in res.history]}
     try:
         T.make_step(renderer, opt, 62, T.data_mesh())
         out["error"] = None
@@ -65,4 +74,5 @@ def test_four_devices_match_one_device():
     assert one["loss"] == pytest.approx(four["loss"], rel=1e-4)
     for a, b in zip(one["params"], four["params"]):
         assert a == pytest.approx(b, rel=1e-3, abs=1e-5)
+    assert one["loss"] == pytest.approx(out["sharded"]["loss"], rel=1e-4)
     assert out["error"] and "does not divide by the 4 devices" in out["error"]
