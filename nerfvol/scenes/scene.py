@@ -1,0 +1,141 @@
+"""The ``Scene``: primitives, background, bounds, camera rig and model requirements.
+
+A scene is an immutable Python object (hashable by identity) holding float64 numpy parameters.
+``scene.density(x)`` and ``scene.emission(x)`` are pure jittable functions of ``x [..., 3]``
+(dtype follows ``x``); close over the scene to use them inside ``jit``/``vmap``::
+
+    f = jax.jit(lambda x: (scene.density(x), scene.emission(x)))
+
+All density lives inside ``bounds`` by contract: the rendered radiance is the integral over the
+part of each ray inside the bounds box (``scene.ray_bounds``), and a Gaussian blob's tails
+outside the box are not part of the image.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass, field
+from typing import NamedTuple
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+
+from nerfvol.scenes import primitives as P
+
+Array = jax.Array
+
+
+@dataclass(frozen=True)
+class Requirements:
+    """What a model must be able to represent. ``isotropic``: no view-dependent radiance."""
+
+    isotropic: bool = True
+
+
+@dataclass(frozen=True)
+class Rig:
+    """Camera rig: orbit views on a sphere of ``radius`` around ``target``, looking at it."""
+
+    train: int = 24
+    val: int = 4
+    test: int = 8
+    width: int = 64
+    height: int = 64
+    fov_x_deg: float = 40.0
+    radius: float = 4.0
+    elevation_deg: tuple[float, float] = (10.0, 60.0)
+    target: P.Vec3 = (0.0, 0.0, 0.0)
+
+    # Azimuth offsets (degrees) per split, so the splits never share a view.
+    SPLIT_OFFSETS = {"train": 0.0, "val": 47.0, "test": 113.0}
+
+    def count(self, split: str) -> int:
+        return {"train": self.train, "val": self.val, "test": self.test}[split]
+
+    def camera(self):
+        from nerfvol.rays import Camera
+
+        return Camera.from_fov(self.width, self.height, float(np.deg2rad(self.fov_x_deg)))
+
+    def poses(self, split: str) -> np.ndarray:
+        """Camera-to-world matrices ``[n, 4, 4]`` (float64) of one split."""
+        from nerfvol.rays import orbit_poses
+
+        n = self.count(split)
+        if n == 0:
+            return np.zeros((0, 4, 4))
+        return orbit_poses(
+            n,
+            self.radius,
+            tuple(self.elevation_deg),
+            self.target,
+            azimuth_offset_deg=self.SPLIT_OFFSETS[split],
+        )
+
+
+class GroundTruthKind(NamedTuple):
+    """How a scene's ground truth is computed: ``"exact"`` (closed form, float64 rounding) or
+    ``"numerical"`` (adaptive Gauss-Legendre, absolute error below ``bound`` per ray)."""
+
+    color: str
+    depth: str
+    bound: float
+
+
+@dataclass(frozen=True, eq=False)
+class Scene:
+    primitives: tuple
+    background: P.Vec3 = (0.0, 0.0, 0.0)
+    bounds: tuple[P.Vec3, P.Vec3] = ((-1.5, -1.5, -1.5), (1.5, 1.5, 1.5))
+    requirements: Requirements = Requirements()
+    rig: Rig = Rig()
+    name: str = "scene"
+    description: str = ""
+    source: str | None = None
+    content_hash: str | None = None
+    packed: P.PackedScene = field(init=False, repr=False)
+
+    def __post_init__(self):
+        object.__setattr__(self, "primitives", tuple(self.primitives))
+        object.__setattr__(self, "packed", P.pack(self.primitives))
+
+    # ------------------------------------------------------------------ field
+    def density(self, x: Array) -> Array:
+        """True density ``sigma(x) [...]`` at ``x [..., 3]`` (1/length; dtype of ``x``)."""
+        return P.density(self.packed, jnp.asarray(x))
+
+    def emission(self, x: Array) -> Array:
+        """True emitted radiance ``c(x) [..., 3]`` (linear RGB; 0 where density is 0)."""
+        return P.emission(self.packed, jnp.asarray(x))
+
+    def ray_bounds(self, origins: Array, directions: Array):
+        """``(near, far, hit) [...]``: the part of each ray inside the bounds box (near >= 0).
+
+        Misses have ``near = far = 0``. Dtype follows ``origins``.
+        """
+        from nerfvol.rays import intersect_box
+
+        return intersect_box(origins, directions, self.bounds[0], self.bounds[1])
+
+    # ------------------------------------------------------------------ properties
+    @property
+    def has_blobs(self) -> bool:
+        return self.packed.n_gauss > 0
+
+    @property
+    def single_color(self) -> bool:
+        """Whether all emitting matter (sigma > 0) shares one colour."""
+        cols = {tuple(p.color) for p in self.primitives if p.sigma > 0}
+        return len(cols) <= 1
+
+    def ground_truth_kind(self, tol: float = 1e-11) -> GroundTruthKind:
+        if not self.has_blobs:
+            return GroundTruthKind("exact", "exact", 0.0)
+        color = "exact" if self.single_color else "numerical"
+        return GroundTruthKind(color, "numerical", tol)
+
+    @property
+    def sigma_range(self) -> tuple[float, float]:
+        """Smallest and largest (peak) primitive density."""
+        s = [p.sigma for p in self.primitives if p.sigma > 0]
+        return (min(s), max(s)) if s else (0.0, 0.0)

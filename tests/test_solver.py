@@ -1,0 +1,330 @@
+"""The exact solver against references that cannot share its bugs.
+
+- float64 brute-force midpoint quadrature (>= 1e5 points per ray) on the raw field queries
+  ``scene.density`` / ``scene.emission``;
+- closed forms written independently here in ``decimal`` (50 digits) for slab geometries;
+- ``math.erfc`` / brute force for the Gaussian optical depth.
+"""
+
+from __future__ import annotations
+
+import math
+from decimal import Decimal, getcontext
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+import pytest
+
+from nerfvol.scenes import Box, Ellipsoid, GaussianBlob, Scene, Shell, Sphere, euler_xyz, solve
+from nerfvol.scenes import primitives as P
+from nerfvol.scenes.solver import _batcher_layers, _sort_columns, depth_factor
+
+getcontext().prec = 50
+BOUNDS = ((-1.5, -1.5, -1.5), (1.5, 1.5, 1.5))
+
+
+def brute_force(scene, o, d, n=200_000):
+    """Midpoint rule on [near, far] with the raw queries; per-step alpha compositing (exact
+    for constant steps, so the only error is O(sigma h) at the jumps)."""
+    o, d = np.atleast_2d(o), np.atleast_2d(d)
+    with jax.enable_x64(True):
+        near, far, _ = scene.ray_bounds(o, d)
+        near, far = np.asarray(near), np.asarray(far)
+        u = (np.arange(n) + 0.5) / n
+        t = near[:, None] + u * (far - near)[:, None]  # [R, n]
+        dt = (far - near)[:, None]
+        x = o[:, None, :] + t[..., None] * d[:, None, :]
+        q = jax.jit(lambda x: (scene.density(x), scene.emission(x)))
+        sig, col = (np.asarray(v) for v in q(jnp.asarray(x)))
+    tau = sig * dt / n
+    excl = np.cumsum(tau, axis=-1) - tau
+    T = np.exp(-excl)
+    a = -np.expm1(-tau)
+    total = np.sum(tau, axis=-1)
+    color = np.einsum("rn,rnc->rc", T * a, col) + np.exp(-total)[:, None] * np.asarray(
+        scene.background
+    )
+    return color, -np.expm1(-total), np.sum(T * a * t, axis=-1)
+
+
+def unit(v):
+    v = np.asarray(v, dtype=np.float64)
+    return v / np.linalg.norm(v, axis=-1, keepdims=True)
+
+
+def test_sorting_network_sorts():
+    rng = np.random.default_rng(0)
+    with jax.enable_x64(True):
+        for n in range(1, 25):
+            x = rng.normal(size=(n, 64))
+            x[:, :8] = np.round(x[:, :8])  # ties
+            out = np.stack(_sort_columns([jnp.asarray(r) for r in x])) if n else x
+            np.testing.assert_array_equal(out, np.sort(x, axis=0))
+        assert all(len(set(sum(layer, ()))) == 2 * len(layer) for layer in _batcher_layers(16))
+
+
+def test_depth_factor_matches_decimal():
+    def ref(t):
+        t = Decimal(t)
+        if t < Decimal("1e-3"):  # the series, exactly
+            return float(
+                sum((-1) ** n * (n - 1) * t ** (n - 1) / math.factorial(n) for n in range(2, 12))
+            )
+        return float((1 - (-t).exp() * (1 + t)) / t)
+
+    ts = np.array([0, 1e-300, 1e-12, 1e-6, 1e-3, 0.1, 0.2499, 0.25, 0.2501, 0.5, 1, 3, 37, 40, 1e6])
+    with jax.enable_x64(True):
+        g = np.asarray(depth_factor(jnp.asarray(ts)))
+    r = np.array([ref(t) for t in ts])
+    np.testing.assert_allclose(g, r, rtol=4e-15, atol=0)
+
+
+HARD = Scene(
+    [
+        Sphere((0.0, 0.0, 0.0), 0.6, 3.0, (1.0, 0.2, 0.1)),
+        Box((0.3, 0.1, 0.0), (0.8, 0.7, 0.6), 8.0, (0.1, 0.9, 0.2)),
+        Shell((-0.2, 0.3, 0.1), 0.35, 0.7, 5.0, (0.1, 0.2, 1.0)),
+        Ellipsoid(
+            (0.1, -0.3, 0.4),
+            (0.25, 0.6, 0.3),
+            12.0,
+            (1.0, 1.0, 0.0),
+            P._m3(euler_xyz((20, 30, 40))),
+        ),
+    ],
+    background=(0.2, 0.3, 0.4),
+    bounds=BOUNDS,
+)
+
+
+def test_hard_scene_matches_brute_force():
+    rng = np.random.default_rng(1)
+    o = np.concatenate([rng.normal(size=(6, 3)) * 0.2 + [0.0, 0.0, 4.0], [[0.05, 0.3, 0.1]]])
+    target = rng.normal(size=(7, 3)) * 0.4
+    target[-1] = [2.0, 1.0, -3.0]  # the last ray starts inside several primitives
+    d = unit(target - o)
+    gt = solve(HARD, o, d)
+    color, opacity, depth = brute_force(HARD, o, d, n=400_000)
+    # Brute force error is O(sigma h) at each jump: h ~ 1e-5, sigma <= 12.
+    np.testing.assert_allclose(gt.color, color, atol=2e-5)
+    np.testing.assert_allclose(gt.opacity, opacity, atol=2e-5)
+    np.testing.assert_allclose(gt.depth, depth, atol=1e-4)
+    assert np.all(gt.error_bound == 0)
+    assert HARD.ground_truth_kind().color == "exact"
+
+
+def test_misses_and_tangents_are_exactly_background():
+    bg = np.array([0.123456789, 0.3, 0.7])
+    scene = Scene(
+        [
+            Sphere((0.0, 0.0, 0.0), 0.5, 10.0, (1.0, 0.0, 0.0)),
+            Box((0, 0, 0), (0.4, 0.4, 0.4), 5.0, (0, 1, 0)),
+        ],
+        background=tuple(bg),
+        bounds=BOUNDS,
+    )
+    o = np.array(
+        [
+            [-3.0, 0.5, 0.0],  # tangent to the sphere (zero-length chord), misses the box
+            [-3.0, 0.0, 0.5],  # tangent at the pole
+            [-3.0, 1.0, 1.0],  # misses everything inside the bounds
+            [-3.0, 5.0, 0.0],  # misses the bounds
+            [-3.0, 0.2, 0.2],  # along an edge of the box, inside the sphere -> not background
+        ]
+    )
+    d = np.tile([1.0, 0.0, 0.0], (5, 1))
+    gt = solve(scene, o, d)
+    for i in range(4):
+        assert np.array_equal(gt.color[i], bg), i
+        assert gt.opacity[i] == 0 and gt.depth[i] == 0 and gt.depth_normalized[i] == 0
+    # The edge ray sees the sphere only (the box is open: edges and faces are not inside).
+    chord = 2 * np.sqrt(0.25 - 0.08)
+    assert gt.opacity[4] == pytest.approx(-np.expm1(-10 * chord), rel=1e-14)
+
+
+def slab_reference(edges, sigmas, colors, bg, t0=0.0):
+    """Decimal closed form for consecutive slabs [edges[k], edges[k+1]] along a ray."""
+    T = Decimal(1)
+    col = [Decimal(0)] * 3
+    depth = Decimal(0)
+    for k, s in enumerate(sigmas):
+        a, b, s = Decimal(edges[k]) - Decimal(t0), Decimal(edges[k + 1]) - Decimal(t0), Decimal(s)
+        D = b - a
+        alpha = 1 - (-(s * D)).exp()
+        col = [c + T * alpha * Decimal(colors[k][i]) for i, c in enumerate(col)]
+        # int_a^b t s e^{-s (t - a)} dt = a alpha + (1 - e^{-sD}(1 + sD)) / s
+        depth += T * (a * alpha + (1 - (-(s * D)).exp() * (1 + s * D)) / s)
+        T *= (-(s * D)).exp()
+    col = [c + T * Decimal(b_) for c, b_ in zip(col, bg, strict=True)]
+    return np.array([float(c) for c in col]), float(1 - T), float(depth)
+
+
+def test_sigma_from_1e_minus_6_to_1e6_in_one_scene():
+    # Touching boxes along x (coincident faces), densities over 12 decades.
+    edges = [-1.2, -0.6, -0.2, 0.1, 0.35, 0.5, 0.9]
+    sigmas = [1e-6, 1e-3, 1.0, 30.0, 1e3, 1e6]
+    colors = [(1, 0, 0), (0, 1, 0), (0, 0, 1), (1, 1, 0), (0, 1, 1), (1, 0, 1)]
+    prims = [
+        Box(
+            ((edges[k] + edges[k + 1]) / 2, 0, 0),
+            (edges[k + 1] - edges[k], 1, 1),
+            sigmas[k],
+            colors[k],
+        )
+        for k in range(6)
+    ]
+    bg = (0.1, 0.2, 0.3)
+    scene = Scene(prims, background=bg, bounds=BOUNDS)
+    o = np.array([[-3.0, 0.1, -0.2], [-0.4, 0.0, 0.0], [0.2, 0.0, 0.0]])  # outside, inside x2
+    d = np.tile([1.0, 0.0, 0.0], (3, 1))
+    gt = solve(scene, o, d)
+    for r, start in enumerate((-1.2, -0.4, 0.2)):
+        k0 = max(i for i in range(6) if edges[i] <= start)
+        e = [start, *edges[k0 + 1 :]]
+        col, op, depth = slab_reference(e, sigmas[k0:], colors[k0:], bg, t0=o[r, 0])
+        np.testing.assert_allclose(gt.color[r], col, rtol=1e-13, atol=1e-16)
+        assert gt.opacity[r] == pytest.approx(op, rel=1e-13)
+        assert gt.depth[r] == pytest.approx(depth, rel=1e-12)
+    # The faint first slab alone (a ray inside it): colour ~ 1e-6 still to ~1e-13 relative.
+    gt = solve(scene, np.array([[-1.0, 0, 0]]), np.array([[0.0, 1.0, 0.0]]))
+    col, op, depth = slab_reference([0.0, 0.5], [1e-6], [colors[0]], bg, t0=0.0)
+    np.testing.assert_allclose(gt.color[0], col, rtol=1e-13)
+    assert gt.depth[0] == pytest.approx(depth, rel=1e-12)
+
+
+def test_coincident_and_nested_primitives():
+    # Two coincident spheres == one sphere with summed density and density-weighted colour.
+    a = Sphere((0, 0, 0), 0.7, 2.0, (1.0, 0.0, 0.0))
+    b = Sphere((0, 0, 0), 0.7, 6.0, (0.0, 0.0, 1.0))
+    merged = Sphere((0, 0, 0), 0.7, 8.0, (0.25, 0.0, 0.75))
+    rng = np.random.default_rng(2)
+    o = rng.normal(size=(16, 3)) * 0.3 + [0, 0, 4]
+    d = unit(rng.normal(size=(16, 3)) * 0.2 - o)
+    g1 = solve(Scene([a, b], bounds=BOUNDS), o, d)
+    g2 = solve(Scene([merged, Sphere((9, 9, 9), 0.1, 1.0, (0, 0, 0))], bounds=BOUNDS), o, d)
+    np.testing.assert_allclose(g1.color, g2.color, rtol=1e-13, atol=1e-16)
+    np.testing.assert_allclose(g1.depth, g2.depth, rtol=1e-13, atol=1e-16)
+    # Nested spheres seen from their common centre: closed form along any direction.
+    nested = Scene(
+        [Sphere((0, 0, 0), 0.3, 10.0, (1, 0, 0)), Sphere((0, 0, 0), 1.0, 1.0, (0, 1, 0))],
+        bounds=BOUNDS,
+    )
+    gt = solve(nested, np.zeros((4, 3)), unit(rng.normal(size=(4, 3))))
+    col, op, depth = slab_reference(
+        [0, 0.3, 1.0], [11.0, 1.0], [(10 / 11, 1 / 11, 0), (0, 1, 0)], (0, 0, 0)
+    )
+    for i in range(4):
+        np.testing.assert_allclose(gt.color[i], col, rtol=1e-13)
+        assert gt.depth[i] == pytest.approx(depth, rel=1e-13)
+
+
+def test_shell_seen_through_its_cavity():
+    scene = Scene(
+        [Shell((0, 0, 0), 0.5, 0.8, 4.0, (0.2, 0.9, 0.3))], background=(0, 0, 0.1), bounds=BOUNDS
+    )
+    o, d = np.array([[-3.0, 0.0, 0.0], [-3.0, 0.6, 0.0]]), np.array([[1.0, 0, 0], [1.0, 0, 0]])
+    gt = solve(scene, o, d)
+    # Through the centre: two chords of 0.3 each, nothing in between.
+    T1 = math.exp(-4 * 0.3)
+    assert gt.opacity[0] == pytest.approx(1 - T1 * T1, rel=1e-14)
+    ref = brute_force(scene, o, d, n=300_000)
+    np.testing.assert_allclose(gt.color, ref[0], atol=1e-5)
+    np.testing.assert_allclose(gt.depth, ref[2], atol=3e-5)
+
+
+# ----------------------------------------------------------------------------- Gaussian blobs
+
+
+def test_gaussian_optical_depth_closed_form_including_far_tails():
+    blob = GaussianBlob(
+        (0.0, 0.0, 0.0), (0.1, 0.2, 0.15), 7.0, (1, 1, 1), P._m3(euler_xyz((10, 50, -20)))
+    )
+    p = P.pack([blob])
+    with jax.enable_x64(True):
+        pc = P.cast(p, jnp.float64)
+        o = np.array([[-3.0, 0.0, 0.0], [-3.0, 0.6, 0.0], [-3.0, 2.5, 0.3], [1.5, 0.0, 0.0]])
+        d = unit(
+            [[1.0, 0, 0], [1.0, 0.02, 0], [1.0, 0, 0.01], [1.0, 0, 0]]
+        )  # last: all in the tail
+        g = P.gauss_on_ray(pc, jnp.asarray(o), jnp.asarray(d))
+        t1 = np.array([0.0, 1.0, 2.0, 0.0])
+        t2 = np.array([6.0, 3.5, 2.9, 1.0])
+        tau = np.asarray(P.gauss_optical_depth(g, jnp.asarray(t1), jnp.asarray(t2)))[:, 0]
+
+        def midpoint(n):
+            out = []
+            for r in range(4):
+                t = t1[r] + (np.arange(n) + 0.5) / n * (t2[r] - t1[r])
+                x = o[r] + t[:, None] * d[r]
+                out.append(np.sum(np.asarray(P.density(pc, jnp.asarray(x)))) * (t2[r] - t1[r]) / n)
+            return np.array(out)
+
+        # Smooth integrand: midpoint is O(h^2), so one Richardson step is still brute force.
+        ref = (4 * midpoint(400_000) - midpoint(200_000)) / 3
+    assert ref[2] < 1e-50 and 0 < ref[3] < 1e-30  # genuinely far out in the tails
+    np.testing.assert_allclose(tau, ref, rtol=1e-11)
+
+
+BLOBS = Scene(
+    [
+        GaussianBlob((0.0, 0.0, 0.0), (0.8, 0.6, 0.7), 1.5, (0.9, 0.6, 0.3)),
+        GaussianBlob((0.5, -0.3, 0.2), (0.3, 0.3, 0.3), 4.0, (0.9, 0.6, 0.3)),
+    ],
+    background=(0.05, 0.05, 0.1),
+    bounds=BOUNDS,
+)
+
+
+def test_single_colour_blobs_exact_colour_numerical_depth():
+    rng = np.random.default_rng(3)
+    o = rng.normal(size=(6, 3)) * 0.3 + [0.0, -4.0, 0.5]
+    d = unit(rng.normal(size=(6, 3)) * 0.3 - o)
+    gt = solve(BLOBS, o, d)
+    color, opacity, depth = brute_force(BLOBS, o, d, n=100_000)
+    # Smooth integrand: the brute force is second-order accurate here.
+    np.testing.assert_allclose(gt.opacity, opacity, rtol=1e-9)
+    np.testing.assert_allclose(gt.color, color, rtol=1e-9)
+    np.testing.assert_allclose(gt.depth, depth, rtol=1e-9)
+    assert np.all(gt.error_bound < 1e-10)
+    kind = BLOBS.ground_truth_kind()
+    assert kind.color == "exact" and kind.depth == "numerical"
+    # Density at the bounds is not ~0 (needed by the convergence tests).
+    assert float(BLOBS.density(jnp.array([1.5, 0.0, 0.0]))) > 0.1
+
+
+def test_mixed_colours_blobs_and_hard_primitives_numerical():
+    scene = Scene(
+        [
+            GaussianBlob((0.0, 0.0, 0.0), (0.5, 0.6, 0.4), 3.0, (1.0, 0.2, 0.1)),
+            GaussianBlob((0.4, 0.2, 0.0), (0.3, 0.3, 0.3), 5.0, (0.2, 0.5, 1.0)),
+            Sphere((0.0, 0.0, 0.3), 0.3, 400.0, (0.0, 1.0, 0.0)),  # stiff inside a blob
+        ],
+        background=(0.1, 0.1, 0.1),
+        bounds=BOUNDS,
+    )
+    o = np.array([[-3.0, 0.0, 0.0], [-3.0, 0.1, 0.25], [-3.0, 1.2, 1.2], [0.0, 0.0, 0.3]])
+    d = unit([[1.0, 0, 0], [1.0, 0, 0], [1.0, 0, 0], [0.3, 1.0, 0.2]])
+    gt = solve(scene, o, d)
+    color, opacity, depth = brute_force(scene, o, d, n=1_000_000)
+    np.testing.assert_allclose(gt.opacity, opacity, atol=3e-6)  # O(sigma h) at the sphere
+    np.testing.assert_allclose(gt.color, color, atol=3e-6)
+    np.testing.assert_allclose(gt.depth, depth, atol=1e-5)
+    assert np.all(gt.error_bound < 1e-10)
+    assert scene.ground_truth_kind().color == "numerical"
+
+
+def test_field_queries_jit_vmap_float32():
+    f = jax.jit(jax.vmap(lambda x: (HARD.density(x), HARD.emission(x))))
+    x = jnp.array([[0.0, 0.0, 0.0], [1.4, 1.4, 1.4], [0.3, 0.1, 0.0]], dtype=jnp.float32)
+    s, c = f(x)
+    assert s.dtype == jnp.float32 and c.shape == (3, 3)
+    assert float(s[1]) == 0 and np.all(np.asarray(c[1]) == 0)
+    # Origin: inside the sphere (3, red-ish), the box (8, green) and the ellipsoid? no.
+    inside = [
+        p for p in HARD.primitives if float(Scene([p], bounds=BOUNDS).density(jnp.zeros(3))) > 0
+    ]
+    sig = sum(p.sigma for p in inside)
+    col = sum(p.sigma * np.asarray(p.color) for p in inside) / sig
+    assert float(s[0]) == pytest.approx(sig, rel=1e-6)
+    np.testing.assert_allclose(np.asarray(c[0]), col, rtol=1e-6)
