@@ -206,12 +206,34 @@ def make_step(
         params = optax.apply_updates(state.params, updates)
         return TrainState(params, opt_state, state.step + 1, state.key), {"loss": loss, "mse": mse}
 
+    data_sharding = split if sharded_data else replicated
     return jax.jit(
         step,
-        in_shardings=(replicated, replicated),
+        in_shardings=(replicated, data_sharding),
         out_shardings=(replicated, replicated),
         donate_argnums=(0,),
     )
+
+
+def shard_training_rays(local: RayData, mesh: Mesh) -> RayData:
+    """Global training rays from each host's share (multi-host data parallelism).
+
+    Every process passes its own rays; shares are padded (by repeating the host's last ray)
+    to a common length divisible by the local device count, so a few rays are drawn slightly
+    more often than others. With one process this is the identity up to that padding.
+    """
+    n_local = np.asarray(local.origins).shape[0]
+    gathered = jax.experimental.multihost_utils.process_allgather(np.int64(n_local))
+    per_host = int(np.max(np.asarray(gathered)))
+    n_dev = len(mesh.local_devices)
+    per_host += (-per_host) % n_dev
+    split = NamedSharding(mesh, PartitionSpec("data"))
+
+    def pad(x):
+        x = np.asarray(x)
+        return np.concatenate([x, np.repeat(x[-1:], per_host - x.shape[0], axis=0)])
+
+    return RayData(*(jax.make_array_from_process_local_data(split, pad(x)) for x in local))
 
 
 # ----------------------------------------------------------------------------- evaluation
