@@ -87,6 +87,9 @@ class OptimConfig:
 @dataclasses.dataclass(frozen=True)
 class TrainConfig:
     steps: int = _spec(3000, range=(1, 10**8))
+    max_seconds: float = _spec(
+        0.0, range=(0.0, 1e9), doc="stop after this much training time; 0 = no limit"
+    )
     batch_rays: int = _spec(1024, range=(1, 2**22))
     seed: int = _spec(0, range=(0, 2**31 - 1))
     log_every: int = _spec(50, range=(1, 10**8))

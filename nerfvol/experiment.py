@@ -90,6 +90,22 @@ def time_to_psnr(evals: list, thresholds=(25.0, 30.0, 35.0)) -> dict:
     return out
 
 
+def load_data(cfg: config_lib.Config, progress: bool = True):
+    """The scene and its cached exact train/test splits (rendered on first use)."""
+    scene = load_scene(cfg.scene.file)
+    dataset_dir = data_lib.ensure_dataset(
+        cfg.scene.file,
+        cfg.scene.cache_dir,
+        resolution=cfg.scene.resolution or None,
+        progress=progress,
+    )
+    return (
+        scene,
+        data_lib.load_split(dataset_dir, "train"),
+        data_lib.load_split(dataset_dir, "test"),
+    )
+
+
 def run(
     cfg: config_lib.Config,
     *,
@@ -101,15 +117,7 @@ def run(
 ) -> dict:
     """Train ``cfg`` and write its run folder; returns the final metrics dict."""
     wall0 = time.perf_counter()
-    scene = load_scene(cfg.scene.file)
-    dataset_dir = data_lib.ensure_dataset(
-        cfg.scene.file,
-        cfg.scene.cache_dir,
-        resolution=cfg.scene.resolution or None,
-        progress=progress,
-    )
-    train_split = data_lib.load_split(dataset_dir, "train")
-    test_split = data_lib.load_split(dataset_dir, "test")
+    scene, train_split, test_split = load_data(cfg, progress)
     renderer, field_cfg = T.resolve(cfg, scene)
     name = cfg.train.name or f"{scene.name}"
     run_dir = Path(run_dir) if run_dir is not None else Path(cfg.train.out_dir) / name
@@ -185,6 +193,7 @@ def run(
         checkpoint_fn=checkpoint if writer else None,
         on_log=on_log if writer else None,
         progress=progress,
+        max_seconds=cfg.train.max_seconds,
     )
     if not writer:
         return {"steps": int(result.state.step), "train_seconds": result.train_seconds}

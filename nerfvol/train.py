@@ -348,8 +348,9 @@ def fit(
     checkpoint_fn: Callable | None = None,
     on_log: Callable | None = None,
     progress: bool = True,
+    max_seconds: float = 0.0,
 ) -> FitResult:
-    """Run ``step_fn`` until ``state.step == steps``.
+    """Run ``step_fn`` until ``state.step == steps`` (or ``max_seconds`` of training, if > 0).
 
     Wall time spent in evaluation and checkpointing is excluded from ``train_seconds`` (and
     from the times recorded with each evaluation), so time-to-PSNR is the time of training.
@@ -363,7 +364,7 @@ def fit(
     train_time = 0.0
     bar = tqdm(total=steps, initial=start, disable=not progress, dynamic_ncols=True, desc="train")
     window_t, window_steps = 0.0, 0
-    while int(state.step) < steps:
+    while int(state.step) < steps and not (max_seconds > 0 and train_time >= max_seconds):
         t0 = time.perf_counter()
         state, m = step_fn(state, data)
         loss = float(m["loss"])  # one sync per step: cheap next to the step, and exact
@@ -378,7 +379,8 @@ def fit(
                 f"non-finite loss ({loss}) at step {step}; the last checkpoint is kept"
             )
         bar.update(1)
-        if step % log_every == 0 or step == steps:
+        last = step == steps or (max_seconds > 0 and train_time >= max_seconds)
+        if step % log_every == 0 or last:
             mse = float(m["mse"])
             rec = {
                 "step": step,

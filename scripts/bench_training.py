@@ -1,0 +1,375 @@
+"""Training trade: PSNR versus wall time per configuration, and step throughput vs the machine.
+
+    python scripts/bench_training.py            # full run (see README for its duration)
+    python scripts/bench_training.py --quick    # a few configs, short budgets (smoke run)
+
+Writes benchmarks/training.json, benchmarks/training.md and benchmarks/training_psnr_vs_time.png.
+
+Each configuration is the default config (configs/default.toml) with a few overrides; it trains
+for a fixed *time budget* (the step count is set from a measured warm step rate so that the
+learning-rate schedule completes inside the budget) and is evaluated on held-out test views
+against the exact ground truth at regular intervals. Evaluation time is not counted.
+
+Throughput: samples/s of the jitted training step against the FLOP rate of jitted dense matrix
+products of the same layer shapes (forward + backward) measured in the same run, plus a
+breakdown of where a step's time goes. Device scaling: samples/s with 1, 2 and 4 forced host
+devices (subprocesses with XLA_FLAGS=--xla_force_host_platform_device_count=N); on a 2-core CPU
+the devices share the cores, so this measures correctness and overhead, not speed-up.
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import os
+import platform
+import subprocess
+import sys
+import time
+from pathlib import Path
+
+ROOT = Path(__file__).resolve().parents[1]
+sys.path.insert(0, str(ROOT))
+
+import jax  # noqa: E402
+import jax.numpy as jnp  # noqa: E402
+import numpy as np  # noqa: E402
+
+from nerfvol import config as C  # noqa: E402
+from nerfvol import train as T  # noqa: E402
+from nerfvol.encoding import encode, encoded_size  # noqa: E402
+from nerfvol.experiment import load_data  # noqa: E402
+
+CONFIGS = {
+    "default (64 samples)": [],
+    "16 samples": ["sampling.num_samples=16"],
+    "32 samples": ["sampling.num_samples=32"],
+    "128 samples": ["sampling.num_samples=128"],
+    "hierarchical 32+32": ["sampling.num_samples=32", "sampling.num_fine=32"],
+    "linear rule": ["sampling.rule=linear"],
+    "view-direction branch": ["field.viewdirs=true"],
+    "global near/far": ["sampling.bounds=global"],
+    "width 32": ["field.width=32"],
+    "width 128": ["field.width=128"],
+}
+QUICK = ["default (64 samples)", "32 samples", "view-direction branch"]
+THRESHOLDS = (25.0, 30.0, 35.0)
+
+
+def _block(tree):
+    return jax.tree_util.tree_map(lambda x: x.block_until_ready(), tree)
+
+
+def _step_rate(step, state, data, n=10):
+    state, m = step(state, data)  # compile
+    _block(m)
+    t0 = time.perf_counter()
+    for _ in range(n):
+        state, m = step(state, data)
+    _block(m)
+    return n / (time.perf_counter() - t0), state
+
+
+def train_curve(name, overrides, budget, n_evals, splits, log):
+    scene, train_split, test_split = splits
+    cfg = C.load(ROOT / "configs/default.toml", overrides)
+    renderer, fcfg = T.resolve(cfg, scene)
+    data = T.rays_from_views(train_split.camera, train_split.poses, train_split.color, renderer)
+    # Measure the warm step rate once, then fit the schedule into the budget.
+    probe_opt = T.make_optimizer(cfg.optim, 100)
+    rate, _ = _step_rate(
+        T.make_step(renderer, probe_opt, cfg.train.batch_rays),
+        T.init_state(0, fcfg, probe_opt),
+        data,
+    )
+    steps = max(int(rate * budget), 20)
+    opt = T.make_optimizer(cfg.optim, steps)
+    state = T.init_state(cfg.train.seed, fcfg, opt)
+    step = T.make_step(renderer, opt, cfg.train.batch_rays)
+    k = cfg.eval.periodic_views
+    truth = {
+        "color": test_split.color[:k],
+        "depth": test_split.depth[:k],
+        "opacity": test_split.opacity[:k],
+    }
+
+    def eval_fn(params):
+        ev = T.evaluate(
+            params, renderer, test_split.camera, test_split.poses[:k], truth, cfg.eval.chunk
+        )
+        return {"test_psnr": ev["test_psnr"]}
+
+    res = T.fit(
+        state,
+        step,
+        data,
+        steps,
+        eval_every=max(steps // n_evals, 1),
+        eval_fn=eval_fn,
+        progress=False,
+    )
+    final = T.evaluate(
+        res.state.params,
+        renderer,
+        test_split.camera,
+        test_split.poses,
+        {"color": test_split.color, "depth": test_split.depth, "opacity": test_split.opacity},
+        cfg.eval.chunk,
+    )
+    curve = [(0.0, None)] + [(e["train_seconds"], e["test_psnr"]) for e in res.evals]
+    curve.append((res.train_seconds, final["test_psnr"]))
+    ttp = {
+        f"{th:g}": next((t for t, p in curve if p is not None and p >= th), None)
+        for th in THRESHOLDS
+    }
+    out = {
+        "overrides": overrides,
+        "steps": steps,
+        "steps_per_s": rate,
+        "samples_per_s": rate * cfg.train.batch_rays * renderer.samples_per_ray,
+        "samples_per_ray": renderer.samples_per_ray,
+        "train_seconds": res.train_seconds,
+        "final_psnr": final["test_psnr"],
+        "final_ssim": final["test_ssim"],
+        "depth_rmse": final["depth_rmse"],
+        "time_to_psnr": ttp,
+        "curve": curve[1:],
+    }
+    log(f"{name:24s} {steps:5d} steps {rate:6.2f} it/s  PSNR {final['test_psnr']:.2f}  ttp {ttp}")
+    return out
+
+
+def _mlp_flops_per_sample(cfg) -> float:
+    """Forward+backward FLOPs of the field's dense layers per sample (2 per MAC, x3 for bwd)."""
+    f = cfg.field
+    dims = [encoded_size(3, f.num_freqs)] + [f.width] * f.depth
+    macs = sum(a * b for a, b in zip(dims[:-1], dims[1:], strict=True)) + f.width * 4
+    return 3 * 2 * macs
+
+
+def throughput(splits, log):
+    """Training-step samples/s vs jitted dense matmuls of the same layer shapes."""
+    scene, train_split, _ = splits
+    cfg = C.load(ROOT / "configs/default.toml")
+    renderer, fcfg = T.resolve(cfg, scene)
+    data = T.rays_from_views(train_split.camera, train_split.poses, train_split.color, renderer)
+    opt = T.make_optimizer(cfg.optim, 1000)
+    rate, _ = _step_rate(
+        T.make_step(renderer, opt, cfg.train.batch_rays), T.init_state(0, fcfg, opt), data, 20
+    )
+    m = cfg.train.batch_rays * renderer.samples_per_ray
+    step_sps = rate * m
+    flops = _mlp_flops_per_sample(cfg)
+
+    f = cfg.field
+    key = jax.random.PRNGKey(0)
+    din = encoded_size(3, f.num_freqs)
+    ws = [
+        jax.random.normal(key, (a, b)) * 0.1
+        for a, b in zip([din] + [f.width] * (f.depth - 1), [f.width] * f.depth, strict=True)
+    ]
+    ws.append(jax.random.normal(key, (f.width, 4)) * 0.1)
+    x = jax.random.normal(key, (m, din))
+
+    def dense_only(ws, x):  # the same matmuls, nothing else (relu is ~free)
+        h = x
+        for w in ws[:-1]:
+            h = jax.nn.relu(h @ w)
+        return jnp.sum(h @ ws[-1])
+
+    def timed(fn, *args, n=10):
+        fn = jax.jit(fn)
+        _block(fn(*args))
+        t0 = time.perf_counter()
+        for _ in range(n):
+            out = fn(*args)
+        _block(out)
+        return (time.perf_counter() - t0) / n
+
+    t_dense = timed(jax.grad(dense_only), ws, x)
+    dense_sps = m / t_dense
+    # Breakdown: positional encoding, MLP (incl. encoding), composite, the full step.
+    pts = jax.random.uniform(key, (m, 3), minval=-1, maxval=1)
+    t_enc = timed(jax.grad(lambda p: jnp.sum(encode(p, f.num_freqs))), pts)
+    from nerfvol import field as field_lib
+    from nerfvol.composite import composite
+
+    params = field_lib.init(key, fcfg)
+    t_field = timed(
+        jax.grad(lambda p, x: sum(jnp.sum(o) for o in field_lib.apply(p, x))),
+        params,
+        pts.reshape(cfg.train.batch_rays, -1, 3),
+    )
+    n = renderer.samples_per_ray
+    t_ = jnp.broadcast_to(jnp.linspace(0.0, 3.0, n + 1), (cfg.train.batch_rays, n + 1))
+    sig = jnp.ones((cfg.train.batch_rays, n))
+    col = jnp.full((cfg.train.batch_rays, n, 3), 0.5)
+    t_comp = timed(
+        jax.grad(lambda s, c: jnp.sum(composite(t_, s, c, validate=False).color), argnums=(0, 1)),
+        sig,
+        col,
+    )
+    t_step = 1.0 / rate
+    out = {
+        "samples_per_s_step": step_sps,
+        "mlp_flops_per_sample_fwdbwd": flops,
+        "step_gflops": step_sps * flops / 1e9,
+        "dense_matmul_gflops": dense_sps * flops / 1e9,
+        "fraction_of_dense_matmul": step_sps / dense_sps,
+        "breakdown_seconds": {
+            "step": t_step,
+            "dense_matmuls_only": t_dense,
+            "encoding_fwdbwd": t_enc,
+            "field_fwdbwd": t_field,
+            "composite_fwdbwd": t_comp,
+            "rest (sampling, gather, optimiser, dispatch)": max(t_step - t_field - t_comp, 0.0),
+        },
+    }
+    log(
+        f"throughput: step {step_sps / 1e6:.2f} Msamples/s, dense-only {dense_sps / 1e6:.2f} Msamples/s, fraction {out['fraction_of_dense_matmul']:.2f}"
+    )
+    return out
+
+
+def device_scaling(counts=(1, 2, 4)):
+    res = {}
+    for n in counts:
+        env = dict(
+            os.environ, XLA_FLAGS=f"--xla_force_host_platform_device_count={n}", JAX_PLATFORMS="cpu"
+        )
+        p = subprocess.run(
+            [sys.executable, __file__, "--_devices"],
+            capture_output=True,
+            text=True,
+            env=env,
+            timeout=900,
+        )
+        line = [ln for ln in p.stdout.splitlines() if ln.startswith("DEVICES")]
+        if p.returncode or not line:
+            raise RuntimeError(
+                f"device-scaling subprocess ({n} devices) failed:\n{p.stderr[-2000:]}"
+            )
+        res[str(n)] = json.loads(line[0][len("DEVICES") :])
+    return res
+
+
+def _devices_child():
+    scene, train_split, _ = load_data(C.load(ROOT / "configs/default.toml"), progress=False)
+    cfg = C.load(ROOT / "configs/default.toml")
+    renderer, fcfg = T.resolve(cfg, scene)
+    data = T.rays_from_views(train_split.camera, train_split.poses, train_split.color, renderer)
+    opt = T.make_optimizer(cfg.optim, 1000)
+    step = T.make_step(renderer, opt, cfg.train.batch_rays, T.data_mesh())
+    rate, _ = _step_rate(step, T.init_state(0, fcfg, opt), data, 15)
+    sps = rate * cfg.train.batch_rays * renderer.samples_per_ray
+    print(
+        "DEVICES"
+        + json.dumps({"devices": len(jax.devices()), "steps_per_s": rate, "samples_per_s": sps})
+    )
+
+
+def write_outputs(result, out_dir: Path):
+    out_dir.mkdir(parents=True, exist_ok=True)
+    (out_dir / "training.json").write_text(json.dumps(result, indent=2))
+    lines = [
+        "# Training trade (default scene)",
+        "",
+        f"`python scripts/bench_training.py{' --quick' if result['quick'] else ''}` on {result['machine']}; "
+        f"{result['budget_s']:.0f} s training budget per configuration, evaluation on held-out test views "
+        f"against the exact ground truth (evaluation time excluded). Whole run: {result['wall_seconds'] / 60:.1f} min.",
+        "",
+        "| configuration | samples/ray | steps/s | Msamples/s | time to 25 dB | to 30 dB | to 35 dB | final PSNR | SSIM | depth RMSE |",
+        "|---|---|---|---|---|---|---|---|---|---|",
+    ]
+
+    def fmt(t):
+        return "—" if t is None else f"{t:.0f} s"
+
+    for name, r in result["configs"].items():
+        tt = r["time_to_psnr"]
+        lines.append(
+            f"| {name} | {r['samples_per_ray']} | {r['steps_per_s']:.1f} | {r['samples_per_s'] / 1e6:.2f} | {fmt(tt['25'])} | "
+            f"{fmt(tt['30'])} | {fmt(tt['35'])} | {r['final_psnr']:.2f} | {r['final_ssim']:.4f} | {r['depth_rmse']:.4f} |"
+        )
+    tp = result.get("throughput")
+    if tp:
+        b = tp["breakdown_seconds"]
+        lines += [
+            "",
+            "## Throughput against the machine",
+            "",
+            f"Training step: {tp['samples_per_s_step'] / 1e6:.2f} Msamples/s ({tp['step_gflops']:.1f} GFLOP/s of MLP work). "
+            f"The same dense layers alone (jitted matmuls, forward + backward): {tp['dense_matmul_gflops']:.1f} GFLOP/s. "
+            f"**Fraction: {tp['fraction_of_dense_matmul']:.2f}.**",
+            "",
+            "| part of one step (fwd+bwd, same shapes) | ms |",
+            "|---|---|",
+        ]
+        lines += [f"| {k} | {v * 1e3:.1f} |" for k, v in b.items()]
+    ds = result.get("devices")
+    if ds:
+        lines += [
+            "",
+            "## Forced host devices (correctness and overhead; they share the same 2 cores)",
+            "",
+            "| devices | steps/s | Msamples/s |",
+            "|---|---|---|",
+        ]
+        lines += [
+            f"| {k} | {v['steps_per_s']:.2f} | {v['samples_per_s'] / 1e6:.2f} |"
+            for k, v in ds.items()
+        ]
+    (out_dir / "training.md").write_text("\n".join(lines) + "\n")
+    try:
+        import matplotlib
+
+        matplotlib.use("Agg")
+        import matplotlib.pyplot as plt
+    except ImportError:
+        return
+    fig, ax = plt.subplots(figsize=(7, 4.2))
+    for name, r in result["configs"].items():
+        t, p = zip(*r["curve"], strict=True)
+        ax.plot(t, p, marker=".", label=name)
+    for th in THRESHOLDS:
+        ax.axhline(th, color="grey", lw=0.5, ls=":")
+    ax.set_xlabel("training wall time [s] (2-core CPU)")
+    ax.set_ylabel("test PSNR [dB] vs exact ground truth")
+    ax.set_title("Default scene: PSNR versus training time")
+    ax.legend(fontsize=7, ncol=2)
+    ax.grid(alpha=0.3)
+    fig.tight_layout()
+    fig.savefig(out_dir / "training_psnr_vs_time.png", dpi=110)
+
+
+def main():
+    ap = argparse.ArgumentParser(
+        description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter
+    )
+    ap.add_argument("--quick", action="store_true")
+    ap.add_argument("--budget", type=float, default=None, help="training seconds per configuration")
+    ap.add_argument("--out", default=str(ROOT / "benchmarks"))
+    ap.add_argument("--only", nargs="*", help="configuration names to run")
+    ap.add_argument("--_devices", action="store_true", help=argparse.SUPPRESS)
+    args = ap.parse_args()
+    if args._devices:
+        return _devices_child()
+    wall0 = time.perf_counter()
+    budget = args.budget or (20.0 if args.quick else 120.0)
+    splits = load_data(C.load(ROOT / "configs/default.toml"))
+    names = args.only or (QUICK if args.quick else list(CONFIGS))
+    result = {
+        "machine": f"{platform.machine()} CPU, {os.cpu_count()} cores, jax {jax.__version__}, {jax.devices()[0].platform}",
+        "quick": args.quick,
+        "budget_s": budget,
+        "configs": {n: train_curve(n, CONFIGS[n], budget, 8, splits, print) for n in names},
+        "throughput": throughput(splits, print),
+        "devices": device_scaling(),
+    }
+    result["wall_seconds"] = time.perf_counter() - wall0
+    write_outputs(result, Path(args.out))
+    print(f"wrote {args.out}/training.{{json,md}} in {result['wall_seconds']:.0f} s")
+
+
+if __name__ == "__main__":
+    main()
