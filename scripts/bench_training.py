@@ -31,14 +31,13 @@ from pathlib import Path
 ROOT = Path(__file__).resolve().parents[1]
 sys.path.insert(0, str(ROOT))
 
-import jax  # noqa: E402
-import jax.numpy as jnp  # noqa: E402
-import numpy as np  # noqa: E402
+import jax 
+import jax.numpy as jnp 
 
-from nerfvol import config as C  # noqa: E402
-from nerfvol import train as T  # noqa: E402
-from nerfvol.encoding import encode, encoded_size  # noqa: E402
-from nerfvol.experiment import load_data  # noqa: E402
+from nerfvol import config as C 
+from nerfvol import train as T 
+from nerfvol.encoding import encode, encoded_size 
+from nerfvol.experiment import load_data 
 
 CONFIGS = {
     "default (64 samples)": [],
