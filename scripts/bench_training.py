@@ -31,13 +31,13 @@ from pathlib import Path
 ROOT = Path(__file__).resolve().parents[1]
 sys.path.insert(0, str(ROOT))
 
-import jax 
-import jax.numpy as jnp 
+import jax
+import jax.numpy as jnp
 
-from nerfvol import config as C 
-from nerfvol import train as T 
-from nerfvol.encoding import encode, encoded_size 
-from nerfvol.experiment import load_data 
+from nerfvol import config as C
+from nerfvol import train as T
+from nerfvol.encoding import encode, encoded_size
+from nerfvol.experiment import load_data
 
 CONFIGS = {
     "default (64 samples)": [],
