@@ -361,8 +361,8 @@ def solve(
         o, d = o.reshape(-1, 3), d.reshape(-1, 3)
         if near is None or far is None:
             n0, f0, _ = scene.ray_bounds(o, d)
-            near = np.asarray(n0) if near is None else near
-            far = np.asarray(f0) if far is None else far
+            near = np.asarray(n0).reshape(shape) if near is None else near
+            far = np.asarray(f0).reshape(shape) if far is None else far
         near = np.broadcast_to(np.asarray(near, np.float64), shape).reshape(-1)
         far = np.broadcast_to(np.asarray(far, np.float64), shape).reshape(-1)
         if np.any(far < near):
