@@ -1,0 +1,138 @@
+"""Blender-format datasets: write/read round trip, RGBA compositing, cache, clear errors."""
+
+from __future__ import annotations
+
+import json
+import os
+
+import imageio.v3 as iio
+import numpy as np
+import pytest
+
+from nerfvol import data
+from nerfvol.data import DatasetError, ensure_dataset, read_dataset, read_split, split_rays
+from nerfvol.scenes import solve
+from nerfvol.scenes.loader import load_scene
+
+TINY = """
+name = "tiny"
+background = [0.1, 0.2, 0.3]
+
+[bounds]
+min = [-1, -1, -1]
+max = [1, 1, 1]
+
+[rig]
+train = 2
+val = 1
+test = 1
+width = 8
+height = 6
+fov_x_deg = 50.0
+radius = 3.0
+
+[[primitive]]
+kind = "sphere"
+center = [0, 0, 0]
+radius = 0.6
+sigma = 5.0
+color = [1.0, 0.5, 0.2]
+"""
+
+
+@pytest.fixture(scope="module")
+def tiny(tmp_path_factory):
+    root = tmp_path_factory.mktemp("data")
+    scene_file = root / "tiny.toml"
+    scene_file.write_text(TINY)
+    path = ensure_dataset(scene_file, root / "cache", progress=False)
+    return scene_file, path
+
+
+def test_round_trip_blender_layout(tiny):
+    scene_file, path = tiny
+    ds = read_dataset(path)
+    assert ds.meta["scene"] == "tiny" and ds.meta["ground_truth"]["color"] == "exact"
+    assert ds.bounds == ((-1, -1, -1), (1, 1, 1))
+    doc = json.loads((path / "transforms_train.json").read_text())
+    assert doc["frames"][0]["file_path"] == "./train/r_0"
+    assert doc["camera_angle_x"] == pytest.approx(np.deg2rad(50.0))
+    tr = ds.split("train")
+    assert tr.images.shape == (2, 6, 8, 3) and tr.images.dtype == np.float32
+    assert tr.poses.shape == (2, 4, 4) and tr.has_exact
+    assert (tr.camera.width, tr.camera.height) == (8, 6)
+    # PNG = round(255 clip(exact)) of the same linear radiance.
+    np.testing.assert_array_equal(
+        np.round(tr.images * 255), data.to_png(tr.color).astype(np.float32)
+    )
+    # The stored poses and camera regenerate the stored ground truth.
+    rays = split_rays(tr)
+    gt = solve(load_scene(scene_file), rays.origins, rays.directions)
+    np.testing.assert_allclose(gt.color, tr.color, atol=2e-6)
+    np.testing.assert_allclose(gt.depth, tr.depth, atol=2e-5)
+    assert np.all(tr.depth_normalized[tr.opacity == 0] == 0)
+    assert ds.val.images.shape[0] == 1 and ds.test.images.shape[0] == 1
+
+
+def test_cache_reuses_unchanged_and_rerenders_changed(tiny, monkeypatch):
+    scene_file, path = tiny
+    root = path.parent
+
+    def boom(*a, **k):
+        raise AssertionError("should not re-render")
+
+    monkeypatch.setattr(data, "render_dataset", boom)
+    assert ensure_dataset(scene_file, root, progress=False) == path
+    monkeypatch.undo()
+    changed = scene_file.with_name("tiny2.toml")
+    changed.write_text(TINY.replace("sigma = 5.0", "sigma = 6.0"))
+    other = ensure_dataset(changed, root, progress=False)
+    assert other != path and (other / "meta.json").is_file()
+    assert not [p for p in os.listdir(root) if ".tmp-" in p]
+
+
+def test_rgba_pngs_are_composited_onto_the_background(tmp_path):
+    rgba = np.zeros((4, 5, 4), dtype=np.uint8)
+    rgba[..., 0] = 255  # red
+    rgba[..., 3] = np.arange(5, dtype=np.uint8)[None, :] * 63  # alpha ramp 0..252
+    (tmp_path / "train").mkdir()
+    iio.imwrite(tmp_path / "train" / "r_0.png", rgba)
+    iio.imwrite(tmp_path / "train" / "r_1.png", rgba[::-1])
+    frames = [
+        {"file_path": f"./train/r_{i}", "transform_matrix": np.eye(4).tolist()} for i in range(2)
+    ]
+    (tmp_path / "transforms_train.json").write_text(
+        json.dumps({"camera_angle_x": 0.69, "frames": frames})
+    )
+    s = read_split(tmp_path, "train", background=(0.0, 0.0, 1.0))
+    a = rgba[..., 3].astype(np.float32) / 255
+    np.testing.assert_allclose(s.images[0, ..., 0], a, atol=1e-6)
+    np.testing.assert_allclose(s.images[0, ..., 2], 1 - a, atol=1e-6)
+    assert s.color is None and not s.has_exact
+    white = read_dataset(tmp_path).train  # default background: white
+    np.testing.assert_allclose(white.images[0, ..., 0], 1.0, atol=1e-6)
+    assert white.camera.fov_x == pytest.approx(0.69)
+
+
+def test_clear_errors(tmp_path):
+    with pytest.raises(DatasetError, match="dataset directory not found"):
+        read_dataset(tmp_path / "nope")
+    with pytest.raises(DatasetError, match="transforms_train.json: file not found"):
+        read_split(tmp_path, "train")
+    (tmp_path / "transforms_train.json").write_text("{not json")
+    with pytest.raises(DatasetError, match="malformed JSON"):
+        read_split(tmp_path, "train")
+    (tmp_path / "transforms_train.json").write_text(json.dumps({"frames": []}))
+    with pytest.raises(DatasetError, match="'camera_angle_x' and 'frames'"):
+        read_split(tmp_path, "train")
+    doc = {
+        "camera_angle_x": 0.7,
+        "frames": [{"file_path": "./train/r_0", "transform_matrix": np.eye(4).tolist()}],
+    }
+    (tmp_path / "transforms_train.json").write_text(json.dumps(doc))
+    with pytest.raises(DatasetError, match="r_0.png: image file not found"):
+        read_split(tmp_path, "train")
+    doc["frames"][0]["transform_matrix"] = [[1, 0], [0, 1]]
+    (tmp_path / "transforms_train.json").write_text(json.dumps(doc))
+    with pytest.raises(DatasetError, match=r"frames\[0\].transform_matrix must be a finite 4x4"):
+        read_split(tmp_path, "train")
