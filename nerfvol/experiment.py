@@ -27,7 +27,7 @@ from nerfvol import field as field_lib
 from nerfvol import train as T
 from nerfvol.rays import orbit_poses
 from nerfvol.render import render_image
-from nerfvol.scenes import load_scene
+from nerfvol.scenes.loader import load_scene
 
 
 def _to_u8(img):
@@ -99,11 +99,12 @@ def load_data(cfg: config_lib.Config, progress: bool = True):
         resolution=cfg.scene.resolution or None,
         progress=progress,
     )
-    return (
-        scene,
-        data_lib.load_split(dataset_dir, "train"),
-        data_lib.load_split(dataset_dir, "test"),
-    )
+    splits = [
+        data_lib.read_split(dataset_dir, name, scene.background) for name in ("train", "test")
+    ]
+    # Train and evaluate on the exact float radiance where it exists, else on the images.
+    splits = [s if s.color is not None else s._replace(color=s.images) for s in splits]
+    return scene, *splits
 
 
 def run(

@@ -207,12 +207,19 @@ def make_step(
         return TrainState(params, opt_state, state.step + 1, state.key), {"loss": loss, "mse": mse}
 
     data_sharding = split if sharded_data else replicated
-    return jax.jit(
+    jitted = jax.jit(
         step,
         in_shardings=(replicated, data_sharding),
         out_shardings=(replicated, replicated),
         donate_argnums=(0,),
     )
+
+    def placed_step(state: TrainState, data: RayData):
+        # A fresh (or restored) state is not yet laid out on the mesh; placing it here keeps
+        # the jitted step's input types identical from the first step on (no recompile).
+        return jitted(jax.device_put(state, replicated), data)
+
+    return placed_step
 
 
 def shard_training_rays(local: RayData, mesh: Mesh) -> RayData:

@@ -60,7 +60,8 @@ def main(argv=None) -> int:
 
     from nerfvol import config as config_lib
     from nerfvol.experiment import run
-    from nerfvol.scenes import SceneError
+    from nerfvol.data import DatasetError
+    from nerfvol.scenes.loader import SceneError
     from nerfvol.train import TrainingError
 
     try:
@@ -70,7 +71,7 @@ def main(argv=None) -> int:
         else:
             cfg = config_lib.load(args.config, args.set)
             run(cfg, run_dir=args.out, progress=not args.no_progress)
-    except (config_lib.ConfigError, SceneError, FileNotFoundError) as e:
+    except (config_lib.ConfigError, SceneError, DatasetError, FileNotFoundError) as e:
         print(f"error: {e}", file=sys.stderr)
         return 2
     except TrainingError as e:
