@@ -14,7 +14,7 @@ Expected orders and the bands asserted (why):
   O(delta^2) (a uniform sample of a smooth function errs by O(delta) times delta), so the
   standard deviation of the sum of n of them is O(sqrt(n) delta^2) = O(n^-1.5); its bias is
   O(n^-2) and does not show. Bands: +-0.15 for the deterministic rules (measured -0.99,
-  -2.00, -2.00 on the built-in blobs: already asymptotic at n = 32); +-0.2 for jitter (measured
+  -2.00 on synthetic_scenes/blobs.toml: already asymptotic at n = 32); +-0.2 for jitter (measured
   -1.51), since 8 keys x 256 rays estimate an RMSE to ~3%, which moves a 16x-range slope by
   ~0.02, plus a little pre-asymptotic bias.
 - Hard primitives (a sphere and a box of moderate density, sigma delta <= 0.2 at n = 32) whose
@@ -67,7 +67,7 @@ def smooth_scene():
     """The ``blobs`` scene file if present, else an equivalent two-blob scene."""
     path = ROOT / "synthetic_scenes" / "blobs.toml"
     if path.exists():
-        from nerfvol.scenes import load_scene
+        from nerfvol.scenes.loader import load_scene
 
         return load_scene(path)
     return Scene(
@@ -93,10 +93,7 @@ def jump_scene():
 
 
 def field(params, x):
-    # The primitives broadcast [..., 1, 3] against [K, 3] internally (not rank-clean yet); this
-    # file tests the quadrature, so allow that inside the scene's own code only.
-    with jax.numpy_rank_promotion("allow"):
-        return P.density(params, x), P.emission(params, x)
+    return P.density(params, x), P.emission(params, x)
 
 
 def ray_set(scene, n_rays=N_RAYS, seed=0):
