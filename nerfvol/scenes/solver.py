@@ -171,9 +171,9 @@ def _segments(p: P.PackedScene, o, d, near, far, cover: bool = False):
     for ai, bi in zip(a, b, strict=True):
         s, sc = zero, [zero] * 3
         for j, (_, _, _, sig, sigc) in enumerate(intervals):
-            m = (lo[j] <= ai) & (bi <= hi[j])
-            s = s + jnp.where(m, sig, 0.0)
-            sc = [sc[c] + jnp.where(m, sigc[c], 0.0) for c in range(3)]
+            m = jnp.where((lo[j] <= ai) & (bi <= hi[j]), 1.0, 0.0)
+            s = s + m * sig
+            sc = [sc[c] + m * sigc[c] for c in range(3)]
         s_seg.append(s)
         sc_seg.append(sc)
     return a, b, s_seg, sc_seg
