@@ -1,5 +1,6 @@
 """Analytic scenes: primitives, the exact emission-absorption solver, TOML scene files."""
 
+from nerfvol.scenes.loader import SceneError, load_scene, parse_scene, scene_files
 from nerfvol.scenes.primitives import Box, Ellipsoid, GaussianBlob, Shell, Sphere, euler_xyz
 from nerfvol.scenes.scene import GroundTruthKind, Requirements, Rig, Scene
 from nerfvol.scenes.solver import GroundTruth, solve
@@ -13,8 +14,12 @@ __all__ = [
     "Requirements",
     "Rig",
     "Scene",
+    "SceneError",
     "Shell",
     "Sphere",
     "euler_xyz",
+    "load_scene",
+    "parse_scene",
+    "scene_files",
     "solve",
 ]
