@@ -146,9 +146,13 @@ def composite(
     volume rendering", Eq. 11-13): sigma is given at fenceposts and linear in between, so
     ``tau_i = (sigma_i + sigma_{i+1}) delta_i / 2`` and T_i, w_i = T_i (1 - exp(-tau_i))
     are *exact* for piecewise-linear sigma.  Colour is also given at fenceposts; inside
-    interval i it is integrated as the mean ``(c_i + c_{i+1}) / 2`` of its end colours.
-    That is exact for constant colour (any piecewise-linear sigma), and second-order
-    accurate in delta for smooth fields.
+    interval i it is the density-weighted mean
+    ``(sigma_i c_i + sigma_{i+1} c_{i+1}) / (sigma_i + sigma_{i+1})`` of its end colours
+    (the trapezoid rule on the emission sigma c over the trapezoid rule on sigma; the plain
+    mean where both ends are empty).  That is exact for constant colour (any
+    piecewise-linear sigma), second-order accurate in delta for smooth fields, and an
+    interval that enters an opaque surface takes the surface's colour rather than half of
+    it (the emission of empty space is 0).
 
     Depth is the expected termination distance ``sum_i w_i m_i`` with ``m_i`` the interval
     midpoint (a one-hot weight gives the interval centre), completed according to
@@ -243,8 +247,20 @@ Array(0.75, dtype=float32))
         c_interval = color
     else:
         # Average first so that sigma_i + sigma_{i+1} cannot overflow.
-        tau = (0.5 * sigma[..., :-1] + 0.5 * sigma[..., 1:]) * delta
-        c_interval = 0.5 * color[..., :-1, :] + 0.5 * color[..., 1:, :]
+        mean_sigma = 0.5 * sigma[..., :-1] + 0.5 * sigma[..., 1:]
+        tau = mean_sigma * delta
+        # Density-weighted end colours (the trapezoid rule on sigma*c over the trapezoid rule on
+        # sigma): an interval entering an opaque surface takes the surface's colour, not half
+        # of it; empty intervals (both ends sigma = 0) fall back to the plain mean.
+        # The weight's gradient is ~ sigma / mean^2: keep the mean's square inside the float
+        # range (sqrt(tiny) .. sqrt(max)) so the backward pass never meets inf * 0.  Densities
+        # past sqrt(max) / 2 all weigh the same; below sqrt(tiny) the colour is the plain mean.
+        fi = jnp.finfo(dtype)
+        s_c = jnp.minimum(sigma, 0.5 * float(np.sqrt(fi.max)))
+        m_c = 0.5 * s_c[..., :-1] + 0.5 * s_c[..., 1:]
+        big_enough = m_c > float(np.sqrt(fi.tiny))
+        a = jnp.where(big_enough, safe_div(0.5 * s_c[..., :-1], jnp.where(big_enough, m_c, 1)), 0.5)
+        c_interval = a[..., None] * color[..., :-1, :] + (1 - a)[..., None] * color[..., 1:, :]
     # Saturate where exp(-tau) is exactly 0 already: same values, no inf downstream.
     tau = jnp.minimum(tau, max_optical_depth(dtype))
 

@@ -194,7 +194,7 @@ def orbit_poses(
     k = np.arange(n)
     golden = np.pi * (3.0 - np.sqrt(5.0))
     az = k * golden + np.deg2rad(azimuth_offset_deg)
-    el = np.deg2rad(lo + (hi - lo) * ((k + 0.5) / n if n > 1 else 0.5))
+    el = np.deg2rad(lo + (hi - lo) * (k + 0.5) / n)  # one pose sits mid-range
     target = np.asarray(target, dtype=np.float64)
     eyes = target + radius * np.stack(
         [np.cos(el) * np.cos(az), np.cos(el) * np.sin(az), np.sin(el)], -1

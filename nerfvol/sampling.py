@@ -131,8 +131,12 @@ def weights_to_cdf(t: Array, weights: Array) -> Array:
     """
     p = _bin_probabilities(t, weights)
     c = jnp.cumsum(p, axis=-1)
-    c = c / c[..., -1:]  # x / x == 1 exactly for every bin after the last positive one
-    return jnp.concatenate([jnp.zeros_like(c[..., :1]), jnp.minimum(c, 1.0)], axis=-1)
+    total = c[..., -1:]
+    # Every prefix from the last positive bin on equals the total bitwise, so this comparison
+    # is exact; ``c / total`` alone is not (XLA may divide as a multiply by the reciprocal and
+    # end at 1 - ulp, which would let u land in an empty bin and invert to 0/0).
+    c = jnp.where(c >= jnp.broadcast_to(total, c.shape), 1.0, jnp.minimum(c / total, 1.0))
+    return jnp.concatenate([jnp.zeros_like(c[..., :1]), c], axis=-1)
 
 
 def invert_cdf(u: Array, t: Array, cdf: Array) -> Array:

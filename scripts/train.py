@@ -59,8 +59,8 @@ def main(argv=None) -> int:
         jax.distributed.initialize(args.coordinator, int(args.num_processes), int(args.process_id))
 
     from nerfvol import config as config_lib
-    from nerfvol.experiment import run
     from nerfvol.data import DatasetError
+    from nerfvol.experiment import run
     from nerfvol.scenes.loader import SceneError
     from nerfvol.train import TrainingError
 

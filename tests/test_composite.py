@@ -290,3 +290,15 @@ def test_weight_properties(gaps, log_sigma, zero_mask, linear):
     np.testing.assert_allclose(w.sum() + float(out.transmittance), 1.0, atol=1e-6)
     assert 0 <= float(out.opacity) <= 1 + 1e-6
     assert float(t[0]) <= float(out.depth) <= float(t[-1]) * (1 + 1e-6)
+
+
+def test_linear_rule_takes_full_colour_of_a_surface_entered_mid_interval():
+    # Empty space (sigma = 0, emission 0) then an opaque surface: the interval that enters it
+    # must carry the surface's colour, not the mean of "nothing" and the surface.
+    t = jnp.array([0.0, 1.0, 2.0])
+    sigma = jnp.array([0.0, 1e4, 1e4])
+    color = jnp.array([[0.0, 0.0, 0.0], [0.9, 0.8, 0.25], [0.9, 0.8, 0.25]])
+    out = composite(t, sigma, color, rule="linear")
+    np.testing.assert_allclose(out.color, [0.9, 0.8, 0.25], rtol=1e-6)
+    g = jax.grad(lambda s: jnp.sum(composite(t, s, color, rule="linear").color))(sigma)
+    assert bool(jnp.all(jnp.isfinite(g)))

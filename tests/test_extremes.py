@@ -253,13 +253,17 @@ def test_activations_extreme_inputs(dtype):
 
 
 # 10. -------------------------------------------------------------------------------------
-@pytest.mark.parametrize("batch", [(), (7,), (3, 5)])
-@pytest.mark.parametrize("n", [1, 2, 64, 4096])
+# Every (n, batch) pair except (4096, (7,)): that one adds a slow compile and nothing that
+# (4096, ()) and (4096, (3, 5)) do not already cover.
+SHAPE_CASES = [
+    (n, b) for n in (1, 2, 64, 4096) for b in ((), (7,), (3, 5)) if (n, b) != (4096, (7,))
+]
+
+
+@pytest.mark.parametrize("n, batch", SHAPE_CASES)
 @pytest.mark.parametrize("rule", ["constant", "linear"])
 def test_shapes_rules_random_wide_inputs(rule, n, batch):
     """Wide-range random media (zeros, duplicate fenceposts, sigma in 1e-6..1e6)."""
-    if n == 4096 and batch == (7,):
-        pytest.skip("covered by () and (3, 5); saves a slow compile")
     dtype = "float64" if n == 64 else "float32"  # one float64 size keeps the suite fast
     m = n if rule == "constant" else n + 1
     rng = np.random.default_rng(n + len(batch))

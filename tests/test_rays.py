@@ -170,3 +170,9 @@ def test_intersections_gradient_finite():
 
     g = jax.grad(f)(jnp.array([-3.0, 0.2, 0.1]))
     assert bool(jnp.all(jnp.isfinite(g)))
+
+
+def test_orbit_single_pose():
+    p = orbit_poses(1, 2.0, (10.0, 30.0))
+    assert p.shape == (1, 4, 4)
+    np.testing.assert_allclose(np.rad2deg(np.arcsin(p[0, 2, 3] / 2.0)), 20.0)

@@ -166,3 +166,15 @@ def test_hierarchical_jit_vmap():
     a = jax.jit(lambda k: hierarchical(k, t, w, 8, merge=True))(jax.random.PRNGKey(0))
     b = hierarchical(jax.random.PRNGKey(0), t, w, 8, merge=True)
     np.testing.assert_allclose(a[0], b[0], atol=1e-6)
+
+
+def test_cdf_ends_exactly_at_one_for_awkward_totals():
+    # Totals whose reciprocal is inexact: c / total can round to 1 - ulp.
+    key = jax.random.PRNGKey(7)
+    w = jax.random.uniform(key, (2000, 16)) ** 3
+    w = w.at[:, 12:].set(0.0)
+    t = jnp.broadcast_to(jnp.linspace(2.0, 5.0, 17), (2000, 17))
+    cdf = weights_to_cdf(t, w)
+    assert bool(jnp.all(cdf[:, 12:] == 1.0))
+    tf, s = hierarchical(key, t, w, 16)
+    assert bool(jnp.all(jnp.isfinite(tf))) and bool(jnp.all(tf <= t[:, 12:13] + 1e-6))
