@@ -7,7 +7,8 @@
 - ``metrics.json``: final ``test_psnr``, ``test_ssim``, ``depth_rmse``, ``opacity_rmse``,
   ``train_seconds``, ``steps`` (+ the derived model choices and time-to-PSNR),
 - ``test_XXX.png`` (prediction | ground truth | error x4) and ``depth_XXX.png``
-  (prediction | ground truth) per test view, ``orbit.gif``,
+  (prediction | ground truth) per test view, ``summary.png`` (the first three of both side by
+  side), ``orbit.gif``,
 - ``checkpoints/step_XXXXXXX.npz`` (atomic; the newest two are kept).
 """
 
@@ -40,17 +41,23 @@ def _depth_to_rgb(depth, lo, hi):
     return np.repeat((1.0 - x)[..., None], 3, axis=-1) * (np.asarray(depth)[..., None] > 0)
 
 
-def write_view_images(run_dir: Path, index: int, out, gt_color, gt_depth, depth_range):
+def write_view_images(
+    run_dir: Path, index: int, out, gt_color, gt_depth, depth_range
+) -> np.ndarray:
+    """``test_XXX.png`` (prediction | truth | 4x error) and ``depth_XXX.png`` (prediction |
+    truth); returns the row of all five panels (for ``summary.png``)."""
     err = np.clip(4.0 * np.abs(np.asarray(out.color) - gt_color), 0, 1)
-    iio.imwrite(
-        run_dir / f"test_{index:03d}.png",
-        _to_u8(np.concatenate([out.color, gt_color, err], axis=1)),
+    colour = np.concatenate([out.color, gt_color, err], axis=1)
+    iio.imwrite(run_dir / f"test_{index:03d}.png", _to_u8(colour))
+    if gt_depth is None:
+        return colour
+    op = np.maximum(out.opacity, 1e-6)
+    pred_d = np.where(out.opacity > 0.05, out.depth / op, 0.0)  # skip near-empty rays
+    depth = np.concatenate(
+        [_depth_to_rgb(pred_d, *depth_range), _depth_to_rgb(gt_depth, *depth_range)], axis=1
     )
-    if gt_depth is not None:
-        op = np.maximum(out.opacity, 1e-6)
-        pred_d = np.where(out.opacity > 1e-3, out.depth / op, 0.0)
-        panels = [_depth_to_rgb(pred_d, *depth_range), _depth_to_rgb(gt_depth, *depth_range)]
-        iio.imwrite(run_dir / f"depth_{index:03d}.png", _to_u8(np.concatenate(panels, axis=1)))
+    iio.imwrite(run_dir / f"depth_{index:03d}.png", _to_u8(depth))
+    return np.concatenate([colour, depth], axis=1)
 
 
 def write_orbit_gif(run_dir: Path, params, renderer, camera, scene, frames: int, chunk: int):
@@ -237,8 +244,11 @@ def run(
             gt_depth = np.where(op > 1e-3, test_split.depth[:n_views] / np.maximum(op, 1e-6), 0.0)
             valid = gt_depth[gt_depth > 0]
             lo_hi = (float(valid.min()), float(valid.max())) if valid.size else lo_hi
-        for i, out in enumerate(images):
+        rows = [
             write_view_images(run_dir, i, out, test_split.color[i], gt_depth[i], lo_hi)
+            for i, out in enumerate(images)
+        ]
+        iio.imwrite(run_dir / "summary.png", _to_u8(np.concatenate(rows[:3], axis=0)))
         if cfg.eval.gif_frames:
             write_orbit_gif(
                 run_dir,

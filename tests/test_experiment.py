@@ -1,0 +1,72 @@
+"""The main job end to end: quick convergence on the default scene, run folder, CLI errors."""
+
+import json
+import subprocess
+import sys
+from pathlib import Path
+
+import pytest
+
+from nerfvol import config as C
+from nerfvol.experiment import run
+
+ROOT = Path(__file__).resolve().parents[1]
+
+
+@pytest.mark.convergence
+def test_quick_config_converges_on_default_scene(tmp_path):
+    """configs/quick.toml: 32 x 32 render of the default scene, fixed seed, 400 steps.
+
+    Measured here: ~27 dB test PSNR, depth RMSE ~0.2 (world units; the scene is ~2.5 across).
+    Asserted with margin: >= 25 dB, depth RMSE < 0.35, opacity RMSE < 0.12, loss falls 5x.
+    """
+    cfg = C.load(
+        ROOT / "configs/quick.toml",
+        [
+            f"scene.cache_dir={json.dumps(str(tmp_path / 'cache'))}",
+            "train.steps=400",
+            "eval.gif_frames=4",
+        ],
+    )
+    cfg = C.apply_overrides(
+        cfg, [f"scene.file={json.dumps(str(ROOT / 'synthetic_scenes/default.toml'))}"]
+    )
+    out = run(cfg, run_dir=tmp_path / "run", progress=False, log=lambda *_: None)
+    assert out["steps"] == 400
+    assert out["test_psnr"] >= 25.0, out
+    assert out["depth_rmse"] < 0.35 and out["opacity_rmse"] < 0.12, out
+    lines = [json.loads(l) for l in (tmp_path / "run" / "metrics.jsonl").read_text().splitlines()]
+    losses = [l["loss"] for l in lines if "loss" in l]
+    assert losses[-1] < losses[0] / 5
+    saved = json.loads((tmp_path / "run" / "metrics.json").read_text())
+    for key in ("test_psnr", "test_ssim", "depth_rmse", "opacity_rmse", "train_seconds", "steps"):
+        assert key in saved
+    assert saved["derived"]["viewdirs"] is False and saved["derived"]["use_box_bounds"] is True
+    names = {p.name for p in (tmp_path / "run").iterdir()}
+    assert {"config.toml", "summary.png", "test_000.png", "depth_000.png", "orbit.gif", "checkpoints"} <= names
+    assert C.load(tmp_path / "run" / "config.toml") == cfg  # the resolved config round-trips
+
+
+def _cli(*args):
+    return subprocess.run(
+        [sys.executable, str(ROOT / "scripts/train.py"), "--no-progress", *args],
+        capture_output=True,
+        text=True,
+        cwd=ROOT,
+        timeout=300,
+    )
+
+
+def test_cli_bad_key_is_one_line_error():
+    p = _cli("--set", "sampling.num_fien=3")
+    assert p.returncode == 2
+    assert p.stderr.strip().count("\n") == 0 and "did you mean 'num_fine'" in p.stderr
+
+
+def test_cli_missing_scene_and_config(tmp_path):
+    p = _cli("--set", 'scene.file="nope/missing.toml"')
+    assert p.returncode == 2 and "missing.toml" in p.stderr and p.stderr.strip().count("\n") == 0
+    p = _cli("--config", str(tmp_path / "none.toml"))
+    assert p.returncode == 2 and "not found" in p.stderr
+    p = _cli("--resume", str(tmp_path))
+    assert p.returncode == 2 and "config.toml" in p.stderr
