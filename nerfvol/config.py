@@ -15,13 +15,9 @@ from __future__ import annotations
 import dataclasses
 import difflib
 import json
+import tomllib
 from pathlib import Path
 from typing import Any
-
-try:
-    import tomllib
-except ModuleNotFoundError:  # Python 3.10
-    import tomli as tomllib
 
 
 class ConfigError(ValueError):
@@ -71,7 +67,9 @@ class ModelConfig:
         doc="view-direction branch; auto = off for isotropic scenes",
     )
     num_dir_freqs: int = _spec(4, range=(0, 16))
-    density_bias: float = _spec(0.0, range=(-20.0, 20.0), doc="initial density-head bias")
+    density_bias: float = _spec(
+        -1.0, range=(-20.0, 20.0), doc="initial density-head bias (softplus(-1) ~ 0.31)"
+    )
 
 
 @dataclasses.dataclass(frozen=True)
@@ -98,7 +96,10 @@ class TrainConfig:
     )
     checkpoint_every: int = _spec(1000, range=(0, 10**8), doc="0 = only at the end")
     out_dir: str = _spec("runs")
-    name: str = _spec("", doc="run folder name; empty = <config>-<scene>")
+    name: str = _spec(
+        "",
+        doc="run folder name under out_dir; empty = the config file's name (scripts/train.py), else the scene's",
+    )
 
 
 @dataclasses.dataclass(frozen=True)

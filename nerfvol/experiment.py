@@ -9,12 +9,14 @@
 - ``test_XXX.png`` (prediction | ground truth | error x4) and ``depth_XXX.png``
   (prediction | ground truth) per test view, ``summary.png`` (the first three of both side by
   side), ``orbit.gif``,
-- ``checkpoints/step_XXXXXXX.npz`` (atomic; the newest two are kept).
+- ``checkpoints/step_XXXXXXXXX.npz`` (atomic; the newest two are kept; a fresh run in a used
+  folder starts with an empty ``checkpoints/``).
 """
 
 from __future__ import annotations
 
 import json
+import shutil
 import time
 from pathlib import Path
 
@@ -26,7 +28,7 @@ from nerfvol import config as config_lib
 from nerfvol import data as data_lib
 from nerfvol import field as field_lib
 from nerfvol import train as T
-from nerfvol.rays import orbit_poses
+from nerfvol.rays import look_at
 from nerfvol.render import render_image
 from nerfvol.scenes.loader import load_scene
 
@@ -61,17 +63,18 @@ def write_view_images(
 
 
 def write_orbit_gif(run_dir: Path, params, renderer, camera, scene, frames: int, chunk: int):
+    """A turntable around the rig's target at its mean elevation, evenly spaced azimuths."""
     rig = scene.rig
-    elev = float(np.mean(rig.elevation_deg))
-    poses = orbit_poses(frames, rig.radius, (elev, elev), rig.target)
-    az = np.linspace(0.0, 2 * np.pi, frames, endpoint=False)
-    # Evenly spaced azimuths (orbit_poses uses the golden angle): rotate one pose about z.
-    base = poses[0]
+    el = np.deg2rad(float(np.mean(rig.elevation_deg)))
+    target = np.asarray(rig.target, np.float64)
     imgs = []
-    for a in az:
-        c, s = np.cos(a), np.sin(a)
-        rz = np.array([[c, -s, 0, 0], [s, c, 0, 0], [0, 0, 1, 0], [0, 0, 0, 1]])
-        imgs.append(_to_u8(render_image(params, renderer, camera, rz @ base, chunk).color))
+    for a in np.linspace(0.0, 2 * np.pi, frames, endpoint=False):
+        eye = target + rig.radius * np.array(
+            [np.cos(el) * np.cos(a), np.cos(el) * np.sin(a), np.sin(el)]
+        )
+        imgs.append(
+            _to_u8(render_image(params, renderer, camera, look_at(eye, target), chunk).color)
+        )
     iio.imwrite(run_dir / "orbit.gif", np.stack(imgs), duration=80, loop=0)
 
 
@@ -82,8 +85,10 @@ class _Checkpointer:
         self.keep = keep
 
     def __call__(self, state):
-        path = T.save_checkpoint(self.dir / f"step_{int(state.step):07d}.npz", state, self.config)
-        for old in sorted(self.dir.glob("step_*.npz"))[: -self.keep]:
+        step = int(state.step)
+        path = T.save_checkpoint(self.dir / f"step_{step:09d}.npz", state, self.config)
+        older = sorted(p for p in self.dir.glob("step_*.npz") if T.checkpoint_step(p) < step)
+        for old in older[: max(len(older) - (self.keep - 1), 0)]:
             old.unlink()
         return path
 
@@ -114,6 +119,30 @@ def load_data(cfg: config_lib.Config, progress: bool = True):
     return scene, *splits
 
 
+# Sections that must not change on --resume (the model, what it is trained on, how it renders).
+_FIXED_ON_RESUME = ("scene", "sampling", "field")
+
+
+def check_resumable(run_dir: Path, cfg: config_lib.Config) -> None:
+    """Raise ``ConfigError`` if ``cfg`` changes what the newest checkpoint in ``run_dir`` was
+    trained as (``train.steps`` and the other loop/evaluation settings may change)."""
+    latest = T.latest_checkpoint(run_dir)
+    if latest is None:
+        raise FileNotFoundError(f"--resume: no checkpoint in {run_dir / 'checkpoints'}")
+    saved = T.checkpoint_meta(latest)["config"]
+    now = config_lib.to_dict(cfg)
+    changed = [
+        f"{sec}.{k}"
+        for sec in _FIXED_ON_RESUME
+        for k in now[sec]
+        if saved.get(sec, {}).get(k) != now[sec][k]
+    ]
+    if changed:
+        raise config_lib.ConfigError(
+            f"--resume: {latest} was trained with different {', '.join(changed)}; start a new run (--out) instead"
+        )
+
+
 def run(
     cfg: config_lib.Config,
     *,
@@ -127,8 +156,16 @@ def run(
     wall0 = time.perf_counter()
     scene, train_split, test_split = load_data(cfg, progress)
     renderer, field_cfg = T.resolve(cfg, scene)
-    name = cfg.train.name or f"{scene.name}"
-    run_dir = Path(run_dir) if run_dir is not None else Path(cfg.train.out_dir) / name
+    run_dir = (
+        Path(run_dir)
+        if run_dir is not None
+        else Path(cfg.train.out_dir) / (cfg.train.name or scene.name)
+    )
+    if resume:
+        check_resumable(run_dir, cfg)
+    elif (run_dir / "checkpoints").exists():
+        # A fresh run in a used folder: the old run's checkpoints must not mix with this one's.
+        shutil.rmtree(run_dir / "checkpoints")
     run_dir.mkdir(parents=True, exist_ok=True)
     (run_dir / "config.toml").write_text(config_lib.to_toml(cfg))
     derived = {
@@ -159,14 +196,13 @@ def run(
     metrics_log = run_dir / "metrics.jsonl"
     if resume:
         latest = T.latest_checkpoint(run_dir)
-        if latest is None:
-            raise FileNotFoundError(f"--resume: no checkpoint in {run_dir / 'checkpoints'}")
         state, _ = T.load_checkpoint(latest, state)
         log(f"resumed from {latest} at step {int(state.step)}")
     elif metrics_log.exists():
         metrics_log.unlink()
     log(
-        f"field: {field_lib.num_params(state.params)} parameters, {renderer.samples_per_ray} samples/ray, {data.origins.shape[0]} training rays"
+        f"field: {field_lib.num_params(state.params)} parameters, {renderer.samples_per_ray} samples/ray, "
+        f"{data.origins.shape[0]} training rays, {mesh.devices.size} device(s) in {n_proc} process(es)"
     )
 
     truth = {"color": test_split.color, "depth": test_split.depth, "opacity": test_split.opacity}

@@ -18,8 +18,9 @@ so ``apply`` takes no config and cannot disagree with ``init``.
 
 Density activation: ``numerics.density_activation`` (a shifted softplus: never flat, so no
 "dead density" collapse where ReLU outputs 0 everywhere and gradients vanish); the density
-head's bias is initialised to ``cfg.density_bias`` so the initial field is a faint fog through
-which every sample receives gradient.
+head's bias is initialised to ``cfg.density_bias`` (default -1, softplus(-1) ~ 0.31: the one
+place the shift lives; the activation is called without its own) so the initial field is a
+faint fog through which every sample receives gradient.
 """
 
 from __future__ import annotations
@@ -42,7 +43,7 @@ class FieldConfig:
     num_freqs: int = 6
     viewdirs: bool = False
     num_dir_freqs: int = 4
-    density_bias: float = 0.0
+    density_bias: float = -1.0
 
 
 def _dense_init(key, fan_in: int, fan_out: int, dtype) -> dict:
@@ -100,7 +101,7 @@ def apply(params: dict, x: jax.Array, d: jax.Array | None = None) -> tuple[jax.A
     h = encode(x, _freqs_from_fan_in(trunk[0]["w"].shape[0]))
     for layer in trunk:
         h = jax.nn.relu(_dense(layer, h))
-    sigma = density_activation(_dense(params["sigma"], h)[..., 0])
+    sigma = density_activation(_dense(params["sigma"], h)[..., 0], bias=0.0)  # shift: head bias
     if has_view:
         b = _dense(params["bottleneck"], h)
         n_dir = _freqs_from_fan_in(params["view"]["w"].shape[0] - b.shape[-1])

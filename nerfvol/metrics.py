@@ -21,8 +21,7 @@ def mse(pred, target) -> float:
 
 def psnr(pred, target) -> float:
     """Peak signal-to-noise ratio in dB for data range 1 (inf for identical images)."""
-    m = mse(pred, target)
-    return float("inf") if m == 0 else float(-10.0 * np.log10(m))
+    return psnr_from_mse(mse(pred, target))
 
 
 def psnr_from_mse(m: float) -> float:

@@ -201,11 +201,6 @@ def render(
     t_c, _ = stratified(None, near, far, n_c)
     coarse = _one_pass(field, params, keys[0], t_c, cfg, origins, directions, background)
     t_f, _ = hierarchical(keys[1], t_c, coarse.weights, n_f, merge=True, placement="left")
-    # Work-around: sampling.weights_to_cdf assumes x / x == 1 exactly, but XLA on the CPU can
-    # end the CDF at 1 - ulp; invert_cdf then divides 0 by 0 for u = 1 - ulp and returns NaN
-    # fenceposts (always at the tail after the merge's sort). They stand for the far end of
-    # the last occupied bin; mapping them to `far` keeps t sorted (zero-width intervals).
-    t_f = jnp.where(jnp.isnan(t_f), t_c[..., -1:], t_f)
     return _one_pass(field, params, keys[2], t_f, cfg, origins, directions, background)
 
 

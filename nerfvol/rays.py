@@ -208,8 +208,9 @@ def intersect_box(
     """Slab intersection of rays with an axis-aligned box.
 
     Returns ``(near, far, hit)``, each ``[...]``. ``near`` is clamped to 0 (rays starting inside
-    the box start at their origin); ``hit`` is ``far > near`` (a ray grazing an edge or a face
-    has an empty interval and is a miss). Where ``hit`` is False, ``near = far = 0``.
+    the box start at their origin); ``hit`` is ``far > near`` (a ray touching the box in one
+    point is a miss; a ray running inside a face plane or along an edge counts as inside, the
+    box being closed). A zero direction is a miss. Where ``hit`` is False, ``near = far = 0``.
     Direction components equal to 0 are handled exactly: such a ray is inside that slab for
     all ``t`` iff its origin is.
     """
@@ -225,7 +226,7 @@ def intersect_box(
     tmax = jnp.where(parallel, jnp.where(inside_slab, big, -big), jnp.maximum(t0, t1))
     near = jnp.maximum(jnp.max(tmin, axis=-1), 0.0)
     far = jnp.min(tmax, axis=-1)
-    hit = far > near
+    hit = (far > near) & jnp.isfinite(far)  # a zero direction "stays inside" forever: a miss
     zero = jnp.zeros_like(near)
     return jnp.where(hit, near, zero), jnp.where(hit, far, zero), hit
 

@@ -203,5 +203,5 @@ def hierarchical(
     t_fine = jax.lax.cummax(t_fine, axis=t_fine.ndim - 1)
     if merge:
         t_fine = jnp.sort(jnp.concatenate([t, t_fine], axis=-1), axis=-1)
-    s = place_samples(key_s, t_fine, placement if key is not None else (placement or "midpoint"))
+    s = place_samples(key_s, t_fine, placement)
     return t_fine, s

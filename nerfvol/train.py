@@ -204,7 +204,10 @@ def make_step(
         (loss, mse), grads = grad_fn(state.params, renderer, o, d, c, k_render)
         updates, opt_state = optimizer.update(grads, state.opt_state, state.params)
         params = optax.apply_updates(state.params, updates)
-        return TrainState(params, opt_state, state.step + 1, state.key), {"loss": loss, "mse": mse}
+        # A finite loss with non-finite gradients would poison the parameters (and the next
+        # checkpoint) one step before the loss shows it: report both.
+        metrics = {"loss": loss, "mse": mse, "grad_norm": optax.tree.norm(grads)}
+        return TrainState(params, opt_state, state.step + 1, state.key), metrics
 
     data_sharding = split if sharded_data else replicated
     jitted = jax.jit(
@@ -326,8 +329,20 @@ def load_checkpoint(path: str | Path, template: TrainState) -> tuple[TrainState,
     return jax.tree_util.tree_unflatten(treedef, restored), meta
 
 
+def checkpoint_step(path: str | Path) -> int:
+    """The step in a checkpoint's file name ``step_<N>.npz``."""
+    return int(Path(path).stem.split("_", 1)[1])
+
+
+def checkpoint_meta(path: str | Path) -> dict:
+    """The metadata (``config``, ...) saved with a checkpoint, without loading the arrays."""
+    with np.load(path) as z:
+        return json.loads(bytes(z["meta"]).decode())
+
+
 def latest_checkpoint(run_dir: str | Path) -> Path | None:
-    ckpts = sorted(Path(run_dir, "checkpoints").glob("step_*.npz"))
+    """The checkpoint with the highest step in ``run_dir/checkpoints`` (None if there is none)."""
+    ckpts = sorted(Path(run_dir, "checkpoints").glob("step_*.npz"), key=checkpoint_step)
     return ckpts[-1] if ckpts else None
 
 
@@ -375,6 +390,8 @@ def fit(
         t0 = time.perf_counter()
         state, m = step_fn(state, data)
         loss = float(m["loss"])  # one sync per step: cheap next to the step, and exact
+        if "grad_norm" in m and not np.isfinite(float(m["grad_norm"])):
+            loss = float("nan")  # the update just applied is not finite: stop before saving it
         dt = time.perf_counter() - t0
         train_time += dt
         window_t += dt

@@ -330,9 +330,9 @@ def write_markdown(res, path):
         "first order at best, and with opaque media (sigma delta >> 1 even at n = 1024) the "
         "colour error comes from a handful of silhouette/grazing rays whose chord is shorter "
         "than an interval, so the RMSE jumps with n and the fitted slope is not an order. The "
-        "linear rule integrates colour as the mean of the two fencepost colours, and the field's "
-        "colour is 0 where its density is 0, so an interval entering an opaque surface gets "
-        "half its colour: an O(1) error that does not fall with n (solid, mixed). The "
+        "linear rule weights the two fencepost colours by their densities, so an interval that "
+        "enters an opaque surface takes the surface's colour (with the plain mean it would take "
+        "half of it, since empty space emits nothing: an O(1) error). The "
         "classic 1e10 last interval is identical to left-end where sigma(far) = 0 and has an "
         "n-independent floor where it is not (blobs, fog). Classic is excluded from the "
         "recommendations and the Pareto front.",

@@ -40,18 +40,18 @@ from nerfvol.encoding import encode, encoded_size
 from nerfvol.experiment import load_data
 
 CONFIGS = {
-    "default (64 samples)": [],
+    "default (32 samples)": [],
     "16 samples": ["sampling.num_samples=16"],
-    "32 samples": ["sampling.num_samples=32"],
+    "64 samples": ["sampling.num_samples=64"],
     "128 samples": ["sampling.num_samples=128"],
-    "hierarchical 32+32": ["sampling.num_samples=32", "sampling.num_fine=32"],
+    "hierarchical 16+16": ["sampling.num_samples=16", "sampling.num_fine=16"],
     "linear rule": ["sampling.rule=linear"],
     "view-direction branch": ["field.viewdirs=true"],
     "global near/far": ["sampling.bounds=global"],
     "width 32": ["field.width=32"],
     "width 128": ["field.width=128"],
 }
-QUICK = ["default (64 samples)", "32 samples", "view-direction branch"]
+QUICK = ["default (32 samples)", "16 samples", "view-direction branch"]
 THRESHOLDS = (25.0, 30.0, 35.0)
 
 

@@ -43,8 +43,55 @@ def test_quick_config_converges_on_default_scene(tmp_path):
         assert key in saved
     assert saved["derived"]["viewdirs"] is False and saved["derived"]["use_box_bounds"] is True
     names = {p.name for p in (tmp_path / "run").iterdir()}
-    assert {"config.toml", "summary.png", "test_000.png", "depth_000.png", "orbit.gif", "checkpoints"} <= names
+    assert {
+        "config.toml",
+        "summary.png",
+        "test_000.png",
+        "depth_000.png",
+        "orbit.gif",
+        "checkpoints",
+    } <= names
     assert C.load(tmp_path / "run" / "config.toml") == cfg  # the resolved config round-trips
+
+
+def test_reusing_a_run_folder_and_resume_checks(tmp_path):
+    base = C.load(
+        ROOT / "configs/quick.toml",
+        [
+            f"scene.cache_dir={json.dumps(str(tmp_path / 'cache'))}",
+            "train.steps=12",
+            "train.checkpoint_every=4",
+            "eval.gif_frames=0",
+        ],
+    )
+    base = C.apply_overrides(
+        base, [f"scene.file={json.dumps(str(ROOT / 'synthetic_scenes/default.toml'))}"]
+    )
+    quiet = {"progress": False, "write_images": False, "log": lambda *_: None}
+    run_dir = tmp_path / "run"
+    run(base, run_dir=run_dir, **quiet)
+    assert sorted(p.name for p in (run_dir / "checkpoints").iterdir()) == [
+        "step_000000008.npz",
+        "step_000000012.npz",
+    ]
+    # A fresh, shorter run in the same folder starts from an empty checkpoints/ folder.
+    run(C.apply_overrides(base, ["train.steps=5"]), run_dir=run_dir, **quiet)
+    assert sorted(p.name for p in (run_dir / "checkpoints").iterdir()) == [
+        "step_000000004.npz",
+        "step_000000005.npz",
+    ]
+    # Resuming with another model is refused before anything in the folder changes.
+    before = (run_dir / "config.toml").read_text()
+    with pytest.raises(C.ConfigError, match="field.width"):
+        run(
+            C.apply_overrides(base, ["train.steps=8", "field.width=16"]),
+            run_dir=run_dir,
+            resume=True,
+            **quiet,
+        )
+    assert (run_dir / "config.toml").read_text() == before
+    out = run(C.apply_overrides(base, ["train.steps=8"]), run_dir=run_dir, resume=True, **quiet)
+    assert out["steps"] == 8
 
 
 def _cli(*args):

@@ -29,9 +29,6 @@ Per kind: ``sphere`` (center, radius), ``box`` (center, size), ``ellipsoid`` (ce
 rotation_deg), ``shell`` (center, inner_radius, outer_radius), ``gaussian`` (center, std or
 covariance, rotation_deg; ``sigma`` is the peak density). All take sigma, color and an
 optional label ``name``. ``rotation_deg = [rx, ry, rz]`` means ``Rz @ Ry @ Rx``.
-
-Python >= 3.11 reads TOML with the standard library ``tomllib``; on 3.10 the ``tomli`` package
-is used if installed, otherwise loading raises a ``SceneError`` saying so.
 """
 
 from __future__ import annotations
@@ -39,18 +36,11 @@ from __future__ import annotations
 import difflib
 import hashlib
 import math
+import tomllib
 from pathlib import Path
 
 from nerfvol.scenes import primitives as P
 from nerfvol.scenes.scene import Requirements, Rig, Scene
-
-try:  # pragma: no cover - depends on the Python version
-    import tomllib
-except ImportError:  # pragma: no cover
-    try:
-        import tomli as tomllib
-    except ImportError:
-        tomllib = None
 
 
 class SceneError(ValueError):
@@ -260,8 +250,6 @@ def parse_scene(data: dict, path: str = "<scene>", content_hash: str | None = No
 def load_scene(path: str | Path) -> Scene:
     """Read and validate a TOML scene file. Raises ``SceneError`` (only) on any problem."""
     path = Path(path)
-    if tomllib is None:  # pragma: no cover
-        raise SceneError(f"{path}: reading TOML on Python < 3.11 needs the 'tomli' package")
     try:
         raw = path.read_bytes()
     except FileNotFoundError:

@@ -283,83 +283,6 @@ def emission(p: PackedScene, x: Array) -> Array:
 # ----------------------------------------------------------------------------- ray queries
 
 
-def _unit_ball_chord(lo: Array, ld: Array) -> tuple[Array, Array, Array]:
-    """Chord of the ray ``lo + t ld`` (local coordinates, ``ld`` not unit) with the unit ball.
-
-    ``lo, ld [..., K, 3]`` -> ``(t_enter, t_exit, hit) [..., K]``. Stable form: with
-    ``a = |ld|^2``, ``t_c = -lo.ld / a`` (closest approach) and ``p = lo + t_c ld``, the roots are
-    ``t_c +- sqrt((1 - |p|^2) / a)``: no cancellation for distant primitives. Tangent rays
-    (``|p| = 1``) are misses.
-    """
-    a = jnp.sum(ld * ld, axis=-1)
-    tc = -jnp.sum(lo * ld, axis=-1) / a
-    perp = lo + tc[..., None] * ld
-    disc = 1.0 - jnp.sum(perp * perp, axis=-1)
-    hit = disc > 0
-    half = jnp.sqrt(jnp.where(hit, disc, 0.0) / a)
-    return tc - half, tc + half, hit
-
-
-def ellipsoid_chords(p: PackedScene, o: Array, d: Array):
-    """``(t_enter, t_exit, hit) [..., E]`` of rays ``o, d [..., 3]`` with spheres/ellipsoids."""
-    lo = jnp.einsum("eij,...ej->...ei", p.ell_W, o[..., None, :] - _lead(p.ell_center, o.ndim + 1))
-    ld = jnp.einsum("eij,...j->...ei", p.ell_W, d)
-    return _unit_ball_chord(lo, ld)
-
-
-def box_chords(p: PackedScene, o: Array, d: Array):
-    """Slab intersection ``(t_enter, t_exit, hit) [..., B]`` (not clamped at t = 0).
-
-    Direction components equal to 0 are exact: such a ray is inside that slab for all t iff its
-    origin is strictly inside. A ray through an edge or along a face is a miss.
-    """
-    o, d = o[..., None, :], d[..., None, :]
-    lo, hi = _lead(p.box_lo, o.ndim), _lead(p.box_hi, o.ndim)
-    parallel = d == 0
-    d_safe = jnp.where(parallel, 1.0, d)
-    t0, t1 = (lo - o) / d_safe, (hi - o) / d_safe
-    inside = (o > lo) & (o < hi)
-    inf = jnp.asarray(jnp.inf, o.dtype)
-    tmin = jnp.where(parallel, jnp.where(inside, -inf, inf), jnp.minimum(t0, t1))
-    tmax = jnp.where(parallel, jnp.where(inside, inf, -inf), jnp.maximum(t0, t1))
-    t_in, t_out = jnp.max(tmin, axis=-1), jnp.min(tmax, axis=-1)
-    hit = t_out > t_in
-    return t_in, t_out, hit
-
-
-def shell_chords(p: PackedScene, o: Array, d: Array):
-    """Two intervals per shell: ``(t_enter, t_exit, hit) [..., 2 S]`` (outer-in -> inner-in,
-    inner-out -> outer-out; when the ray misses the cavity, the first is the whole chord and the
-    second is empty)."""
-    oc = o[..., None, :] - _lead(p.shell_center, o.ndim + 1)
-    dd = jnp.broadcast_to(d[..., None, :], oc.shape)
-    r_out, r_in = _lead(p.shell_r_out[:, None], oc.ndim), _lead(p.shell_r_in[:, None], oc.ndim)
-    a_in, a_out, hit_o = _unit_ball_chord(oc / r_out, dd / r_out)
-    b_in, b_out, hit_i = _unit_ball_chord(oc / r_in, dd / r_in)
-    hit_i = hit_i & hit_o
-    first_exit = jnp.where(hit_i, b_in, a_out)
-    second_in = jnp.where(hit_i, b_out, a_out)
-    enter = jnp.concatenate([a_in, second_in], axis=-1)
-    exit_ = jnp.concatenate([first_exit, a_out], axis=-1)
-    hit = jnp.concatenate([hit_o, hit_o & hit_i], axis=-1)
-    return enter, exit_, hit
-
-
-def hard_intervals(p: PackedScene, o: Array, d: Array):
-    """All hard-primitive intervals of rays ``o, d [..., 3]``.
-
-    Returns ``enter, exit [..., J]`` (J = ``p.n_hard_intervals``), ``hit [..., J]`` and the
-    per-interval ``sigma [J]`` and ``sigma * color [J, 3]``.
-    """
-    parts = [ellipsoid_chords(p, o, d), box_chords(p, o, d), shell_chords(p, o, d)]
-    enter = jnp.concatenate([q[0] for q in parts], axis=-1)
-    exit_ = jnp.concatenate([q[1] for q in parts], axis=-1)
-    hit = jnp.concatenate([q[2] for q in parts], axis=-1)
-    sig = jnp.concatenate([p.ell_sigma, p.box_sigma, p.shell_sigma, p.shell_sigma])
-    col = jnp.concatenate([p.ell_color, p.box_color, p.shell_color, p.shell_color], axis=0)
-    return enter, exit_, hit, sig, sig[:, None] * col
-
-
 class GaussRay(NamedTuple):
     """A Gaussian blob restricted to a ray: ``sigma(t) = peak exp(-1/2 qmin - k^2 (t - tc)^2)``.
 
@@ -436,7 +359,7 @@ def gauss_optical_depth(g: GaussRay, t1: Array, t2: Array) -> Array:
 
 
 def _ball_chord_soa(lo, ld):
-    """``_unit_ball_chord`` for lists of 3 ``[R]`` arrays."""
+    """Chord of rays (lists of 3 ``[R]`` arrays) with the unit ball."""
     a = ld[0] * ld[0] + ld[1] * ld[1] + ld[2] * ld[2]
     tc = -(lo[0] * ld[0] + lo[1] * ld[1] + lo[2] * ld[2]) / a
     perp = [lo[i] + tc * ld[i] for i in range(3)]

@@ -59,18 +59,11 @@ class Rig:
 
     def poses(self, split: str) -> np.ndarray:
         """Camera-to-world matrices ``[n, 4, 4]`` (float64) of one split."""
-        from nerfvol.rays import look_at, orbit_poses
+        from nerfvol.rays import orbit_poses
 
         n = self.count(split)
         if n == 0:
             return np.zeros((0, 4, 4))
-        if n == 1:  # orbit_poses(1, ...) mixes a scalar and a [1] array (reported upstream)
-            el = np.deg2rad(0.5 * (self.elevation_deg[0] + self.elevation_deg[1]))
-            az = np.deg2rad(self.SPLIT_OFFSETS[split])
-            eye = np.asarray(self.target) + self.radius * np.array(
-                [np.cos(el) * np.cos(az), np.cos(el) * np.sin(az), np.sin(el)]
-            )
-            return look_at(eye, self.target)[None]
         return orbit_poses(
             n,
             self.radius,

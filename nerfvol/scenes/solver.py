@@ -50,6 +50,8 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
+from nerfvol.numerics import exclusive_cumsum
+from nerfvol.rays import check_directions
 from nerfvol.scenes import primitives as P
 
 CHUNK = 1 << 15  # rays per jitted call (padded): fixed shapes, no retracing
@@ -219,9 +221,9 @@ def _solve_blob_segments(p, o, d, near, far, background):
     g_s = P.GaussRay(*(x[:, None, :] for x in g))  # [R, 1, G]
     tau_g = jnp.sum(P.gauss_optical_depth(g_s, a, b), axis=-1)  # [R, S]
     tau = s * (b - a) + tau_g
-    cum = jnp.cumsum(tau, axis=-1)
-    T = jnp.exp(-(cum - tau))  # at each segment start
-    total = cum[:, -1]
+    before = exclusive_cumsum(tau, axis=-1)  # not cumsum - tau: no cancellation
+    T = jnp.exp(-before)  # at each segment start
+    total = before[:, -1] + tau[:, -1]
     return a, b, s, sc, T, total, -jnp.expm1(-total), g
 
 
@@ -359,6 +361,12 @@ def solve(
             raise ValueError(f"origins {o.shape} and directions {d.shape} must both be [..., 3]")
         shape = o.shape[:-1]
         o, d = o.reshape(-1, 3), d.reshape(-1, 3)
+        check_directions(d)
+        bad = np.abs(np.linalg.norm(d, axis=-1) - 1.0) > 1e-6
+        if np.any(bad):
+            raise ValueError(
+                f"solve: {int(bad.sum())} direction(s) are not unit length (|d| must be 1: t is a distance)"
+            )
         if near is None or far is None:
             n0, f0, _ = scene.ray_bounds(o, d)
             near = np.asarray(n0).reshape(shape) if near is None else near
