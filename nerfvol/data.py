@@ -316,12 +316,16 @@ def read_split(root: str | Path, split: str, background=(1.0, 1.0, 1.0)) -> Spli
         raise DatasetError(f"{jpath}: bad camera_angle_x: {e}") from None
     gt = {}
     if all(e is not None for e in exact):
-        loaded = [np.load(e) for e in exact]
-        for k in ("color", "opacity", "depth", "depth_normalized"):
-            try:
-                gt[k] = np.stack([z[k] for z in loaded]).astype(np.float32)
-            except KeyError:
-                raise DatasetError(f"{exact[0]}: missing array '{k}'") from None
+        keys = ("color", "opacity", "depth", "depth_normalized")
+        loaded = {k: [] for k in keys}
+        for e in exact:
+            with np.load(e) as z:  # closes the file (npz loads lazily)
+                missing = [k for k in keys if k not in z.files]
+                if missing:
+                    raise DatasetError(f"{e}: missing array(s) {', '.join(missing)}")
+                for k in keys:
+                    loaded[k].append(z[k])
+        gt = {k: np.stack(v).astype(np.float32) for k, v in loaded.items()}
     return Split(np.stack(images), np.stack(poses).astype(np.float32), camera, tuple(paths), **gt)
 
 

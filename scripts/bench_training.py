@@ -37,7 +37,7 @@ import jax.numpy as jnp
 from nerfvol import config as C
 from nerfvol import train as T
 from nerfvol.encoding import encode, encoded_size
-from nerfvol.experiment import load_data
+from nerfvol.experiment import load_data, time_to_psnr
 
 CONFIGS = {
     "default (32 samples)": [],
@@ -115,12 +115,9 @@ def train_curve(name, overrides, budget, n_evals, splits, log):
         {"color": test_split.color, "depth": test_split.depth, "opacity": test_split.opacity},
         cfg.eval.chunk,
     )
-    curve = [(0.0, None)] + [(e["train_seconds"], e["test_psnr"]) for e in res.evals]
-    curve.append((res.train_seconds, final["test_psnr"]))
-    ttp = {
-        f"{th:g}": next((t for t, p in curve if p is not None and p >= th), None)
-        for th in THRESHOLDS
-    }
+    evals = [*res.evals, {"train_seconds": res.train_seconds, "test_psnr": final["test_psnr"]}]
+    curve = [(e["train_seconds"], e["test_psnr"]) for e in evals]
+    ttp = time_to_psnr(evals, THRESHOLDS)
     out = {
         "overrides": overrides,
         "steps": steps,
@@ -132,7 +129,7 @@ def train_curve(name, overrides, budget, n_evals, splits, log):
         "final_ssim": final["test_ssim"],
         "depth_rmse": final["depth_rmse"],
         "time_to_psnr": ttp,
-        "curve": curve[1:],
+        "curve": curve,
     }
     log(f"{name:24s} {steps:5d} steps {rate:6.2f} it/s  PSNR {final['test_psnr']:.2f}  ttp {ttp}")
     return out
