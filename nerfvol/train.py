@@ -109,6 +109,9 @@ def resolve(cfg: Config, scene) -> tuple[Renderer, FieldConfig]:
 def rays_from_views(camera, poses, images, renderer: Renderer | None = None) -> RayData:
     """Flatten views into training rays. With box bounds, rays that miss the box are dropped:
     they render the background exactly whatever the parameters, so they carry no gradient."""
+    bad = ~np.all(np.isfinite(np.asarray(poses)), axis=(-2, -1))
+    if np.any(bad):
+        raise TrainingError(f"camera pose(s) {np.flatnonzero(bad).tolist()} contain NaN or inf")
     rays = jax.vmap(lambda p: camera_rays(camera, p))(jnp.asarray(poses, jnp.float32))
     o = rays.origins.reshape(-1, 3)
     d = rays.directions.reshape(-1, 3)

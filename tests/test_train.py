@@ -170,3 +170,11 @@ def test_checkpoint_shape_mismatch_is_clear(tmp_path):
         T.load_checkpoint(path, template)
     with pytest.raises(FileNotFoundError):
         T.load_checkpoint(tmp_path / "missing.npz", template)
+
+
+def test_nan_camera_pose_is_a_clear_error():
+    cam = SCENE.rig.camera()
+    poses = SCENE.rig.poses("train").copy()
+    poses[1, 0, 3] = np.nan
+    with pytest.raises(T.TrainingError, match=r"pose\(s\) \[1\] contain NaN"):
+        T.rays_from_views(cam, poses, np.zeros((3, cam.height, cam.width, 3)))
