@@ -23,8 +23,10 @@ medium is constant (``sigma_i``, ``c_i``) and each segment ``[a_i, b_i]`` (``D_i
 
 with ``g`` from its Taylor series for ``tau < 0.5`` (no cancellation as sigma -> 0) and
 ``-expm1`` for ``alpha``. Membership of a segment in an interval is decided on the event values
-themselves (``enter <= a_i`` and ``b_i <= exit``), never by evaluating the field, so the
-result is exact to float64 rounding.
+themselves (each event carries its interval's bit through the sort; the running XOR is the set
+of intervals containing the segment), never by evaluating the field, and each segment's
+``sigma`` is a plain sum over that set (no running sum of signed deltas), so the result is exact
+to float64 rounding.
 
 Gaussian blobs add a smooth density whose optical depth over any ``[a, b]`` is a closed form in
 ``erf`` (``primitives.gauss_optical_depth``), so ``T`` and ``opacity`` stay exact. When all
@@ -54,7 +56,7 @@ from nerfvol.numerics import exclusive_cumsum
 from nerfvol.rays import check_directions
 from nerfvol.scenes import primitives as P
 
-CHUNK = 1 << 15  # rays per jitted call (padded): fixed shapes, no retracing
+CHUNK = 1 << 13  # rays per jitted call (padded): fixed shapes, no retracing
 SMALL_CHUNK = 1 << 11  # shape used when all rays fit in it
 PANEL_CHUNK = 1 << 15  # quadrature panels per jitted call
 MAX_LEVELS = 48
@@ -143,6 +145,53 @@ def _sort_columns(cols: list) -> list:
     return cols
 
 
+MAX_MASK_INTERVALS = 12  # up to 2^12-entry lookup tables of per-subset sigma, sigma c
+
+
+def _fenced(fn, pred, *args):
+    """``fn(*args)`` as a separately compiled block whose outputs are materialised.
+
+    XLA on the CPU otherwise fuses each consumer with its whole (cheap, elementwise) producer
+    graph, recomputing a sorting network once per output. ``pred`` is a runtime boolean (its
+    value does not matter: both branches are ``fn``).
+    """
+    return jax.lax.cond(pred, fn, fn, *args)
+
+
+def _sort_columns_with(cols: list, payload: list, pred) -> tuple[list, list]:
+    """``_sort_columns`` carrying one payload ``[R]`` array per key along (same network), one
+    fenced block per layer."""
+    cols, payload = list(cols), list(payload)
+    for layer in _batcher_layers(len(cols)):
+
+        def step(cols, payload, layer=layer):
+            cols, payload = list(cols), list(payload)
+            for i, j in layer:
+                swap = cols[i] > cols[j]
+                cols[i], cols[j] = jnp.minimum(cols[i], cols[j]), jnp.maximum(cols[i], cols[j])
+                payload[i], payload[j] = (
+                    jnp.where(swap, payload[j], payload[i]),
+                    jnp.where(swap, payload[i], payload[j]),
+                )
+            return cols, payload
+
+        cols, payload = _fenced(step, pred, cols, payload)
+    return list(cols), list(payload)
+
+
+def _subset_tables(intervals):
+    """``sigma`` and ``sigma c`` summed over every subset of the intervals (bit ``j`` = interval
+    ``j``): ``[2^J]`` and 3 ``[2^J]`` tables, each entry a plain sum of its members."""
+    J = len(intervals)
+    bits = (np.arange(1 << J)[:, None] >> np.arange(J)[None, :]) & 1  # [2^J, J]
+    bits = jnp.asarray(bits, jnp.float64)
+    sig = jnp.stack([jnp.asarray(iv[3], jnp.float64) for iv in intervals])  # [J]
+    sigc = jnp.stack([jnp.asarray(iv[4], jnp.float64) for iv in intervals])  # [J, 3]
+    t_s = jnp.sum(bits * sig[None, :], axis=-1)
+    t_sc = [jnp.sum(bits * sigc[None, :, c], axis=-1) for c in range(3)]
+    return t_s, t_sc
+
+
 def _segments(p: P.PackedScene, o, d, near, far, cover: bool = False):
     """Constant segments of rays ``o, d`` (lists of 3 ``[R]``) over ``[near, far] [R]``.
 
@@ -151,8 +200,15 @@ def _segments(p: P.PackedScene, o, d, near, far, cover: bool = False):
     empty segment ``[near, near]``. With ``cover``, ``near`` and ``far`` are added as events so
     that the segments tile ``[near, far]`` (needed when blobs fill the gaps). Interval ends
     outside ``[near, far]`` are clipped; missed primitives contribute an empty interval at
-    ``near``. Membership of a segment in an interval is decided on the event values
-    (``enter <= a`` and ``b <= exit``), which is exact.
+    ``near``.
+
+    Membership is exact: each event carries its interval's bit through the sorting network and
+    the running XOR of the bits after event ``i`` is the set of intervals with ``enter <= a_i <
+    exit``, which for a segment of positive length is exactly the set containing it (all events
+    equal to ``a_i`` sort before ``b_i > a_i``; zero-length segments contribute nothing). The
+    segment's ``sigma``, ``sigma c`` are looked up in per-subset tables of plain sums (no
+    running sum of signed deltas: no cancellation when sigma spans many decades). Beyond
+    ``MAX_MASK_INTERVALS`` intervals, every segment is tested against every interval instead.
     """
     intervals = P.hard_intervals_soa(p, o, d)
     zero = jnp.zeros_like(near)
@@ -165,6 +221,26 @@ def _segments(p: P.PackedScene, o, d, near, far, cover: bool = False):
         ok = hit & (hj > lj)
         lo.append(jnp.where(ok, lj, near))
         hi.append(jnp.where(ok, hj, near))
+    J = len(intervals)
+    if J <= MAX_MASK_INTERVALS:
+        ids = [jnp.full(near.shape, 1 << j, jnp.int32) for j in range(J)]
+        pred = near[0] == near[0]
+        ev, bit = _sort_columns_with(lo + hi, ids + ids, pred)
+
+        def lookup(bit, t_s, t_sc):
+            masks, m = [], None
+            for bi in bit[:-1]:
+                m = bi if m is None else m ^ bi
+                masks.append(m)
+            s_seg = [jnp.take(t_s, m, mode="clip") for m in masks]
+            sc_seg = [[jnp.take(t_sc[c], m, mode="clip") for c in range(3)] for m in masks]
+            return s_seg, sc_seg
+
+        s_seg, sc_seg = _fenced(lookup, pred, bit, *_subset_tables(intervals))
+        if cover:
+            s_seg, sc_seg = [zero, *s_seg, zero], [[zero] * 3, *sc_seg, [zero] * 3]
+            ev = [near, *ev, far]
+        return ev[:-1], ev[1:], s_seg, sc_seg
     ev = _sort_columns(lo + hi)
     if cover:
         ev = [near, *ev, far]
@@ -207,7 +283,7 @@ def _closed_form(a, b, s, sc, background):
 def _solve_hard(p, o, d, near, far, background):
     """Hard-primitive scenes: ``o, d`` lists of 3 ``[R]``; returns 5 ``[R]`` arrays."""
     a, b, s, sc = _segments(p, o, d, near, far)
-    color, opacity, depth = _closed_form(a, b, s, sc, background)
+    color, opacity, depth = _fenced(_closed_form, near[0] == near[0], a, b, s, sc, background)
     return (*color, opacity, depth)
 
 
