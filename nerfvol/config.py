@@ -19,84 +19,66 @@ import tomllib
 from pathlib import Path
 from typing import Any
 
+from nerfvol.composite import RULES
+from nerfvol.field import FieldConfig, spec
+from nerfvol.sampling import PLACEMENTS
+
 
 class ConfigError(ValueError):
     """A bad config file, key or value; the message says what is allowed."""
 
 
-def _spec(default, *, range=None, choices=None, doc=""):
-    return dataclasses.field(
-        default=default, metadata={"range": range, "choices": choices, "doc": doc}
-    )
-
-
 @dataclasses.dataclass(frozen=True)
 class SceneConfig:
-    file: str = _spec("synthetic_scenes/default.toml", doc="scene TOML file")
-    resolution: int = _spec(0, range=(0, 4096), doc="image width/height; 0 = the scene rig's")
-    cache_dir: str = _spec(".cache/datasets", doc="where rendered ground-truth datasets are cached")
+    file: str = spec("synthetic_scenes/default.toml", doc="scene TOML file")
+    resolution: int = spec(0, range=(0, 4096), doc="image width/height; 0 = the scene rig's")
+    cache_dir: str = spec(".cache/datasets", doc="where rendered ground-truth datasets are cached")
 
 
 @dataclasses.dataclass(frozen=True)
 class SamplingConfig:
-    num_samples: int = _spec(64, range=(1, 4096), doc="samples per ray (coarse pass)")
-    num_fine: int = _spec(0, range=(0, 4096), doc="hierarchical fine samples; 0 = single pass")
-    rule: str = _spec("constant", choices=("constant", "linear"), doc="quadrature rule")
-    placement: str = _spec(
+    num_samples: int = spec(64, range=(1, 4096), doc="samples per ray (coarse pass)")
+    num_fine: int = spec(0, range=(0, 4096), doc="hierarchical fine samples; 0 = single pass")
+    rule: str = spec("constant", choices=RULES, doc="quadrature rule")
+    placement: str = spec(
         "jitter",
-        choices=("jitter", "midpoint", "left"),
-        doc="training-time sample placement (eval uses midpoint)",
+        choices=PLACEMENTS,
+        doc="sample placement in each interval; jitter at training time, midpoint at evaluation",
     )
-    bounds: str = _spec(
+    bounds: str = spec(
         "auto",
         choices=("auto", "box", "global"),
         doc="per-ray near/far from the scene box, or one global near/far",
     )
-    near: float = _spec(0.0, range=(0.0, 1e6), doc="global near (bounds = global); 0 = derived")
-    far: float = _spec(0.0, range=(0.0, 1e6), doc="global far (bounds = global); 0 = derived")
-
-
-@dataclasses.dataclass(frozen=True)
-class ModelConfig:
-    width: int = _spec(64, range=(1, 4096))
-    depth: int = _spec(4, range=(1, 32))
-    num_freqs: int = _spec(6, range=(0, 24), doc="positional-encoding frequencies for positions")
-    viewdirs: Any = _spec(
-        "auto",
-        choices=("auto", True, False),
-        doc="view-direction branch; auto = off for isotropic scenes",
-    )
-    num_dir_freqs: int = _spec(4, range=(0, 16))
-    density_bias: float = _spec(
-        -1.0, range=(-20.0, 20.0), doc="initial density-head bias (softplus(-1) ~ 0.31)"
-    )
+    near: float = spec(0.0, range=(0.0, 1e6), doc="global near (bounds = global); 0 = derived")
+    far: float = spec(0.0, range=(0.0, 1e6), doc="global far (bounds = global); 0 = derived")
 
 
 @dataclasses.dataclass(frozen=True)
 class OptimConfig:
-    lr: float = _spec(1e-2, range=(0.0, 1.0), doc="peak Adam learning rate")
-    lr_final: float = _spec(5e-4, range=(0.0, 1.0), doc="learning rate at the last step")
-    warmup_steps: int = _spec(100, range=(0, 10**7))
-    grad_clip: float = _spec(1.0, range=(0.0, 1e6), doc="global-norm clip; 0 = off")
-    b1: float = _spec(0.9, range=(0.0, 1.0))
-    b2: float = _spec(0.99, range=(0.0, 1.0))
+    lr: float = spec(1e-2, range=(0.0, 1.0), doc="peak Adam learning rate")
+    lr_final: float = spec(5e-4, range=(0.0, 1.0), doc="learning rate at the last step")
+    warmup_steps: int = spec(100, range=(0, 10**7))
+    grad_clip: float = spec(1.0, range=(0.0, 1e6), doc="global-norm clip; 0 = off")
+    b1: float = spec(0.9, range=(0.0, 1.0))
+    b2: float = spec(0.99, range=(0.0, 1.0))
 
 
 @dataclasses.dataclass(frozen=True)
 class TrainConfig:
-    steps: int = _spec(3000, range=(1, 10**8))
-    max_seconds: float = _spec(
+    steps: int = spec(3000, range=(1, 10**8))
+    max_seconds: float = spec(
         0.0, range=(0.0, 1e9), doc="stop after this much training time; 0 = no limit"
     )
-    batch_rays: int = _spec(1024, range=(1, 2**22))
-    seed: int = _spec(0, range=(0, 2**31 - 1))
-    log_every: int = _spec(50, range=(1, 10**8))
-    eval_every: int = _spec(
+    batch_rays: int = spec(1024, range=(1, 2**22))
+    seed: int = spec(0, range=(0, 2**31 - 1))
+    log_every: int = spec(50, range=(1, 10**8))
+    eval_every: int = spec(
         1000, range=(0, 10**8), doc="held-out evaluation period; 0 = only at the end"
     )
-    checkpoint_every: int = _spec(1000, range=(0, 10**8), doc="0 = only at the end")
-    out_dir: str = _spec("runs")
-    name: str = _spec(
+    checkpoint_every: int = spec(1000, range=(0, 10**8), doc="0 = only at the end")
+    out_dir: str = spec("runs")
+    name: str = spec(
         "",
         doc="run folder name under out_dir; empty = the config file's name (scripts/train.py), else the scene's",
     )
@@ -104,17 +86,17 @@ class TrainConfig:
 
 @dataclasses.dataclass(frozen=True)
 class EvalConfig:
-    chunk: int = _spec(4096, range=(1, 2**22), doc="rays per rendering chunk")
-    num_views: int = _spec(0, range=(0, 10**6), doc="test views to evaluate; 0 = all")
-    periodic_views: int = _spec(2, range=(1, 10**6), doc="test views used by periodic evaluation")
-    gif_frames: int = _spec(24, range=(0, 720), doc="frames of the orbit GIF; 0 = none")
+    chunk: int = spec(4096, range=(1, 2**22), doc="rays per rendering chunk")
+    num_views: int = spec(0, range=(0, 10**6), doc="test views to evaluate; 0 = all")
+    periodic_views: int = spec(2, range=(1, 10**6), doc="test views used by periodic evaluation")
+    gif_frames: int = spec(24, range=(0, 720), doc="frames of the orbit GIF; 0 = none")
 
 
 @dataclasses.dataclass(frozen=True)
 class Config:
     scene: SceneConfig = SceneConfig()
     sampling: SamplingConfig = SamplingConfig()
-    field: ModelConfig = ModelConfig()
+    field: FieldConfig = FieldConfig(viewdirs="auto")
     optim: OptimConfig = OptimConfig()
     train: TrainConfig = TrainConfig()
     eval: EvalConfig = EvalConfig()

@@ -24,6 +24,7 @@ import imageio.v3 as iio
 import jax
 import numpy as np
 
+from nerfvol import checkpoint as ckpt
 from nerfvol import config as config_lib
 from nerfvol import data as data_lib
 from nerfvol import field as field_lib
@@ -78,21 +79,6 @@ def write_orbit_gif(run_dir: Path, params, renderer, camera, scene, frames: int,
     iio.imwrite(run_dir / "orbit.gif", np.stack(imgs), duration=80, loop=0)
 
 
-class _Checkpointer:
-    def __init__(self, run_dir: Path, config: dict, keep: int = 2):
-        self.dir = run_dir / "checkpoints"
-        self.config = config
-        self.keep = keep
-
-    def __call__(self, state):
-        step = int(state.step)
-        path = T.save_checkpoint(self.dir / f"step_{step:09d}.npz", state, self.config)
-        older = sorted(p for p in self.dir.glob("step_*.npz") if T.checkpoint_step(p) < step)
-        for old in older[: max(len(older) - (self.keep - 1), 0)]:
-            old.unlink()
-        return path
-
-
 def time_to_psnr(evals: list, thresholds=(25.0, 30.0, 35.0)) -> dict:
     """First training time at which the periodic evaluation reached each PSNR (None: never)."""
     out = {}
@@ -126,10 +112,10 @@ _FIXED_ON_RESUME = ("scene", "sampling", "field")
 def check_resumable(run_dir: Path, cfg: config_lib.Config) -> None:
     """Raise ``ConfigError`` if ``cfg`` changes what the newest checkpoint in ``run_dir`` was
     trained as (``train.steps`` and the other loop/evaluation settings may change)."""
-    latest = T.latest_checkpoint(run_dir)
+    latest = ckpt.latest(run_dir)
     if latest is None:
         raise FileNotFoundError(f"--resume: no checkpoint in {run_dir / 'checkpoints'}")
-    saved = T.checkpoint_meta(latest)["config"]
+    saved = ckpt.meta(latest)["config"]
     now = config_lib.to_dict(cfg)
     changed = [
         f"{sec}.{k}"
@@ -192,11 +178,11 @@ def run(
     writer = proc == 0  # one process writes the run folder
     optimizer = T.make_optimizer(cfg.optim, cfg.train.steps)
     state = T.init_state(cfg.train.seed, field_cfg, optimizer)
-    checkpoint = _Checkpointer(run_dir, config_lib.to_dict(cfg))
+    checkpoint = ckpt.Rotation(run_dir, config_lib.to_dict(cfg))
     metrics_log = run_dir / "metrics.jsonl"
     if resume:
-        latest = T.latest_checkpoint(run_dir)
-        state, _ = T.load_checkpoint(latest, state)
+        latest = ckpt.latest(run_dir)
+        state, _ = ckpt.load(latest, state)
         log(f"resumed from {latest} at step {int(state.step)}")
     elif metrics_log.exists():
         metrics_log.unlink()

@@ -34,16 +34,39 @@ from nerfvol.encoding import encode, encoded_size
 from nerfvol.numerics import color_activation, density_activation
 
 
+def spec(default, *, range=None, choices=None, doc=""):
+    """A config field with its allowed ``range`` or ``choices`` and a one-line ``doc``.
+
+    The metadata is read by ``nerfvol.config`` to validate TOML values; it lives with the
+    dataclass it describes so that a field's shape and its config keys are one definition.
+    """
+    return dataclasses.field(
+        default=default, metadata={"range": range, "choices": choices, "doc": doc}
+    )
+
+
 @dataclasses.dataclass(frozen=True)
 class FieldConfig:
-    """Shape of the MLP field. ``viewdirs`` adds the view-direction branch (opt-in)."""
+    """Shape of the field, and the ``[field]`` section of a training config.
 
-    width: int = 64
-    depth: int = 4
-    num_freqs: int = 6
-    viewdirs: bool = False
-    num_dir_freqs: int = 4
-    density_bias: float = -1.0
+    ``viewdirs = "auto"`` (the training config's default) is decided from the scene by
+    ``nerfvol.train.resolve`` (no view branch for an isotropic scene); ``init`` needs a bool.
+    """
+
+    width: int = spec(64, range=(1, 4096), doc="hidden width of the MLP")
+    depth: int = spec(4, range=(1, 32), doc="hidden layers of the MLP")
+    num_freqs: int = spec(6, range=(0, 24), doc="positional-encoding frequencies for positions")
+    viewdirs: bool | str = spec(
+        False,
+        choices=("auto", True, False),
+        doc="view-direction branch; auto = off for isotropic scenes",
+    )
+    num_dir_freqs: int = spec(
+        4, range=(0, 16), doc="positional-encoding frequencies for directions"
+    )
+    density_bias: float = spec(
+        -1.0, range=(-20.0, 20.0), doc="initial density-head bias (softplus(-1) ~ 0.31)"
+    )
 
 
 def _dense_init(key, fan_in: int, fan_out: int, dtype) -> dict:
@@ -55,6 +78,11 @@ def _dense_init(key, fan_in: int, fan_out: int, dtype) -> dict:
 
 def init(key, cfg: FieldConfig, dtype=jnp.float32) -> dict:
     """Parameters of a fresh field (a pytree of arrays)."""
+    if not isinstance(cfg.viewdirs, bool):
+        raise ValueError(
+            f"field.init: viewdirs must be True or False, got {cfg.viewdirs!r} "
+            '("auto" is decided from the scene by nerfvol.train.resolve)'
+        )
     if cfg.width < 1 or cfg.depth < 1:
         raise ValueError(f"field width and depth must be >= 1, got {cfg.width} x {cfg.depth}")
     keys = jax.random.split(key, cfg.depth + 4)

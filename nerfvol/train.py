@@ -8,19 +8,15 @@ The pieces are small and pure where they can be:
   step draws its ray batch and sample jitter from ``fold_in(key, step)``, so a resumed run
   replays exactly the batches an uninterrupted run would have drawn (bit-for-bit equal
   parameters);
-- ``save_checkpoint`` writes atomically (temporary file, flush, fsync, rename): a crash in the
-  middle of a save leaves the previous checkpoint loadable;
+- checkpoints (atomic save, load, rotation) live in ``nerfvol.checkpoint``;
 - ``fit`` is the loop (progress, periodic evaluation, checkpoints, non-finite-loss stop).
 """
 
 from __future__ import annotations
 
 import dataclasses
-import json
-import os
 import time
 from collections.abc import Callable
-from pathlib import Path
 from typing import NamedTuple
 
 import jax
@@ -92,14 +88,7 @@ def resolve(cfg: Config, scene) -> tuple[Renderer, FieldConfig]:
         far=float(far),
         train_placement=s.placement,
     )
-    field_cfg = FieldConfig(
-        width=f.width,
-        depth=f.depth,
-        num_freqs=f.num_freqs,
-        viewdirs=viewdirs,
-        num_dir_freqs=f.num_dir_freqs,
-        density_bias=f.density_bias,
-    )
+    field_cfg = dataclasses.replace(f, viewdirs=viewdirs)
     return renderer, field_cfg
 
 
@@ -283,70 +272,6 @@ def evaluate(
     if keep_images:
         result["images"] = images
     return result
-
-
-# ----------------------------------------------------------------------------- checkpoints
-
-
-def save_checkpoint(path: str | Path, state: TrainState, config: dict) -> Path:
-    """Write ``state`` atomically: temp file in the same folder, flush + fsync, then rename."""
-    path = Path(path)
-    path.parent.mkdir(parents=True, exist_ok=True)
-    leaves = jax.tree_util.tree_leaves(jax.device_get(state))
-    arrays = {f"leaf_{i:04d}": np.asarray(x) for i, x in enumerate(leaves)}
-    arrays["meta"] = np.frombuffer(
-        json.dumps({"config": config, "num_leaves": len(leaves)}).encode(), np.uint8
-    )
-    tmp = path.with_name(f".{path.name}.tmp-{os.getpid()}")
-    with open(tmp, "wb") as fh:
-        np.savez(fh, **arrays)
-        fh.flush()
-        os.fsync(fh.fileno())
-    os.replace(tmp, path)
-    try:  # make the rename itself durable
-        dir_fd = os.open(path.parent, os.O_RDONLY)
-        os.fsync(dir_fd)
-        os.close(dir_fd)
-    except OSError:
-        pass
-    return path
-
-
-def load_checkpoint(path: str | Path, template: TrainState) -> tuple[TrainState, dict]:
-    """Restore a state saved by ``save_checkpoint`` into the structure of ``template``."""
-    path = Path(path)
-    if not path.is_file():
-        raise FileNotFoundError(f"checkpoint not found: {path}")
-    with np.load(path) as z:
-        meta = json.loads(bytes(z["meta"]).decode())
-        leaves = [z[f"leaf_{i:04d}"] for i in range(meta["num_leaves"])]
-    treedef = jax.tree_util.tree_structure(template)
-    ref = jax.tree_util.tree_leaves(template)
-    if len(ref) != len(leaves) or any(
-        np.shape(a) != np.shape(b) for a, b in zip(ref, leaves, strict=True)
-    ):
-        raise TrainingError(
-            f"checkpoint {path} does not match this config's model/optimiser shapes"
-        )
-    restored = [jnp.asarray(x, dtype=np.asarray(r).dtype) for x, r in zip(leaves, ref, strict=True)]
-    return jax.tree_util.tree_unflatten(treedef, restored), meta
-
-
-def checkpoint_step(path: str | Path) -> int:
-    """The step in a checkpoint's file name ``step_<N>.npz``."""
-    return int(Path(path).stem.split("_", 1)[1])
-
-
-def checkpoint_meta(path: str | Path) -> dict:
-    """The metadata (``config``, ...) saved with a checkpoint, without loading the arrays."""
-    with np.load(path) as z:
-        return json.loads(bytes(z["meta"]).decode())
-
-
-def latest_checkpoint(run_dir: str | Path) -> Path | None:
-    """The checkpoint with the highest step in ``run_dir/checkpoints`` (None if there is none)."""
-    ckpts = sorted(Path(run_dir, "checkpoints").glob("step_*.npz"), key=checkpoint_step)
-    return ckpts[-1] if ckpts else None
 
 
 # ----------------------------------------------------------------------------- loop

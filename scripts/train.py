@@ -59,6 +59,7 @@ def main(argv=None) -> int:
         jax.distributed.initialize(args.coordinator, int(args.num_processes), int(args.process_id))
 
     from nerfvol import config as config_lib
+    from nerfvol.checkpoint import CheckpointError
     from nerfvol.data import DatasetError
     from nerfvol.experiment import run
     from nerfvol.scenes.loader import SceneError
@@ -71,7 +72,13 @@ def main(argv=None) -> int:
         else:
             cfg = config_lib.load(args.config, args.set)
             run(cfg, run_dir=args.out, progress=not args.no_progress)
-    except (config_lib.ConfigError, SceneError, DatasetError, FileNotFoundError) as e:
+    except (
+        config_lib.ConfigError,
+        SceneError,
+        DatasetError,
+        CheckpointError,
+        FileNotFoundError,
+    ) as e:
         print(f"error: {e}", file=sys.stderr)
         return 2
     except TrainingError as e:

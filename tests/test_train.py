@@ -7,6 +7,7 @@ import jax.numpy as jnp
 import numpy as np
 import pytest
 
+from nerfvol import checkpoint as ckpt
 from nerfvol import config as C
 from nerfvol import train as T
 from nerfvol.rays import camera_rays
@@ -105,9 +106,9 @@ def test_resume_is_bit_for_bit(tmp_path):
     straight = T.fit(state, step, data, 20, progress=False).state
     _, _, state, step, _ = _setup()
     half = T.fit(state, step, data, 10, progress=False).state
-    path = T.save_checkpoint(tmp_path / "step_0000010.npz", half, C.to_dict(TINY))
+    path = ckpt.save(tmp_path / "step_0000010.npz", half, C.to_dict(TINY))
     _, _, template, step, _ = _setup()
-    restored, meta = T.load_checkpoint(path, template)
+    restored, meta = ckpt.load(path, template)
     assert int(restored.step) == 10 and meta["config"]["train"]["batch_rays"] == 64
     resumed = T.fit(restored, step, data, 20, progress=False).state
     assert _leaves_equal(straight.params, resumed.params)
@@ -117,7 +118,7 @@ def test_resume_is_bit_for_bit(tmp_path):
 def test_crash_during_save_keeps_previous_checkpoint(tmp_path, monkeypatch):
     _, _, state, step, data = _setup()
     state = T.fit(state, step, data, 3, progress=False).state
-    good = T.save_checkpoint(tmp_path / "checkpoints" / "step_0000003.npz", state, {})
+    good = ckpt.save(tmp_path / "checkpoints" / "step_0000003.npz", state, {})
     state = T.fit(state, step, data, 6, progress=False).state
 
     real_savez = np.savez
@@ -128,11 +129,11 @@ def test_crash_during_save_keeps_previous_checkpoint(tmp_path, monkeypatch):
 
     monkeypatch.setattr(np, "savez", dying_savez)
     with pytest.raises(KeyboardInterrupt):
-        T.save_checkpoint(tmp_path / "checkpoints" / "step_0000006.npz", state, {})
+        ckpt.save(tmp_path / "checkpoints" / "step_0000006.npz", state, {})
     monkeypatch.undo()
-    assert T.latest_checkpoint(tmp_path) == good
+    assert ckpt.latest(tmp_path) == good
     _, _, template, _, _ = _setup()
-    restored, _ = T.load_checkpoint(good, template)
+    restored, _ = ckpt.load(good, template)
     assert int(restored.step) == 3
 
 
@@ -154,7 +155,7 @@ def test_non_finite_loss_stops_with_step_and_keeps_checkpoint(tmp_path):
             10,
             checkpoint_every=2,
             checkpoint_fn=lambda s: saved.append(
-                T.save_checkpoint(tmp_path / f"step_{int(s.step):07d}.npz", s, {})
+                ckpt.save(tmp_path / f"step_{int(s.step):07d}.npz", s, {})
             ),
             progress=False,
         )
@@ -163,13 +164,13 @@ def test_non_finite_loss_stops_with_step_and_keeps_checkpoint(tmp_path):
 
 def test_checkpoint_shape_mismatch_is_clear(tmp_path):
     _, _, state, _, _ = _setup()
-    path = T.save_checkpoint(tmp_path / "c.npz", state, {})
+    path = ckpt.save(tmp_path / "c.npz", state, {})
     bigger = C.apply_overrides(TINY, ["field.width=32"])
     _, opt, template, _, _ = _setup(bigger)
-    with pytest.raises(T.TrainingError, match="does not match"):
-        T.load_checkpoint(path, template)
+    with pytest.raises(ckpt.CheckpointError, match="does not match"):
+        ckpt.load(path, template)
     with pytest.raises(FileNotFoundError):
-        T.load_checkpoint(tmp_path / "missing.npz", template)
+        ckpt.load(tmp_path / "missing.npz", template)
 
 
 def test_nan_camera_pose_is_a_clear_error():
