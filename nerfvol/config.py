@@ -76,11 +76,16 @@ class TrainConfig:
     eval_every: int = spec(
         1000, range=(0, 10**8), doc="held-out evaluation period; 0 = only at the end"
     )
+    eval_every_seconds: float = spec(
+        0.0,
+        range=(0.0, 1e9),
+        doc="also evaluate every this many seconds of training (time-to-PSNR); 0 = off",
+    )
     checkpoint_every: int = spec(1000, range=(0, 10**8), doc="0 = only at the end")
     out_dir: str = spec("runs")
     name: str = spec(
         "",
-        doc="run folder name under out_dir; empty = the config file's name (scripts/train.py), else the scene's",
+        doc="run folder name under out_dir; empty = the config file's name (scripts/train.py), else the scene's name",
     )
 
 

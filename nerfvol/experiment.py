@@ -63,8 +63,9 @@ def write_view_images(
     return np.concatenate([colour, depth], axis=1)
 
 
-def write_orbit_gif(run_dir: Path, params, renderer, camera, scene, frames: int, chunk: int):
+def write_orbit_gif(run_dir: Path, su: T.Setup, scene, params):
     """A turntable around the rig's target at its mean elevation, evenly spaced azimuths."""
+    frames, chunk = su.cfg.eval.gif_frames, su.cfg.eval.chunk
     rig = scene.rig
     el = np.deg2rad(float(np.mean(rig.elevation_deg)))
     target = np.asarray(rig.target, np.float64)
@@ -74,7 +75,16 @@ def write_orbit_gif(run_dir: Path, params, renderer, camera, scene, frames: int,
             [np.cos(el) * np.cos(a), np.cos(el) * np.sin(a), np.sin(el)]
         )
         imgs.append(
-            _to_u8(render_image(params, renderer, camera, look_at(eye, target), chunk).color)
+            _to_u8(
+                render_image(
+                    su.field_fn,
+                    params,
+                    su.renderer,
+                    su.test.camera,
+                    look_at(eye, target),
+                    chunk,
+                ).color
+            )
         )
     iio.imwrite(run_dir / "orbit.gif", np.stack(imgs), duration=80, loop=0)
 
@@ -129,6 +139,130 @@ def check_resumable(run_dir: Path, cfg: config_lib.Config) -> None:
         )
 
 
+def prepare_run_dir(cfg: config_lib.Config, run_dir: Path, resume: bool) -> None:
+    """Create ``run_dir`` for a fresh run (old checkpoints and metrics cleared) or check that
+    ``cfg`` may resume the run in it."""
+    if resume:
+        check_resumable(run_dir, cfg)
+    else:
+        # A fresh run in a used folder: the old run's checkpoints must not mix with this one's.
+        if (run_dir / "checkpoints").exists():
+            shutil.rmtree(run_dir / "checkpoints")
+        if (run_dir / "metrics.jsonl").exists():
+            (run_dir / "metrics.jsonl").unlink()
+    run_dir.mkdir(parents=True, exist_ok=True)
+    (run_dir / "config.toml").write_text(config_lib.to_toml(cfg))
+
+
+def fit_run(su: T.Setup, run_dir: Path, *, resume: bool, progress: bool, writer: bool, log):
+    """Train ``su`` (resuming from the newest checkpoint if asked), logging to
+    ``run_dir/metrics.jsonl`` and checkpointing; returns ``(FitResult, Logger, EvalSchedule)``."""
+    cfg = su.cfg
+    state = su.state
+    if resume:
+        latest = ckpt.latest(run_dir)
+        state, _ = ckpt.load(latest, state)
+        log(f"resumed from {latest} at step {int(state.step)}")
+    metrics_log = run_dir / "metrics.jsonl"
+
+    def sink(rec):
+        with open(metrics_log, "a") as fh:
+            fh.write(json.dumps(rec) + "\n")
+
+    sink = sink if writer else None
+    k = cfg.eval.periodic_views
+    keys = ("test_psnr", "test_ssim", "depth_rmse", "opacity_rmse")
+
+    def eval_fn(params):
+        ev = su.evaluate(params, views=k)
+        return {key: ev[key] for key in keys}
+
+    logger = T.Logger(cfg.train.log_every, sink)
+    evals = T.EvalSchedule(eval_fn, cfg.train.eval_every, cfg.train.eval_every_seconds, sink)
+    callbacks = [logger]
+    if writer:
+        rotation = ckpt.Rotation(run_dir, config_lib.to_dict(cfg))
+        callbacks += [evals, T.Every(cfg.train.checkpoint_every, rotation)]
+    result = T.fit(
+        state,
+        su.step,
+        su.data,
+        cfg.train.steps,
+        callbacks=callbacks,
+        progress=progress,
+        max_seconds=cfg.train.max_seconds,
+    )
+    if writer:
+        rotation(result.state)
+    return result, logger, evals
+
+
+def report(
+    su: T.Setup, scene, result: T.FitResult, evals: list, run_dir: Path, write_images: bool
+) -> dict:
+    """Final evaluation on the test views, images, and the ``metrics.json`` summary."""
+    cfg = su.cfg
+    final = su.evaluate(result.state.params, views=cfg.eval.num_views, keep_images=write_images)
+    images = final.pop("images", [])
+    curve = [*evals, {"test_psnr": final["test_psnr"], "train_seconds": result.train_seconds}]
+    summary = {
+        "test_psnr": final["test_psnr"],
+        "test_ssim": final["test_ssim"],
+        "depth_rmse": final["depth_rmse"],
+        "opacity_rmse": final["opacity_rmse"],
+        "train_seconds": result.train_seconds,
+        "steps": int(result.state.step),
+        "per_view_psnr": final["per_view_psnr"],
+        "time_to_psnr": time_to_psnr(curve),
+        "timing": {
+            "train_seconds": "wall time of the training steps only (evaluation, logging and "
+            "checkpoints excluded)",
+            "time_to_psnr": "train_seconds at the first periodic evaluation (on "
+            f"{cfg.eval.periodic_views} test views, every {cfg.train.eval_every} steps and "
+            f"every {cfg.train.eval_every_seconds} s of training) at or above each PSNR",
+        },
+        "depth": "expected termination distance of the medium, int t sigma T dt, with the "
+        "exact in-interval termination point (composite's closed form)",
+        "samples_per_ray": su.renderer.samples_per_ray,
+        "num_params": field_lib.num_params(result.state.params),
+        "derived": derived_choices(su),
+        "scene": scene.name,
+    }
+    if write_images:
+        write_test_images(su, scene, images, run_dir, result.state.params)
+    return summary
+
+
+def derived_choices(su: T.Setup) -> dict:
+    r = su.renderer
+    return {
+        "viewdirs": su.field_cfg.viewdirs,
+        "use_box_bounds": r.use_box_bounds,
+        "near": r.near,
+        "far": r.far,
+        "background": r.background,
+    }
+
+
+def write_test_images(su: T.Setup, scene, images: list, run_dir: Path, params) -> None:
+    test = su.test
+    n = len(images)
+    gt_depth = [None] * n
+    lo_hi = (0.0, 1.0)
+    if test.depth is not None:
+        op = test.opacity[:n]
+        gt_depth = np.where(op > 1e-3, test.depth[:n] / np.maximum(op, 1e-6), 0.0)
+        valid = gt_depth[gt_depth > 0]
+        lo_hi = (float(valid.min()), float(valid.max())) if valid.size else lo_hi
+    rows = [
+        write_view_images(run_dir, i, out, test.color[i], gt_depth[i], lo_hi)
+        for i, out in enumerate(images)
+    ]
+    iio.imwrite(run_dir / "summary.png", _to_u8(np.concatenate(rows[:3], axis=0)))
+    if su.cfg.eval.gif_frames:
+        write_orbit_gif(run_dir, su, scene, params)
+
+
 def run(
     cfg: config_lib.Config,
     *,
@@ -138,152 +272,42 @@ def run(
     write_images: bool = True,
     log=print,
 ) -> dict:
-    """Train ``cfg`` and write its run folder; returns the final metrics dict."""
+    """Train ``cfg`` and write its run folder; returns the final metrics dict.
+
+    ``run_dir`` defaults to ``train.out_dir / train.name`` (``scripts/train.py`` fills an empty
+    name with the config file's name), else ``train.out_dir / <scene name>``.
+    """
     wall0 = time.perf_counter()
     scene, train_split, test_split = load_data(cfg, progress)
-    renderer, field_cfg = T.resolve(cfg, scene)
     run_dir = (
         Path(run_dir)
         if run_dir is not None
         else Path(cfg.train.out_dir) / (cfg.train.name or scene.name)
     )
-    if resume:
-        check_resumable(run_dir, cfg)
-    elif (run_dir / "checkpoints").exists():
-        # A fresh run in a used folder: the old run's checkpoints must not mix with this one's.
-        shutil.rmtree(run_dir / "checkpoints")
-    run_dir.mkdir(parents=True, exist_ok=True)
-    (run_dir / "config.toml").write_text(config_lib.to_toml(cfg))
-    derived = {
-        "viewdirs": field_cfg.viewdirs,
-        "use_box_bounds": renderer.use_box_bounds,
-        "near": renderer.near,
-        "far": renderer.far,
-        "background": renderer.background,
-    }
+    writer = jax.process_index() == 0  # one process writes the run folder
+    if writer or resume:
+        prepare_run_dir(cfg, run_dir, resume) if writer else check_resumable(run_dir, cfg)
+    su = T.setup(cfg, scene, train_split, test_split)
     log(
-        f"scene {scene.name}: {len(train_split.poses)} train / {len(test_split.poses)} test views at {train_split.camera.width}x{train_split.camera.height}; derived {derived}"
+        f"scene {scene.name}: {len(train_split.poses)} train / {len(test_split.poses)} test views "
+        f"at {train_split.camera.width}x{train_split.camera.height}; derived {derived_choices(su)}"
     )
-
-    mesh = T.data_mesh()
-    n_proc, proc = jax.process_count(), jax.process_index()
-    if n_proc > 1:  # multi-host: this host keeps only its share of the training views
-        share = slice(proc, None, n_proc)
-        local = T.rays_from_views(
-            train_split.camera, train_split.poses[share], train_split.color[share], renderer
-        )
-        data = T.shard_training_rays(local, mesh)
-    else:
-        data = T.rays_from_views(train_split.camera, train_split.poses, train_split.color, renderer)
-    writer = proc == 0  # one process writes the run folder
-    optimizer = T.make_optimizer(cfg.optim, cfg.train.steps)
-    state = T.init_state(cfg.train.seed, field_cfg, optimizer)
-    checkpoint = ckpt.Rotation(run_dir, config_lib.to_dict(cfg))
-    metrics_log = run_dir / "metrics.jsonl"
-    if resume:
-        latest = ckpt.latest(run_dir)
-        state, _ = ckpt.load(latest, state)
-        log(f"resumed from {latest} at step {int(state.step)}")
-    elif metrics_log.exists():
-        metrics_log.unlink()
     log(
-        f"field: {field_lib.num_params(state.params)} parameters, {renderer.samples_per_ray} samples/ray, "
-        f"{data.origins.shape[0]} training rays, {mesh.devices.size} device(s) in {n_proc} process(es)"
+        f"field: {field_lib.num_params(su.state.params)} parameters, "
+        f"{su.renderer.samples_per_ray} samples/ray, {su.data.origins.shape[0]} training rays, "
+        f"{su.mesh.devices.size} device(s) in {jax.process_count()} process(es)"
     )
-
-    truth = {"color": test_split.color, "depth": test_split.depth, "opacity": test_split.opacity}
-    k = cfg.eval.periodic_views
-    periodic_truth = {key: (v[:k] if v is not None else None) for key, v in truth.items()}
-
-    def eval_fn(params):
-        ev = T.evaluate(
-            params,
-            renderer,
-            test_split.camera,
-            test_split.poses[:k],
-            periodic_truth,
-            cfg.eval.chunk,
-        )
-        return {key: ev[key] for key in ("test_psnr", "test_ssim", "depth_rmse", "opacity_rmse")}
-
-    def on_log(rec):
-        with open(metrics_log, "a") as fh:
-            fh.write(json.dumps(rec) + "\n")
-
-    step_fn = T.make_step(renderer, optimizer, cfg.train.batch_rays, mesh, sharded_data=n_proc > 1)
-    result = T.fit(
-        state,
-        step_fn,
-        data,
-        cfg.train.steps,
-        log_every=cfg.train.log_every,
-        eval_every=cfg.train.eval_every,
-        eval_fn=eval_fn if writer else None,
-        checkpoint_every=cfg.train.checkpoint_every,
-        checkpoint_fn=checkpoint if writer else None,
-        on_log=on_log if writer else None,
-        progress=progress,
-        max_seconds=cfg.train.max_seconds,
+    result, _, evals = fit_run(
+        su, run_dir, resume=resume, progress=progress, writer=writer, log=log
     )
     if not writer:
         return {"steps": int(result.state.step), "train_seconds": result.train_seconds}
-    checkpoint(result.state)
-
-    n_views = cfg.eval.num_views or len(test_split.poses)
-    final = T.evaluate(
-        result.state.params,
-        renderer,
-        test_split.camera,
-        test_split.poses[:n_views],
-        {key: (v[:n_views] if v is not None else None) for key, v in truth.items()},
-        cfg.eval.chunk,
-        keep_images=write_images,
-    )
-    images = final.pop("images", [])
-    evals = [
-        *result.evals,
-        {"test_psnr": final["test_psnr"], "train_seconds": result.train_seconds},
-    ]
-    summary = {
-        "test_psnr": final["test_psnr"],
-        "test_ssim": final["test_ssim"],
-        "depth_rmse": final["depth_rmse"],
-        "opacity_rmse": final["opacity_rmse"],
-        "train_seconds": result.train_seconds,
-        "steps": int(result.state.step),
-        "per_view_psnr": final["per_view_psnr"],
-        "time_to_psnr": time_to_psnr(evals),
-        "samples_per_ray": renderer.samples_per_ray,
-        "num_params": field_lib.num_params(result.state.params),
-        "derived": derived,
-        "scene": scene.name,
-    }
-    if write_images:
-        gt_depth = [None] * len(images)
-        lo_hi = (0.0, 1.0)
-        if test_split.depth is not None:
-            op = test_split.opacity[:n_views]
-            gt_depth = np.where(op > 1e-3, test_split.depth[:n_views] / np.maximum(op, 1e-6), 0.0)
-            valid = gt_depth[gt_depth > 0]
-            lo_hi = (float(valid.min()), float(valid.max())) if valid.size else lo_hi
-        rows = [
-            write_view_images(run_dir, i, out, test_split.color[i], gt_depth[i], lo_hi)
-            for i, out in enumerate(images)
-        ]
-        iio.imwrite(run_dir / "summary.png", _to_u8(np.concatenate(rows[:3], axis=0)))
-        if cfg.eval.gif_frames:
-            write_orbit_gif(
-                run_dir,
-                result.state.params,
-                renderer,
-                test_split.camera,
-                scene,
-                cfg.eval.gif_frames,
-                cfg.eval.chunk,
-            )
+    summary = report(su, scene, result, evals.evals, run_dir, write_images)
     summary["wall_seconds"] = time.perf_counter() - wall0
     (run_dir / "metrics.json").write_text(json.dumps(summary, indent=2))
     log(
-        f"test PSNR {summary['test_psnr']:.2f} dB, SSIM {summary['test_ssim']:.4f}, depth RMSE {summary['depth_rmse']}, opacity RMSE {summary['opacity_rmse']}, {summary['steps']} steps in {summary['train_seconds']:.1f} s of training -> {run_dir}"
+        f"test PSNR {summary['test_psnr']:.2f} dB, SSIM {summary['test_ssim']:.4f}, depth RMSE "
+        f"{summary['depth_rmse']}, opacity RMSE {summary['opacity_rmse']}, {summary['steps']} "
+        f"steps in {summary['train_seconds']:.1f} s of training -> {run_dir}"
     )
     return summary

@@ -141,3 +141,23 @@ def apply(params: dict, x: jax.Array, d: jax.Array | None = None) -> tuple[jax.A
 def num_params(params) -> int:
     """Total number of scalars in a parameter pytree."""
     return sum(int(p.size) for p in jax.tree_util.tree_leaves(params))
+
+
+@dataclasses.dataclass(frozen=True)
+class NeuralField:
+    """This module's field in world units: ``NeuralField(box_min, box_max)(params, x, d)``.
+
+    Maps world positions ``x [..., 3]`` affinely onto the normalised box ``[-1, 1]^3`` (the
+    scene box ``box_min .. box_max``) and calls :func:`apply`; ``d`` reaches the field only if
+    its parameters have a view branch. Hashable (a jit static argument of the renderer).
+    """
+
+    box_min: tuple[float, float, float]
+    box_max: tuple[float, float, float]
+
+    def __call__(self, params: dict, x: jax.Array, d: jax.Array | None = None):
+        lo = jnp.asarray(self.box_min, x.dtype)
+        hi = jnp.asarray(self.box_max, x.dtype)
+        center, half = 0.5 * (lo + hi), 0.5 * (hi - lo)
+        xn = (x - jnp.broadcast_to(center, x.shape)) / jnp.broadcast_to(half, x.shape)
+        return apply(params, xn, d if "view" in params else None)

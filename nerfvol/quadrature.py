@@ -1,34 +1,26 @@
-"""Quadrature studies on an exact field: render rays with a true ``sigma, c`` and measure errors.
+"""Quadrature studies on an exact field: which rule, placement, sampler and n, at what error.
 
-This is measuring code shared by ``scripts/bench_quadrature.py`` and
-``tests/test_quadrature_orders.py``; it is not on the training path. A *field* is any pure
-function ``field(params, x [..., 3]) -> (sigma [...], color [..., 3])`` of a pytree of
-parameters (for an analytic scene, ``lambda p, x: (primitives.density(p, x),
-primitives.emission(p, x))`` with ``p = scene.packed``, or ``lambda _, x: (scene.density(x),
-scene.emission(x))`` with ``params=None``), so this module never imports scenes. Passing the
-scene as ``params`` (not as a closure constant) lets one compiled renderer serve every scene of
-the same parameter shapes (see :func:`pad_leading`).
+This is the study layer shared by ``scripts/bench_quadrature.py`` and
+``tests/test_quadrature_orders.py``. It renders through the one renderer,
+``nerfvol.render.render_rays`` (the code that training runs), with the exact field of an
+analytic scene (``nerfvol.scenes.packed_field``, whose parameters are the packed scene:
+:func:`pad_leading` lets one compiled renderer serve every scene of the same shapes), and
+adds only what a study needs: named configurations, the classic NeRF ``1e10`` last interval
+as a named *baseline*, errors against exact references and log-log slopes.
 
 Notation (shared with ``nerfvol.composite`` / ``nerfvol.sampling``):
 
 - ``origins, directions [R, 3]`` rays (unit directions), ``near, far [R]`` their bounds.
-- ``n``: the number of intervals of the uniform sampler, which is also its number of field
-  evaluations per ray with the constant rule (``n + 1`` with the linear rule: fenceposts).
-- ``t [R, n + 1]`` fenceposts, ``s [R, n]`` sample positions (the constant rule evaluates the
-  field at ``s``, placed by ``placement``; the linear rule evaluates it at ``t``).
-
-A :class:`Config` is one quadrature: ``rule`` x ``placement`` x ``sampler`` (+ the classic NeRF
-``1e10`` last interval). The hierarchical sampler spends the same budget as the uniform one
-(see :func:`hierarchical_split`): a coarse uniform pass of ``n_c = n // 4`` intervals on the
-true field, then ``n_f`` fenceposts drawn from its weights and merged with the coarse ones,
-so that the fine pass composites ``n - n_c`` intervals and the constant rule evaluates the
-field ``n_c + (n - n_c) = n`` times in all (the linear rule ``(n_c + 1) + (n - n_c + 1) =
-n + 2``, since each pass evaluates its own fenceposts).
+- ``n``: the budget. The uniform sampler composites ``n`` intervals: ``n`` field evaluations
+  per ray with the constant rule, ``n + 1`` with the linear rule (fenceposts).
+- The hierarchical sampler spends the same budget (see :func:`hierarchical_split`): a coarse
+  uniform pass of ``n_c = n // 4`` intervals, then ``n_f`` fenceposts drawn from its weights
+  and merged with the coarse ones, so the fine pass composites ``n - n_c`` intervals and the
+  constant rule evaluates the field ``n`` times in all (the linear rule ``n + 2``).
 """
 
 from __future__ import annotations
 
-from collections.abc import Callable
 from typing import NamedTuple
 
 import jax
@@ -36,12 +28,12 @@ import jax.numpy as jnp
 import numpy as np
 
 from nerfvol.composite import composite
-from nerfvol.sampling import hierarchical, place_samples, stratified
+from nerfvol.render import Field, Renderer, RenderOutput, query, render_rays
+from nerfvol.sampling import PLACEMENTS, stratified
 
 __all__ = [
     "CLASSIC_LAST_DELTA",
     "Config",
-    "Rendered",
     "errors",
     "field_evaluations",
     "hierarchical_split",
@@ -49,19 +41,20 @@ __all__ = [
     "make_renderer",
     "pad_leading",
     "render",
+    "renderer_for",
     "standard_configs",
 ]
 
-Field = Callable[[object, jax.Array], tuple[jax.Array, jax.Array]]
-
 CLASSIC_LAST_DELTA = 1e10  # NeRF (2020) raw2outputs: the last interval is "infinitely" long
 SAMPLERS = ("uniform", "hierarchical")
-CONSTANT_PLACEMENTS = ("left", "midpoint", "jitter")
+CONSTANT_PLACEMENTS = PLACEMENTS
+LINEAR_PLACEMENTS = ("fencepost", "jitter")  # the grid itself, or stratified fenceposts
 
 
 class Config(NamedTuple):
     """One quadrature: ``rule`` (``"constant"``/``"linear"``), ``placement`` (``"left"``,
-    ``"midpoint"``, ``"jitter"`` for the constant rule; ``"fencepost"`` for the linear rule),
+    ``"midpoint"``, ``"jitter"`` for the constant rule; ``"fencepost"`` (the uniform grid) or
+    ``"jitter"`` (stratified fenceposts, as training uses) for the linear rule),
     ``sampler`` (``"uniform"``/``"hierarchical"``), and ``classic`` (NeRF's ``1e10`` last
     interval: uniform sampler, constant rule only)."""
 
@@ -85,7 +78,7 @@ class Config(NamedTuple):
         if self.rule == "constant":
             ok = self.placement in CONSTANT_PLACEMENTS
         elif self.rule == "linear":
-            ok = self.placement == "fencepost"
+            ok = self.placement in LINEAR_PLACEMENTS
         else:
             raise ValueError(f"unknown rule {self.rule!r}")
         if not ok:
@@ -98,11 +91,13 @@ class Config(NamedTuple):
 
 
 def standard_configs() -> list[Config]:
-    """All rule x placement x sampler combinations, plus the classic 1e10 formulation."""
+    """All rule x placement x sampler combinations (the jittered linear rule with the uniform
+    sampler only), plus the classic 1e10 formulation."""
     out = []
     for sampler in SAMPLERS:
         out += [Config("constant", p, sampler) for p in CONSTANT_PLACEMENTS]
         out.append(Config("linear", "fencepost", sampler))
+    out.append(Config("linear", "jitter", "uniform"))
     out.append(Config("constant", "left", "uniform", classic=True))
     return out
 
@@ -117,100 +112,117 @@ def hierarchical_split(n: int) -> tuple[int, int]:
     return n_c, n_f
 
 
+def renderer_for(cfg: Config, n: int) -> Renderer:
+    """The renderer that runs quadrature ``cfg`` at budget ``n`` (not for ``cfg.classic``).
+
+    Its box is a placeholder: a study passes every ray's ``near, far`` (and the scene's
+    background) to ``render_rays`` explicitly.
+    """
+    cfg.validate()
+    if cfg.classic:
+        raise ValueError("the classic 1e10 formulation is a baseline, not a renderer setting")
+    if cfg.sampler == "uniform":
+        n_c, n_f = n, 0
+    else:
+        n_c, n_f = hierarchical_split(n)
+    placement = "midpoint" if cfg.placement == "fencepost" else cfg.placement
+    return Renderer(
+        box_min=(-1.0, -1.0, -1.0),
+        box_max=(1.0, 1.0, 1.0),
+        num_samples=n_c,
+        num_fine=n_f,
+        rule=cfg.rule,
+        placement=placement,
+    )
+
+
 def field_evaluations(cfg: Config, n: int) -> int:
     """Field evaluations per ray of ``cfg`` at budget ``n`` (see the module docstring)."""
-    linear = cfg.rule == "linear"
-    if cfg.sampler == "uniform":
-        return n + 1 if linear else n
-    return n + 2 if linear else n
+    if cfg.classic:
+        return n
+    return renderer_for(cfg, n).samples_per_ray
 
 
-class Rendered(NamedTuple):
-    """``color [..., 3]`` (background included), ``opacity [...]``, ``depth [...]``
-    (unnormalised, ``sum_i w_i m_i``, nothing for the transmitted part: the same definition as
-    the exact solver's ``int t sigma T dt``), ``weights [..., m]`` and fenceposts ``t [..., m+1]``
-    of the (last) pass."""
-
-    color: jax.Array
-    opacity: jax.Array
-    depth: jax.Array
-    weights: jax.Array
-    t: jax.Array
-
-
-def _eval_field(field: Field, params, origins, directions, u):
-    """The field at ``origins + u directions`` for distances ``u [R, m]``."""
-    x = origins[..., None, :] + u[..., None] * directions[..., None, :]
-    return field(params, x)
-
-
-def _one_pass(field, params, key, t, cfg: Config, origins, directions, background) -> Rendered:
-    """Evaluate the true field on fenceposts ``t [R, m + 1]`` and composite the intervals."""
-    if cfg.rule == "linear":
-        sigma, color = _eval_field(field, params, origins, directions, t)
-        out = composite(
-            t,
-            sigma,
-            color,
-            rule="linear",
-            background=background,
-            depth_when_empty="zero",
-            validate=False,
-        )
-        return Rendered(out.color, out.opacity, out.depth, out.weights, t)
-    s = place_samples(key if cfg.random else None, t, cfg.placement)
-    sigma, color = _eval_field(field, params, origins, directions, s)
-    if not cfg.classic:
-        out = composite(
-            t, sigma, color, background=background, depth_when_empty="zero", validate=False
-        )
-        return Rendered(out.color, out.opacity, out.depth, out.weights, t)
-    # NeRF (2020): the last interval's delta is 1e10 instead of far - t_{n-1}; depth uses the
-    # real interval midpoints (the 1e10 "midpoint" would be meaningless).
+def render_classic(
+    key, field_fn: Field, params, origins, directions, near, far, background, *, n, placement
+) -> RenderOutput:
+    """The classic NeRF (2020) baseline: constant rule, ``n`` uniform intervals, and the last
+    interval's delta set to ``1e10`` instead of ``far - t_{n-1}``; depth uses the real
+    interval midpoints (the ``1e10`` "midpoint" would be meaningless)."""
+    t, s = stratified(key, near, far, n, placement=placement)
+    sigma, rgb = query(field_fn, params, origins, directions, s)
     t_classic = jnp.concatenate([t[..., :-1], t[..., -2:-1] + CLASSIC_LAST_DELTA], axis=-1)
     out = composite(
-        t_classic, sigma, color, background=background, depth_when_empty="zero", validate=False
+        t_classic, sigma, rgb, background=background, depth_when_empty="zero", validate=False
     )
     mid = 0.5 * t[..., :-1] + 0.5 * t[..., 1:]
     depth = jnp.sum(out.weights * mid, axis=-1)
-    return Rendered(out.color, out.opacity, depth, out.weights, t)
+    return RenderOutput(out.color, depth, out.opacity, out.color, out.weights, t)
 
 
 def render(
-    key, field: Field, params, origins, directions, near, far, background, *, n: int, cfg: Config
-) -> Rendered:
-    """Render rays ``origins, directions [R, 3]`` over ``[near, far] [R]`` with the true
-    ``field(params, x)`` by quadrature ``cfg`` at budget ``n``; ``background [3]``.
+    key,
+    field_fn: Field,
+    params,
+    origins,
+    directions,
+    near,
+    far,
+    background,
+    *,
+    n: int,
+    cfg: Config,
+) -> RenderOutput:
+    """Render rays ``origins, directions [R, 3]`` over ``[near, far] [R]`` with
+    ``field_fn(params, x, d)`` by quadrature ``cfg`` at budget ``n``; ``background [3]``.
 
-    ``key`` is used only by jittered configs (``None`` is fine otherwise). Dtype follows
+    Everything but the classic baseline is ``render_rays(field_fn, params,
+    renderer_for(cfg, n), ...)``. ``key`` is used only by jittered configs. Dtype follows
     ``origins``. Traceable: wrap it in ``jax.jit`` (see :func:`make_renderer`).
     """
     cfg.validate()
-    dtype = jnp.asarray(origins).dtype
-    origins, directions, near, far = (
-        jnp.asarray(a, dtype) for a in (origins, directions, near, far)
-    )
-    background = jnp.asarray(background, dtype)
     if cfg.random and key is None:
         raise ValueError(f"{cfg.name} needs a PRNG key")
-    keys = jax.random.split(key, 3) if cfg.random else (None, None, None)
-    if cfg.sampler == "uniform":
-        t, _ = stratified(None, near, far, n)
-        return _one_pass(field, params, keys[0], t, cfg, origins, directions, background)
-    n_c, n_f = hierarchical_split(n)
-    t_c, _ = stratified(None, near, far, n_c)
-    coarse = _one_pass(field, params, keys[0], t_c, cfg, origins, directions, background)
-    t_f, _ = hierarchical(keys[1], t_c, coarse.weights, n_f, merge=True, placement="left")
-    return _one_pass(field, params, keys[2], t_f, cfg, origins, directions, background)
+    dtype = jnp.asarray(origins).dtype
+    origins, directions, near, far, background = (
+        jnp.asarray(a, dtype) for a in (origins, directions, near, far, background)
+    )
+    if cfg.classic:
+        placement = "midpoint" if cfg.placement == "jitter" and key is None else cfg.placement
+        return render_classic(
+            key if cfg.random else None,
+            field_fn,
+            params,
+            origins,
+            directions,
+            near,
+            far,
+            background,
+            n=n,
+            placement=placement,
+        )
+    return render_rays(
+        field_fn,
+        params,
+        renderer_for(cfg, n),
+        origins,
+        directions,
+        key if cfg.random else None,
+        near=near,
+        far=far,
+        background=background,
+    )
 
 
-def make_renderer(field: Field, n: int, cfg: Config):
-    """``jit``\\ ted ``(key, params, origins, directions, near, far, background) -> Rendered``
-    for one config and budget (see :func:`render`)."""
+def make_renderer(field_fn: Field, n: int, cfg: Config):
+    """``jit``\\ ted ``(key, params, origins, directions, near, far, background) ->
+    RenderOutput`` for one config and budget (see :func:`render`)."""
     cfg.validate()
 
     def fn(key, params, origins, directions, near, far, background):
-        return render(key, field, params, origins, directions, near, far, background, n=n, cfg=cfg)
+        return render(
+            key, field_fn, params, origins, directions, near, far, background, n=n, cfg=cfg
+        )
 
     return jax.jit(fn)
 
@@ -236,7 +248,7 @@ def pad_leading(trees: list) -> list:
     return out
 
 
-def errors(pred: Rendered, color, opacity, depth) -> dict[str, float]:
+def errors(pred: RenderOutput, color, opacity, depth) -> dict[str, float]:
     """RMSE and max absolute error of colour, opacity and depth against exact references.
 
     ``pred`` fields may carry extra leading axes (e.g. ``[K, R, ...]`` over keys); the RMSE is

@@ -1,39 +1,63 @@
-"""Render rays and images with a field: bounds -> samples -> field -> composite (coarse + fine).
+"""The one renderer: bounds -> samples -> field -> composite, for any field.
 
-``Renderer`` holds the static choices (sample counts, quadrature rule, bounds, background);
-``render_rays(params, renderer, origins, directions, key)`` is a pure function of arrays and
-jit/vmap/grad friendly. ``render_image`` renders a full camera view in fixed-size chunks, so
-memory is bounded by ``chunk * samples`` whatever the resolution.
+A **field** is a function ``field_fn(params, x, d) -> (sigma, rgb)``: positions ``x [..., 3]``
+in world units, unit view directions ``d [..., 3]`` (the renderer always passes them; a field
+without a view branch ignores them), density ``sigma [...]`` in 1/world-length (``>= 0``) and
+linear radiance ``rgb [..., 3]``. The MLP (``nerfvol.field.MLPField``), the exact field of an
+analytic scene (``nerfvol.scenes.exact_field``) and grid fields are all fields; the renderer
+never knows which one it marches. Normalising positions to a box is the field's business.
+``field_fn`` is a jit static argument: use a module-level function or a frozen dataclass
+(hashable by value), not a fresh lambda per call, or every call recompiles.
 
-Model only what the scene requires:
+``Renderer`` holds the static choices (sample counts, quadrature rule, placement, bounds,
+background); ``render_rays(field_fn, params, renderer, origins, directions, key)`` is a pure
+function of arrays and jit/vmap/grad friendly. ``render_image`` renders a camera view in
+fixed-size chunks, so memory is bounded by ``chunk * samples`` whatever the resolution.
 
-- with ``use_box_bounds`` (the default for a scene with bounds) each ray is sampled only on its
-  segment inside the scene box; rays that miss the box get ``near = far = 0``, so every
-  interval has zero length and they return the background *exactly* (no field evaluation can
-  change them);
-- the field sees positions normalised to the box, ``[-1, 1]^3``, and view directions only if
-  it has a view branch.
+Sampling (notation of ``nerfvol.sampling``: fenceposts ``t [..., n + 1]``, samples ``s [..., n]``):
+
+- rule ``"constant"`` evaluates the field at ``s`` inside each interval, placed by
+  ``placement``: ``"jitter"`` (uniform in the interval; with ``key=None`` it falls back to
+  ``"midpoint"``, so evaluation is deterministic), ``"midpoint"`` or ``"left"`` (always);
+- rule ``"linear"`` evaluates the field at the fenceposts ``t``. With ``placement = "jitter"``
+  and a key the *fenceposts themselves* are stratified (each interior fencepost uniform in its
+  own stratum, the ends pinned to near/far: PL-NeRF's jitter), so training queries different
+  depths at every step; with ``key=None`` they are the uniform grid;
+- ``num_fine > 0`` adds a hierarchical pass: ``num_fine`` fenceposts drawn from the coarse
+  weights (inverse CDF), merged with the coarse ones, composited with the same rule.
+
+Model only what the scene requires: with ``use_box_bounds`` (the default for a scene with
+bounds) each ray is sampled only on its segment inside the box; rays that miss the box get
+``near = far = 0``, every interval has zero length and they return the background *exactly*.
 """
 
 from __future__ import annotations
 
 import dataclasses
 import functools
+from collections.abc import Callable
 from typing import NamedTuple
 
 import jax
 import jax.numpy as jnp
 import numpy as np
 
-from nerfvol import field as field_lib
-from nerfvol.composite import composite
+from nerfvol.composite import RULES, composite
 from nerfvol.rays import Camera, camera_rays, intersect_box
-from nerfvol.sampling import hierarchical, stratified
+from nerfvol.sampling import PLACEMENTS, hierarchical, jitter_fenceposts, stratified
+
+Field = Callable[[object, jax.Array, jax.Array | None], tuple[jax.Array, jax.Array]]
 
 
 @dataclasses.dataclass(frozen=True)
 class Renderer:
-    """Static rendering choices (hashable: a jit static argument)."""
+    """Static rendering choices (hashable: a jit static argument).
+
+    ``num_samples`` intervals in the first pass (the constant rule evaluates the field
+    ``num_samples`` times, the linear rule ``num_samples + 1``); ``num_fine`` extra fenceposts
+    for a hierarchical second pass (0: single pass). ``use_box_bounds``: per-ray segment inside
+    ``box_min .. box_max``; otherwise one global ``near .. far`` for every ray.
+    """
 
     box_min: tuple[float, float, float]
     box_max: tuple[float, float, float]
@@ -41,32 +65,48 @@ class Renderer:
     num_samples: int = 64
     num_fine: int = 0
     rule: str = "constant"
+    placement: str = "jitter"
     use_box_bounds: bool = True
     near: float = 0.0
     far: float = 0.0
-    train_placement: str = "jitter"
 
     def __post_init__(self):
         if not self.use_box_bounds and not (0.0 <= self.near < self.far):
             raise ValueError(
                 f"global bounds need 0 <= near < far, got near={self.near}, far={self.far}"
             )
-        if self.rule not in ("constant", "linear"):
-            raise ValueError(f"unknown rule {self.rule!r}; allowed: constant, linear")
+        if self.rule not in RULES:
+            raise ValueError(f"unknown rule {self.rule!r}; allowed: {', '.join(RULES)}")
+        if self.placement not in PLACEMENTS:
+            raise ValueError(
+                f"unknown placement {self.placement!r}; allowed: {', '.join(PLACEMENTS)}"
+            )
+        if not (isinstance(self.num_samples, int) and self.num_samples >= 1):
+            raise ValueError(f"num_samples must be an int >= 1, got {self.num_samples!r}")
+        if not (isinstance(self.num_fine, int) and self.num_fine >= 0):
+            raise ValueError(f"num_fine must be an int >= 0, got {self.num_fine!r}")
 
     @property
     def samples_per_ray(self) -> int:
-        """Field evaluations per ray."""
+        """Field evaluations per ray (both passes)."""
         extra = 1 if self.rule == "linear" else 0
         fine = self.num_fine + self.num_samples + 1 + extra if self.num_fine else 0
         return self.num_samples + extra + fine
 
 
 class RenderOutput(NamedTuple):
-    color: jax.Array  # [..., 3] final (fine when hierarchical)
-    depth: jax.Array  # [...] unnormalised expected termination distance, sum_i w_i m_i
-    opacity: jax.Array  # [...]
-    coarse_color: jax.Array  # [..., 3] coarse pass (equals color for a single pass)
+    """``color [..., 3]`` (fine pass when hierarchical, background included), ``depth [...]``
+    (expected termination distance ``int t sigma T dt`` of the medium, nothing for the
+    transmitted part: the exact solver's definition), ``opacity [...]``, ``coarse_color
+    [..., 3]`` (equals ``color`` for a single pass), and the last pass's ``weights [..., m]``
+    and fenceposts ``t [..., m + 1]`` (``None`` from ``render_flat`` / ``render_image``)."""
+
+    color: jax.Array
+    depth: jax.Array
+    opacity: jax.Array
+    coarse_color: jax.Array
+    weights: jax.Array | None = None
+    t: jax.Array | None = None
 
 
 def ray_bounds(renderer: Renderer, origins, directions):
@@ -81,20 +121,22 @@ def ray_bounds(renderer: Renderer, origins, directions):
     )
 
 
-def _query(params, renderer: Renderer, origins, directions, positions):
-    """Field at distances ``positions [..., m]`` along the rays: sigma [..., m], rgb [..., m, 3]."""
-    lo = jnp.asarray(renderer.box_min, origins.dtype)
-    hi = jnp.asarray(renderer.box_max, origins.dtype)
-    center, half = 0.5 * (lo + hi), 0.5 * (hi - lo)
-    x = origins[..., None, :] + positions[..., None] * directions[..., None, :]
-    xn = (x - jnp.broadcast_to(center, x.shape)) / jnp.broadcast_to(half, x.shape)
-    d = jnp.broadcast_to(directions[..., None, :], x.shape) if "view" in params else None
-    return field_lib.apply(params, xn, d)
+def query(field_fn: Field, params, origins, directions, u):
+    """The field at distances ``u [..., m]`` along rays ``origins, directions [..., 3]``:
+    ``sigma [..., m]``, ``rgb [..., m, 3]``."""
+    x = origins[..., None, :] + u[..., None] * directions[..., None, :]
+    d = jnp.broadcast_to(directions[..., None, :], x.shape)
+    sigma, rgb = field_fn(params, x, d)
+    if sigma.shape != u.shape or rgb.shape != u.shape + (3,):
+        raise ValueError(
+            f"field_fn returned sigma {sigma.shape} and rgb {rgb.shape} for positions "
+            f"{x.shape}; expected sigma {u.shape} and rgb {u.shape + (3,)}"
+        )
+    return sigma, rgb
 
 
-def _pass(params, renderer, origins, directions, t, s, background):
-    pos = t if renderer.rule == "linear" else s
-    sigma, rgb = _query(params, renderer, origins, directions, pos)
+def _pass(field_fn, params, renderer, origins, directions, t, s, background):
+    sigma, rgb = query(field_fn, params, origins, directions, t if renderer.rule == "linear" else s)
     return composite(
         t,
         sigma,
@@ -106,60 +148,108 @@ def _pass(params, renderer, origins, directions, t, s, background):
     )
 
 
-def render_rays(params, renderer: Renderer, origins, directions, key=None) -> RenderOutput:
-    """Render rays ``origins, directions [..., 3]`` (unit directions) with field ``params``.
+def _placement(renderer: Renderer, key) -> str:
+    return "midpoint" if key is None and renderer.placement == "jitter" else renderer.placement
 
-    ``key`` jitters sample placement (training); ``key=None`` renders deterministically with
-    midpoint placement (evaluation).
+
+def render_rays(
+    field_fn: Field,
+    params,
+    renderer: Renderer,
+    origins,
+    directions,
+    key=None,
+    *,
+    near=None,
+    far=None,
+    background=None,
+) -> RenderOutput:
+    """Render rays ``origins, directions [..., 3]`` (unit directions) through ``field_fn``.
+
+    ``key`` jitters the samples (training; see the module docstring); ``key=None`` renders
+    deterministically. ``near, far [...]`` override the renderer's bounds per ray (e.g. a
+    caller that knows each ray's segment); ``background [3]`` or ``[..., 3]`` overrides the
+    renderer's background. Dtype follows ``origins``.
     """
-    near, far = ray_bounds(renderer, origins, directions)
-    background = jnp.broadcast_to(jnp.asarray(renderer.background, origins.dtype), origins.shape)
+    origins = jnp.asarray(origins)
+    directions = jnp.asarray(directions, origins.dtype)
+    if origins.shape[-1:] != (3,) or directions.shape != origins.shape:
+        raise ValueError(
+            f"render_rays: origins and directions must both be [..., 3] of one shape, got "
+            f"{origins.shape} and {directions.shape}"
+        )
+    if (near is None) != (far is None):
+        raise ValueError("render_rays: pass both near and far, or neither")
+    if near is None:
+        near, far = ray_bounds(renderer, origins, directions)
+    else:
+        near, far = jnp.asarray(near, origins.dtype), jnp.asarray(far, origins.dtype)
+        if near.shape != origins.shape[:-1] or far.shape != near.shape:
+            raise ValueError(
+                f"render_rays: near {near.shape} and far {far.shape} must be the rays' batch "
+                f"shape {origins.shape[:-1]}"
+            )
+    bg = renderer.background if background is None else background
+    bg = jnp.broadcast_to(jnp.asarray(bg, origins.dtype), origins.shape)
+    placement = _placement(renderer, key)
     k_coarse = k_fine = None
-    placement = None
-    if key is not None:
+    if key is not None and placement == "jitter":
         k_coarse, k_fine = jax.random.split(key)
-        placement = renderer.train_placement
-    t, s = stratified(k_coarse, near, far, renderer.num_samples, placement=placement)
-    coarse = _pass(params, renderer, origins, directions, t, s, background)
+    if renderer.rule == "linear":
+        t, _ = stratified(None, near, far, renderer.num_samples, placement="left")
+        t = jitter_fenceposts(k_coarse, t) if k_coarse is not None else t
+        s = None
+    else:
+        t, s = stratified(k_coarse, near, far, renderer.num_samples, placement=placement)
+    coarse = _pass(field_fn, params, renderer, origins, directions, t, s, bg)
     if not renderer.num_fine:
-        return RenderOutput(coarse.color, coarse.depth, coarse.opacity, coarse.color)
+        return RenderOutput(
+            coarse.color, coarse.depth, coarse.opacity, coarse.color, coarse.weights, t
+        )
     t_f, s_f = hierarchical(
         k_fine, t, coarse.weights, renderer.num_fine, merge=True, placement=placement
     )
-    fine = _pass(params, renderer, origins, directions, t_f, s_f, background)
-    return RenderOutput(fine.color, fine.depth, fine.opacity, coarse.color)
+    fine = _pass(field_fn, params, renderer, origins, directions, t_f, s_f, bg)
+    return RenderOutput(fine.color, fine.depth, fine.opacity, coarse.color, fine.weights, t_f)
 
 
-@functools.partial(jax.jit, static_argnums=(1,))
-def _render_chunk(params, renderer, origins, directions):
-    return render_rays(params, renderer, origins, directions, None)
+@functools.partial(jax.jit, static_argnums=(0, 2))
+def _render_chunk(field_fn, params, renderer, origins, directions):
+    out = render_rays(field_fn, params, renderer, origins, directions, None)
+    return out._replace(weights=None, t=None)
 
 
-def render_flat(params, renderer: Renderer, origins, directions, chunk: int = 4096) -> RenderOutput:
+def render_flat(
+    field_fn: Field, params, renderer: Renderer, origins, directions, chunk: int = 4096
+) -> RenderOutput:
     """Deterministic render of many rays ``[N, 3]`` in fixed chunks (one compilation)."""
     n = origins.shape[0]
     chunk = int(min(chunk, max(n, 1)))
     pad = (-n) % chunk
-    o = jnp.concatenate([origins, jnp.broadcast_to(origins[:1], (pad, 3))]) if pad else origins
-    d = (
-        jnp.concatenate([directions, jnp.broadcast_to(directions[:1], (pad, 3))])
-        if pad
-        else directions
-    )
+
+    def padded(a):
+        return jnp.concatenate([a, jnp.broadcast_to(a[:1], (pad, 3))]) if pad else a
+
+    o, d = padded(jnp.asarray(origins)), padded(jnp.asarray(directions))
     outs = [
-        _render_chunk(params, renderer, o[i : i + chunk], d[i : i + chunk])
+        _render_chunk(field_fn, params, renderer, o[i : i + chunk], d[i : i + chunk])
         for i in range(0, n + pad, chunk)
     ]
     return jax.tree_util.tree_map(lambda *xs: jnp.concatenate(xs)[:n], *outs)
 
 
 def render_image(
-    params, renderer: Renderer, camera: Camera, c2w, chunk: int = 4096
+    field_fn: Field, params, renderer: Renderer, camera: Camera, c2w, chunk: int = 4096
 ) -> RenderOutput:
     """Render one view: colour ``[H, W, 3]``, depth and opacity ``[H, W]`` (numpy)."""
     rays = camera_rays(camera, jnp.asarray(c2w, jnp.float32))
     out = render_flat(
-        params, renderer, rays.origins.reshape(-1, 3), rays.directions.reshape(-1, 3), chunk
+        field_fn,
+        params,
+        renderer,
+        rays.origins.reshape(-1, 3),
+        rays.directions.reshape(-1, 3),
+        chunk,
     )
     h, w = camera.height, camera.width
     return RenderOutput(

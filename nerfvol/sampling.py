@@ -205,3 +205,28 @@ def hierarchical(
         t_fine = jnp.sort(jnp.concatenate([t, t_fine], axis=-1), axis=-1)
     s = place_samples(key_s, t_fine, placement)
     return t_fine, s
+
+
+def jitter_fenceposts(key, t: Array) -> Array:
+    """Stratified fenceposts: each interior fencepost of ``t [..., n + 1]`` uniform in its stratum.
+
+    The stratum of fencepost ``i`` (``0 < i < n``) runs between the midpoints of its two
+    intervals, ``[(t_{i-1} + t_i) / 2, (t_i + t_{i+1}) / 2]``; the ends ``t_0, t_n`` (near and
+    far) are kept exactly. Neighbouring strata share one computed boundary, so the result is
+    sorted, and for evenly spaced ``t`` each fencepost's mean over keys is its grid position
+    (PL-NeRF's jitter for the linear rule, which evaluates the field at the fenceposts).
+    No gradient flows through the result.
+
+    >>> jitter_fenceposts(jax.random.key(0), jnp.array([0.0, 1.0, 2.0])).shape
+    (3,)
+    """
+    t = jax.lax.stop_gradient(jnp.asarray(t))
+    if t.ndim < 1 or t.shape[-1] < 2:
+        raise ValueError(f"t must have shape [..., n + 1] with n >= 1, got {t.shape}")
+    if t.shape[-1] == 2:
+        return t
+    mid = t[..., :-1] + 0.5 * (t[..., 1:] - t[..., :-1])  # [..., n] stratum boundaries
+    lo, hi = mid[..., :-1], mid[..., 1:]
+    u = jax.random.uniform(key, lo.shape, dtype=t.dtype)
+    inner = jnp.clip(lo + (hi - lo) * u, lo, hi)
+    return jnp.concatenate([t[..., :1], inner, t[..., -1:]], axis=-1)

@@ -31,7 +31,7 @@ from nerfvol import metrics
 from nerfvol.config import Config, ConfigError
 from nerfvol.field import FieldConfig
 from nerfvol.rays import camera_rays, intersect_box
-from nerfvol.render import Renderer, render_image, render_rays
+from nerfvol.render import Field, Renderer, render_image, render_rays
 
 
 class TrainingError(RuntimeError):
@@ -60,8 +60,10 @@ def resolve(cfg: Config, scene) -> tuple[Renderer, FieldConfig]:
     """Static renderer and field shape for ``cfg`` on ``scene`` ("auto" values decided here).
 
     - ``field.viewdirs = "auto"``: a view-direction branch only if the scene is not isotropic.
-    - ``sampling.bounds = "auto"``: sample per ray inside the scene's bounds box.
-      ``"global"`` uses one near/far for every ray: ``sampling.near/far`` if set, else the
+    - ``sampling.bounds = "auto"`` or ``"box"``: sample per ray inside the scene's bounds box;
+      ``sampling.near/far`` must then be left at 0 (they would be ignored: an error says so).
+      ``"global"`` uses one near/far for every ray: each of ``sampling.near`` and
+      ``sampling.far`` that is set (> 0) is used as given, the other is derived from the
       camera rig's distance to the box (radius -/+ half the box diagonal).
     """
     s, f = cfg.sampling, cfg.field
@@ -69,13 +71,22 @@ def resolve(cfg: Config, scene) -> tuple[Renderer, FieldConfig]:
     box_min, box_max = (tuple(float(v) for v in b) for b in scene.bounds)
     use_box = s.bounds in ("auto", "box")
     near, far = s.near, s.far
-    if not use_box and far <= 0:
-        half_diag = 0.5 * float(np.linalg.norm(np.subtract(box_max, box_min)))
-        near, far = max(scene.rig.radius - half_diag, 0.0), scene.rig.radius + half_diag
-    if not use_box and not near < far:
+    if use_box and (near > 0 or far > 0):
         raise ConfigError(
-            f"sampling.near ({near}) must be < sampling.far ({far}) for global bounds"
+            f"sampling.near = {near} / sampling.far = {far} are only used with "
+            f'sampling.bounds = "global"; with bounds = "{s.bounds}" every ray is sampled on '
+            'its segment inside the scene box. Set bounds = "global" or remove near/far.'
         )
+    if not use_box:
+        half_diag = 0.5 * float(np.linalg.norm(np.subtract(box_max, box_min)))
+        if near <= 0:
+            near = max(scene.rig.radius - half_diag, 0.0)
+        if far <= 0:
+            far = scene.rig.radius + half_diag
+        if not near < far:
+            raise ConfigError(
+                f"sampling.near ({near}) must be < sampling.far ({far}) for global bounds"
+            )
     renderer = Renderer(
         box_min=box_min,
         box_max=box_max,
@@ -83,10 +94,10 @@ def resolve(cfg: Config, scene) -> tuple[Renderer, FieldConfig]:
         num_samples=s.num_samples,
         num_fine=s.num_fine,
         rule=s.rule,
+        placement=s.placement,
         use_box_bounds=use_box,
         near=float(near),
         far=float(far),
-        train_placement=s.placement,
     )
     field_cfg = dataclasses.replace(f, viewdirs=viewdirs)
     return renderer, field_cfg
@@ -144,9 +155,9 @@ def init_state(seed: int, field_cfg: FieldConfig, optimizer) -> TrainState:
     return TrainState(params, optimizer.init(params), jnp.asarray(0, jnp.int32), k_train)
 
 
-def loss_fn(params, renderer: Renderer, origins, directions, colors, key):
+def loss_fn(field_fn: Field, params, renderer: Renderer, origins, directions, colors, key):
     """Mean squared colour error (fine + coarse when hierarchical). Returns (loss, fine mse)."""
-    out = render_rays(params, renderer, origins, directions, key)
+    out = render_rays(field_fn, params, renderer, origins, directions, key)
     fine = jnp.mean((out.color - colors) ** 2)
     loss = fine + jnp.mean((out.coarse_color - colors) ** 2) if renderer.num_fine else fine
     return loss, fine
@@ -158,6 +169,7 @@ def data_mesh(devices=None) -> Mesh:
 
 
 def make_step(
+    field_fn: Field,
     renderer: Renderer,
     optimizer,
     batch_rays: int,
@@ -192,8 +204,8 @@ def make_step(
         k_batch, k_render = jax.random.split(key)
         idx = jax.random.randint(k_batch, (batch_rays,), 0, data.origins.shape[0])
         o, d, c = (jax.lax.with_sharding_constraint(x[idx], split) for x in data)
-        grad_fn = jax.value_and_grad(loss_fn, has_aux=True)
-        (loss, mse), grads = grad_fn(state.params, renderer, o, d, c, k_render)
+        grad_fn = jax.value_and_grad(loss_fn, argnums=1, has_aux=True)
+        (loss, mse), grads = grad_fn(field_fn, state.params, renderer, o, d, c, k_render)
         updates, opt_state = optimizer.update(grads, state.opt_state, state.params)
         params = optax.apply_updates(state.params, updates)
         # A finite loss with non-finite gradients would poison the parameters (and the next
@@ -242,7 +254,14 @@ def shard_training_rays(local: RayData, mesh: Mesh) -> RayData:
 
 
 def evaluate(
-    params, renderer: Renderer, camera, poses, truth, chunk: int = 4096, keep_images: bool = False
+    field_fn: Field,
+    params,
+    renderer: Renderer,
+    camera,
+    poses,
+    truth,
+    chunk: int = 4096,
+    keep_images: bool = False,
 ) -> dict:
     """Render ``poses`` and compare with exact ground truth.
 
@@ -252,7 +271,7 @@ def evaluate(
     """
     psnrs, ssims, d_err, a_err, images = [], [], [], [], []
     for i, pose in enumerate(poses):
-        out = render_image(params, renderer, camera, pose, chunk)
+        out = render_image(field_fn, params, renderer, camera, pose, chunk)
         gt = np.asarray(truth["color"][i])
         psnrs.append(metrics.psnr(np.clip(out.color, 0, 1), gt))
         ssims.append(metrics.ssim(np.clip(out.color, 0, 1), np.clip(gt, 0, 1)))
@@ -277,12 +296,21 @@ def evaluate(
 # ----------------------------------------------------------------------------- loop
 
 
+class Tick(NamedTuple):
+    """What a callback of :func:`fit` sees after each step."""
+
+    state: TrainState
+    step: int
+    train_seconds: float  # training time so far (callbacks' own time excluded)
+    loss: float
+    mse: float  # colour MSE of the final pass on this step's batch
+    last: bool  # the loop ends after this step
+
+
 @dataclasses.dataclass
 class FitResult:
     state: TrainState
     train_seconds: float
-    history: list  # per-log-step dicts
-    evals: list  # periodic evaluation dicts (step, seconds, psnr)
 
 
 def fit(
@@ -291,39 +319,30 @@ def fit(
     data: RayData,
     steps: int,
     *,
-    log_every: int = 50,
-    eval_every: int = 0,
-    eval_fn: Callable | None = None,
-    checkpoint_every: int = 0,
-    checkpoint_fn: Callable | None = None,
-    on_log: Callable | None = None,
+    callbacks=(),
     progress: bool = True,
     max_seconds: float = 0.0,
 ) -> FitResult:
     """Run ``step_fn`` until ``state.step == steps`` (or ``max_seconds`` of training, if > 0).
 
-    Wall time spent in evaluation and checkpointing is excluded from ``train_seconds`` (and
-    from the times recorded with each evaluation), so time-to-PSNR is the time of training.
-    A non-finite loss raises ``TrainingError`` naming the step; the last checkpoint written
-    stays as it was.
+    After every step each callback is called with a :class:`Tick` (see :class:`Logger`,
+    :class:`EvalSchedule`, :class:`Every`); the wall time spent in callbacks is excluded from
+    ``train_seconds``, so time-to-PSNR is the time of training. A non-finite loss, or a
+    non-finite gradient norm, raises ``TrainingError`` naming the step before any callback
+    sees the poisoned state: the last checkpoint written stays as it was.
     """
     from tqdm.auto import tqdm
 
     start = int(state.step)
-    history, evals = [], []
     train_time = 0.0
     bar = tqdm(total=steps, initial=start, disable=not progress, dynamic_ncols=True, desc="train")
-    window_t, window_steps = 0.0, 0
     while int(state.step) < steps and not (max_seconds > 0 and train_time >= max_seconds):
         t0 = time.perf_counter()
         state, m = step_fn(state, data)
         loss = float(m["loss"])  # one sync per step: cheap next to the step, and exact
         if "grad_norm" in m and not np.isfinite(float(m["grad_norm"])):
             loss = float("nan")  # the update just applied is not finite: stop before saving it
-        dt = time.perf_counter() - t0
-        train_time += dt
-        window_t += dt
-        window_steps += 1
+        train_time += time.perf_counter() - t0
         step = int(state.step)
         if not np.isfinite(loss):
             bar.close()
@@ -332,28 +351,163 @@ def fit(
             )
         bar.update(1)
         last = step == steps or (max_seconds > 0 and train_time >= max_seconds)
-        if step % log_every == 0 or last:
-            mse = float(m["mse"])
-            rec = {
-                "step": step,
-                "loss": loss,
-                "psnr": metrics.psnr_from_mse(mse),
-                "steps_per_s": window_steps / window_t,
-                "train_seconds": train_time,
-            }
-            history.append(rec)
-            bar.set_postfix(
-                loss=f"{loss:.2e}", psnr=f"{rec['psnr']:.2f}", it_s=f"{rec['steps_per_s']:.1f}"
-            )
-            window_t, window_steps = 0.0, 0
-            if on_log:
-                on_log(rec)
-        if eval_fn and eval_every and step % eval_every == 0 and step != steps:
-            ev = dict(eval_fn(state.params), step=step, train_seconds=train_time)
-            evals.append(ev)
-            if on_log:
-                on_log({"eval": ev})
-        if checkpoint_fn and checkpoint_every and step % checkpoint_every == 0:
-            checkpoint_fn(state)
+        tick = Tick(state, step, train_time, loss, float(m["mse"]), last)
+        for cb in callbacks:
+            cb(tick)
+            if (
+                progress
+                and isinstance(cb, Logger)
+                and cb.history
+                and cb.history[-1]["step"] == step
+            ):
+                rec = cb.history[-1]
+                bar.set_postfix(
+                    loss=f"{loss:.2e}", psnr=f"{rec['psnr']:.2f}", it_s=f"{rec['steps_per_s']:.1f}"
+                )
     bar.close()
-    return FitResult(state, train_time, history, evals)
+    return FitResult(state, train_time)
+
+
+class Logger:
+    """Every ``every`` steps (and at the last): a record ``{step, loss, psnr, steps_per_s,
+    train_seconds}`` appended to ``history`` and passed to ``sink`` (if given)."""
+
+    def __init__(self, every: int, sink: Callable | None = None):
+        self.every, self.sink, self.history = every, sink, []
+        self._t, self._step = None, None
+
+    def __call__(self, tick: Tick) -> None:
+        if self._t is None:
+            self._t, self._step = 0.0, tick.step - 1
+        if tick.step % self.every and not tick.last:
+            return
+        dt, dn = tick.train_seconds - self._t, tick.step - self._step
+        rec = {
+            "step": tick.step,
+            "loss": tick.loss,
+            "psnr": metrics.psnr_from_mse(tick.mse),
+            "steps_per_s": dn / dt if dt > 0 else float("nan"),
+            "train_seconds": tick.train_seconds,
+        }
+        self._t, self._step = tick.train_seconds, tick.step
+        self.history.append(rec)
+        if self.sink:
+            self.sink(rec)
+
+
+class EvalSchedule:
+    """Periodic held-out evaluation, every ``every_steps`` steps and/or every
+    ``every_seconds`` of training time (whichever comes first; 0 turns a trigger off), never
+    at the last step (the final evaluation is the caller's). Each result of
+    ``eval_fn(params) -> dict`` gets ``step`` and ``train_seconds`` added, is appended to
+    ``evals`` and passed to ``sink``."""
+
+    def __init__(
+        self,
+        eval_fn: Callable,
+        every_steps: int = 0,
+        every_seconds: float = 0.0,
+        sink: Callable | None = None,
+    ):
+        self.eval_fn, self.every_steps, self.every_seconds = eval_fn, every_steps, every_seconds
+        self.sink, self.evals = sink, []
+        self._next_time = every_seconds
+
+    def __call__(self, tick: Tick) -> None:
+        if tick.last:
+            return
+        due = bool(self.every_steps) and tick.step % self.every_steps == 0
+        if self.every_seconds > 0 and tick.train_seconds >= self._next_time:
+            due = True
+        if not due:
+            return
+        if self.every_seconds > 0:
+            while self._next_time <= tick.train_seconds:
+                self._next_time += self.every_seconds
+        ev = dict(self.eval_fn(tick.state.params), step=tick.step, train_seconds=tick.train_seconds)
+        self.evals.append(ev)
+        if self.sink:
+            self.sink({"eval": ev})
+
+
+class Every:
+    """Call ``fn(state)`` every ``every`` steps (0: never); e.g. a checkpoint rotation."""
+
+    def __init__(self, every: int, fn: Callable):
+        self.every, self.fn = every, fn
+
+    def __call__(self, tick: Tick) -> None:
+        if self.every and tick.step % self.every == 0:
+            self.fn(tick.state)
+
+
+# ----------------------------------------------------------------------------- setup
+
+
+@dataclasses.dataclass
+class Setup:
+    """Everything a training run needs, built once by :func:`setup`.
+
+    ``step(state, data) -> (state, metrics)`` is the jitted data-parallel step;
+    ``evaluate(params, views=0, keep_images=False)`` renders the first ``views`` test views
+    (0: all) and compares them with the test split.
+    """
+
+    cfg: Config
+    renderer: Renderer
+    field_cfg: FieldConfig
+    field_fn: Field
+    optimizer: optax.GradientTransformation
+    state: TrainState
+    step: Callable
+    data: RayData
+    mesh: Mesh
+    test: object | None = None
+
+    def evaluate(self, params, views: int = 0, keep_images: bool = False) -> dict:
+        if self.test is None:
+            raise ValueError("this setup has no test split to evaluate on")
+        t = self.test
+        n = views or len(t.poses)
+        truth = {
+            "color": t.color[:n],
+            "depth": t.depth[:n] if t.depth is not None else None,
+            "opacity": t.opacity[:n] if t.opacity is not None else None,
+        }
+        return evaluate(
+            self.field_fn,
+            params,
+            self.renderer,
+            t.camera,
+            t.poses[:n],
+            truth,
+            self.cfg.eval.chunk,
+            keep_images=keep_images,
+        )
+
+
+def setup(cfg: Config, scene, train_split, test_split=None, *, mesh: Mesh | None = None) -> Setup:
+    """Resolve ``cfg`` on ``scene`` and build the renderer, field, optimiser, initial state,
+    step and training rays from ``train_split`` (``camera``, ``poses``, ``color``).
+
+    With several processes (``jax.process_count() > 1``) each keeps only its share of the
+    training views and the rays become one global array (see ``shard_training_rays``).
+    """
+    renderer, field_cfg = resolve(cfg, scene)
+    field_fn = field_lib.NeuralField(renderer.box_min, renderer.box_max)
+    mesh = mesh if mesh is not None else data_mesh()
+    n_proc, proc = jax.process_count(), jax.process_index()
+    if n_proc > 1:
+        share = slice(proc, None, n_proc)
+        local = rays_from_views(
+            train_split.camera, train_split.poses[share], train_split.color[share], renderer
+        )
+        data = shard_training_rays(local, mesh)
+    else:
+        data = rays_from_views(train_split.camera, train_split.poses, train_split.color, renderer)
+    optimizer = make_optimizer(cfg.optim, cfg.train.steps)
+    state = init_state(cfg.train.seed, field_cfg, optimizer)
+    step = make_step(
+        field_fn, renderer, optimizer, cfg.train.batch_rays, mesh, sharded_data=n_proc > 1
+    )
+    return Setup(cfg, renderer, field_cfg, field_fn, optimizer, state, step, data, mesh, test_split)

@@ -44,8 +44,7 @@ import numpy as np
 
 from nerfvol import quadrature as Q
 from nerfvol.rays import camera_rays
-from nerfvol.scenes import primitives as P
-from nerfvol.scenes import solve
+from nerfvol.scenes import exact_field, packed_field, solve
 
 ROOT = Path(__file__).resolve().parents[1]
 FIT_RANGE = (16, 256)  # n range of the slope fits
@@ -121,10 +120,6 @@ def ray_set(scene, n_rays: int, seed: int = 0):
     return [np.concatenate(c) for c in zip(*out, strict=True)]
 
 
-def packed_field(p, x):
-    return P.density(p, x), P.emission(p, x)
-
-
 def scene_params(scenes):
     """Zero-padded packed scenes (one compiled renderer for all), checked against the scenes'
     own fields; falls back to closures (one compile per scene) if the check fails."""
@@ -196,7 +191,7 @@ def run(args):
     padded = scene_params(scenes)
     if padded is None:
         params = {s.name: None for s in scenes}
-        fields = {s.name: (lambda _, x, s=s: (s.density(x), s.emission(x))) for s in scenes}
+        fields = {s.name: exact_field(s) for s in scenes}
     else:
         params = {s.name: p for s, p in zip(scenes, padded, strict=True)}
         fields = {s.name: packed_field for s in scenes}

@@ -10,9 +10,10 @@ for a fixed *time budget* (the step count is set from a measured warm step rate 
 learning-rate schedule completes inside the budget) and is evaluated on held-out test views
 against the exact ground truth at regular intervals. Evaluation time is not counted.
 
-Throughput: samples/s of the jitted training step against the FLOP rate of jitted dense matrix
-products of the same layer shapes (forward + backward) measured in the same run, plus a
-breakdown of where a step's time goes. Device scaling: samples/s with 1, 2 and 4 forced host
+Throughput: samples/s of the jitted training step against a *baseline*, jitted dense matrix
+products of the same (narrow) layer shapes, forward + backward, and against the machine's
+*ceiling*, the FLOP rate of one large matmul, both measured in the same run, plus a breakdown
+of where a step's time goes. Device scaling: samples/s with 1, 2 and 4 forced host
 devices (subprocesses with XLA_FLAGS=--xla_force_host_platform_device_count=N); on a 2-core CPU
 the devices share the cores, so this measures correctness and overhead, not speed-up.
 """
@@ -20,6 +21,7 @@ the devices share the cores, so this measures correctness and overhead, not spee
 from __future__ import annotations
 
 import argparse
+import dataclasses
 import json
 import os
 import platform
@@ -35,7 +37,9 @@ import jax
 import jax.numpy as jnp
 
 from nerfvol import config as C
+from nerfvol import field as field_lib
 from nerfvol import train as T
+from nerfvol.composite import composite
 from nerfvol.encoding import encode, encoded_size
 from nerfvol.experiment import load_data, time_to_psnr
 
@@ -53,6 +57,8 @@ CONFIGS = {
 }
 QUICK = ["default (32 samples)", "16 samples", "view-direction branch"]
 THRESHOLDS = (25.0, 30.0, 35.0)
+EVAL_SECONDS = 2.5  # periodic evaluation every this many seconds of training
+PSNR_AT = (30.0, 60.0, 120.0)
 
 
 def _block(tree):
@@ -69,66 +75,53 @@ def _step_rate(step, state, data, n=10):
     return n / (time.perf_counter() - t0), state
 
 
-def train_curve(name, overrides, budget, n_evals, splits, log):
+def _with(cfg, **train):
+    return dataclasses.replace(cfg, train=dataclasses.replace(cfg.train, **train))
+
+
+def psnr_at(curve, seconds):
+    """PSNR of the last evaluation at or before ``seconds`` of training (None: none yet)."""
+    hit = [p for t, p in curve if t <= seconds]
+    return hit[-1] if hit else None
+
+
+def train_curve(name, overrides, budget, splits, log):
+    """Train one configuration for ``budget`` seconds (through ``train.setup``, the path
+    the main job runs) and evaluate it on a time schedule."""
     scene, train_split, test_split = splits
     cfg = C.load(ROOT / "configs/default.toml", overrides)
-    renderer, fcfg = T.resolve(cfg, scene)
-    data = T.rays_from_views(train_split.camera, train_split.poses, train_split.color, renderer)
     # Measure the warm step rate once, then fit the schedule into the budget.
-    probe_opt = T.make_optimizer(cfg.optim, 100)
-    rate, _ = _step_rate(
-        T.make_step(renderer, probe_opt, cfg.train.batch_rays),
-        T.init_state(0, fcfg, probe_opt),
-        data,
-    )
+    probe = T.setup(_with(cfg, steps=100), scene, train_split)
+    rate, _ = _step_rate(probe.step, probe.state, probe.data)
     steps = max(int(rate * budget), 20)
-    opt = T.make_optimizer(cfg.optim, steps)
-    state = T.init_state(cfg.train.seed, fcfg, opt)
-    step = T.make_step(renderer, opt, cfg.train.batch_rays)
+    su = T.setup(_with(cfg, steps=steps), scene, train_split, test_split)
     k = cfg.eval.periodic_views
-    truth = {
-        "color": test_split.color[:k],
-        "depth": test_split.depth[:k],
-        "opacity": test_split.opacity[:k],
-    }
-
-    def eval_fn(params):
-        ev = T.evaluate(
-            params, renderer, test_split.camera, test_split.poses[:k], truth, cfg.eval.chunk
-        )
-        return {"test_psnr": ev["test_psnr"]}
-
-    res = T.fit(
-        state,
-        step,
-        data,
-        steps,
-        eval_every=max(steps // n_evals, 1),
-        eval_fn=eval_fn,
-        progress=False,
+    evals = T.EvalSchedule(
+        lambda p: {"test_psnr": su.evaluate(p, views=k)["test_psnr"]},
+        every_seconds=EVAL_SECONDS,
     )
-    final = T.evaluate(
-        res.state.params,
-        renderer,
-        test_split.camera,
-        test_split.poses,
-        {"color": test_split.color, "depth": test_split.depth, "opacity": test_split.opacity},
-        cfg.eval.chunk,
-    )
-    evals = [*res.evals, {"train_seconds": res.train_seconds, "test_psnr": final["test_psnr"]}]
-    curve = [(e["train_seconds"], e["test_psnr"]) for e in evals]
-    ttp = time_to_psnr(evals, THRESHOLDS)
+    res = T.fit(su.state, su.step, su.data, steps, callbacks=[evals], progress=False)
+    final = su.evaluate(res.state.params)
+    curve_evals = [
+        *evals.evals,
+        {"train_seconds": res.train_seconds, "test_psnr": final["test_psnr"]},
+    ]
+    curve = [(e["train_seconds"], e["test_psnr"]) for e in curve_evals]
+    ttp = time_to_psnr(curve_evals, THRESHOLDS)
+    r = su.renderer
     out = {
         "overrides": overrides,
         "steps": steps,
         "steps_per_s": rate,
-        "samples_per_s": rate * cfg.train.batch_rays * renderer.samples_per_ray,
-        "samples_per_ray": renderer.samples_per_ray,
+        "samples_per_s": rate * cfg.train.batch_rays * r.samples_per_ray,
+        "samples_per_ray": r.samples_per_ray,
+        "num_params": field_lib.num_params(res.state.params),
         "train_seconds": res.train_seconds,
         "final_psnr": final["test_psnr"],
         "final_ssim": final["test_ssim"],
         "depth_rmse": final["depth_rmse"],
         "time_to_psnr": ttp,
+        "psnr_at_s": {f"{t:g}": psnr_at(curve, t) for t in PSNR_AT if t <= budget},
         "curve": curve,
     }
     log(f"{name:24s} {steps:5d} steps {rate:6.2f} it/s  PSNR {final['test_psnr']:.2f}  ttp {ttp}")
@@ -143,17 +136,32 @@ def _mlp_flops_per_sample(cfg) -> float:
     return 3 * 2 * macs
 
 
+def _timed(fn, *args, n=10):
+    fn = jax.jit(fn)
+    _block(fn(*args))
+    t0 = time.perf_counter()
+    for _ in range(n):
+        out = fn(*args)
+    _block(out)
+    return (time.perf_counter() - t0) / n
+
+
+def matmul_ceiling(size=2048, dtype=jnp.float32) -> float:
+    """The machine's large-matmul FLOP rate (GFLOP/s): one jitted ``size^3`` product."""
+    key = jax.random.PRNGKey(0)
+    a = jax.random.normal(key, (size, size), dtype)
+    b = jax.random.normal(jax.random.fold_in(key, 1), (size, size), dtype)
+    return 2 * size**3 / _timed(lambda a, b: a @ b, a, b, n=5) / 1e9
+
+
 def throughput(splits, log):
-    """Training-step samples/s vs jitted dense matmuls of the same layer shapes."""
+    """Training-step samples/s against a same-shape *baseline* (the field's dense layers alone,
+    jitted, forward + backward) and the machine's *ceiling* (its large-matmul FLOP rate)."""
     scene, train_split, _ = splits
     cfg = C.load(ROOT / "configs/default.toml")
-    renderer, fcfg = T.resolve(cfg, scene)
-    data = T.rays_from_views(train_split.camera, train_split.poses, train_split.color, renderer)
-    opt = T.make_optimizer(cfg.optim, 1000)
-    rate, _ = _step_rate(
-        T.make_step(renderer, opt, cfg.train.batch_rays), T.init_state(0, fcfg, opt), data, 20
-    )
-    m = cfg.train.batch_rays * renderer.samples_per_ray
+    su = T.setup(_with(cfg, steps=1000), scene, train_split)
+    rate, _ = _step_rate(su.step, su.state, su.data, 20)
+    m = cfg.train.batch_rays * su.renderer.samples_per_ray
     step_sps = rate * m
     flops = _mlp_flops_per_sample(cfg)
 
@@ -173,45 +181,37 @@ def throughput(splits, log):
             h = jax.nn.relu(h @ w)
         return jnp.sum(h @ ws[-1])
 
-    def timed(fn, *args, n=10):
-        fn = jax.jit(fn)
-        _block(fn(*args))
-        t0 = time.perf_counter()
-        for _ in range(n):
-            out = fn(*args)
-        _block(out)
-        return (time.perf_counter() - t0) / n
-
-    t_dense = timed(jax.grad(dense_only), ws, x)
+    t_dense = _timed(jax.grad(dense_only), ws, x)
     dense_sps = m / t_dense
+    ceiling = matmul_ceiling()
     # Breakdown: positional encoding, MLP (incl. encoding), composite, the full step.
     pts = jax.random.uniform(key, (m, 3), minval=-1, maxval=1)
-    t_enc = timed(jax.grad(lambda p: jnp.sum(encode(p, f.num_freqs))), pts)
-    from nerfvol import field as field_lib
-    from nerfvol.composite import composite
-
-    params = field_lib.init(key, fcfg)
-    t_field = timed(
+    t_enc = _timed(jax.grad(lambda p: jnp.sum(encode(p, f.num_freqs))), pts)
+    params = su.state.params
+    t_field = _timed(
         jax.grad(lambda p, x: sum(jnp.sum(o) for o in field_lib.apply(p, x))),
         params,
         pts.reshape(cfg.train.batch_rays, -1, 3),
     )
-    n = renderer.samples_per_ray
+    n = su.renderer.samples_per_ray
     t_ = jnp.broadcast_to(jnp.linspace(0.0, 3.0, n + 1), (cfg.train.batch_rays, n + 1))
     sig = jnp.ones((cfg.train.batch_rays, n))
     col = jnp.full((cfg.train.batch_rays, n, 3), 0.5)
-    t_comp = timed(
+    t_comp = _timed(
         jax.grad(lambda s, c: jnp.sum(composite(t_, s, c, validate=False).color), argnums=(0, 1)),
         sig,
         col,
     )
     t_step = 1.0 / rate
+    step_gflops = step_sps * flops / 1e9
     out = {
         "samples_per_s_step": step_sps,
         "mlp_flops_per_sample_fwdbwd": flops,
-        "step_gflops": step_sps * flops / 1e9,
-        "dense_matmul_gflops": dense_sps * flops / 1e9,
-        "fraction_of_dense_matmul": step_sps / dense_sps,
+        "step_gflops": step_gflops,
+        "baseline_same_shape_dense_gflops": dense_sps * flops / 1e9,
+        "fraction_of_same_shape_baseline": step_sps / dense_sps,
+        "ceiling_large_matmul_gflops": ceiling,
+        "fraction_of_matmul_ceiling": step_gflops / ceiling,
         "breakdown_seconds": {
             "step": t_step,
             "dense_matmuls_only": t_dense,
@@ -222,7 +222,8 @@ def throughput(splits, log):
         },
     }
     log(
-        f"throughput: step {step_sps / 1e6:.2f} Msamples/s, dense-only {dense_sps / 1e6:.2f} Msamples/s, fraction {out['fraction_of_dense_matmul']:.2f}"
+        f"throughput: step {step_gflops:.1f} GFLOP/s, same-shape dense baseline "
+        f"{out['baseline_same_shape_dense_gflops']:.1f}, large-matmul ceiling {ceiling:.1f}"
     )
     return out
 
@@ -250,14 +251,11 @@ def device_scaling(counts=(1, 2, 4)):
 
 
 def _devices_child():
-    scene, train_split, _ = load_data(C.load(ROOT / "configs/default.toml"), progress=False)
     cfg = C.load(ROOT / "configs/default.toml")
-    renderer, fcfg = T.resolve(cfg, scene)
-    data = T.rays_from_views(train_split.camera, train_split.poses, train_split.color, renderer)
-    opt = T.make_optimizer(cfg.optim, 1000)
-    step = T.make_step(renderer, opt, cfg.train.batch_rays, T.data_mesh())
-    rate, _ = _step_rate(step, T.init_state(0, fcfg, opt), data, 15)
-    sps = rate * cfg.train.batch_rays * renderer.samples_per_ray
+    scene, train_split, _ = load_data(cfg, progress=False)
+    su = T.setup(_with(cfg, steps=1000), scene, train_split)
+    rate, _ = _step_rate(su.step, su.state, su.data, 15)
+    sps = rate * cfg.train.batch_rays * su.renderer.samples_per_ray
     print(
         "DEVICES"
         + json.dumps({"devices": len(jax.devices()), "steps_per_s": rate, "samples_per_s": sps})
@@ -295,8 +293,11 @@ def write_outputs(result, out_dir: Path):
             "## Throughput against the machine",
             "",
             f"Training step: {tp['samples_per_s_step'] / 1e6:.2f} Msamples/s ({tp['step_gflops']:.1f} GFLOP/s of MLP work). "
-            f"The same dense layers alone (jitted matmuls, forward + backward): {tp['dense_matmul_gflops']:.1f} GFLOP/s. "
-            f"**Fraction: {tp['fraction_of_dense_matmul']:.2f}.**",
+            f"Baseline, the same narrow dense layers alone (jitted matmuls, forward + backward): "
+            f"{tp['baseline_same_shape_dense_gflops']:.1f} GFLOP/s, so the step is "
+            f"{tp['fraction_of_same_shape_baseline']:.2f} of its own matmuls. Ceiling, the machine's "
+            f"large-matmul rate (one 2048^3 product): {tp['ceiling_large_matmul_gflops']:.1f} GFLOP/s: "
+            f"**the step reaches {tp['fraction_of_matmul_ceiling']:.2f} of the machine.**",
             "",
             "| part of one step (fwd+bwd, same shapes) | ms |",
             "|---|---|",
@@ -358,7 +359,7 @@ def main():
         "machine": f"{platform.machine()} CPU, {os.cpu_count()} cores, jax {jax.__version__}, {jax.devices()[0].platform}",
         "quick": args.quick,
         "budget_s": budget,
-        "configs": {n: train_curve(n, CONFIGS[n], budget, 8, splits, print) for n in names},
+        "configs": {n: train_curve(n, CONFIGS[n], budget, splits, print) for n in names},
         "throughput": throughput(splits, print),
         "devices": device_scaling(),
     }

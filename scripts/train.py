@@ -11,6 +11,7 @@ exit status 2; a non-finite loss stops with status 3 and keeps the last checkpoi
 from __future__ import annotations
 
 import argparse
+import dataclasses
 import os
 import sys
 from pathlib import Path
@@ -36,7 +37,7 @@ def main(argv=None) -> int:
     parser.add_argument(
         "--out",
         metavar="RUN_DIR",
-        help="run folder (default: train.out_dir / train.name or scene name)",
+        help="run folder (default: train.out_dir / train.name, or the config file's name)",
     )
     parser.add_argument("--no-progress", action="store_true", help="no progress bars")
     dist = parser.add_argument_group(
@@ -71,6 +72,10 @@ def main(argv=None) -> int:
             run(cfg, run_dir=args.resume, resume=True, progress=not args.no_progress)
         else:
             cfg = config_lib.load(args.config, args.set)
+            if not cfg.train.name:  # the run is named after its config file: runs/quick, ...
+                cfg = dataclasses.replace(
+                    cfg, train=dataclasses.replace(cfg.train, name=Path(args.config).stem)
+                )
             run(cfg, run_dir=args.out, progress=not args.no_progress)
     except (
         config_lib.ConfigError,

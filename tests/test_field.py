@@ -57,6 +57,9 @@ def _renderer(**kw):
     )
 
 
+BOX_FIELD = field.NeuralField((-1.0, -1.0, -1.0), (1.0, 1.0, 1.0))
+
+
 def test_rays_missing_the_box_return_background_exactly():
     params = field.init(
         jax.random.PRNGKey(0), field.FieldConfig(width=16, depth=2, density_bias=5.0)
@@ -64,7 +67,7 @@ def test_rays_missing_the_box_return_background_exactly():
     o = jnp.array([[-3.0, 2.0, 0.0], [-3.0, 0.0, 0.0]])
     d = jnp.array([[1.0, 0.0, 0.0], [1.0, 0.0, 0.0]])
     for r in (_renderer(num_samples=8), _renderer(num_samples=8, num_fine=8, rule="linear")):
-        out = render_rays(params, r, o, d, jax.random.PRNGKey(1))
+        out = render_rays(BOX_FIELD, params, r, o, d, jax.random.PRNGKey(1))
         np.testing.assert_array_equal(out.color[0], np.float32([0.2, 0.4, 0.6]))
         assert float(out.opacity[0]) == 0.0
         assert float(out.opacity[1]) > 0.5  # the dense field is seen by the hitting ray
@@ -79,14 +82,9 @@ def test_samples_stay_inside_the_box():
         seen.append(x)
         return jnp.zeros(x.shape[:-1]), jnp.zeros(x.shape)
 
-    orig = field.apply
-    field.apply = spy
-    try:
-        o = jax.random.normal(jax.random.PRNGKey(0), (64, 3)) * 3
-        d = -o / jnp.linalg.norm(o, axis=-1, keepdims=True)
-        render_rays({}, r, o, d, jax.random.PRNGKey(2))
-    finally:
-        field.apply = orig
+    o = jax.random.normal(jax.random.PRNGKey(0), (64, 3)) * 3
+    d = -o / jnp.linalg.norm(o, axis=-1, keepdims=True)
+    render_rays(spy, None, r, o, d, jax.random.PRNGKey(2))
     assert float(jnp.max(jnp.abs(seen[0]))) <= 1.0 + 1e-5
 
 
@@ -96,8 +94,8 @@ def test_render_flat_chunking_matches_direct():
     o = jnp.broadcast_to(jnp.array([0.0, 0.0, 3.0]), (37, 3))
     d = jnp.stack([jnp.linspace(-0.2, 0.2, 37), jnp.zeros(37), -jnp.ones(37)], -1)
     d = d / jnp.linalg.norm(d, axis=-1, keepdims=True)
-    a = render_flat(params, r, o, d, chunk=8)
-    b = render_rays(params, r, o, d)
+    a = render_flat(BOX_FIELD, params, r, o, d, chunk=8)
+    b = render_rays(BOX_FIELD, params, r, o, d)
     np.testing.assert_allclose(a.color, b.color, atol=1e-6)
     assert a.color.shape == (37, 3)
 

@@ -45,8 +45,7 @@ import pytest
 
 from nerfvol import quadrature as Q
 from nerfvol.rays import camera_rays
-from nerfvol.scenes import Box, GaussianBlob, Scene, Sphere, solve
-from nerfvol.scenes import primitives as P
+from nerfvol.scenes import Box, GaussianBlob, Scene, Sphere, packed_field, solve
 
 ROOT = Path(__file__).resolve().parents[1]
 NS = (32, 128, 512)
@@ -92,8 +91,7 @@ def jump_scene():
     )
 
 
-def field(params, x):
-    return P.density(params, x), P.emission(params, x)
+field = packed_field  # the exact field, parameters = the packed scene
 
 
 def ray_set(scene, n_rays=N_RAYS, seed=0):

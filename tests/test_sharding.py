@@ -18,12 +18,13 @@ SCRIPT = textwrap.dedent(
     import jax, jax.numpy as jnp, numpy as np
     from nerfvol import config as C, train as T
     from nerfvol.render import Renderer
-    from nerfvol.field import FieldConfig
+    from nerfvol.field import FieldConfig, NeuralField
 
     assert len(jax.devices()) == 4, jax.devices()
     cfg = C.apply_overrides(C.Config(), ["optim.warmup_steps=2", "optim.lr=5e-3"])
     renderer = Renderer(box_min=(-1.0,) * 3, box_max=(1.0,) * 3, background=(0.1, 0.2, 0.3), num_samples=8, num_fine=4)
     fcfg = FieldConfig(width=16, depth=2, num_freqs=2)
+    ff = NeuralField(renderer.box_min, renderer.box_max)
     key = jax.random.PRNGKey(0)
     o = jnp.broadcast_to(jnp.array([0.0, 0.0, 3.0]), (500, 3))
     d = jax.random.normal(key, (500, 3)) * 0.2 + jnp.array([0.0, 0.0, -1.0])
@@ -35,9 +36,10 @@ SCRIPT = textwrap.dedent(
         mesh = T.data_mesh(jax.devices()[:n])
         opt = T.make_optimizer(cfg.optim, 15)
         state = T.init_state(0, fcfg, opt)
-        step = T.make_step(renderer, opt, 64, mesh)
-        res = T.fit(state, step, data, 15, log_every=1, progress=False)
-        out[n] = {"loss": [h["loss"] for h in res.history],
+        step = T.make_step(ff, renderer, opt, 64, mesh)
+        log = T.Logger(1)
+        res = T.fit(state, step, data, 15, callbacks=[log], progress=False)
+        out[n] = {"loss": [h["loss"] for h in log.history],
                   "params": [np.asarray(x).ravel().tolist() for x in jax.tree_util.tree_leaves(res.state.params)]}
     # Multi-host layout (each host's share as one global array split over the mesh), run here
     # with one process: 500 rays divide by 4 devices, so no padding and the same batches.
@@ -45,11 +47,12 @@ SCRIPT = textwrap.dedent(
     sharded = T.shard_training_rays(data, mesh)
     assert len(sharded.origins.sharding.device_set) == 4
     state = T.init_state(0, fcfg, opt)
-    step = T.make_step(renderer, opt, 64, mesh, sharded_data=True)
-    res = T.fit(state, step, sharded, 15, log_every=1, progress=False)
-    out["sharded"] = {"loss": [h["loss"] for h in res.history]}
+    step = T.make_step(ff, renderer, opt, 64, mesh, sharded_data=True)
+    log = T.Logger(1)
+    res = T.fit(state, step, sharded, 15, callbacks=[log], progress=False)
+    out["sharded"] = {"loss": [h["loss"] for h in log.history]}
     try:
-        T.make_step(renderer, opt, 62, T.data_mesh())
+        T.make_step(ff, renderer, opt, 62, T.data_mesh())
         out["error"] = None
     except C.ConfigError as e:
         out["error"] = str(e)

@@ -1,6 +1,7 @@
 """Training machinery: derived defaults, determinism, resume, atomic checkpoints, NaN stop."""
 
 import dataclasses
+import types
 
 import jax
 import jax.numpy as jnp
@@ -48,15 +49,20 @@ def _data(scene=SCENE, renderer=None):
 
 
 def _setup(cfg=TINY, steps=20):
-    renderer, fcfg = T.resolve(cfg, SCENE)
-    opt = T.make_optimizer(cfg.optim, steps)
-    state = T.init_state(cfg.train.seed, fcfg, opt)
-    return (
-        renderer,
-        opt,
-        state,
-        T.make_step(renderer, opt, cfg.train.batch_rays),
-        _data(renderer=renderer),
+    """The one setup path (``train.setup``) on SCENE's training views."""
+    cfg = dataclasses.replace(cfg, train=dataclasses.replace(cfg.train, steps=steps))
+    su = T.setup(cfg, SCENE, _split())
+    return su.renderer, su.optimizer, su.state, su.step, su.data
+
+
+def _split(scene=SCENE):
+    cam = scene.rig.camera()
+    poses = scene.rig.poses("train")
+    data = _data(scene)
+    return types.SimpleNamespace(
+        camera=cam,
+        poses=poses,
+        color=np.asarray(data.colors).reshape(len(poses), cam.height, cam.width, 3),
     )
 
 
@@ -92,13 +98,15 @@ def test_missed_rays_are_dropped_from_training_data():
 
 def test_loss_falls_and_same_seed_same_result():
     _, _, state, step, data = _setup()
-    res = T.fit(state, step, data, 20, log_every=5, progress=False)
-    losses = [h["loss"] for h in res.history]
+    log = T.Logger(5)
+    res = T.fit(state, step, data, 20, callbacks=[log], progress=False)
+    losses = [h["loss"] for h in log.history]
     assert losses[-1] < losses[0]
     _, _, state2, step2, _ = _setup()
-    res2 = T.fit(state2, step2, data, 20, log_every=5, progress=False)
+    log2 = T.Logger(5)
+    res2 = T.fit(state2, step2, data, 20, callbacks=[log2], progress=False)
     assert _leaves_equal(res.state.params, res2.state.params)
-    assert [h["loss"] for h in res2.history] == losses
+    assert [h["loss"] for h in log2.history] == losses
 
 
 def test_resume_is_bit_for_bit(tmp_path):
@@ -153,10 +161,14 @@ def test_non_finite_loss_stops_with_step_and_keeps_checkpoint(tmp_path):
             poisoned,
             data,
             10,
-            checkpoint_every=2,
-            checkpoint_fn=lambda s: saved.append(
-                ckpt.save(tmp_path / f"step_{int(s.step):07d}.npz", s, {})
-            ),
+            callbacks=[
+                T.Every(
+                    2,
+                    lambda s: saved.append(
+                        ckpt.save(tmp_path / f"step_{int(s.step):07d}.npz", s, {})
+                    ),
+                )
+            ],
             progress=False,
         )
     assert [p.name for p in saved] == ["step_0000002.npz"]

@@ -2,12 +2,21 @@
 
 from nerfvol.scenes.loader import SceneError, load_scene, parse_scene, scene_files
 from nerfvol.scenes.primitives import Box, Ellipsoid, GaussianBlob, Shell, Sphere, euler_xyz
-from nerfvol.scenes.scene import GroundTruthKind, Requirements, Rig, Scene
+from nerfvol.scenes.scene import (
+    ExactField,
+    GroundTruthKind,
+    Requirements,
+    Rig,
+    Scene,
+    exact_field,
+    packed_field,
+)
 from nerfvol.scenes.solver import GroundTruth, solve
 
 __all__ = [
     "Box",
     "Ellipsoid",
+    "ExactField",
     "GaussianBlob",
     "GroundTruth",
     "GroundTruthKind",
@@ -18,7 +27,9 @@ __all__ = [
     "Shell",
     "Sphere",
     "euler_xyz",
+    "exact_field",
     "load_scene",
+    "packed_field",
     "parse_scene",
     "scene_files",
     "solve",

@@ -280,6 +280,16 @@ def emission(p: PackedScene, x: Array) -> Array:
     return jnp.where(ok, num / jnp.where(ok, total, 1.0), 0.0)
 
 
+def density_and_emission(p: PackedScene, x: Array) -> tuple[Array, Array]:
+    """``(density(p, x), emission(p, x))`` from one evaluation of the primitives."""
+    p = cast(p, x.dtype)
+    sig, col = _density_terms(p, x)
+    total = jnp.sum(sig, axis=-1)
+    num = jnp.einsum("...k,kc->...c", sig, col)
+    ok = total[..., None] > 0
+    return total, jnp.where(ok, num / jnp.where(ok, total[..., None], 1.0), 0.0)
+
+
 # ----------------------------------------------------------------------------- ray queries
 
 

@@ -139,3 +139,36 @@ class Scene:
         """Smallest and largest (peak) primitive density."""
         s = [p.sigma for p in self.primitives if p.sigma > 0]
         return (min(s), max(s)) if s else (0.0, 0.0)
+
+
+# ----------------------------------------------------------------------------- as a field
+
+
+def packed_field(params: P.PackedScene, x: Array, d: Array | None = None):
+    """The exact field as a renderer field whose parameters are a packed scene.
+
+    ``packed_field(scene.packed, x, d) -> (sigma [...], rgb [...,  3])``; the emission is
+    isotropic, so ``d`` is ignored. Passing the packed arrays as *parameters* (not closure
+    constants) lets one compiled renderer serve every scene of the same packed shapes (see
+    ``nerfvol.quadrature.pad_leading``).
+    """
+    return P.density_and_emission(params, jnp.asarray(x))
+
+
+@dataclass(frozen=True)
+class ExactField:
+    """The exact field of ``scene`` as a renderer field (``params`` is unused: pass None).
+
+    Hashable by the scene's identity, so it is a jit static argument that compiles once per
+    scene: ``render_rays(exact_field(scene), None, renderer, origins, directions)``.
+    """
+
+    scene: Scene
+
+    def __call__(self, params, x: Array, d: Array | None = None):
+        return packed_field(self.scene.packed, x, d)
+
+
+def exact_field(scene: Scene) -> ExactField:
+    """The scene's own density and emission as a field ``(params, x, d) -> (sigma, rgb)``."""
+    return ExactField(scene)
