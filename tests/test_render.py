@@ -61,9 +61,7 @@ def test_study_is_render_rays_bit_for_bit(default_scene, cfg):
         rule=cfg.rule,
         placement=Q.renderer_for(cfg, n).placement,
     )
-    direct = jax.jit(render_rays, static_argnums=(0, 2))(
-        exact_field(s), None, renderer, o, d, key
-    )
+    direct = jax.jit(render_rays, static_argnums=(0, 2))(exact_field(s), None, renderer, o, d, key)
     np.testing.assert_array_equal(np.asarray(study.color), np.asarray(direct.color))
     np.testing.assert_array_equal(np.asarray(study.opacity), np.asarray(direct.opacity))
 
