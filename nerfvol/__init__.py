@@ -1,23 +1,37 @@
 """nerfvol: emission-absorption volume rendering and NeRF training in JAX.
 
-The kernels (``composite``, the samplers, rays) are pure functions of arrays; ``nerfvol.scenes``
-holds analytic scenes and their exact solver; ``nerfvol.train`` the training machinery.
+The kernels (``composite``, the samplers, rays) are pure functions of arrays; ``nerfvol.render``
+marches any field through them; ``nerfvol.scenes`` holds analytic scenes and their exact
+solver; ``nerfvol.train`` the training machinery.
+
+The re-exports below are loaded on first use, so ``import nerfvol.devices`` (which must run
+before jax starts) does not import jax.
 """
 
-from nerfvol.composite import Composited, composite
-from nerfvol.rays import Camera, Rays, camera_rays, intersect_box, intersect_sphere
-from nerfvol.sampling import hierarchical, place_samples, stratified
+import importlib
 
-__all__ = [
-    "Camera",
-    "Composited",
-    "Rays",
-    "camera_rays",
-    "composite",
-    "hierarchical",
-    "intersect_box",
-    "intersect_sphere",
-    "place_samples",
-    "stratified",
-]
+_EXPORTS = {
+    "Camera": "nerfvol.rays",
+    "Composited": "nerfvol.composite",
+    "Rays": "nerfvol.rays",
+    "camera_rays": "nerfvol.rays",
+    "composite": "nerfvol.composite",
+    "hierarchical": "nerfvol.sampling",
+    "intersect_box": "nerfvol.rays",
+    "intersect_sphere": "nerfvol.rays",
+    "place_samples": "nerfvol.sampling",
+    "render_rays": "nerfvol.render",
+    "Renderer": "nerfvol.render",
+    "stratified": "nerfvol.sampling",
+}
+
+__all__ = sorted(_EXPORTS)
 __version__ = "0.1.0"
+
+
+def __getattr__(name):
+    if name in _EXPORTS:
+        value = getattr(importlib.import_module(_EXPORTS[name]), name)
+        globals()[name] = value
+        return value
+    raise AttributeError(f"module 'nerfvol' has no attribute {name!r}")

@@ -24,14 +24,17 @@ class CheckpointError(RuntimeError):
     """A checkpoint cannot be read or does not fit the model; the message says why."""
 
 
-def save(path: str | Path, state, config: dict) -> Path:
-    """Write ``state`` atomically: temp file in the same folder, flush + fsync, then rename."""
+def save(path: str | Path, state, config: dict, extra: dict | None = None) -> Path:
+    """Write ``state`` atomically: temp file in the same folder, flush + fsync, then rename.
+
+    ``config`` and the ``extra`` keys are stored as JSON metadata (see :func:`meta`)."""
     path = Path(path)
     path.parent.mkdir(parents=True, exist_ok=True)
     leaves = jax.tree_util.tree_leaves(jax.device_get(state))
     arrays = {f"leaf_{i:04d}": np.asarray(x) for i, x in enumerate(leaves)}
     arrays["meta"] = np.frombuffer(
-        json.dumps({"config": config, "num_leaves": len(leaves)}).encode(), np.uint8
+        json.dumps({**(extra or {}), "config": config, "num_leaves": len(leaves)}).encode(),
+        np.uint8,
     )
     tmp = path.with_name(f".{path.name}.tmp-{os.getpid()}")
     with open(tmp, "wb") as fh:
@@ -88,14 +91,15 @@ def latest(run_dir: str | Path) -> Path | None:
 class Rotation:
     """Save ``run_dir/checkpoints/step_<N>.npz`` and keep the newest ``keep`` of them."""
 
-    def __init__(self, run_dir: str | Path, config: dict, keep: int = 2):
+    def __init__(self, run_dir: str | Path, config: dict, keep: int = 2, extra: dict | None = None):
         self.dir = Path(run_dir) / "checkpoints"
         self.config = config
         self.keep = keep
+        self.extra = extra
 
     def __call__(self, state) -> Path:
         step = int(state.step)
-        path = save(self.dir / f"step_{step:09d}.npz", state, self.config)
+        path = save(self.dir / f"step_{step:09d}.npz", state, self.config, self.extra)
         older = sorted(p for p in self.dir.glob("step_*.npz") if step_of(p) < step)
         for old in older[: max(len(older) - (self.keep - 1), 0)]:
             old.unlink()

@@ -27,6 +27,7 @@ import numpy as np
 from nerfvol import checkpoint as ckpt
 from nerfvol import config as config_lib
 from nerfvol import data as data_lib
+from nerfvol import devices
 from nerfvol import field as field_lib
 from nerfvol import train as T
 from nerfvol.rays import look_at
@@ -159,8 +160,17 @@ def fit_run(su: T.Setup, run_dir: Path, *, resume: bool, progress: bool, writer:
     ``run_dir/metrics.jsonl`` and checkpointing; returns ``(FitResult, Logger, EvalSchedule)``."""
     cfg = su.cfg
     state = su.state
+    n_dev = int(su.mesh.devices.size)
     if resume:
         latest = ckpt.latest(run_dir)
+        trained_on = ckpt.meta(latest).get("mesh_devices")
+        if trained_on is not None and trained_on != n_dev:
+            raise config_lib.ConfigError(
+                f"--resume: {latest} was trained on a mesh of {trained_on} device(s), this "
+                f"process has {n_dev}; the result would not be bit-exact (the gradient "
+                f"reduction order changes). Resume with --host-devices {trained_on} (or "
+                f"NERFVOL_HOST_DEVICES={trained_on}), or start a new run"
+            )
         state, _ = ckpt.load(latest, state)
         log(f"resumed from {latest} at step {int(state.step)}")
     metrics_log = run_dir / "metrics.jsonl"
@@ -181,7 +191,7 @@ def fit_run(su: T.Setup, run_dir: Path, *, resume: bool, progress: bool, writer:
     evals = T.EvalSchedule(eval_fn, cfg.train.eval_every, cfg.train.eval_every_seconds, sink)
     callbacks = [logger]
     if writer:
-        rotation = ckpt.Rotation(run_dir, config_lib.to_dict(cfg))
+        rotation = ckpt.Rotation(run_dir, config_lib.to_dict(cfg), extra={"mesh_devices": n_dev})
         callbacks += [evals, T.Every(cfg.train.checkpoint_every, rotation)]
     result = T.fit(
         state,
@@ -226,6 +236,7 @@ def report(
         "samples_per_ray": su.renderer.samples_per_ray,
         "num_params": field_lib.num_params(result.state.params),
         "derived": derived_choices(su),
+        "devices": {**devices.describe(), "mesh_devices": int(su.mesh.devices.size)},
         "scene": scene.name,
     }
     if write_images:

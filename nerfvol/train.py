@@ -15,6 +15,7 @@ The pieces are small and pure where they can be:
 from __future__ import annotations
 
 import dataclasses
+import math
 import time
 from collections.abc import Callable
 from typing import NamedTuple
@@ -495,8 +496,12 @@ def setup(cfg: Config, scene, train_split, test_split=None, *, mesh: Mesh | None
     """
     renderer, field_cfg = resolve(cfg, scene)
     field_fn = field_lib.NeuralField(renderer.box_min, renderer.box_max)
-    mesh = mesh if mesh is not None else data_mesh()
     n_proc, proc = jax.process_count(), jax.process_index()
+    if mesh is None:
+        # One process: as many of the host's devices as divide the batch (the step's result
+        # does not depend on the count); several processes: all of them (make_step checks).
+        devs = jax.devices()
+        mesh = data_mesh(devs if n_proc > 1 else devs[: math.gcd(cfg.train.batch_rays, len(devs))])
     if n_proc > 1:
         share = slice(proc, None, n_proc)
         local = rays_from_views(

@@ -33,6 +33,11 @@ from pathlib import Path
 ROOT = Path(__file__).resolve().parents[1]
 sys.path.insert(0, str(ROOT))
 
+from nerfvol import devices  # before jax: it fixes the number of host devices
+
+devices.configure()
+ENV = devices.ENV
+
 import jax
 import jax.numpy as jnp
 
@@ -228,14 +233,19 @@ def throughput(splits, log):
     return out
 
 
-def device_scaling(counts=(1, 2, 4)):
-    res = {}
+def device_scaling(counts=(1, 2, 4, 8)):
+    """Steps/s of the default config in fresh processes: pinned to one core, each forced host
+    device count, and as shipped (``nerfvol.devices`` auto)."""
+    runs = {"pinned to one core (taskset -c 0)": (["taskset", "-c", "0"], {ENV: "1"})}
     for n in counts:
-        env = dict(
-            os.environ, XLA_FLAGS=f"--xla_force_host_platform_device_count={n}", JAX_PLATFORMS="cpu"
-        )
+        runs[f"{n} device(s)"] = ([], {"XLA_FLAGS": f"--xla_force_host_platform_device_count={n}"})
+    runs["as shipped (auto)"] = ([], {ENV: "auto"})
+    res = {}
+    for name, (prefix, extra) in runs.items():
+        env = {k: v for k, v in os.environ.items() if k not in ("XLA_FLAGS", ENV)}
+        env.update(extra, JAX_PLATFORMS="cpu")
         p = subprocess.run(
-            [sys.executable, __file__, "--_devices"],
+            [*prefix, sys.executable, __file__, "--_devices"],
             capture_output=True,
             text=True,
             env=env,
@@ -243,10 +253,11 @@ def device_scaling(counts=(1, 2, 4)):
         )
         line = [ln for ln in p.stdout.splitlines() if ln.startswith("DEVICES")]
         if p.returncode or not line:
-            raise RuntimeError(
-                f"device-scaling subprocess ({n} devices) failed:\n{p.stderr[-2000:]}"
-            )
-        res[str(n)] = json.loads(line[0][len("DEVICES") :])
+            raise RuntimeError(f"device-scaling subprocess ({name}) failed:\n{p.stderr[-2000:]}")
+        res[name] = json.loads(line[0][len("DEVICES") :])
+    pinned = res["pinned to one core (taskset -c 0)"]["steps_per_s"]
+    for r in res.values():
+        r["speedup_vs_pinned"] = r["steps_per_s"] / pinned
     return res
 
 
@@ -254,12 +265,16 @@ def _devices_child():
     cfg = C.load(ROOT / "configs/default.toml")
     scene, train_split, _ = load_data(cfg, progress=False)
     su = T.setup(_with(cfg, steps=1000), scene, train_split)
-    rate, _ = _step_rate(su.step, su.state, su.data, 15)
+    rate = max(_step_rate(su.step, su.state, su.data, 30)[0] for _ in range(3))
     sps = rate * cfg.train.batch_rays * su.renderer.samples_per_ray
-    print(
-        "DEVICES"
-        + json.dumps({"devices": len(jax.devices()), "steps_per_s": rate, "samples_per_s": sps})
-    )
+    rec = {
+        "devices": len(jax.devices()),
+        "mesh_devices": int(su.mesh.devices.size),
+        "steps_per_s": rate,
+        "samples_per_s": sps,
+        "host": devices.describe(),
+    }
+    print("DEVICES" + json.dumps(rec))
 
 
 def write_outputs(result, out_dir: Path):
@@ -307,13 +322,18 @@ def write_outputs(result, out_dir: Path):
     if ds:
         lines += [
             "",
-            "## Forced host devices (correctness and overhead; they share the same 2 cores)",
+            "## Devices and cores",
             "",
-            "| devices | steps/s | Msamples/s |",
-            "|---|---|---|",
+            "Default config, one fresh process per row (best of 3 x 30 warm steps). XLA's CPU "
+            "backend runs each fused loop on one thread, so one device keeps about one core "
+            "busy; several host devices split the data-parallel step across the cores.",
+            "",
+            "| how it ran | devices | steps/s | Msamples/s | x pinned |",
+            "|---|---|---|---|---|",
         ]
         lines += [
-            f"| {k} | {v['steps_per_s']:.2f} | {v['samples_per_s'] / 1e6:.2f} |"
+            f"| {k} | {v['mesh_devices']} | {v['steps_per_s']:.2f} | "
+            f"{v['samples_per_s'] / 1e6:.2f} | {v['speedup_vs_pinned']:.2f} |"
             for k, v in ds.items()
         ]
     (out_dir / "training.md").write_text("\n".join(lines) + "\n")
@@ -357,6 +377,8 @@ def main():
     names = args.only or (QUICK if args.quick else list(CONFIGS))
     result = {
         "machine": f"{platform.machine()} CPU, {os.cpu_count()} cores, jax {jax.__version__}, {jax.devices()[0].platform}",
+        "cores": os.cpu_count(),
+        "host_devices": devices.describe(),
         "quick": args.quick,
         "budget_s": budget,
         "configs": {n: train_curve(n, CONFIGS[n], budget, splits, print) for n in names},

@@ -40,6 +40,13 @@ def main(argv=None) -> int:
         help="run folder (default: train.out_dir / train.name, or the config file's name)",
     )
     parser.add_argument("--no-progress", action="store_true", help="no progress bars")
+    parser.add_argument(
+        "--host-devices",
+        default=None,
+        metavar="N|auto",
+        help="XLA host devices to split the CPU into (default: $NERFVOL_HOST_DEVICES or auto, "
+        "2 per usable core; 1 turns it off; an explicit XLA_FLAGS device count wins)",
+    )
     dist = parser.add_argument_group(
         "multi-host (all three, or the JAX_COORDINATOR_ADDRESS, JAX_NUM_PROCESSES, JAX_PROCESS_ID environment variables)"
     )
@@ -49,6 +56,14 @@ def main(argv=None) -> int:
     dist.add_argument("--num-processes", type=int, default=os.environ.get("JAX_NUM_PROCESSES"))
     dist.add_argument("--process-id", type=int, default=os.environ.get("JAX_PROCESS_ID"))
     args = parser.parse_args(argv)
+
+    from nerfvol import devices  # before jax starts: it fixes the device count
+
+    try:
+        devices.configure(args.host_devices)
+    except (ValueError, RuntimeError) as e:
+        print(f"error: {e}", file=sys.stderr)
+        return 2
 
     if args.coordinator or args.num_processes or args.process_id is not None:
         if not (args.coordinator and args.num_processes and args.process_id is not None):

@@ -1,0 +1,106 @@
+"""Use every CPU core: split the host into several XLA devices before jax starts.
+
+XLA's CPU backend runs each fused elementwise loop of a program on one thread; only a few
+ops (large dots, sorts) use its intra-op thread pool. A training step at 1024 rays x 32
+samples is a chain of such fusions, so one device keeps about one core busy however many
+the machine has. The training step is data parallel over a ``jax.sharding.Mesh`` whose
+result does not depend on the device count (same batch, same keys; only the order of the
+gradient reduction changes), so the fix is to give XLA several host devices: each runs its
+share of the batch on its own thread.
+
+This module does only that, and must run **before jax is imported** (the device count is
+fixed when XLA starts):
+
+- :func:`configure` sets ``--xla_force_host_platform_device_count`` in ``XLA_FLAGS`` to
+  :func:`choose` ``(cores)`` unless the user has set that flag already (their choice wins)
+  or turned it off with ``NERFVOL_HOST_DEVICES=1`` (any integer N forces N devices; ``auto``
+  or unset chooses);
+- :func:`describe` reports what was decided (devices, cores, flags, who chose), for
+  ``metrics.json``.
+
+It imports nothing from jax (by design) and is called by the CPU entry points:
+``scripts/train.py`` and the bench scripts. A library user who imports nerfvol into their
+own program keeps full control: nothing happens unless they call :func:`configure`.
+"""
+
+from __future__ import annotations
+
+import os
+import re
+import sys
+
+ENV = "NERFVOL_HOST_DEVICES"
+FLAG = "--xla_force_host_platform_device_count"
+DEVICES_PER_CORE = 2  # measured: see benchmarks/training.md, "Devices and cores"
+
+_decision: dict = {}
+
+
+def usable_cores() -> int:
+    """Cores this process may run on (its affinity mask, e.g. under ``taskset``)."""
+    try:
+        return len(os.sched_getaffinity(0))
+    except AttributeError:  # not on Linux
+        return os.cpu_count() or 1
+
+
+def choose(cores: int) -> int:
+    """Host devices for ``cores`` usable cores: ``DEVICES_PER_CORE`` per core (a single core
+    gets 1: several devices on one core only add overhead)."""
+    return 1 if cores <= 1 else DEVICES_PER_CORE * cores
+
+
+def _flag_value(flags: str) -> int | None:
+    m = re.search(rf"{FLAG}=(\d+)", flags)
+    return int(m.group(1)) if m else None
+
+
+def configure(requested: str | int | None = None) -> dict:
+    """Choose the number of host devices and put it into ``XLA_FLAGS`` (before jax starts).
+
+    ``requested``: an int, ``"auto"``, or None (read ``NERFVOL_HOST_DEVICES``; default auto).
+    Returns :func:`describe`'s record. Raises RuntimeError if jax is already imported and the
+    request would change its device count (too late to take effect).
+    """
+    requested = os.environ.get(ENV, "auto") if requested is None else requested
+    flags = os.environ.get("XLA_FLAGS", "")
+    cores = usable_cores()
+    user = _flag_value(flags)
+    if user is not None:
+        n, source = user, f"XLA_FLAGS ({FLAG}={user}) set by the user"
+    elif str(requested).strip().lower() == "auto":
+        n, source = choose(cores), f"auto: {DEVICES_PER_CORE} per usable core"
+    else:
+        try:
+            n = int(requested)
+        except ValueError:
+            raise ValueError(
+                f"{ENV} must be 'auto' or a positive integer, got {requested!r}"
+            ) from None
+        if n < 1:
+            raise ValueError(f"{ENV} must be 'auto' or a positive integer, got {n}")
+        source = f"{ENV}={n}"
+    if user is None and n > 1:
+        if "jax" in sys.modules:
+            raise RuntimeError(
+                "nerfvol.devices.configure must run before jax is imported (XLA fixes the "
+                "number of host devices when it starts)"
+            )
+        os.environ["XLA_FLAGS"] = f"{flags} {FLAG}={n}".strip()
+    _decision.clear()
+    _decision.update(host_devices=n, usable_cores=cores, source=source)
+    return describe()
+
+
+def describe() -> dict:
+    """What :func:`configure` decided plus the live ``XLA_FLAGS`` and jax's device count
+    (if jax is running): a record for ``metrics.json``."""
+    out = dict(_decision) if _decision else {"source": "not configured (library default)"}
+    out["usable_cores"] = usable_cores()
+    out["xla_flags"] = os.environ.get("XLA_FLAGS", "")
+    if "jax" in sys.modules:
+        import jax
+
+        out["jax_devices"] = len(jax.devices())
+        out["platform"] = jax.devices()[0].platform
+    return out

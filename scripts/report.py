@@ -1,0 +1,204 @@
+"""Write the README's tables from the committed benchmark json (every figure has a source).
+
+    python scripts/report.py           # rewrite the generated blocks of README.md in place
+    python scripts/report.py --check   # exit 1 if a block disagrees with its json (CI runs it
+                                       # through tests/test_readme.py)
+
+A generated block in README.md looks like::
+
+    <!-- table: training -->
+    ...markdown written by TABLES["training"]...
+    <!-- /table -->
+
+and names the json it came from in its last line. Text outside the blocks is hand-written;
+figures inside them are not.
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import re
+import sys
+from pathlib import Path
+
+ROOT = Path(__file__).resolve().parents[1]
+BENCH = ROOT / "benchmarks"
+README = ROOT / "README.md"
+BLOCK = re.compile(r"(<!-- table: (?P<name>[\w-]+) -->\n)(?P<body>.*?)(<!-- /table -->)", re.S)
+
+
+def _load(name: str) -> dict:
+    return json.loads((BENCH / name).read_text())
+
+
+def _s(x, fmt="{:.0f} s"):
+    return "—" if x is None else fmt.format(x)
+
+
+def _src(*files) -> str:
+    return "Source: " + ", ".join(f"[`benchmarks/{f}`](benchmarks/{f})" for f in files) + "."
+
+
+def _table(header, rows) -> list[str]:
+    out = ["| " + " | ".join(header) + " |", "|" + "---|" * len(header)]
+    out += ["| " + " | ".join(str(c) for c in r) + " |" for r in rows]
+    return out
+
+
+# ----------------------------------------------------------------------------- tables
+
+
+def main_job() -> str:
+    m = _load("main_job.json")
+    ttp = m["time_to_psnr"]
+    rows = [
+        [
+            f"{m['test_psnr']:.2f} dB",
+            f"{m['test_ssim']:.3f}",
+            f"{m['depth_rmse']:.3f}",
+            f"{m['opacity_rmse']:.3f}",
+            m["steps"],
+            _s(m["train_seconds"]),
+            _s(ttp.get("30")),
+            _s(m["wall_seconds"]),
+            f"{m['devices']['mesh_devices']} on {m['devices']['usable_cores']} cores",
+        ]
+    ]
+    head = [
+        "test PSNR",
+        "SSIM",
+        "depth RMSE",
+        "opacity RMSE",
+        "steps",
+        "training time",
+        "time to 30 dB",
+        "wall time",
+        "host devices",
+    ]
+    return "\n".join(_table(head, rows) + ["", _src("main_job.json")])
+
+
+def training() -> str:
+    t = _load("training.json")
+    rows = []
+    for name, r in t["configs"].items():
+        tt = r["time_to_psnr"]
+        at = r.get("psnr_at_s", {})
+        rows.append(
+            [
+                name,
+                r["samples_per_ray"],
+                f"{r['steps_per_s']:.1f}",
+                _s(tt.get("25")),
+                _s(tt.get("30")),
+                _s(tt.get("35")),
+                _s(at.get("60"), "{:.2f}"),
+                f"{r['final_psnr']:.2f}",
+            ]
+        )
+    head = [
+        "configuration",
+        "samples/ray",
+        "steps/s",
+        "to 25 dB",
+        "to 30 dB",
+        "to 35 dB",
+        "PSNR at 60 s",
+        f"PSNR after {t['budget_s']:.0f} s",
+    ]
+    note = (
+        f"{t['cores']} cores, {t['host_devices']['host_devices']} host devices; "
+        f"{t['budget_s']:.0f} s budget per configuration."
+    )
+    return "\n".join(_table(head, rows) + ["", note + " " + _src("training.json")])
+
+
+def devices() -> str:
+    t = _load("training.json")
+    rows = [
+        [
+            k,
+            v["mesh_devices"],
+            f"{v['steps_per_s']:.2f}",
+            f"{v['speedup_vs_pinned']:.2f}x",
+        ]
+        for k, v in t["devices"].items()
+    ]
+    head = ["how it ran (default config)", "devices", "steps/s", "vs pinned to one core"]
+    return "\n".join(_table(head, rows) + ["", f"{t['cores']} cores. " + _src("training.json")])
+
+
+def throughput() -> str:
+    tp = _load("training.json")["throughput"]
+    rows = [
+        ["training step (MLP work)", f"{tp['step_gflops']:.1f}", "1.00"],
+        [
+            "baseline: the same narrow dense layers alone",
+            f"{tp['baseline_same_shape_dense_gflops']:.1f}",
+            f"{tp['fraction_of_same_shape_baseline']:.2f}",
+        ],
+        [
+            "ceiling: one large matmul (the machine's FLOP rate)",
+            f"{tp['ceiling_large_matmul_gflops']:.1f}",
+            f"{tp['fraction_of_matmul_ceiling']:.2f}",
+        ],
+    ]
+    head = ["what", "GFLOP/s", "step as a fraction of it"]
+    return "\n".join(_table(head, rows) + ["", _src("training.json")])
+
+
+def quadrature_slopes() -> str:
+    q = _load("quadrature.json")
+    scenes = list(q["scenes"])
+    cnames = list(q["scenes"][scenes[0]]["configs"])
+    rows = []
+    for c in cnames:
+        sl = [q["scenes"][s]["configs"][c]["slopes"]["color_rmse"] for s in scenes]
+        rows.append([c] + [f"{x:+.2f}" for x in sl])
+    return "\n".join(_table(["config"] + scenes, rows) + ["", _src("quadrature.json")])
+
+
+TABLES = {
+    "main-job": main_job,
+    "training": training,
+    "devices": devices,
+    "throughput": throughput,
+    "quadrature-slopes": quadrature_slopes,
+}
+
+
+def render(text: str) -> tuple[str, list[str]]:
+    """``text`` with every generated block rewritten; also the names of blocks that changed."""
+    changed = []
+
+    def sub(m):
+        name = m.group("name")
+        if name not in TABLES:
+            raise KeyError(f"README block 'table: {name}' has no generator (known: {list(TABLES)})")
+        body = TABLES[name]().rstrip("\n") + "\n"
+        if body != m.group("body"):
+            changed.append(name)
+        return m.group(1) + body + m.group(4)
+
+    return BLOCK.sub(sub, text), changed
+
+
+def main(argv=None) -> int:
+    ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawTextHelpFormatter)
+    ap.add_argument("--check", action="store_true", help="only check; exit 1 on a difference")
+    args = ap.parse_args(argv)
+    text = README.read_text()
+    new, changed = render(text)
+    if args.check:
+        if changed:
+            print(f"README blocks out of date with their json: {changed}", file=sys.stderr)
+            return 1
+        return 0
+    README.write_text(new)
+    print(f"rewrote {len(changed)} block(s): {changed}")
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())
