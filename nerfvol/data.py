@@ -101,10 +101,11 @@ def render_views(scene, camera: Camera, poses, progress=None):
     """Exact ground truth of views ``poses [N, 4, 4]``: a ``GroundTruth`` with ``[N, H, W]``
     leading shape (float64). ``progress``: optional callable ``(n_views_done)``."""
     from nerfvol.scenes import solve
-    from nerfvol.scenes.solver import CHUNK
+    from nerfvol.scenes.solver import CHUNK, solver_threads
 
     poses = np.asarray(poses, dtype=np.float64)
-    per_batch = max(1, CHUNK // (camera.width * camera.height))
+    # The solver runs one chunk per core in parallel: hand it enough rays for all of them.
+    per_batch = max(1, CHUNK * solver_threads() // (camera.width * camera.height))
     parts = []
     for start in range(0, len(poses), per_batch):
         batch = poses[start : start + per_batch]

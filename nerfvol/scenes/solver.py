@@ -403,10 +403,18 @@ def _chunks(n: int):
         yield slice(start, min(n, start + CHUNK))
 
 
+def solver_threads() -> int:
+    """Threads ``solve`` runs its chunks on: one per core this process may use."""
+    try:
+        return len(os.sched_getaffinity(0))
+    except AttributeError:
+        return os.cpu_count() or 1
+
+
 def _run_parallel(work, items) -> None:
     """Run ``work(item)`` for all items on one thread per core (XLA releases the GIL; each
     thread enters ``enable_x64`` itself, the flag being thread-local)."""
-    workers = min(len(items), os.cpu_count() or 1)
+    workers = min(len(items), solver_threads())
     if workers <= 1:
         for item in items:
             work(item)
