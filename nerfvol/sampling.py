@@ -26,6 +26,7 @@ import functools
 
 import jax
 import jax.numpy as jnp
+import numpy as np
 
 Array = jax.Array
 
@@ -65,7 +66,15 @@ def place_samples(key, t: Array, placement: str | None = None) -> Array:
     return jnp.clip(lo + (hi - lo) * u, lo, hi)
 
 
-@functools.partial(jax.jit, static_argnames=("n", "spacing", "placement"))
+DISPARITY_NEAR_FRACTION = 1e-3
+"""Under ``jit``, disparity spacing uses ``max(near, DISPARITY_NEAR_FRACTION * far)`` as the
+near end of its fencepost grid (see ``stratified``)."""
+
+
+def _is_concrete(x) -> bool:
+    return not isinstance(x, jax.core.Tracer)
+
+
 def stratified(
     key,
     near: Array,
@@ -78,17 +87,42 @@ def stratified(
     """``n`` equal intervals between per-ray ``near`` and ``far`` (both ``[...]``).
 
     Returns ``(t [..., n + 1], s [..., n])``. With ``spacing="disparity"`` the fenceposts are
-    uniform in ``1 / t`` (needs ``near > 0``), which spends samples near the camera.
-    No gradient flows through the returned positions.
+    uniform in ``1 / t``, which spends samples near the camera. No gradient flows through the
+    returned positions.
+
+    Disparity spacing needs ``0 < near <= far``: called with concrete arrays, ``near <= 0`` (what
+    ``intersect_box`` returns for a camera inside the box) or ``far <= 0`` is a ``ValueError``.
+    Under ``jit`` the values are unknown, so the meaning is defined instead, never NaN: the
+    disparity grid runs from ``near' = max(near, DISPARITY_NEAR_FRACTION * far)`` (1e-3 of far)
+    to ``far``, and the first fencepost stays pinned at ``near`` (so ``[near, far]`` is still
+    covered; for ``near = 0`` the first interval is ``[0, near']``). A ray whose ``far`` is not
+    positive (or not finite) gets depth spacing.
 
     >>> t, s = stratified(None, jnp.array(2.0), jnp.array(6.0), 2)
     >>> t, s
     (Array([2., 4., 6.], dtype=float32), Array([3., 5.], dtype=float32))
     """
-    if not isinstance(n, int) or n < 1:
+    if not isinstance(n, int) or isinstance(n, bool) or n < 1:
         raise ValueError(f"n must be a positive int, got {n!r}")
     if spacing not in SPACINGS:
         raise ValueError(f"unknown spacing {spacing!r}; allowed: {', '.join(SPACINGS)}")
+    if spacing == "disparity" and _is_concrete(near) and _is_concrete(far):
+        bad_near = ~(np.asarray(near) > 0)
+        bad_far = ~(np.asarray(far) > 0)
+        if np.any(bad_near) or np.any(bad_far):
+            which, bad = ("near", bad_near) if np.any(bad_near) else ("far", bad_far)
+            vals = np.broadcast_to(np.asarray(near if which == "near" else far), bad.shape)
+            first = float(vals[bad].reshape(-1)[0])
+            raise ValueError(
+                f"stratified(spacing='disparity') needs near > 0 and far > 0 (fenceposts are "
+                f"uniform in 1/t); got {which} = {first!r}. Use spacing='depth' for rays "
+                "that start at 0 (e.g. a camera inside the box), or a positive near"
+            )
+    return _stratified(key, near, far, n, spacing=spacing, placement=placement)
+
+
+@functools.partial(jax.jit, static_argnames=("n", "spacing", "placement"))
+def _stratified(key, near, far, n, *, spacing, placement):
     near = jax.lax.stop_gradient(jnp.asarray(near))
     far = jax.lax.stop_gradient(jnp.asarray(far, dtype=near.dtype))
     if near.shape != far.shape:
@@ -96,11 +130,15 @@ def stratified(
     if not jnp.issubdtype(near.dtype, jnp.floating):
         near, far = near.astype(jnp.float32), far.astype(jnp.float32)
     u = jnp.broadcast_to(jnp.linspace(0.0, 1.0, n + 1, dtype=near.dtype), near.shape + (n + 1,))
-    if spacing == "depth":
-        t = near[..., None] + (far - near)[..., None] * u
-    else:
-        inv_near, inv_far = 1.0 / near, 1.0 / far
-        t = 1.0 / (inv_near[..., None] + (inv_far - inv_near)[..., None] * u)
+    t = near[..., None] + (far - near)[..., None] * u
+    if spacing == "disparity":
+        ok = (far > 0) & jnp.isfinite(far)
+        # Guard the arguments, not only the result: 1 / 0 must not be evaluated on any path.
+        far_d = jnp.where(ok, far, 1.0)
+        near_d = jnp.where(ok, jnp.maximum(near, DISPARITY_NEAR_FRACTION * far_d), 0.5)
+        inv_near, inv_far = 1.0 / near_d, 1.0 / far_d
+        t_d = 1.0 / (inv_near[..., None] + (inv_far - inv_near)[..., None] * u)
+        t = jnp.where(ok[..., None], t_d, t)
         t = jax.lax.cummax(t, axis=t.ndim - 1)  # rounding can break monotonicity of 1/x
     # Pin the ends exactly so that consecutive passes share bounds.
     t = t.at[..., 0].set(near).at[..., -1].set(far)
@@ -111,12 +149,23 @@ def stratified(
 def _bin_probabilities(t: Array, weights: Array) -> Array:
     """Unnormalised bin probabilities with the degenerate cases made explicit.
 
-    Bins of zero width get probability 0 (a sample there would add nothing). If no weight is
-    left, fall back to a PDF uniform in length; if the ray has zero length, uniform over bins.
+    - Bins of zero width get probability 0 (a sample there would add nothing).
+    - Negative and NaN weights count as 0.
+    - ``+inf`` weights: if any bin of positive width on a ray has weight ``+inf``, those bins
+      share the whole mass equally and every finite bin gets 0 (the limit of one weight
+      growing without bound; equal shares because inf / inf has no better answer).
+    - Finite weights are divided by their maximum first, so that a sum of huge weights
+      (e.g. 3 x 3e38 in float32) cannot overflow to inf.
+    - If no weight is left, fall back to a PDF uniform in length; if the ray has zero
+      length, uniform over bins.
     """
     delta = t[..., 1:] - t[..., :-1]
-    w = jnp.where(delta > 0, jnp.maximum(weights, 0.0), 0.0)
-    w = jnp.where(jnp.isfinite(w), w, 0.0)
+    wide = delta > 0
+    is_inf = wide & jnp.isposinf(weights)
+    w = jnp.where(wide & jnp.isfinite(weights), jnp.maximum(weights, 0.0), 0.0)
+    w_max = jnp.max(w, axis=-1, keepdims=True)
+    w = w / jnp.where(w_max > 0, w_max, 1.0)
+    w = jnp.where(jnp.any(is_inf, axis=-1, keepdims=True), is_inf.astype(w.dtype), w)
     total_w = jnp.sum(w, axis=-1, keepdims=True)
     uniform_len = jnp.maximum(delta, 0.0)
     total_len = jnp.sum(uniform_len, axis=-1, keepdims=True)
@@ -178,7 +227,8 @@ def hierarchical(
 
     Returns ``(t_fine, s_fine)``; ``s`` is placed inside the returned intervals by
     ``placement`` (see ``place_samples``). Degenerate PDFs are handled explicitly: all-zero
-    weights give intervals uniform in length; zero-width bins are never chosen. No gradient
+    weights give intervals uniform in length; zero-width bins are never chosen; ``+inf`` weights
+    share the mass equally (see ``_bin_probabilities``). No gradient
     flows through the returned positions (nor into ``weights``).
     """
     t = jax.lax.stop_gradient(jnp.asarray(t))

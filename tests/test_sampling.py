@@ -160,12 +160,104 @@ def test_hierarchical_shape_error_names_shapes():
         hierarchical(None, jnp.zeros((3, 9)), jnp.zeros((3, 7)), 4)
 
 
+def _numpy_inverse_cdf(t, w, u):
+    """float64 numpy reference: positions with CDF value u of the PDF with bin masses w."""
+    t = np.asarray(t, np.float64)
+    c = np.concatenate([[0.0], np.cumsum(np.asarray(w, np.float64))])
+    c /= c[-1]
+    return np.interp(np.asarray(u, np.float64), c, t)
+
+
 def test_hierarchical_jit_vmap():
-    t = jnp.broadcast_to(jnp.linspace(0.0, 1.0, 9), (4, 9))
-    w = jnp.ones((4, 8))
-    a = jax.jit(lambda k: hierarchical(k, t, w, 8, merge=True))(jax.random.PRNGKey(0))
-    b = hierarchical(jax.random.PRNGKey(0), t, w, 8, merge=True)
-    np.testing.assert_allclose(a[0], b[0], atol=1e-6)
+    """jit(vmap(hierarchical)) over rays == a Python loop over rays, each ray on its own."""
+    n_rays, n_c, n = 5, 8, 12
+    kt, kw = jax.random.split(jax.random.PRNGKey(11))
+    # Every ray has its own fenceposts and its own (very different) weights, so a vmap that
+    # mixed rays, or broadcast one ray's values to all, would be caught.
+    near = 1.0 + jnp.arange(n_rays, dtype=jnp.float32)
+    t, _ = stratified(kt, near, near + 2.0, n_c)
+    w = jax.random.uniform(kw, (n_rays, n_c)) ** 6
+    keys = jax.random.split(jax.random.PRNGKey(0), n_rays)
+
+    batched = jax.jit(jax.vmap(lambda k, tt, ww: hierarchical(k, tt, ww, n, merge=True)))
+    tf, s = batched(keys, t, w)
+    assert tf.shape == (n_rays, n_c + n + 2) and s.shape == (n_rays, n_c + n + 1)
+    for i in range(n_rays):
+        tf_i, s_i = hierarchical(keys[i], t[i], w[i], n, merge=True)
+        np.testing.assert_allclose(tf[i], tf_i, rtol=1e-6)
+        np.testing.assert_allclose(s[i], s_i, rtol=1e-6)
+    assert len({round(float(x), 4) for x in tf[:, 3]}) == n_rays  # rays really differ
+
+    # Deterministic fine fenceposts under jit(vmap): the inverse CDF of evenly spaced u,
+    # against a float64 numpy inverse CDF ray by ray (a reference that shares no code).
+    tf0, _ = jax.jit(jax.vmap(lambda tt, ww: hierarchical(None, tt, ww, n)))(t, w)
+    u = np.linspace(0.0, 1.0, n + 1)
+    for i in range(n_rays):
+        ref = _numpy_inverse_cdf(t[i], w[i], u)
+        np.testing.assert_allclose(tf0[i], ref, rtol=2e-5, atol=2e-5)
+
+
+def test_hierarchical_infinite_weights_share_the_mass():
+    t = jnp.linspace(0.0, 4.0, 5)
+    w = jnp.array([1.0, jnp.inf, 5.0, jnp.inf])
+    tf, s = hierarchical(None, t, w, 64)
+    x = np.asarray(tf)
+    assert np.all(np.isfinite(x)) and np.all(np.isfinite(np.asarray(s)))
+    # All mass on bins 1 and 3, half each; none on the finite bins 0 and 2.
+    assert np.all(((x >= 1.0) & (x <= 2.0)) | ((x >= 3.0) & (x <= 4.0)))
+    assert abs(np.mean(x <= 2.0) - 0.5) <= 1.0 / 64
+    np.testing.assert_allclose(weights_to_cdf(t, w), [0.0, 0.0, 0.5, 0.5, 1.0])
+    # -inf and NaN count as 0; an inf on a zero-width bin is never chosen.
+    t2 = jnp.array([0.0, 1.0, 1.0, 2.0])
+    cdf = weights_to_cdf(t2, jnp.array([jnp.nan, jnp.inf, -jnp.inf]))
+    np.testing.assert_allclose(cdf, [0.0, 0.5, 0.5, 1.0])  # no weight left: uniform in length
+
+
+def test_hierarchical_huge_finite_weights_do_not_overflow():
+    t = jnp.linspace(0.0, 3.0, 4)
+    big = float(jnp.finfo(jnp.float32).max)
+    cdf = weights_to_cdf(t, jnp.array([big, big, big]))  # the sum alone would be inf
+    np.testing.assert_allclose(cdf, [0.0, 1 / 3, 2 / 3, 1.0], rtol=1e-6)
+    tf, _ = hierarchical(jax.random.PRNGKey(0), t, jnp.array([big, 0.0, big]), 16)
+    assert bool(jnp.all(jnp.isfinite(tf)))
+
+
+def test_stratified_disparity_rejects_nonpositive_near_eagerly():
+    with pytest.raises(ValueError, match=r"near > 0.*near = 0\.0"):
+        stratified(None, jnp.array([1.0, 0.0]), jnp.array([4.0, 4.0]), 8, spacing="disparity")
+    with pytest.raises(ValueError, match="far = -1.0"):
+        stratified(None, jnp.array(1.0), jnp.array(-1.0), 8, spacing="disparity")
+    # Depth spacing is defined for near = 0.
+    t, _ = stratified(None, jnp.array(0.0), jnp.array(4.0), 4)
+    np.testing.assert_allclose(t, [0.0, 1.0, 2.0, 3.0, 4.0])
+
+
+@pytest.mark.parametrize("dtype", [jnp.float32, jnp.float64])
+def test_stratified_disparity_near_zero_under_jit_is_finite_and_documented(dtype):
+    from nerfvol.sampling import DISPARITY_NEAR_FRACTION
+
+    with jax.enable_x64(dtype == jnp.float64):
+        near = jnp.array([0.0, 1.0, -2.0, 0.0], dtype)
+        far = jnp.array([4.0, 4.0, 4.0, 0.0], dtype)
+        n = 8
+        f = jax.jit(lambda a, b: stratified(None, a, b, n, spacing="disparity"))
+        t, s = f(near, far)
+        assert t.dtype == dtype
+        assert bool(jnp.all(jnp.isfinite(t))) and bool(jnp.all(jnp.isfinite(s)))
+        assert bool(jnp.all(jnp.diff(t, axis=-1) >= 0))
+        np.testing.assert_array_equal(t[:, 0], near)  # first fencepost pinned at near
+        np.testing.assert_array_equal(t[:, -1], far)
+        # near <= 0: the grid is uniform in 1/t from DISPARITY_NEAR_FRACTION * far to far.
+        lo = DISPARITY_NEAR_FRACTION * 4.0
+        ref = 1.0 / np.linspace(1.0 / lo, 1.0 / 4.0, n + 1)
+        for row in (0, 2):
+            np.testing.assert_allclose(t[row, 1:], ref[1:], rtol=1e-5)
+        # A positive near is untouched by the rule: same as the eager call.
+        np.testing.assert_allclose(
+            t[1], stratified(None, near[1], far[1], n, spacing="disparity")[0]
+        )
+        # far <= 0 cannot be spaced in disparity: depth spacing (here a zero-length ray).
+        np.testing.assert_array_equal(t[3], 0.0)
 
 
 def test_cdf_ends_exactly_at_one_for_awkward_totals():
