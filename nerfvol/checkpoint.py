@@ -2,7 +2,10 @@
 
 - ``save`` writes atomically (temporary file in the same folder, flush, fsync, rename, fsync of
   the folder): a crash or a full disk in the middle of a save leaves the previous checkpoint
-  loadable, and no reader ever sees a half-written file under a checkpoint's name;
+  loadable, and no reader ever sees a half-written file under a checkpoint's name; a write
+  that fails (``ENOSPC``, read-only folder, ...) is a ``CheckpointError`` naming the file and
+  the cause, with the temporary file removed (a process killed mid-write can leave a
+  ``.step_<N>.npz.tmp-<pid>`` file, which no reader ever opens);
 - ``load`` restores into the pytree structure (and dtypes) of a template state and refuses a
   checkpoint whose shapes do not match;
 - ``Rotation`` is the run folder's policy: ``checkpoints/step_<N>.npz``, the newest ``keep``
@@ -11,6 +14,7 @@
 
 from __future__ import annotations
 
+import errno
 import json
 import os
 from pathlib import Path
@@ -24,21 +28,40 @@ class CheckpointError(RuntimeError):
     """A checkpoint cannot be read or does not fit the model; the message says why."""
 
 
+def _os_error(e: OSError) -> str:
+    name = errno.errorcode.get(e.errno, "") if e.errno else ""
+    return f"{e.strerror or e}" + (f" ({name})" if name else "")
+
+
 def save(path: str | Path, state, config: dict) -> Path:
-    """Write ``state`` atomically: temp file in the same folder, flush + fsync, then rename."""
+    """Write ``state`` atomically: temp file in the same folder, flush + fsync, then rename.
+
+    Any ``OSError`` while writing (disk full ``ENOSPC``, quota, read-only or missing folder)
+    raises ``CheckpointError`` naming the file and the cause; the temporary file is removed
+    and nothing under ``path`` (nor any other checkpoint) has changed.
+    """
     path = Path(path)
-    path.parent.mkdir(parents=True, exist_ok=True)
     leaves = jax.tree_util.tree_leaves(jax.device_get(state))
     arrays = {f"leaf_{i:04d}": np.asarray(x) for i, x in enumerate(leaves)}
     arrays["meta"] = np.frombuffer(
         json.dumps({"config": config, "num_leaves": len(leaves)}).encode(), np.uint8
     )
     tmp = path.with_name(f".{path.name}.tmp-{os.getpid()}")
-    with open(tmp, "wb") as fh:
-        np.savez(fh, **arrays)
-        fh.flush()
-        os.fsync(fh.fileno())
-    os.replace(tmp, path)
+    try:
+        path.parent.mkdir(parents=True, exist_ok=True)
+        with open(tmp, "wb") as fh:
+            np.savez(fh, **arrays)
+            fh.flush()
+            os.fsync(fh.fileno())
+        os.replace(tmp, path)
+    except OSError as e:
+        try:
+            tmp.unlink(missing_ok=True)
+        except OSError:
+            pass
+        raise CheckpointError(
+            f"cannot write checkpoint {path}: {_os_error(e)}; existing checkpoints are unchanged"
+        ) from e
     try:  # make the rename itself durable
         dir_fd = os.open(path.parent, os.O_RDONLY)
         os.fsync(dir_fd)
@@ -95,7 +118,12 @@ class Rotation:
 
     def __call__(self, state) -> Path:
         step = int(state.step)
-        path = save(self.dir / f"step_{step:09d}.npz", state, self.config)
+        try:
+            path = save(self.dir / f"step_{step:09d}.npz", state, self.config)
+        except CheckpointError as e:
+            prev = latest(self.dir.parent)
+            kept = f"the previous checkpoint {prev} is intact" if prev else "no earlier checkpoint"
+            raise CheckpointError(f"{e} ({kept})") from e.__cause__
         older = sorted(p for p in self.dir.glob("step_*.npz") if step_of(p) < step)
         for old in older[: max(len(older) - (self.keep - 1), 0)]:
             old.unlink()

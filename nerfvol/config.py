@@ -110,6 +110,12 @@ def _closest(name: str, options) -> str:
     return f"; did you mean {' or '.join(repr(c) for c in close)}?" if close else ""
 
 
+def _short(value) -> str:
+    """``repr(value)`` cut to a readable length (a bad value can be huge)."""
+    r = repr(value)
+    return r if len(r) <= 80 else r[:77] + "..."
+
+
 def _check_value(where: str, f: dataclasses.Field, value):
     default = f.default
     choices, rng = f.metadata.get("choices"), f.metadata.get("range")
@@ -127,10 +133,12 @@ def _check_value(where: str, f: dataclasses.Field, value):
         if isinstance(value, float) and value.is_integer():
             value = int(value)
         if not isinstance(value, int) or isinstance(value, bool):
-            raise ConfigError(f"{where}: expected an integer, got {value!r}")
+            raise ConfigError(f"{where}: expected an integer, got {_short(value)}")
     elif isinstance(default, float):
         if not isinstance(value, int | float) or isinstance(value, bool):
-            raise ConfigError(f"{where}: expected a number, got {value!r}")
+            raise ConfigError(f"{where}: expected a number, got {_short(value)}")
+        if isinstance(value, int) and abs(value) >= 2**1000:  # TOML ints are unbounded here
+            raise ConfigError(f"{where}: {_short(value)} is too large for a float")
         value = float(value)
         if value != value:
             raise ConfigError(f"{where}: NaN is not allowed")
@@ -138,7 +146,7 @@ def _check_value(where: str, f: dataclasses.Field, value):
         raise ConfigError(f"{where}: expected a string, got {value!r}")
     if rng is not None and not (rng[0] <= value <= rng[1]):
         raise ConfigError(
-            f"{where}: {value!r} is out of range; allowed: {rng[0]} <= value <= {rng[1]}"
+            f"{where}: {_short(value)} is out of range; allowed: {rng[0]} <= value <= {rng[1]}"
         )
     return value
 
@@ -177,7 +185,11 @@ def load(path: str | Path, overrides: list[str] | tuple[str, ...] = ()) -> Confi
     if not path.is_file():
         raise ConfigError(f"config file not found: {path}")
     try:
-        data = tomllib.loads(path.read_text())
+        data = tomllib.loads(path.read_bytes().decode("utf-8"))
+    except OSError as e:
+        raise ConfigError(f"{path}: cannot read config file: {e.strerror or e}") from None
+    except UnicodeDecodeError:
+        raise ConfigError(f"{path}: not a UTF-8 text file") from None
     except tomllib.TOMLDecodeError as e:
         raise ConfigError(f"{path}: not valid TOML: {e}") from None
     return apply_overrides(from_dict(data, origin=str(path)), overrides)

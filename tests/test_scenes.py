@@ -57,6 +57,7 @@ def test_minimal_scene_defaults(tmp_path):
     s = load_scene(write(tmp_path, MINIMAL))
     assert s.name == "x" and s.background == (0.0, 0.0, 0.0)
     assert s.rig.camera().width == 64
+    assert load_scene(write(tmp_path, MINIMAL + "[rig]\nval = 0\n")).rig.val == 0  # val may be 0
     poses = {k: s.rig.poses(k) for k in ("train", "val", "test")}
     assert poses["train"].shape == (s.rig.train, 4, 4)
     # Splits never share a camera position.
@@ -86,6 +87,23 @@ def test_minimal_scene_defaults(tmp_path):
             "'isotropic' must be true or false",
         ),
         (("radius = 0.5", "radius = 0.5 ="), "invalid TOML"),
+        (
+            ("color = [1, 0, 0]", "color = [1.5, 0, 0]"),
+            "primitive[0] (sphere): 'color' must be in [0, 1] (linear radiance; the field's "
+            "sigmoid colour cannot learn values above 1), got 1.5",
+        ),
+        (("[bounds]", "background = [0, 0, 3]\n[bounds]"), "background: 'background' must be in"),
+        (("color = [1, 0, 0]", "color = [1, -0.1, 0]"), "'color' must be in [0, 1]"),
+        (
+            ("[[primitive]]", "[rig]\ntest = 0\n[[primitive]]"),
+            "rig: 'test' must be an integer >= 1 (the main job evaluates on the test views), got 0",
+        ),
+        (
+            ("[[primitive]]", "[rig]\ntrain = 0\n[[primitive]]"),
+            "rig: 'train' must be an integer >= 1",
+        ),
+        (('kind = "sphere"', "kind = []"), "primitive[0]: 'kind' must be one of"),
+        (("sigma = 3.0", "sigma = 1" + "0" * 400), "'sigma' must be a finite number, got 1000"),
     ],
 )
 def test_bad_values_raise_one_clear_scene_error(tmp_path, edit, message):

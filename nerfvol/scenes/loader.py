@@ -1,6 +1,8 @@
 """Scene files (TOML) -> ``Scene``. Every mistake is a ``SceneError`` naming file and key.
 
-Format (all lengths in world units, densities in 1/length, colours linear RGB >= 0)::
+Format (all lengths in world units, densities in 1/length, colours linear RGB in [0, 1]:
+the trained field's colour output is a sigmoid, so radiance above 1 could never be learned,
+and the 8-bit images store ``clip(color, 0, 1)``)::
 
     name = "default"                      # optional, defaults to the file stem
     description = "..."                   # optional
@@ -14,7 +16,7 @@ Format (all lengths in world units, densities in 1/length, colours linear RGB >=
     isotropic = true                      # no view-dependent radiance
 
     [rig]                                 # orbit cameras looking at `target`
-    train = 24, val = 4, test = 8         # numbers of views per split
+    train = 24, val = 4, test = 8         # views per split (train and test >= 1, val >= 0)
     width = 64, height = 64, fov_x_deg = 40.0
     radius = 4.0, elevation_deg = [10.0, 60.0], target = [0, 0, 0]
 
@@ -59,6 +61,7 @@ _KINDS = {
 _OPTIONAL = {"name", "rotation_deg", "std", "covariance"}
 _RIG_INT = ("train", "val", "test", "width", "height")
 _RIG_FLOAT = ("fov_x_deg", "radius")
+_RIG_MAX = {"train": 10_000, "val": 10_000, "test": 10_000, "width": 8192, "height": 8192}
 _RIG = (*_RIG_INT, *_RIG_FLOAT, "elevation_deg", "target")
 
 
@@ -79,27 +82,45 @@ class _Ctx:
             if k not in table:
                 self.fail(where, f"missing key '{k}'")
 
-    def number(self, where: str, key: str, v, *, positive=False, nonneg=False) -> float:
-        if isinstance(v, bool) or not isinstance(v, int | float) or not math.isfinite(v):
-            self.fail(where, f"'{key}' must be a finite number, got {v!r}")
+    def number(self, where: str, key: str, v, *, positive=False, nonneg=False, unit=False) -> float:
+        # An int too large for a float (TOML allows 64-bit integers; Python any size) is not
+        # a finite number either: float() would raise OverflowError, not say which key.
+        finite = isinstance(v, float) and math.isfinite(v)
+        finite = finite or (isinstance(v, int) and not isinstance(v, bool) and abs(v) < 2**1000)
+        if not finite:
+            self.fail(where, f"'{key}' must be a finite number, got {_short(v)}")
         if positive and not v > 0:
             self.fail(where, f"'{key}' must be > 0, got {v!r}")
         if nonneg and not v >= 0:
             self.fail(where, f"'{key}' must be >= 0, got {v!r}")
+        if unit and not 0 <= v <= 1:
+            self.fail(
+                where,
+                f"'{key}' must be in [0, 1] (linear radiance; the field's sigmoid colour cannot "
+                f"learn values above 1), got {v!r}",
+            )
         return float(v)
 
-    def integer(self, where: str, key: str, v, *, minimum=0) -> int:
+    def integer(self, where: str, key: str, v, *, minimum=0, maximum=None, why="") -> int:
         if isinstance(v, bool) or not isinstance(v, int) or v < minimum:
-            self.fail(where, f"'{key}' must be an integer >= {minimum}, got {v!r}")
+            self.fail(where, f"'{key}' must be an integer >= {minimum}{why}, got {_short(v)}")
+        if maximum is not None and v > maximum:
+            self.fail(where, f"'{key}' must be an integer <= {maximum}, got {_short(v)}")
         return int(v)
 
-    def vec(self, where: str, key: str, v, n=3, *, positive=False, nonneg=False, scalar=False):
+    def vec(self, where: str, key: str, v, n=3, *, scalar=False, **checks):
         if scalar and isinstance(v, int | float) and not isinstance(v, bool):
             v = [v] * n
         if not isinstance(v, list) or len(v) != n:
             shape = f"a number or a list of {n} numbers" if scalar else f"a list of {n} numbers"
-            self.fail(where, f"'{key}' must be {shape}, got {v!r}")
-        return tuple(self.number(where, key, x, positive=positive, nonneg=nonneg) for x in v)
+            self.fail(where, f"'{key}' must be {shape}, got {_short(v)}")
+        return tuple(self.number(where, key, x, **checks) for x in v)
+
+
+def _short(v) -> str:
+    """``repr(v)``, cut to a readable length (a fuzzed value can be huge)."""
+    r = repr(v)
+    return r if len(r) <= 80 else r[:77] + "..."
 
 
 def _primitive(ctx: _Ctx, i: int, t) -> P.Primitive:
@@ -107,7 +128,7 @@ def _primitive(ctx: _Ctx, i: int, t) -> P.Primitive:
     if not isinstance(t, dict):
         ctx.fail(where, "must be a table ([[primitive]])")
     kind = t.get("kind")
-    if kind not in _KINDS:
+    if not isinstance(kind, str) or kind not in _KINDS:
         hint = difflib.get_close_matches(str(kind), list(_KINDS), n=1)
         extra = f" (did you mean '{hint[0]}'?)" if hint else ""
         ctx.fail(where, f"'kind' must be one of {', '.join(_KINDS)}; got {kind!r}{extra}")
@@ -116,7 +137,7 @@ def _primitive(ctx: _Ctx, i: int, t) -> P.Primitive:
     required = [k for k in allowed if k not in _OPTIONAL]
     ctx.keys(where, t, allowed, required)
     sigma = ctx.number(where, "sigma", t["sigma"], positive=True)
-    color = ctx.vec(where, "color", t["color"], nonneg=True)
+    color = ctx.vec(where, "color", t["color"], unit=True)
     center = ctx.vec(where, "center", t["center"])
     rot = P._IDENTITY
     if "rotation_deg" in t:
@@ -167,7 +188,7 @@ def parse_scene(data: dict, path: str = "<scene>", content_hash: str | None = No
     if not isinstance(description, str):
         ctx.fail("description", "must be a string")
     background = ctx.vec(
-        "background", "background", data.get("background", [0.0, 0.0, 0.0]), nonneg=True
+        "background", "background", data.get("background", [0.0, 0.0, 0.0]), unit=True
     )
 
     b = data["bounds"]
@@ -194,7 +215,12 @@ def parse_scene(data: dict, path: str = "<scene>", content_hash: str | None = No
     for k in _RIG_INT:
         if k in rig_t:
             kw[k] = ctx.integer(
-                "rig", k, rig_t[k], minimum=1 if k in ("width", "height", "train") else 0
+                "rig",
+                k,
+                rig_t[k],
+                minimum=0 if k == "val" else 1,
+                maximum=_RIG_MAX[k],
+                why=" (the main job evaluates on the test views)" if k == "test" else "",
             )
     for k in _RIG_FLOAT:
         if k in rig_t:
