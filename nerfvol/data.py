@@ -17,8 +17,13 @@ Conventions:
   ``round(255 * clip(color, 0, 1))`` of that same linear radiance: **no sRGB transfer curve**,
   so a PNG read back is in the space the renderer works in (up to 8-bit quantisation). Metrics
   should use the exact floats from the ``.npz`` files (``Split.color``).
-- Our images are opaque RGB (the scene background is part of the radiance). RGBA images (the
-  NeRF synthetic scenes) are composited on read: ``rgb * a + background * (1 - a)``.
+- Our images are opaque RGB (the scene background is part of the radiance). RGBA images are
+  composited onto the background on read (``composite_alpha``): PNG/JPEG store *straight*
+  alpha (the NeRF synthetic scenes), ``rgb * a + background * (1 - a)``; OpenEXR stores
+  *premultiplied* (associated) alpha by definition of the format, ``rgb + background * (1 - a)``.
+  EXR values are linear floats and are not clipped; a non-finite EXR pixel is an error.
+  (Reading ``.exr`` needs an imageio backend that decodes OpenEXR, e.g. FreeImage or
+  OpenCV; without one it is a ``DatasetError`` saying so.)
 - ``depth`` is the unnormalised expected termination depth ``int t sigma T dt`` (0 for rays
   that meet nothing); ``depth_normalized = depth / opacity`` (0 where opacity is 0).
 """
@@ -244,13 +249,30 @@ def _load_json(path: Path) -> dict:
     return doc
 
 
+def composite_alpha(x: np.ndarray, background: np.ndarray, *, premultiplied: bool) -> np.ndarray:
+    """RGB ``[..., 3]`` of an image ``x [..., 3 or 4]`` seen over ``background [3]``.
+
+    ``premultiplied=False`` (straight alpha, PNG): ``rgb * a + bg * (1 - a)``;
+    ``premultiplied=True`` (associated alpha, OpenEXR): ``rgb + bg * (1 - a)``. RGB is returned
+    unchanged. Example: a half-transparent red pixel stored as PNG ``(1, 0, 0, 0.5)`` and as
+    EXR ``(0.5, 0, 0, 0.5)`` both give ``(0.5 + bg_r / 2, bg_g / 2, bg_b / 2)``.
+    """
+    if x.shape[-1] == 3:
+        return x
+    rgb, a = x[..., :3], x[..., 3:]
+    return (rgb if premultiplied else rgb * a) + background * (1.0 - a)
+
+
 def _read_image(path: Path, background: np.ndarray) -> np.ndarray:
+    exr = path.suffix.lower() == ".exr"
     try:
         img = iio.imread(path)
     except FileNotFoundError:
         raise DatasetError(f"{path}: image file not found") from None
     except Exception as e:  # imageio raises various types for corrupt files
-        raise DatasetError(f"{path}: cannot read image: {e}") from None
+        hint = " (reading OpenEXR needs an imageio backend such as FreeImage or OpenCV)"
+        why = " ".join(str(e).split())  # one line (imageio's messages span several)
+        raise DatasetError(f"{path}: cannot read image: {why}{hint if exr else ''}") from None
     if img.dtype == np.uint8:
         x = img.astype(np.float32) / 255.0
     elif img.dtype == np.uint16:
@@ -259,12 +281,11 @@ def _read_image(path: Path, background: np.ndarray) -> np.ndarray:
         x = img.astype(np.float32)
     if x.ndim == 2:
         x = np.repeat(x[..., None], 3, axis=-1)
-    if x.shape[-1] == 4:
-        a = x[..., 3:]
-        x = x[..., :3] * a + background * (1.0 - a)
-    elif x.shape[-1] != 3:
+    if x.ndim != 3 or x.shape[-1] not in (3, 4):
         raise DatasetError(f"{path}: expected an RGB or RGBA image, got shape {img.shape}")
-    return x.astype(np.float32)
+    if exr and not np.all(np.isfinite(x)):
+        raise DatasetError(f"{path}: {int(np.sum(~np.isfinite(x)))} non-finite values (NaN/inf)")
+    return composite_alpha(x, background, premultiplied=exr).astype(np.float32)
 
 
 def read_split(root: str | Path, split: str, background=(1.0, 1.0, 1.0)) -> Split:

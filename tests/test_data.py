@@ -136,3 +136,93 @@ def test_clear_errors(tmp_path):
     (tmp_path / "transforms_train.json").write_text(json.dumps(doc))
     with pytest.raises(DatasetError, match=r"frames\[0\].transform_matrix must be a finite 4x4"):
         read_split(tmp_path, "train")
+
+
+def _one_frame_split(root, file_path):
+    frames = [{"file_path": file_path, "transform_matrix": np.eye(4).tolist()}]
+    (root / "transforms_train.json").write_text(
+        json.dumps({"camera_angle_x": 0.69, "frames": frames})
+    )
+
+
+def test_exr_is_read_as_premultiplied_alpha(tmp_path, monkeypatch):
+    """EXR stores associated (premultiplied) alpha: rgb + bg (1 - a), not rgb a + bg (1 - a).
+
+    No imageio backend here can write or decode OpenEXR, so a synthetic float32 RGBA array is
+    fed through the same code path (``read_split`` -> ``_read_image``) in place of the decoder.
+    """
+    bg = np.array([0.0, 0.25, 1.0], np.float32)
+    a = np.linspace(0.0, 1.0, 5, dtype=np.float32)[None, :].repeat(3, axis=0)
+    straight = np.stack([np.full_like(a, 0.8), np.full_like(a, 0.4), np.zeros_like(a)], -1)
+    premult = np.concatenate([straight * a[..., None], a[..., None]], -1)  # what an EXR holds
+    premult[0, 2, 0] = 1.7  # HDR: EXR values are linear floats and are not clipped
+    (tmp_path / "train").mkdir()
+    (tmp_path / "train" / "r_0.exr").write_bytes(b"placeholder: the decoder is replaced")
+    _one_frame_split(tmp_path, "./train/r_0.exr")
+    fake = lambda path: premult.copy() if str(path).endswith(".exr") else iio.imread(path)  # noqa: E731
+    monkeypatch.setattr(data, "iio", type("iio", (), {"imread": staticmethod(fake)}))
+    img = read_split(tmp_path, "train", background=bg).images[0]
+    expected = straight * a[..., None] + bg * (1.0 - a[..., None])
+    expected[0, 2, 0] = 1.7 + bg[0] * (1.0 - a[0, 2])
+    np.testing.assert_allclose(img, expected, atol=1e-6)
+    # The straight-alpha formula on the same file would be wrong by rgb a (1 - a).
+    wrong = premult[..., :3] * a[..., None] + bg * (1.0 - a[..., None])
+    assert np.max(np.abs(wrong - img)) > 0.15
+    # The same pixels stored straight in a PNG give the same colour (up to 8 bits).
+    png = np.concatenate([straight, a[..., None]], -1)
+    iio.imwrite(tmp_path / "train" / "r_0.png", np.round(png * 255).astype(np.uint8))
+    _one_frame_split(tmp_path, "./train/r_0")
+    img_png = read_split(tmp_path, "train", background=bg).images[0]
+    np.testing.assert_allclose(img_png[1:], expected[1:], atol=3 / 255)
+    # A non-finite EXR pixel is an error naming the file.
+    premult[1, 1, 1] = np.nan
+    _one_frame_split(tmp_path, "./train/r_0.exr")
+    with pytest.raises(DatasetError, match=r"r_0.exr: 1 non-finite values"):
+        read_split(tmp_path, "train", background=bg)
+
+
+def test_unreadable_exr_names_the_file_and_the_missing_backend(tmp_path):
+    (tmp_path / "train").mkdir()
+    (tmp_path / "train" / "r_0.exr").write_bytes(b"\x76\x2f\x31\x01 not really an EXR")
+    _one_frame_split(tmp_path, "./train/r_0.exr")
+    with pytest.raises(DatasetError, match=r"r_0.exr: cannot read image: .*OpenEXR"):
+        read_split(tmp_path, "train")
+
+
+def _make_dataset_main():
+    import importlib.util
+    from pathlib import Path
+
+    path = Path(__file__).resolve().parents[1] / "scripts" / "make_dataset.py"
+    spec = importlib.util.spec_from_file_location("make_dataset", path)
+    mod = importlib.util.module_from_spec(spec)
+    spec.loader.exec_module(mod)
+    return mod.main
+
+
+def test_make_dataset_writes_into_out_itself(tiny, tmp_path, capsys):
+    scene_file, cached = tiny
+    main = _make_dataset_main()
+    out = tmp_path / "my_dataset"
+    assert main([str(scene_file), "--out", str(out), "--quiet"]) == 0
+    assert capsys.readouterr().out.strip().splitlines()[-1] == str(out)
+    assert (out / "transforms_train.json").is_file() and (out / "train" / "r_0.png").is_file()
+    assert (out / "meta.json").is_file() and (out / "scene.toml").is_file()
+    assert sorted(os.listdir(tmp_path)) == ["my_dataset"]  # no temp folder, no <name>-<hash>
+    # Same render as the main job's cache.
+    np.testing.assert_array_equal(read_split(out, "train").color, read_split(cached, "train").color)
+    # A non-empty folder is refused (one line, exit 2) unless --force.
+    assert main([str(scene_file), "--out", str(out), "--quiet"]) == 2
+    assert "folder is not empty; use --force" in capsys.readouterr().err
+    (out / "stale.txt").write_text("old")
+    assert main([str(scene_file), "--out", str(out), "--quiet", "--force"]) == 0
+    assert not (out / "stale.txt").exists() and (out / "meta.json").is_file()
+    # An empty existing folder is fine; a bad scene file is one line and exit 2.
+    (tmp_path / "empty").mkdir()
+    assert main([str(scene_file), "--out", str(tmp_path / "empty"), "--quiet"]) == 0
+    bad = tmp_path / "bad.toml"
+    bad.write_text("[bounds]\n")
+    assert main([str(bad), "--out", str(tmp_path / "x"), "--quiet"]) == 2
+    err = capsys.readouterr().err
+    assert err.startswith(f"error: {bad}") and len(err.strip().splitlines()) == 1
+    assert not (tmp_path / "x").exists()
