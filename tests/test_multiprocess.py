@@ -91,6 +91,11 @@ def _free_port() -> int:
 def _start(cwd: Path, args: list[str]) -> subprocess.Popen:
     env = dict(os.environ, JAX_PLATFORMS="cpu", JAX_CPU_COLLECTIVES_IMPLEMENTATION="gloo")
     env.pop("XLA_FLAGS", None)  # one CPU device per process
+    # The single run fills a compilation cache that the pair reuses for what they share
+    # (parameter init, ray generation, rendering): a shorter test, the same programs.
+    env["JAX_COMPILATION_CACHE_DIR"] = str(cwd / "jax-cache")
+    env["JAX_PERSISTENT_CACHE_MIN_COMPILE_TIME_SECS"] = "0"
+    env["JAX_PERSISTENT_CACHE_MIN_ENTRY_SIZE_BYTES"] = "0"
     for k in ("JAX_COORDINATOR_ADDRESS", "JAX_NUM_PROCESSES", "JAX_PROCESS_ID"):
         env.pop(k, None)
     env["PYTHONPATH"] = os.pathsep.join([str(ROOT), env.get("PYTHONPATH", "")])
