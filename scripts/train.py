@@ -97,7 +97,7 @@ def main(argv=None) -> int:
         SceneError,
         DatasetError,
         CheckpointError,
-        FileNotFoundError,
+        OSError,  # e.g. --out names a file, or the run folder cannot be created
     ) as e:
         print(f"error: {e}", file=sys.stderr)
         return 2
