@@ -1,13 +1,14 @@
 """Training configuration: one small frozen dataclass per concern, read from TOML.
 
-A config file has one table per concern (``[scene]``, ``[sampling]``, ``[field]``, ``[optim]``,
+A config file has one table per concern (``[scene]`` or ``[data]``, ``[sampling]``, ``[field]``, ``[optim]``,
 ``[train]``, ``[eval]``); every key is optional and defaults to the dataclass field. Command-line
 overrides use dotted keys: ``--set sampling.num_fine=64``. An unknown key fails with the key's
 name and the closest valid keys; an out-of-range value fails with the allowed range.
 
 Values spelled ``"auto"`` are derived from the scene file's declared requirements when the
 run starts (see ``nerfvol.train.resolve``): a scene that declares ``isotropic = true`` gets no
-view-direction branch, a scene with bounds is sampled only inside them.
+view-direction branch, a scene with bounds is sampled only inside them. ``[data] path = "DIR"``
+trains on a Blender-format folder instead of ``[scene] file`` (see ``DataConfig``).
 """
 
 from __future__ import annotations
@@ -33,6 +34,51 @@ class SceneConfig:
     file: str = spec("synthetic_scenes/default.toml", doc="scene TOML file")
     resolution: int = spec(0, range=(0, 4096), doc="image width/height; 0 = the scene rig's")
     cache_dir: str = spec(".cache/datasets", doc="where rendered ground-truth datasets are cached")
+
+
+def _vector(default, *, n: int = 3, range=None, choices=None, doc=""):
+    """A config field holding ``n`` numbers (a TOML array; stored as a tuple of floats) or,
+    if ``choices`` are given, one of those strings."""
+    return dataclasses.field(
+        default=default, metadata={"range": range, "choices": choices, "doc": doc, "vector": n}
+    )
+
+
+@dataclasses.dataclass(frozen=True)
+class DataConfig:
+    """``[data]``: train on a Blender-format folder (``path``) instead of ``[scene] file``."""
+
+    path: str = spec(
+        "",
+        doc="Blender-format dataset folder (transforms_{train,val,test}.json + images); "
+        "empty = render [scene] file",
+    )
+    downscale: int = spec(
+        1, range=(1, 64), doc="average k x k pixel blocks (k must divide the image size)"
+    )
+    background: str | tuple = _vector(
+        "auto",
+        range=(0.0, 1.0),
+        choices=("auto",),
+        doc="[r, g, b] (linear) that RGBA images are composited onto and empty rays render; "
+        "auto = the dataset's own entry (nerfvol's), else white",
+    )
+    isotropic: bool | str = spec(
+        "auto",
+        choices=("auto", True, False),
+        doc="no view-dependent radiance; auto = the dataset's meta.json (nerfvol's), else false",
+    )
+    bounds: str = spec(
+        "auto",
+        choices=("auto", "cameras", "box"),
+        doc="the box sampled: auto = the dataset's own entry (nerfvol's), else cameras; cameras "
+        "= the region every training camera sees, padded; box = box_min .. box_max",
+    )
+    box_min: tuple = _vector((0.0, 0.0, 0.0), range=(-1e6, 1e6), doc="bounds = box: min corner")
+    box_max: tuple = _vector((0.0, 0.0, 0.0), range=(-1e6, 1e6), doc="bounds = box: max corner")
+    pad: float = spec(
+        0.1, range=(0.0, 10.0), doc="bounds = cameras: move each side out by pad x the extent"
+    )
 
 
 @dataclasses.dataclass(frozen=True)
@@ -100,6 +146,7 @@ class EvalConfig:
 @dataclasses.dataclass(frozen=True)
 class Config:
     scene: SceneConfig = SceneConfig()
+    data: DataConfig = DataConfig()
     sampling: SamplingConfig = SamplingConfig()
     field: FieldConfig = FieldConfig(viewdirs="auto")
     optim: OptimConfig = OptimConfig()
@@ -118,6 +165,8 @@ def _closest(name: str, options) -> str:
 def _check_value(where: str, f: dataclasses.Field, value):
     default = f.default
     choices, rng = f.metadata.get("choices"), f.metadata.get("range")
+    if f.metadata.get("vector"):
+        return _check_vector(where, f.metadata["vector"], choices, rng, value)
     if choices is not None:
         if not any(value == c and type(value) is type(c) for c in choices):
             raise ConfigError(
@@ -144,6 +193,26 @@ def _check_value(where: str, f: dataclasses.Field, value):
     if rng is not None and not (rng[0] <= value <= rng[1]):
         raise ConfigError(
             f"{where}: {value!r} is out of range; allowed: {rng[0]} <= value <= {rng[1]}"
+        )
+    return value
+
+
+def _check_vector(where: str, n: int, choices, rng, value):
+    if isinstance(value, str):
+        if choices and value in choices:
+            return value
+        allowed = " or ".join([f"[{n} numbers]", *(json.dumps(c) for c in choices or ())])
+        raise ConfigError(f"{where}: {value!r} is not allowed; allowed: {allowed}")
+    ok = isinstance(value, list | tuple) and len(value) == n
+    ok = ok and all(isinstance(v, int | float) and not isinstance(v, bool) for v in value)
+    if not ok:
+        raise ConfigError(f"{where}: expected a list of {n} numbers, got {value!r}")
+    value = tuple(float(v) for v in value)
+    if any(v != v for v in value):
+        raise ConfigError(f"{where}: NaN is not allowed")
+    if rng is not None and not all(rng[0] <= v <= rng[1] for v in value):
+        raise ConfigError(
+            f"{where}: {list(value)} is out of range; allowed: {rng[0]} <= each value <= {rng[1]}"
         )
     return value
 
@@ -211,7 +280,9 @@ def apply_overrides(cfg: Config, overrides) -> Config:
 
 
 def to_dict(cfg: Config) -> dict:
-    return dataclasses.asdict(cfg)
+    """Nested plain data, as JSON would give it back (tuples as lists), so that a config read
+    back from a checkpoint's metadata compares equal to the live one."""
+    return json.loads(json.dumps(dataclasses.asdict(cfg)))
 
 
 def to_toml(cfg: Config) -> str:

@@ -19,6 +19,12 @@ Conventions:
   should use the exact floats from the ``.npz`` files (``Split.color``).
 - Our images are opaque RGB (the scene background is part of the radiance). RGBA images (the
   NeRF synthetic scenes) are composited on read: ``rgb * a + background * (1 - a)``.
+- Reading other tools' folders (``read_split``, ``open_folder``): ``file_path`` with or
+  without an extension, ``camera_angle_x`` (the only intrinsic; ``w``/``h`` optional), a
+  ``transform_matrix`` whose rotation carries a per-axis scale (removed: a camera's scale does
+  not change its image), ``downscale = k`` by area averaging. Without a scene file the bounds
+  come from nerfvol's ``bounds`` entry, the config, or the cameras (``camera_bounds``: the
+  region every training camera sees, padded).
 - ``depth`` is the unnormalised expected termination depth ``int t sigma T dt`` (0 for rays
   that meet nothing); ``depth_normalized = depth / opacity`` (0 where opacity is 0).
 """
@@ -231,125 +237,474 @@ def ensure_dataset(
 
 # ----------------------------------------------------------------------------- reading
 
+IMAGE_EXTENSIONS = (".png", ".jpg", ".jpeg")  # tried in this order when file_path has none
+POSE_TOLERANCE = 1e-4  # how far a pose's rotation (column scales removed) may be from orthonormal
+REQUIRED_SPLITS = ("train", "test")  # transforms_val.json is optional
+
+
+def _first_line(e: Exception) -> str:
+    text = str(e).strip()
+    return text.splitlines()[0] if text else type(e).__name__
+
 
 def _load_json(path: Path) -> dict:
     try:
         doc = json.loads(path.read_text())
     except FileNotFoundError:
         raise DatasetError(f"{path}: file not found") from None
-    except json.JSONDecodeError as e:
-        raise DatasetError(f"{path}: malformed JSON: {e}") from None
+    except (json.JSONDecodeError, UnicodeDecodeError) as e:
+        raise DatasetError(f"{path}: malformed JSON: {_first_line(e)}") from None
     if not isinstance(doc, dict):
         raise DatasetError(f"{path}: expected a JSON object at the top level")
     return doc
 
 
+def image_path(root: Path, file_path: str, where: str) -> Path:
+    """The image file a frame's ``file_path`` names, relative to ``root``.
+
+    A ``file_path`` with an image extension (``"./train/r_0.png"``) is used as it is; one
+    without (``"./train/r_0"``, as the NeRF synthetic scenes write it) gets the first of
+    ``IMAGE_EXTENSIONS`` that exists. ``DatasetError`` (naming ``where``) if none does.
+    """
+    base = root / file_path
+    if base.suffix.lower() in IMAGE_EXTENSIONS:
+        if not base.is_file():
+            raise DatasetError(f"{base}: image file not found ({where})")
+        return base
+    for ext in IMAGE_EXTENSIONS:
+        p = base.with_name(base.name + ext)
+        if p.is_file():
+            return p
+    tried = ", ".join(IMAGE_EXTENSIONS[1:])
+    raise DatasetError(
+        f"{base.with_name(base.name + '.png')}: image file not found (also tried {tried}; {where})"
+    )
+
+
 def _read_image(path: Path, background: np.ndarray) -> np.ndarray:
+    """``[H, W, 3]`` float32 in [0, 1]: RGB as it is, grey repeated, RGBA / grey+alpha
+    composited onto ``background`` (``rgb a + background (1 - a)``)."""
     try:
         img = iio.imread(path)
     except FileNotFoundError:
         raise DatasetError(f"{path}: image file not found") from None
     except Exception as e:  # imageio raises various types for corrupt files
-        raise DatasetError(f"{path}: cannot read image: {e}") from None
+        raise DatasetError(f"{path}: cannot read image: {_first_line(e)}") from None
     if img.dtype == np.uint8:
         x = img.astype(np.float32) / 255.0
     elif img.dtype == np.uint16:
         x = img.astype(np.float32) / 65535.0
-    else:
+    elif np.issubdtype(img.dtype, np.floating):
         x = img.astype(np.float32)
+    else:
+        raise DatasetError(f"{path}: unsupported pixel type {img.dtype} (8/16-bit or float)")
     if x.ndim == 2:
-        x = np.repeat(x[..., None], 3, axis=-1)
-    if x.shape[-1] == 4:
-        a = x[..., 3:]
-        x = x[..., :3] * a + background * (1.0 - a)
-    elif x.shape[-1] != 3:
-        raise DatasetError(f"{path}: expected an RGB or RGBA image, got shape {img.shape}")
-    return x.astype(np.float32)
+        x = x[..., None]
+    if x.ndim != 3 or x.shape[-1] not in (1, 2, 3, 4):
+        raise DatasetError(f"{path}: expected a grey, RGB or RGBA image, got shape {img.shape}")
+    if x.shape[-1] in (2, 4):  # with alpha
+        a = x[..., -1:]
+        rgb = np.broadcast_to(x[..., :-1], (*x.shape[:2], 3))
+        x = rgb * a + background * (1.0 - a)
+    x = np.broadcast_to(x, (*x.shape[:2], 3))
+    if not np.all(np.isfinite(x)):
+        raise DatasetError(f"{path}: image has NaN or inf pixels")
+    return np.ascontiguousarray(x, dtype=np.float32)
 
 
-def read_split(root: str | Path, split: str, background=(1.0, 1.0, 1.0)) -> Split:
+def area_downscale(x: np.ndarray, k: int) -> np.ndarray:
+    """Mean over ``k x k`` pixel blocks: ``x [H, W, ...]`` -> ``[H / k, W / k, ...]``.
+
+    ``H`` and ``W`` must divide by ``k`` (``ValueError`` otherwise). The block mean of a
+    composited image equals compositing the block means of premultiplied colour and alpha
+    (compositing is affine), so downscaling after compositing loses nothing.
+    """
+    H, W = x.shape[:2]
+    if k < 1 or H % k or W % k:
+        raise ValueError(f"downscale {k} must be >= 1 and divide the image size {W} x {H}")
+    if k == 1:
+        return x
+    blocks = np.asarray(x, np.float64).reshape(H // k, k, W // k, k, *x.shape[2:])
+    return blocks.mean(axis=(1, 3)).astype(x.dtype)
+
+
+def _divisors(n: int) -> list[int]:
+    return [k for k in range(1, n + 1) if n % k == 0]
+
+
+def normalize_pose(matrix, where: str) -> np.ndarray:
+    """A frame's ``transform_matrix`` as a float64 camera-to-world ``[4, 4]`` with a rotation.
+
+    Blender writes ``matrix_world = T R S``: a scaled camera object has rotation columns of
+    lengths ``s_x, s_y, s_z``, and a camera's scale does not change its image. Dividing each
+    column by its length recovers ``R`` exactly; what is left must be a rotation (orthonormal
+    and ``det = +1`` within ``POSE_TOLERANCE``: no shear, no mirror) and the last row must be
+    ``[0, 0, 0, 1]``. Anything else is a ``DatasetError`` naming ``where``.
+    """
+    try:
+        m = np.asarray(matrix, dtype=np.float64)
+    except (TypeError, ValueError):
+        raise DatasetError(f"{where} must be a finite 4x4 matrix of numbers") from None
+    if m.shape != (4, 4):
+        raise DatasetError(f"{where} must be a finite 4x4 matrix, got shape {m.shape}")
+    if not np.all(np.isfinite(m)):
+        raise DatasetError(f"{where} must be a finite 4x4 matrix; it has NaN or inf entries")
+    if np.max(np.abs(m[3] - [0.0, 0.0, 0.0, 1.0])) > 1e-6:
+        raise DatasetError(f"{where}: last row must be [0, 0, 0, 1], got {m[3].tolist()}")
+    scale = np.linalg.norm(m[:3, :3], axis=0)
+    if np.min(scale) <= 1e-12 * max(np.max(scale), 1e-300):
+        raise DatasetError(f"{where}: rotation has a zero column (scale {scale.tolist()})")
+    r = m[:3, :3] / scale
+    off = np.max(np.abs(r.T @ r - np.eye(3)))
+    if off > POSE_TOLERANCE or np.linalg.det(r) < 0:
+        raise DatasetError(
+            f"{where}: the 3x3 part is not a rotation times per-axis scales (sheared or "
+            f"mirrored: |R^T R - I| = {off:.2g}, det = {np.linalg.det(r):.3g})"
+        )
+    out = m.copy()
+    out[:3, :3] = r
+    return out
+
+
+def _frames(jpath: Path, doc: dict) -> list:
+    if "camera_angle_x" not in doc or "frames" not in doc:
+        raise DatasetError(f"{jpath}: needs keys 'camera_angle_x' and 'frames'")
+    frames = doc["frames"]
+    if not isinstance(frames, list):
+        raise DatasetError(f"{jpath}: 'frames' must be a list of frames")
+    if not frames:
+        raise DatasetError(f"{jpath}: 'frames' is empty (zero images); a split needs at least one")
+    return frames
+
+
+def read_split(
+    root: str | Path,
+    split: str,
+    background=(1.0, 1.0, 1.0),
+    downscale: int = 1,
+    exact: bool = True,
+) -> Split:
     """Read ``transforms_<split>.json`` and its images from ``root``.
 
-    RGBA images are composited onto ``background`` (linear RGB, default white as usual for
-    the NeRF synthetic scenes). Exact ``.npz`` ground truth is loaded when present for every
-    frame.
+    - ``file_path`` with or without an extension (see ``image_path``);
+    - RGBA images are composited onto ``background`` (linear RGB; white, the default, is what
+      the NeRF synthetic scenes expect), RGB images are used as they are;
+    - ``downscale = k``: every image (and exact array) is averaged over ``k x k`` blocks and
+      the camera is the same field of view at ``W / k x H / k``;
+    - poses lose any per-axis scale of their rotation (``normalize_pose``);
+    - ``camera_angle_x`` is required; ``w`` / ``h`` (optional) must match the images;
+    - ``exact``: load the exact ``.npz`` ground truth when every frame has one.
+
+    Every problem is a one-line ``DatasetError`` naming the file.
     """
     root = Path(root)
     jpath = root / f"transforms_{split}.json"
     doc = _load_json(jpath)
-    if "camera_angle_x" not in doc or "frames" not in doc:
-        raise DatasetError(f"{jpath}: needs keys 'camera_angle_x' and 'frames'")
-    frames = doc["frames"]
-    if not isinstance(frames, list) or not frames:
-        raise DatasetError(f"{jpath}: 'frames' must be a non-empty list")
+    frames = _frames(jpath, doc)
     bg = np.asarray(background, dtype=np.float32).reshape(3)
-    images, poses, paths, exact = [], [], [], []
+    images, poses, paths, npzs = [], [], [], []
+    size = None
     for i, fr in enumerate(frames):
+        where = f"{jpath}: frames[{i}]"
         if not isinstance(fr, dict) or "file_path" not in fr or "transform_matrix" not in fr:
-            raise DatasetError(f"{jpath}: frames[{i}] needs 'file_path' and 'transform_matrix'")
-        m = np.asarray(fr["transform_matrix"], dtype=np.float64)
-        if m.shape != (4, 4) or not np.all(np.isfinite(m)):
-            raise DatasetError(f"{jpath}: frames[{i}].transform_matrix must be a finite 4x4")
-        rel = str(fr["file_path"])
-        base = root / rel
-        png = (
-            base
-            if base.suffix.lower() in (".png", ".jpg", ".jpeg", ".exr")
-            else base.with_name(base.name + ".png")
-        )
+            raise DatasetError(f"{where} needs 'file_path' and 'transform_matrix'")
+        if not isinstance(fr["file_path"], str) or not fr["file_path"]:
+            raise DatasetError(f"{where}.file_path must be a non-empty string")
+        poses.append(normalize_pose(fr["transform_matrix"], f"{where}.transform_matrix"))
+        rel = fr["file_path"]
+        png = image_path(root, rel, f"file_path {rel!r} of {where}")
         img = _read_image(png, bg)
-        if images and img.shape != images[0].shape:
-            raise DatasetError(f"{png}: size {img.shape[:2]} differs from {images[0].shape[:2]}")
-        images.append(img)
-        poses.append(m)
+        if size is None:
+            size = img.shape[:2]
+            for key, n in (("w", size[1]), ("h", size[0])):
+                if key in doc and doc[key] != n:
+                    raise DatasetError(
+                        f"{png}: image is {size[1]} x {size[0]} but {jpath.name} says {key} = {doc[key]}"
+                    )
+            if size[0] % downscale or size[1] % downscale:
+                raise DatasetError(
+                    f"{png}: downscale {downscale} does not divide the image size "
+                    f"{size[1]} x {size[0]}; allowed: {_divisors(np.gcd(*size))}"
+                )
+        elif img.shape[:2] != size:
+            raise DatasetError(
+                f"{png}: image is {img.shape[1]} x {img.shape[0]}, the split's first image is "
+                f"{size[1]} x {size[0]}; all images of a split must have one size"
+            )
+        images.append(area_downscale(img, downscale))
         paths.append(rel)
-        npz = (
-            base.with_name(Path(rel).stem + ".npz")
-            if base.suffix
-            else base.with_name(base.name + ".npz")
-        )
-        exact.append(npz if npz.is_file() else None)
-    H, W = images[0].shape[:2]
+        base = root / rel
+        has_ext = base.suffix.lower() in IMAGE_EXTENSIONS
+        npz = base.with_suffix(".npz") if has_ext else base.with_name(base.name + ".npz")
+        npzs.append(npz if exact and npz.is_file() else None)
     try:
-        camera = Camera.from_fov(W, H, float(doc["camera_angle_x"]))
+        fov = float(doc["camera_angle_x"])
+        camera = Camera.from_fov(size[1] // downscale, size[0] // downscale, fov)
     except (TypeError, ValueError) as e:
-        raise DatasetError(f"{jpath}: bad camera_angle_x: {e}") from None
-    gt = {}
-    if all(e is not None for e in exact):
-        keys = ("color", "opacity", "depth", "depth_normalized")
-        loaded = {k: [] for k in keys}
-        for e in exact:
-            with np.load(e) as z:  # closes the file (npz loads lazily)
-                missing = [k for k in keys if k not in z.files]
-                if missing:
-                    raise DatasetError(f"{e}: missing array(s) {', '.join(missing)}")
-                for k in keys:
-                    loaded[k].append(z[k])
-        gt = {k: np.stack(v).astype(np.float32) for k, v in loaded.items()}
+        raise DatasetError(f"{jpath}: bad camera_angle_x: {_first_line(e)}") from None
+    gt = _read_exact(npzs, size, downscale) if all(e is not None for e in npzs) else {}
     return Split(np.stack(images), np.stack(poses).astype(np.float32), camera, tuple(paths), **gt)
 
 
-def read_dataset(root: str | Path, background=(1.0, 1.0, 1.0)) -> Dataset:
+def _read_exact(npzs: list[Path], size, downscale: int) -> dict:
+    """The exact arrays of every frame, checked against the image size and downscaled like the
+    images (``depth`` is unnormalised, so its block mean is the block's expected depth;
+    ``depth_normalized`` is recomputed from the means)."""
+    keys = ("color", "opacity", "depth")
+    loaded = {k: [] for k in keys}
+    for e in npzs:
+        with np.load(e) as z:  # closes the file (npz loads lazily)
+            missing = [k for k in keys if k not in z.files]
+            if missing:
+                raise DatasetError(f"{e}: missing array(s) {', '.join(missing)}")
+            for k in keys:
+                a = z[k]
+                if a.shape[:2] != tuple(size):
+                    raise DatasetError(
+                        f"{e}: '{k}' is {a.shape[:2]}, its image is {tuple(size)} (height, width)"
+                    )
+                loaded[k].append(area_downscale(a.astype(np.float32), downscale))
+    gt = {k: np.stack(v) for k, v in loaded.items()}
+    op = gt["opacity"]
+    gt["depth_normalized"] = np.where(op > 0, gt["depth"] / np.where(op > 0, op, 1.0), 0.0)
+    return {k: v.astype(np.float32) for k, v in gt.items()}
+
+
+def read_dataset(root: str | Path, background=(1.0, 1.0, 1.0), downscale: int = 1) -> Dataset:
     """Read every split present in ``root`` (see ``read_split``)."""
     root = Path(root)
     if not root.is_dir():
         raise DatasetError(f"{root}: dataset directory not found")
     found = {
-        s: read_split(root, s, background) if (root / f"transforms_{s}.json").is_file() else None
+        s: read_split(root, s, background, downscale)
+        if (root / f"transforms_{s}.json").is_file()
+        else None
         for s in SPLITS
     }
     if not any(found.values()):
         raise DatasetError(f"{root}: no transforms_{{train,val,test}}.json found")
     meta = _load_json(root / "meta.json") if (root / "meta.json").is_file() else {}
-    bounds = None
-    for s in SPLITS:
-        jp = root / f"transforms_{s}.json"
-        if found[s] is not None:
-            b = _load_json(jp).get("bounds")
-            if isinstance(b, dict) and "min" in b and "max" in b:
-                bounds = (tuple(b["min"]), tuple(b["max"]))
-            break
+    first = next(s for s in SPLITS if found[s] is not None)
+    bounds = _json_bounds(root / f"transforms_{first}.json")
     return Dataset(root, found["train"], found["val"], found["test"], meta, bounds)
+
+
+def _json_bounds(jpath: Path):
+    """``((min), (max))`` from nerfvol's own ``bounds`` entry of a transforms json, else None."""
+    b = _load_json(jpath).get("bounds")
+    if not (isinstance(b, dict) and "min" in b and "max" in b):
+        return None
+    try:
+        lo, hi = (np.asarray(b[k], np.float64).reshape(3) for k in ("min", "max"))
+    except (TypeError, ValueError):
+        raise DatasetError(
+            f"{jpath}: 'bounds' must be {{min: [x, y, z], max: [x, y, z]}}"
+        ) from None
+    if not (np.all(np.isfinite(lo)) and np.all(np.isfinite(hi)) and np.all(lo < hi)):
+        raise DatasetError(f"{jpath}: 'bounds' needs finite min < max, got {b}")
+    return tuple(lo.tolist()), tuple(hi.tolist())
+
+
+# ----------------------------------------------------------------------------- folders
+
+
+def frustum_halfspaces(camera: Camera, poses) -> tuple[np.ndarray, np.ndarray]:
+    """Half-spaces ``A x <= b`` (``A [5 N, 3]`` unit rows, ``b [5 N]``) whose intersection is
+    the set of points that every one of the cameras ``poses [N, 4, 4]`` sees.
+
+    In camera coordinates ``p = R^T (x - o)`` (looking down -z) a point with ``q = -p_z >= 0``
+    projects inside the image iff ``-cx / f <= p_x / q <= (W - cx) / f`` and
+    ``-(H - cy) / f <= p_y / q <= cy / f`` (image rows grow downwards). Multiplied by ``q``
+    each bound is ``c . p <= 0``, i.e. ``(R c) . x <= (R c) . o``: linear in ``x``.
+    """
+    poses = np.asarray(poses, np.float64)
+    f = camera.focal
+    ux = (-camera.cx / f, (camera.width - camera.cx) / f)
+    uy = (-(camera.height - camera.cy) / f, camera.cy / f)
+    c = np.array(
+        [
+            [1.0, 0.0, ux[1]],  # p_x <= q ux_hi
+            [-1.0, 0.0, -ux[0]],  # p_x >= q ux_lo
+            [0.0, 1.0, uy[1]],
+            [0.0, -1.0, -uy[0]],
+            [0.0, 0.0, 1.0],  # q >= 0: in front of the camera
+        ]
+    )
+    rows = np.einsum("nij,kj->nki", poses[:, :3, :3], c)  # R c per camera: [N, 5, 3]
+    b = np.einsum("nki,ni->nk", rows, poses[:, :3, 3])
+    rows, b = rows.reshape(-1, 3), b.reshape(-1)
+    norm = np.linalg.norm(rows, axis=-1)
+    return rows / norm[:, None], b / norm
+
+
+def camera_bounds(camera: Camera, poses, pad: float = 0.1, where: str = "cameras"):
+    """Axis-aligned bounds of the region every camera sees, grown by ``pad`` times its size.
+
+    The region is the intersection of all view frusta (``frustum_halfspaces``), a convex
+    polytope; its tight bounding box is six small linear programs (min and max of x, y, z over
+    the polytope; scipy's HiGHS). Each side then moves out by ``pad`` times the box's extent
+    along that axis, for matter near the edge of some views. ``DatasetError`` (naming
+    ``where``) when the cameras see no common region, or an unbounded one (all cameras looking
+    the same way, as in a forward-facing capture): give the box explicitly then.
+    """
+    from scipy.optimize import linprog
+
+    A, b = frustum_halfspaces(camera, poses)
+    ends = np.zeros((2, 3))
+    for axis in range(3):
+        for side, sign in enumerate((1.0, -1.0)):
+            cost = np.zeros(3)
+            cost[axis] = sign
+            res = linprog(cost, A_ub=A, b_ub=b, bounds=[(None, None)] * 3, method="highs")
+            if res.status == 2:
+                raise DatasetError(f"{where}: the cameras have no region in common to sample")
+            if res.status == 3:
+                raise DatasetError(
+                    f"{where}: the region every camera sees is unbounded (cameras looking the "
+                    "same way?); give the bounds box explicitly"
+                )
+            if res.status != 0:
+                raise DatasetError(f"{where}: cannot bound the cameras' common view: {res.message}")
+            ends[side, axis] = res.x[axis]
+    lo, hi = ends
+    size = hi - lo
+    if np.any(size <= 1e-9 * max(float(np.max(np.abs(ends))), 1.0)):
+        raise DatasetError(f"{where}: the region every camera sees is flat: {lo} .. {hi}")
+    return tuple((lo - pad * size).tolist()), tuple((hi + pad * size).tolist())
+
+
+class FolderScene(NamedTuple):
+    """A dataset folder in the place of a scene file: the attributes training reads of a scene
+    (``bounds``, ``background``, ``requirements.isotropic``, ``rig.radius / target /
+    elevation_deg``) plus where each came from.
+
+    ``rig`` summarises the training cameras: ``target`` the bounds' centre, ``radius`` the
+    median camera distance to it, ``elevation_deg`` the mean elevation (z up) twice (global
+    near/far are derived from the radius; the orbit GIF circles at that radius and elevation).
+    """
+
+    name: str
+    root: Path
+    bounds: tuple[tuple[float, ...], tuple[float, ...]]
+    background: tuple[float, float, float]
+    requirements: object
+    rig: object
+    sources: dict  # how bounds, background and isotropy were decided
+    meta: dict  # meta.json when nerfvol wrote the folder, else {}
+    views: dict  # frames per split present ("val" only counted: it is not used)
+
+
+def _json_background(jpath: Path):
+    bg = _load_json(jpath).get("background")
+    if bg is None:
+        return None
+    try:
+        v = np.asarray(bg, np.float64).reshape(3)
+    except (TypeError, ValueError):
+        raise DatasetError(f"{jpath}: 'background' must be [r, g, b], got {bg!r}") from None
+    if not np.all(np.isfinite(v)):
+        raise DatasetError(f"{jpath}: 'background' must be finite, got {bg!r}")
+    return tuple(v.tolist())
+
+
+def open_folder(
+    root: str | Path,
+    *,
+    background="auto",
+    downscale: int = 1,
+    bounds="auto",
+    pad: float = 0.1,
+    isotropic="auto",
+):
+    """Read a Blender-format folder for training: ``(FolderScene, train Split, test Split)``.
+
+    ``transforms_train.json`` and ``transforms_test.json`` are required, ``transforms_val.json``
+    optional (counted, not used). Both splits train and evaluate on their *images*
+    (``Split.color = Split.images``): the test split keeps the exact ``depth`` / ``opacity``
+    of nerfvol's own ``.npz`` files where every frame has one, the train split never loads them.
+
+    - ``background``: ``[r, g, b]``, or ``"auto"``: the ``background`` entry nerfvol writes
+      into its transforms files, else white (what the NeRF synthetic scenes expect);
+    - ``bounds``: ``((min), (max))``, ``"auto"`` (nerfvol's ``bounds`` entry if present, else
+      as ``"cameras"``) or ``"cameras"`` (``camera_bounds`` of the training cameras, ``pad``);
+    - ``isotropic``: a bool, or ``"auto"``: ``meta.json``'s requirement when nerfvol wrote the
+      folder, else False (captured data is view dependent: keep the view-direction branch).
+    """
+    from nerfvol.scenes.scene import Requirements, Rig
+
+    root = Path(root)
+    if not root.is_dir():
+        raise DatasetError(f"{root}: dataset directory not found")
+    for s in REQUIRED_SPLITS:
+        if not (root / f"transforms_{s}.json").is_file():
+            raise DatasetError(
+                f"{root / f'transforms_{s}.json'}: file not found (a dataset folder needs "
+                "transforms_train.json and transforms_test.json; transforms_val.json is optional)"
+            )
+    jtrain = root / "transforms_train.json"
+    meta = _load_json(root / "meta.json") if (root / "meta.json").is_file() else {}
+    sources = {}
+    if isinstance(background, str):
+        if background != "auto":
+            raise ValueError(f"background must be [r, g, b] or 'auto', got {background!r}")
+        found = _json_background(jtrain)
+        background = found if found is not None else (1.0, 1.0, 1.0)
+        sources["background"] = (
+            "dataset (transforms_train.json 'background')" if found is not None else "white"
+        )
+    else:
+        sources["background"] = "config"
+    background = tuple(float(v) for v in background)
+    train = read_split(root, "train", background, downscale, exact=False)
+    test = read_split(root, "test", background, downscale)
+    train, test = train._replace(color=train.images), test._replace(color=test.images)
+    if isinstance(bounds, str):
+        if bounds not in ("auto", "cameras"):
+            raise ValueError(f"bounds must be a box, 'auto' or 'cameras', got {bounds!r}")
+        found = _json_bounds(jtrain) if bounds == "auto" else None
+        if found is not None:
+            bounds, sources["bounds"] = found, "dataset (transforms_train.json 'bounds')"
+        else:
+            bounds = camera_bounds(train.camera, train.poses, pad, where=str(jtrain))
+            sources["bounds"] = (
+                f"cameras: the region all {len(train.poses)} training cameras see, each side "
+                f"moved out by {pad:g} x its extent"
+            )
+    else:
+        sources["bounds"] = "config"
+    lo, hi = (tuple(float(v) for v in b) for b in bounds)
+    if isinstance(isotropic, str):
+        req = meta.get("requirements", {}) if isinstance(meta.get("requirements"), dict) else {}
+        found = req.get("isotropic")
+        isotropic = bool(found) if isinstance(found, bool) else False
+        sources["isotropic"] = (
+            "dataset (meta.json)" if isinstance(found, bool) else "default for captured data"
+        )
+    else:
+        sources["isotropic"] = "config"
+    target = 0.5 * (np.asarray(lo) + np.asarray(hi))
+    offset = np.asarray(train.poses[:, :3, 3], np.float64) - target
+    dist = np.linalg.norm(offset, axis=-1)
+    el = float(
+        np.degrees(np.mean(np.arcsin(np.clip(offset[:, 2] / np.maximum(dist, 1e-12), -1, 1))))
+    )
+    rig = Rig(radius=float(np.median(dist)), elevation_deg=(el, el), target=tuple(target.tolist()))
+    views = {s: len(x.poses) for s, x in (("train", train), ("test", test))}
+    jval = root / "transforms_val.json"
+    if jval.is_file():
+        views["val"] = len(_frames(jval, _load_json(jval)))
+    scene = FolderScene(
+        name=root.resolve().name,
+        root=root,
+        bounds=(lo, hi),
+        background=background,
+        requirements=Requirements(isotropic=bool(isotropic)),
+        rig=rig,
+        sources=sources,
+        meta=meta,
+        views=views,
+    )
+    return scene, train, test
 
 
 def split_rays(split: Split) -> Rays:

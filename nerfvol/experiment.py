@@ -99,7 +99,11 @@ def time_to_psnr(evals: list, thresholds=(25.0, 30.0, 35.0)) -> dict:
 
 
 def load_data(cfg: config_lib.Config, progress: bool = True):
-    """The scene and its cached exact train/test splits (rendered on first use)."""
+    """``(scene, train, test)``: with ``[data] path`` the folder's splits and a
+    ``data.FolderScene`` built from it and the ``[data]`` section (see ``load_folder``);
+    otherwise the scene file and its cached exact splits (rendered on first use)."""
+    if cfg.data.path:
+        return load_folder(cfg)
     scene = load_scene(cfg.scene.file)
     dataset_dir = data_lib.ensure_dataset(
         cfg.scene.file,
@@ -115,8 +119,42 @@ def load_data(cfg: config_lib.Config, progress: bool = True):
     return scene, *splits
 
 
+def load_folder(cfg: config_lib.Config):
+    """The ``[data]`` section's folder as ``(FolderScene, train, test)`` (``data.open_folder``);
+    ``ConfigError`` for keys that contradict each other."""
+    d = cfg.data
+    if cfg.scene.resolution:
+        raise config_lib.ConfigError(
+            f"scene.resolution = {cfg.scene.resolution} renders a scene file; with data.path "
+            "use data.downscale = k instead (or remove data.path)"
+        )
+    given = d.box_min != (0.0, 0.0, 0.0) or d.box_max != (0.0, 0.0, 0.0)
+    if d.bounds == "box":
+        if not all(a < b for a, b in zip(d.box_min, d.box_max, strict=True)):
+            raise config_lib.ConfigError(
+                f'data.bounds = "box" needs data.box_min < data.box_max in every axis, got '
+                f"{list(d.box_min)} and {list(d.box_max)}"
+            )
+        bounds = (d.box_min, d.box_max)
+    elif given:
+        raise config_lib.ConfigError(
+            f'data.box_min / data.box_max are only used with data.bounds = "box" (now '
+            f'"{d.bounds}"): set bounds = "box" or remove them'
+        )
+    else:
+        bounds = d.bounds
+    return data_lib.open_folder(
+        d.path,
+        background=d.background,
+        downscale=d.downscale,
+        bounds=bounds,
+        pad=d.pad,
+        isotropic=d.isotropic,
+    )
+
+
 # Sections that must not change on --resume (the model, what it is trained on, how it renders).
-_FIXED_ON_RESUME = ("scene", "sampling", "field")
+_FIXED_ON_RESUME = ("scene", "data", "sampling", "field")
 
 
 def check_resumable(run_dir: Path, cfg: config_lib.Config) -> None:
@@ -227,10 +265,61 @@ def report(
         "num_params": field_lib.num_params(result.state.params),
         "derived": derived_choices(su),
         "scene": scene.name,
+        "ground_truth": metric_sources(scene, su.test),
     }
+    if isinstance(scene, data_lib.FolderScene):
+        summary["data"] = {
+            "path": str(scene.root),
+            "downscale": cfg.data.downscale,
+            "resolution": [su.test.camera.width, su.test.camera.height],
+            "views": scene.views,
+            "bounds": {"min": list(scene.bounds[0]), "max": list(scene.bounds[1])},
+            "decided_by": scene.sources,
+        }
     if write_images:
         write_test_images(su, scene, images, run_dir, result.state.params)
     return summary
+
+
+def metric_sources(scene, test) -> dict:
+    """What each final metric is measured against: ``{metric: {"exact": bool | None,
+    "against": str}}`` (``exact`` None: not measured, and why)."""
+    if not isinstance(scene, data_lib.FolderScene):
+        kind = scene.ground_truth_kind()
+        solver = "the scene's analytic solver (float64)"
+
+        def entry(k):
+            if k == "exact":
+                return {"exact": True, "against": f"exact: {solver}"}
+            return {"exact": False, "against": f"{k}: {solver}, |error| <= {kind.bound:g} per ray"}
+
+        color, depth = entry(kind.color), entry(kind.depth)
+        return {
+            "test_psnr": color,
+            "test_ssim": color,
+            "depth_rmse": depth,
+            "opacity_rmse": entry("exact"),
+        }
+    images = {
+        "exact": False,
+        "against": f"the dataset's test images ({scene.root}/transforms_test.json; 8-bit, "
+        "RGBA composited onto the background)",
+    }
+    out = {"test_psnr": images, "test_ssim": images}
+    gt = scene.meta.get("ground_truth", {}) if isinstance(scene.meta, dict) else {}
+    for key, field in (("depth_rmse", "depth"), ("opacity_rmse", "opacity")):
+        if getattr(test, field) is None:
+            out[key] = {
+                "exact": None,
+                "against": f"not measured: the dataset carries no {field} (.npz files)",
+            }
+        else:
+            kind = "exact" if field == "opacity" else gt.get(field, "unknown")
+            out[key] = {
+                "exact": kind == "exact",
+                "against": f"{kind}: the dataset's .npz ground truth (written by nerfvol)",
+            }
+    return out
 
 
 def derived_choices(su: T.Setup) -> dict:

@@ -1,6 +1,7 @@
-"""Train a field on a synthetic scene (the main job).
+"""Train a field on a synthetic scene (the main job), or on a Blender-format dataset folder.
 
     python scripts/train.py                                  # configs/default.toml
+    python scripts/train.py --data path/to/lego --set data.downscale=8   # your own data
     python scripts/train.py --config configs/quick.toml --set sampling.num_fine=32
     python scripts/train.py --resume runs/default            # continue from the last checkpoint
 
@@ -39,6 +40,12 @@ def main(argv=None) -> int:
         metavar="RUN_DIR",
         help="run folder (default: train.out_dir / train.name, or the config file's name)",
     )
+    parser.add_argument(
+        "--data",
+        metavar="DIR",
+        help="train on the Blender-format folder DIR (transforms_{train,val,test}.json + "
+        "images) instead of the config's scene file; same as --set data.path=DIR",
+    )
     parser.add_argument("--no-progress", action="store_true", help="no progress bars")
     dist = parser.add_argument_group(
         "multi-host (all three, or the JAX_COORDINATOR_ADDRESS, JAX_NUM_PROCESSES, JAX_PROCESS_ID environment variables)"
@@ -69,12 +76,21 @@ def main(argv=None) -> int:
     try:
         if args.resume:
             cfg = config_lib.load(Path(args.resume) / "config.toml", args.set)
+            if args.data:  # must name the folder the run was trained on (checked on resume)
+                cfg = dataclasses.replace(
+                    cfg, data=dataclasses.replace(cfg.data, path=str(args.data))
+                )
             run(cfg, run_dir=args.resume, resume=True, progress=not args.no_progress)
         else:
             cfg = config_lib.load(args.config, args.set)
-            if not cfg.train.name:  # the run is named after its config file: runs/quick, ...
+            if args.data:
                 cfg = dataclasses.replace(
-                    cfg, train=dataclasses.replace(cfg.train, name=Path(args.config).stem)
+                    cfg, data=dataclasses.replace(cfg.data, path=str(args.data))
+                )
+            if not cfg.train.name:  # named after the data folder or config file: runs/quick
+                name = Path(cfg.data.path).resolve().name if cfg.data.path else None
+                cfg = dataclasses.replace(
+                    cfg, train=dataclasses.replace(cfg.train, name=name or Path(args.config).stem)
                 )
             run(cfg, run_dir=args.out, progress=not args.no_progress)
     except (

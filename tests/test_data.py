@@ -1,9 +1,11 @@
-"""Blender-format datasets: write/read round trip, RGBA compositing, cache, clear errors."""
+"""Blender-format datasets: write/read round trip, RGBA compositing, cache, clear errors;
+other tools' folders (extensions, grey/16-bit, downscale, scaled poses) and camera bounds."""
 
 from __future__ import annotations
 
 import json
 import os
+from pathlib import Path
 
 import imageio.v3 as iio
 import numpy as np
@@ -11,6 +13,7 @@ import pytest
 
 from nerfvol import data
 from nerfvol.data import DatasetError, ensure_dataset, read_dataset, read_split, split_rays
+from nerfvol.rays import Camera, look_at, project
 from nerfvol.scenes import solve
 from nerfvol.scenes.loader import load_scene
 
@@ -136,3 +139,132 @@ def test_clear_errors(tmp_path):
     (tmp_path / "transforms_train.json").write_text(json.dumps(doc))
     with pytest.raises(DatasetError, match=r"frames\[0\].transform_matrix must be a finite 4x4"):
         read_split(tmp_path, "train")
+
+
+# ----------------------------------------------------------------------------- other tools' folders
+
+
+def _one_frame_split(root, name, img, file_path, pose=None, **extra):
+    path = root / (file_path if "." in Path(file_path).name else file_path + ".png")
+    path.parent.mkdir(parents=True, exist_ok=True)
+    iio.imwrite(path, img)
+    pose = np.eye(4) if pose is None else pose
+    doc = {"camera_angle_x": 0.7, **extra}
+    doc["frames"] = [{"file_path": file_path, "transform_matrix": np.asarray(pose).tolist()}]
+    (root / f"transforms_{name}.json").write_text(json.dumps(doc))
+
+
+def test_extension_search_grey_alpha_and_sixteen_bit(tmp_path):
+    rng = np.random.default_rng(0)
+    jpg = rng.integers(0, 256, (8, 8, 3), dtype=np.uint8)
+    _one_frame_split(tmp_path, "train", jpg, "imgs/a.jpg")  # found by its own extension
+    s = read_split(tmp_path, "train")
+    np.testing.assert_allclose(s.images[0], iio.imread(tmp_path / "imgs/a.jpg") / 255, atol=1e-6)
+    iio.imwrite(tmp_path / "imgs/b.jpg", jpg)  # no extension in file_path: .png, .jpg, .jpeg
+    doc = json.loads((tmp_path / "transforms_train.json").read_text())
+    doc["frames"][0]["file_path"] = "imgs/b"
+    (tmp_path / "transforms_train.json").write_text(json.dumps(doc))
+    assert read_split(tmp_path, "train").images.shape == (1, 8, 8, 3)
+    la = np.stack([np.full((4, 4), 200, np.uint8), np.full((4, 4), 51, np.uint8)], -1)  # grey+alpha
+    _one_frame_split(tmp_path, "test", la, "./t/la")
+    s = read_split(tmp_path, "test", background=(0.0, 1.0, 0.0))
+    expect = np.array([200 / 255 * 0.2, 200 / 255 * 0.2 + 0.8, 200 / 255 * 0.2])
+    np.testing.assert_allclose(s.images[0, 0, 0], expect, atol=1e-6)
+    wide = np.arange(16, dtype=np.uint16).reshape(4, 4) * 4369  # 16-bit grey, 0..65535
+    _one_frame_split(tmp_path, "val", wide, "./v/w")
+    got = read_split(tmp_path, "val").images[0]
+    np.testing.assert_allclose(got, np.repeat(wide[..., None] / 65535, 3, -1), atol=1e-6)
+
+
+def test_area_downscale_and_exact_arrays(tiny, tmp_path):
+    x = np.arange(4 * 6 * 2, dtype=np.float32).reshape(4, 6, 2)
+    y = data.area_downscale(x, 2)
+    assert y.shape == (2, 3, 2)
+    np.testing.assert_allclose(y[1, 2], x[2:4, 4:6].mean(axis=(0, 1)))
+    with pytest.raises(ValueError, match="downscale 4 must be >= 1 and divide"):
+        data.area_downscale(x, 4)
+    _, path = tiny  # 8 x 6 render with exact .npz files
+    full, half = read_split(path, "train"), read_split(path, "train", downscale=2)
+    assert half.images.shape == (2, 3, 4, 3) and half.has_exact
+    np.testing.assert_allclose(half.color[1, 2, 3], full.color[1, 4:6, 6:8].mean((0, 1)), atol=1e-6)
+    op = half.opacity
+    np.testing.assert_allclose(
+        half.depth_normalized * op, np.where(op > 0, half.depth, 0), atol=1e-5
+    )
+    assert read_split(path, "train", exact=False).color is None
+
+
+def test_normalize_pose_removes_scales_and_rejects_the_rest():
+    rng = np.random.default_rng(1)
+    for _ in range(20):
+        q, r = np.linalg.qr(rng.normal(size=(3, 3)))
+        rot = q * np.sign(np.diag(r))
+        rot *= np.linalg.det(rot)  # a proper rotation
+        m = np.eye(4)
+        m[:3, :3], m[:3, 3] = rot, rng.normal(size=3)
+        scaled = m.copy()
+        scaled[:3, :3] = rot * np.exp(rng.uniform(-3, 3, size=3))  # Blender's T R S
+        np.testing.assert_allclose(data.normalize_pose(scaled, "m"), m, atol=1e-12)
+    mirrored = np.diag([1.0, 1.0, -1.0, 1.0])
+    with pytest.raises(DatasetError, match="m: the 3x3 part is not a rotation.*det = -1"):
+        data.normalize_pose(mirrored, "m")
+    with pytest.raises(DatasetError, match="last row must be"):
+        data.normalize_pose(np.ones((4, 4)), "m")
+    with pytest.raises(DatasetError, match="zero column"):
+        data.normalize_pose(np.diag([1.0, 0.0, 1.0, 1.0]), "m")
+    with pytest.raises(DatasetError, match="finite 4x4 matrix of numbers"):
+        data.normalize_pose([[1, 2], [3]], "m")
+
+
+def _axis_cameras(r):
+    eyes = [s * r * np.eye(3)[a] for a in range(3) for s in (1, -1)]
+    return np.stack([look_at(e, (0.0, 0.0, 0.0)) for e in eyes])
+
+
+def test_camera_bounds_closed_form():
+    """Six cameras on the axes at distance r, square images with tan(fov/2) = a (<= 1): each
+    sees |u|, |v| <= a (r - w) in its own axes, so the common region is bounded by
+    |x| <= a (r - |y|) etc. and its box is [-a r, a r]^3 exactly."""
+    r, a = 3.0, 0.5
+    cam = Camera.from_fov(10, 10, 2 * np.arctan(a))
+    lo, hi = data.camera_bounds(cam, _axis_cameras(r), pad=0.0)
+    np.testing.assert_allclose(lo, [-a * r] * 3, atol=1e-7)
+    np.testing.assert_allclose(hi, [a * r] * 3, atol=1e-7)
+    lo, hi = data.camera_bounds(cam, _axis_cameras(r), pad=0.1)  # each side out by 0.1 x 3
+    np.testing.assert_allclose(hi, [a * r + 0.3] * 3, atol=1e-7)
+    np.testing.assert_allclose(lo, [-a * r - 0.3] * 3, atol=1e-7)
+
+
+def test_camera_bounds_against_brute_force_projection():
+    """The default scene's 32 orbit cameras: points sampled in a big box and kept when every
+    camera projects them inside its image (``rays.project``, not the half-spaces) all lie in the
+    box, and reach its faces (the box is tight)."""
+    scene = load_scene(Path(__file__).resolve().parents[1] / "synthetic_scenes/default.toml")
+    cam, poses = scene.rig.camera(), scene.rig.poses("train")
+    lo, hi = map(np.asarray, data.camera_bounds(cam, poses, pad=0.0))
+    pts = np.random.default_rng(2).uniform(-2.0, 2.0, size=(400_000, 3))
+    inside = np.ones(len(pts), bool)
+    for pose in poses:
+        uv = np.asarray(project(cam, pose, pts))
+        in_front = (pts - pose[:3, 3]) @ pose[:3, 2] < 0  # camera looks down -z
+        inside &= in_front & np.all((uv >= 0) & (uv <= [cam.width, cam.height]), axis=-1)
+    seen = pts[inside]
+    assert len(seen) > 1000
+    assert np.all(seen >= lo - 1e-6) and np.all(seen <= hi + 1e-6)
+    np.testing.assert_allclose(seen.min(0), lo, atol=0.06)
+    np.testing.assert_allclose(seen.max(0), hi, atol=0.06)
+
+
+def test_camera_bounds_refuses_unbounded_and_empty():
+    same_way = np.stack([look_at((x, 0.0, 3.0), (x, 0.0, 0.0), up=(0, 1, 0)) for x in (-1, 0, 1)])
+    cam = Camera.from_fov(8, 8, 0.7)
+    with pytest.raises(DatasetError, match="unbounded"):
+        data.camera_bounds(cam, same_way, where="x.json")
+    away = np.stack(
+        [
+            look_at((0, 0, 1.0), (0, 0, 5.0), up=(0, 1, 0)),
+            look_at((0, 0, -1.0), (0, 0, -5.0), up=(0, 1, 0)),
+        ]
+    )
+    with pytest.raises(DatasetError, match="x.json: the cameras have no region in common"):
+        data.camera_bounds(cam, away, where="x.json")
