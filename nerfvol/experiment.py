@@ -1,11 +1,18 @@
 """The main job, end to end: scene -> cached exact dataset -> training -> evaluation -> run folder.
 
+With ``[data] path = "DIR"`` the data is a Blender-format folder instead (``load_folder``):
+no scene file, no exact colour; bounds, background and isotropy come from the folder, the
+config or the cameras (``nerfvol.data.open_folder``).
+
 ``run(cfg)`` is what ``scripts/train.py`` calls. A run folder holds
 
 - ``config.toml``: the resolved config (every key, "auto" values decided),
 - ``metrics.jsonl``: one line per log step and per periodic evaluation,
 - ``metrics.json``: final ``test_psnr``, ``test_ssim``, ``depth_rmse``, ``opacity_rmse``,
-  ``train_seconds``, ``steps`` (+ the derived model choices and time-to-PSNR),
+  ``train_seconds``, ``steps`` (+ the derived model choices and time-to-PSNR);
+  ``ground_truth`` says what each metric is measured against (``exact``: true / false /
+  null = not measured) and, for a folder, ``data`` records its path, views, bounds and how
+  bounds, background and isotropy were decided,
 - ``test_XXX.png`` (prediction | ground truth | error x4) and ``depth_XXX.png``
   (prediction | ground truth) per test view, ``summary.png`` (the first three of both side by
   side), ``orbit.gif``,

@@ -30,7 +30,7 @@ import pytest
 from nerfvol import config as C
 from nerfvol import data
 from nerfvol.data import DatasetError, open_folder, read_split
-from nerfvol.experiment import load_folder, run
+from nerfvol.experiment import check_resumable, load_folder, run
 from nerfvol.rays import camera_rays, look_at, rays_through
 
 ROOT = Path(__file__).resolve().parents[1]
@@ -362,8 +362,9 @@ def test_external_folder_trains_like_the_scene_file(tmp_path):
 
 def test_cli_data_flag_trains_the_fixture(tmp_path):
     """``--data DIR`` end to end on the 8 x 8 fixture (a few steps): the run is named after the
-    folder, every choice is derived from the folder and the config defaults, and metrics.json
-    says colour metrics are against the images and depth/opacity are not measured."""
+    folder, every choice is derived from the folder and the config defaults, metrics.json
+    says colour metrics are against the images and depth/opacity are not measured, and a
+    resume must read the folder the same way."""
     code = _train_script().main(
         [
             "--data",
@@ -377,6 +378,10 @@ def test_cli_data_flag_trains_the_fixture(tmp_path):
             "scene.resolution=0",
             "--set",
             "field.width=8",
+            "--set",
+            "field.depth=1",
+            "--set",
+            "sampling.num_samples=8",
             "--set",
             "eval.gif_frames=2",
             "--set",
@@ -395,7 +400,11 @@ def test_cli_data_flag_trains_the_fixture(tmp_path):
         p.name for p in run_dir.iterdir()
     }
     assert not (run_dir / "depth_000.png").exists()  # no depth truth: no depth panel
-    assert C.load(run_dir / "config.toml").data.path == str(FIXTURE)
+    saved_cfg = C.load(run_dir / "config.toml")
+    assert saved_cfg.data.path == str(FIXTURE)
+    check_resumable(run_dir, saved_cfg)  # the same folder may resume ...
+    with pytest.raises(C.ConfigError, match="data.downscale"):  # ... another reading of it not
+        check_resumable(run_dir, C.apply_overrides(saved_cfg, ["data.downscale=2"]))
 
 
 if __name__ == "__main__":
