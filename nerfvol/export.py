@@ -1,0 +1,295 @@
+"""Meshes from a field: density grid -> marching cubes -> vertex colours -> PLY / OBJ.
+
+Any field ``field_fn(params, x, d) -> (sigma, rgb)`` (a trained ``NeuralField`` or the exact
+field of a scene, ``nerfvol.scenes.exact_field(scene)``) is exported the same way:
+
+1. ``density_grid``: sigma on ``R^3`` grid points spanning the box (ends included), spacing
+   ``h = (box_max - box_min) / (R - 1)`` per axis, evaluated in fixed-size jitted chunks;
+2. ``extract_mesh``: ``skimage.measure.marching_cubes`` at a density ``level`` on the grid padded
+   with one layer of zeros (so a surface that touches the box still closes), vertices in world
+   units, triangles counter-clockwise seen from outside (lower density), outward unit normals
+   (area-weighted face normals);
+3. ``vertex_colors``: the colour a short ray sees when it looks at the vertex from outside,
+   along the inward normal: ``render_rays`` over ``[-2h, +2h]`` around the vertex with a black
+   background, divided by its opacity (the field's own compositing, not a point sample: at a
+   hard surface the point *at* the vertex is often outside the matter, where the emission is 0);
+4. ``write_ply`` (binary little endian, float32 positions and normals, uint8 colours) and
+   ``write_obj`` (``v x y z r g b``, ``vn``, ``f a//a b//b c//c``): small writers of our own.
+
+**Default level** (``surface_level``): a grid cell counts as inside a surface when light that
+crosses one cell is absorbed with probability at least ``opacity``: ``1 - exp(-sigma h) >=
+opacity``, i.e. ``sigma >= -log(1 - opacity) / h``. With ``opacity = 0.5`` that is ``log(2) / h``
+(29.4 per unit length for a 3-unit box at R = 128). Coarser grids need denser matter to count
+as a surface; matter that is semi-transparent at the grid's scale (the default scene's sigma 2 at
+R = 128) is not a surface at that resolution: export it with an explicit ``level``.
+"""
+
+from __future__ import annotations
+
+import functools
+from pathlib import Path
+from typing import NamedTuple
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+
+from nerfvol.render import Renderer, render_rays
+
+
+class Mesh(NamedTuple):
+    """``vertices [V, 3]`` (world units, float64), ``faces [F, 3]`` (int, counter-clockwise seen
+    from outside), ``normals [V, 3]`` (outward, unit), ``colors [V, 3]`` in [0, 1] or None."""
+
+    vertices: np.ndarray
+    faces: np.ndarray
+    normals: np.ndarray
+    colors: np.ndarray | None = None
+
+
+def grid_points(box_min, box_max, resolution: int) -> tuple[np.ndarray, np.ndarray]:
+    """Grid ``[R, R, R, 3]`` (float64, ``[ix, iy, iz]``) spanning the box, and spacing ``h [3]``."""
+    if not (isinstance(resolution, int | np.integer) and resolution >= 2):
+        raise ValueError(f"grid resolution must be an int >= 2, got {resolution!r}")
+    lo, hi = np.asarray(box_min, np.float64), np.asarray(box_max, np.float64)
+    if lo.shape != (3,) or hi.shape != (3,) or not np.all(hi > lo):
+        raise ValueError(f"box needs box_min < box_max, both [3], got {box_min} and {box_max}")
+    axes = [np.linspace(lo[i], hi[i], resolution) for i in range(3)]
+    grid = np.stack(np.meshgrid(*axes, indexing="ij"), axis=-1)
+    return grid, (hi - lo) / (resolution - 1)
+
+
+def surface_level(box_min, box_max, resolution: int, opacity: float = 0.5) -> float:
+    """Density at which one grid cell (the largest spacing) absorbs ``opacity`` of the light
+    crossing it: ``-log(1 - opacity) / h`` (see the module docstring)."""
+    if not (0.0 < opacity < 1.0):
+        raise ValueError(f"surface opacity must be in (0, 1), got {opacity}")
+    _, h = grid_points(box_min, box_max, resolution)
+    return float(-np.log1p(-opacity) / np.max(h))
+
+
+@functools.partial(jax.jit, static_argnums=(0,))
+def _density_chunk(field_fn, params, x):
+    d = jnp.broadcast_to(jnp.asarray([0.0, 0.0, -1.0], x.dtype), x.shape)
+    sigma, _ = field_fn(params, x, d)
+    return sigma
+
+
+def _chunked(fn, x: np.ndarray, chunk: int, *args):
+    """``fn(*args, x_chunk)`` over ``x [N, 3]`` in fixed-size chunks (the last one padded)."""
+    n = x.shape[0]
+    chunk = int(min(chunk, max(n, 1)))
+    pad = (-n) % chunk
+    xp = np.concatenate([x, np.broadcast_to(x[:1], (pad, 3))]) if pad else x
+    outs = [np.asarray(fn(*args, jnp.asarray(xp[i : i + chunk]))) for i in range(0, n + pad, chunk)]
+    return np.concatenate(outs)[:n]
+
+
+def density_grid(
+    field_fn, params, box_min, box_max, resolution: int, chunk: int = 1 << 16
+) -> tuple[np.ndarray, np.ndarray]:
+    """``sigma [R, R, R]`` (float32, ``[ix, iy, iz]``) at ``grid_points`` and the spacing ``h``."""
+    grid, h = grid_points(box_min, box_max, resolution)
+    flat = grid.reshape(-1, 3).astype(np.float32)
+    sigma = _chunked(lambda p, x: _density_chunk(field_fn, p, x), flat, chunk, params)
+    sigma = sigma.reshape(grid.shape[:3])
+    if not np.all(np.isfinite(sigma)):
+        raise ValueError("the field returned non-finite densities on the grid")
+    return sigma, h
+
+
+def extract_mesh(sigma: np.ndarray, level: float, box_min, spacing) -> Mesh:
+    """Marching cubes of ``sigma [R, R, R]`` at ``level`` (see the module docstring)."""
+    from skimage.measure import marching_cubes
+
+    sigma = np.asarray(sigma)
+    if sigma.ndim != 3:
+        raise ValueError(f"density grid must be [R, R, R], got {sigma.shape}")
+    if not (np.isfinite(level) and level > 0):
+        raise ValueError(f"surface level must be a finite density > 0, got {level}")
+    if not (sigma.max() > level):
+        raise ValueError(
+            f"no surface: the density never exceeds the level {level:.4g} (grid max "
+            f"{float(sigma.max()):.4g}); pass a lower level (or a higher surface opacity)"
+        )
+    padded = np.pad(sigma, 1, constant_values=0.0)
+    spacing = tuple(float(s) for s in np.broadcast_to(spacing, (3,)))
+    verts, faces, _, _ = marching_cubes(padded, level=level, spacing=spacing)
+    verts = verts.astype(np.float64) + np.asarray(box_min, np.float64) - np.asarray(spacing)
+    # scikit-image's triangles wind clockwise seen from the low side: reverse them so that
+    # they are counter-clockwise seen from outside (lower density).
+    faces = faces[:, ::-1].astype(np.int64)
+    return Mesh(verts, faces, vertex_normals(verts, faces))
+
+
+def vertex_normals(vertices: np.ndarray, faces: np.ndarray) -> np.ndarray:
+    """Area-weighted mean of the incident faces' normals, unit length ``[V, 3]``. (The grid
+    gradient scikit-image offers is poor at hard surfaces, where sigma is a step.)"""
+    a, b, c = (vertices[faces[:, i]] for i in range(3))
+    fn = np.cross(b - a, c - a)  # length = twice the area
+    vn = np.zeros_like(vertices)
+    for i in range(3):
+        np.add.at(vn, faces[:, i], fn)
+    return vn / np.maximum(np.linalg.norm(vn, axis=-1, keepdims=True), 1e-300)
+
+
+@functools.partial(jax.jit, static_argnums=(0, 2))
+def _colour_chunk(field_fn, params, renderer, o, d, near, far):
+    out = render_rays(
+        field_fn, params, renderer, o, d, None, near=near, far=far, background=jnp.zeros(3)
+    )
+    return jnp.concatenate([out.color, out.opacity[:, None]], axis=-1)
+
+
+def vertex_colors(
+    field_fn, params, mesh: Mesh, spacing, num_samples: int = 32, chunk: int = 1 << 14
+) -> np.ndarray:
+    """Colours ``[V, 3]`` in [0, 1]: what a ray along the inward normal sees through each vertex
+    (from ``2h`` outside to ``2h`` inside, midpoint rule, black background, divided by its
+    opacity; 0 where it sees nothing)."""
+    h = float(np.max(spacing))
+    v, n = mesh.vertices, mesh.normals
+    renderer = Renderer(
+        box_min=(-1.0, -1.0, -1.0),
+        box_max=(1.0, 1.0, 1.0),
+        num_samples=num_samples,
+        placement="midpoint",
+    )
+    o = (v + 2.0 * h * n).astype(np.float32)
+    d = (-n).astype(np.float32)
+    m = len(v)
+    if m == 0:
+        return np.zeros((0, 3))
+    chunk = int(min(chunk, m))
+    pad = (-m) % chunk
+    o = np.concatenate([o, np.broadcast_to(o[:1], (pad, 3))]) if pad else o
+    d = np.concatenate([d, np.broadcast_to(d[:1], (pad, 3))]) if pad else d
+    near = jnp.zeros(chunk, jnp.float32)
+    far = jnp.full(chunk, 4.0 * h, jnp.float32)
+    outs = [
+        np.asarray(
+            _colour_chunk(
+                field_fn,
+                params,
+                renderer,
+                jnp.asarray(o[i : i + chunk]),
+                jnp.asarray(d[i : i + chunk]),
+                near,
+                far,
+            )
+        )
+        for i in range(0, m + pad, chunk)
+    ]
+    out = np.concatenate(outs)[:m].astype(np.float64)
+    op = out[:, 3:]
+    rgb = np.where(op > 1e-6, out[:, :3] / np.maximum(op, 1e-6), 0.0)
+    return np.clip(rgb, 0.0, 1.0)
+
+
+def field_mesh(
+    field_fn,
+    params,
+    box_min,
+    box_max,
+    resolution: int = 128,
+    level: float | None = None,
+    opacity: float = 0.5,
+    colors: bool = True,
+) -> tuple[Mesh, dict]:
+    """Grid -> marching cubes -> colours; returns the mesh and ``{level, spacing, resolution}``."""
+    if level is None:
+        level = surface_level(box_min, box_max, resolution, opacity)
+    sigma, h = density_grid(field_fn, params, box_min, box_max, resolution)
+    mesh = extract_mesh(sigma, level, box_min, h)
+    if colors:
+        mesh = mesh._replace(colors=vertex_colors(field_fn, params, mesh, h))
+    info = {"level": float(level), "spacing": float(np.max(h)), "resolution": int(resolution)}
+    return mesh, info
+
+
+# ----------------------------------------------------------------------------- writers
+
+
+def _u8(colors) -> np.ndarray:
+    return (np.clip(np.asarray(colors, np.float64), 0.0, 1.0) * 255.0 + 0.5).astype(np.uint8)
+
+
+def write_ply(path: str | Path, mesh: Mesh) -> Path:
+    """Binary little-endian PLY: ``x y z nx ny nz`` float32 (+ ``red green blue`` uchar),
+    faces as ``uchar`` count 3 + three ``int`` indices."""
+    path = Path(path)
+    nv, nf = len(mesh.vertices), len(mesh.faces)
+    fields = [(k, "<f4") for k in ("x", "y", "z", "nx", "ny", "nz")]
+    has_c = mesh.colors is not None
+    if has_c:
+        fields += [(k, "u1") for k in ("red", "green", "blue")]
+    vert = np.empty(nv, dtype=fields)
+    for i, k in enumerate("xyz"):
+        vert[k] = mesh.vertices[:, i]
+        vert["n" + k] = mesh.normals[:, i]
+    if has_c:
+        c = _u8(mesh.colors)
+        for i, k in enumerate(("red", "green", "blue")):
+            vert[k] = c[:, i]
+    face = np.empty(nf, dtype=[("n", "u1"), ("i", "<i4", (3,))])
+    face["n"] = 3
+    face["i"] = mesh.faces
+    header = ["ply", "format binary_little_endian 1.0", "comment nerfvol export_mesh"]
+    header += [f"element vertex {nv}"]
+    header += [f"property float {k}" for k in ("x", "y", "z", "nx", "ny", "nz")]
+    if has_c:
+        header += [f"property uchar {k}" for k in ("red", "green", "blue")]
+    header += [f"element face {nf}", "property list uchar int vertex_indices", "end_header"]
+    with open(path, "wb") as fh:
+        fh.write(("\n".join(header) + "\n").encode("ascii"))
+        fh.write(vert.tobytes())
+        fh.write(face.tobytes())
+    return path
+
+
+def write_obj(path: str | Path, mesh: Mesh) -> Path:
+    """Wavefront OBJ: ``v x y z [r g b]`` (colours in [0, 1], the common extension), ``vn`` per
+    vertex, faces ``f a//a b//b c//c`` (1-based)."""
+    path = Path(path)
+    v = np.asarray(mesh.vertices, np.float64)
+    cols = [v] if mesh.colors is None else [v, np.clip(mesh.colors, 0.0, 1.0)]
+    vfmt = "v %.7g %.7g %.7g" + (" %.4f %.4f %.4f" if mesh.colors is not None else "")
+    f = np.asarray(mesh.faces, np.int64) + 1
+    with open(path, "w") as fh:
+        fh.write("# nerfvol export_mesh\n")
+        np.savetxt(fh, np.concatenate(cols, axis=1), fmt=vfmt)
+        np.savetxt(fh, mesh.normals, fmt="vn %.6f %.6f %.6f")
+        np.savetxt(fh, np.repeat(f, 2, axis=1), fmt="f %d//%d %d//%d %d//%d")
+    return path
+
+
+def write_mesh(path: str | Path, mesh: Mesh) -> Path:
+    """``write_ply`` or ``write_obj`` by the file's suffix (``.ply`` / ``.obj``)."""
+    suffix = Path(path).suffix.lower()
+    if suffix == ".ply":
+        return write_ply(path, mesh)
+    if suffix == ".obj":
+        return write_obj(path, mesh)
+    raise ValueError(f"mesh file must end in .ply or .obj, got {str(path)!r}")
+
+
+def read_ply(path: str | Path) -> Mesh:
+    """Read a PLY written by ``write_ply`` (this module's layout only)."""
+    raw = Path(path).read_bytes()
+    end = raw.index(b"end_header\n") + len(b"end_header\n")
+    lines = raw[:end].decode("ascii").splitlines()
+    if lines[:2] != ["ply", "format binary_little_endian 1.0"]:
+        raise ValueError(f"{path}: not a binary little-endian PLY")
+    nv = int(next(l for l in lines if l.startswith("element vertex")).split()[-1])
+    nf = int(next(l for l in lines if l.startswith("element face")).split()[-1])
+    has_c = "property uchar red" in lines
+    fields = [(k, "<f4") for k in ("x", "y", "z", "nx", "ny", "nz")]
+    fields += [(k, "u1") for k in ("red", "green", "blue")] if has_c else []
+    vert = np.frombuffer(raw, dtype=fields, count=nv, offset=end)
+    face = np.frombuffer(
+        raw, dtype=[("n", "u1"), ("i", "<i4", (3,))], count=nf, offset=end + vert.nbytes
+    )
+    xyz = np.stack([vert[k] for k in "xyz"], -1).astype(np.float64)
+    nrm = np.stack([vert["n" + k] for k in "xyz"], -1).astype(np.float64)
+    col = np.stack([vert[k] for k in ("red", "green", "blue")], -1) / 255.0 if has_c else None
+    return Mesh(xyz, face["i"].astype(np.int64), nrm, col)

@@ -1,0 +1,306 @@
+"""The true surfaces of an analytic scene, and how far a mesh is from them (float64 numpy).
+
+A scene of hard primitives (spheres, boxes, ellipsoids, shells) has density > 0 exactly on the
+union ``U`` of their open sets; its surface is the boundary ``dU``: the parts of every
+primitive's boundary that lie inside no other primitive. That is the surface a density level
+below the smallest primitive density sees, for every level (the density is a step function).
+
+- ``primitive_closest(prim, x)``: closest point on one primitive's boundary (closed forms for
+  the sphere, the box and the shell; for the ellipsoid the one-dimensional root of
+  ``sum_i (r_i y_i / (t + r_i^2))^2 = 1`` in local coordinates, found by bisection to float64
+  precision: Eberly, "Distance from a point to an ellipse, an ellipsoid, or a hyperellipsoid");
+- ``surface_distance(scene, x)``: distance from points ``x [N, 3]`` to ``dU``;
+- ``sample_surface(scene, n, rng)``: points distributed uniformly by area on ``dU``;
+- ``mesh_distance(mesh_vertices, faces, x)``: exact distance from points to a triangle mesh
+  (candidate triangles around the nearest vertices, point-to-triangle closed form);
+- ``mesh_accuracy(scene, vertices, faces)``: both directions, mean and 95th percentile.
+"""
+
+from __future__ import annotations
+
+import numpy as np
+
+from nerfvol.scenes.primitives import Box, Ellipsoid, Shell, Sphere
+
+
+def hard_primitives(scene) -> list:
+    prims = [p for p in scene.primitives if p.sigma > 0]
+    soft = [type(p).__name__ for p in prims if not isinstance(p, Sphere | Box | Ellipsoid | Shell)]
+    if soft:
+        raise ValueError(
+            f"scene {scene.name!r} has primitives without a hard surface ({', '.join(soft)}); "
+            "surface distances need spheres, boxes, ellipsoids or shells"
+        )
+    if not prims:
+        raise ValueError(f"scene {scene.name!r} has no primitive with density > 0")
+    return prims
+
+
+# ----------------------------------------------------------------------------- one primitive
+
+
+def inside(prim, x: np.ndarray, margin: float = 0.0) -> np.ndarray:
+    """Whether points ``x [N, 3]`` are inside ``prim`` by more than ``margin`` (approximately,
+    for the ellipsoid: in its normalised coordinates) ``[N]``."""
+    x = np.asarray(x, np.float64)
+    if isinstance(prim, Sphere):
+        return np.linalg.norm(x - prim.center, axis=-1) < prim.radius - margin
+    if isinstance(prim, Box):
+        lo, hi = prim.aabb()
+        return np.all((x > lo + margin) & (x < hi - margin), axis=-1)
+    if isinstance(prim, Ellipsoid):
+        y = (x - prim.center) @ np.asarray(prim.rotation)
+        q = np.linalg.norm(y / np.asarray(prim.radii), axis=-1)
+        return q < 1.0 - margin / min(prim.radii)
+    if isinstance(prim, Shell):
+        r = np.linalg.norm(x - prim.center, axis=-1)
+        return (r > prim.inner_radius + margin) & (r < prim.outer_radius - margin)
+    raise TypeError(f"no surface for {prim!r}")
+
+
+def _sphere_closest(center, radius, x):
+    v = x - np.asarray(center)
+    n = np.linalg.norm(v, axis=-1, keepdims=True)
+    u = np.where(n > 0, v / np.where(n > 0, n, 1.0), np.array([1.0, 0.0, 0.0]))
+    return np.asarray(center) + radius * u
+
+
+def _box_closest(prim: Box, x):
+    lo, hi = prim.aabb()
+    q = np.clip(x, lo, hi)
+    inner = np.all((x > lo) & (x < hi), axis=-1)
+    if np.any(inner):  # inside: project onto the nearest face
+        xi = x[inner]
+        d = np.concatenate([xi - lo, hi - xi], axis=-1)  # [M, 6]
+        k = np.argmin(d, axis=-1)
+        qi = xi.copy()
+        rows = np.arange(len(xi))
+        axis = k % 3
+        qi[rows, axis] = np.where(k < 3, lo[axis], hi[axis])
+        q[inner] = qi
+    return q
+
+
+def _ellipsoid_closest(prim: Ellipsoid, x, iters: int = 200):
+    R = np.asarray(prim.rotation)
+    r = np.asarray(prim.radii, np.float64)
+    y = (x - np.asarray(prim.center)) @ R  # local coordinates
+    s = np.sign(y)
+    s[s == 0] = 1.0
+    a = np.abs(y)
+    r2 = r * r
+
+    def g(t):
+        return np.sum(np.square(r * a / (t[:, None] + r2)), axis=-1) - 1.0
+
+    # g is decreasing on t > -min(r^2); its root is the Lagrange parameter of the closest point.
+    lo = np.full(len(a), -r2.min())
+    hi = np.maximum(np.linalg.norm(a, axis=-1) * r.max(), 0.0) + r2.max()
+    for _ in range(iters):
+        mid = 0.5 * (lo + hi)
+        pos = g(mid) > 0
+        lo, hi = np.where(pos, mid, lo), np.where(pos, hi, mid)
+        if np.all(hi - lo <= 4 * np.finfo(np.float64).eps * np.maximum(np.abs(hi), 1.0)):
+            break
+    t = 0.5 * (lo + hi)
+    q = s * r2 * a / (t[:, None] + r2)
+    return q @ R.T + np.asarray(prim.center)
+
+
+def primitive_closest(prim, x: np.ndarray) -> np.ndarray:
+    """Closest points ``[N, 3]`` on the boundary of ``prim`` to ``x [N, 3]``."""
+    x = np.asarray(x, np.float64)
+    if isinstance(prim, Sphere):
+        return _sphere_closest(prim.center, prim.radius, x)
+    if isinstance(prim, Box):
+        return _box_closest(prim, x)
+    if isinstance(prim, Ellipsoid):
+        return _ellipsoid_closest(prim, x)
+    if isinstance(prim, Shell):
+        qa = _sphere_closest(prim.center, prim.inner_radius, x)
+        qb = _sphere_closest(prim.center, prim.outer_radius, x)
+        da, db = (np.linalg.norm(q - x, axis=-1) for q in (qa, qb))
+        return np.where((da < db)[:, None], qa, qb)
+    raise TypeError(f"no surface for {prim!r}")
+
+
+def area(prim) -> float:
+    """Surface area (the ellipsoid's by Thomsen's formula, within ~1 %; used only to split
+    samples between primitives)."""
+    if isinstance(prim, Sphere):
+        return 4 * np.pi * prim.radius**2
+    if isinstance(prim, Box):
+        a, b, c = prim.size
+        return 2 * (a * b + b * c + a * c)
+    if isinstance(prim, Ellipsoid):
+        p = 1.6075
+        a, b, c = prim.radii
+        return 4 * np.pi * (((a * b) ** p + (a * c) ** p + (b * c) ** p) / 3) ** (1 / p)
+    if isinstance(prim, Shell):
+        return 4 * np.pi * (prim.inner_radius**2 + prim.outer_radius**2)
+    raise TypeError(f"no surface for {prim!r}")
+
+
+def _unit_vectors(rng, n):
+    v = rng.normal(size=(n, 3))
+    return v / np.linalg.norm(v, axis=-1, keepdims=True)
+
+
+def sample_primitive(prim, n: int, rng) -> np.ndarray:
+    """``n`` points uniform by area on the boundary of ``prim``."""
+    if isinstance(prim, Sphere):
+        return np.asarray(prim.center) + prim.radius * _unit_vectors(rng, n)
+    if isinstance(prim, Shell):
+        a_in, a_out = prim.inner_radius**2, prim.outer_radius**2
+        rad = np.where(rng.random(n) < a_in / (a_in + a_out), prim.inner_radius, prim.outer_radius)
+        return np.asarray(prim.center) + rad[:, None] * _unit_vectors(rng, n)
+    if isinstance(prim, Box):
+        lo, hi = prim.aabb()
+        size = hi - lo
+        face_area = np.array([size[1] * size[2], size[0] * size[2], size[0] * size[1]])
+        axis = rng.choice(3, size=n, p=face_area / face_area.sum())
+        p = lo + rng.random((n, 3)) * size
+        side = rng.random(n) < 0.5
+        rows = np.arange(n)
+        p[rows, axis] = np.where(side, lo[axis], hi[axis])
+        return p
+    if isinstance(prim, Ellipsoid):
+        # Map the unit sphere by diag(radii); the area element scales by
+        # r1 r2 r3 |u / radii|, so accept each point with probability |u / r| / max |u / r|.
+        r = np.asarray(prim.radii, np.float64)
+        out = []
+        got = 0
+        while got < n:
+            u = _unit_vectors(rng, 2 * n)
+            w = np.linalg.norm(u / r, axis=-1) * r.min()
+            u = u[rng.random(len(u)) < w]
+            out.append(u)
+            got += len(u)
+        u = np.concatenate(out)[:n]
+        return (u * r) @ np.asarray(prim.rotation).T + np.asarray(prim.center)
+    raise TypeError(f"no surface for {prim!r}")
+
+
+# ----------------------------------------------------------------------------- the scene
+
+
+def _in_others(prims, x, skip: int, margin: float) -> np.ndarray:
+    hit = np.zeros(len(x), bool)
+    for j, q in enumerate(prims):
+        if j != skip:
+            hit |= inside(q, x, margin)
+    return hit
+
+
+def sample_surface(scene, n: int, rng) -> np.ndarray:
+    """About ``n`` points uniform by area on the scene's surface ``dU`` ``[M, 3]`` (each
+    primitive gets ``n * its area / total``; the parts inside other primitives are dropped)."""
+    prims = hard_primitives(scene)
+    areas = np.array([area(p) for p in prims])
+    pts = []
+    for i, p in enumerate(prims):
+        k = max(int(round(n * areas[i] / areas.sum())), 1)
+        x = sample_primitive(p, k, rng)
+        pts.append(x[~_in_others(prims, x, i, 0.0)])
+    return np.concatenate(pts)
+
+
+def surface_distance(scene, x: np.ndarray, dense: np.ndarray | None = None) -> np.ndarray:
+    """Distance ``[N]`` from points ``x [N, 3]`` to the scene's surface ``dU``.
+
+    For each primitive the closest point of its boundary counts if it lies inside no other
+    primitive; near a crease where two primitives meet that may hold for none of them, and the
+    distance to ``dense`` (a dense ``sample_surface``, 400 k points by default) is used there."""
+    from scipy.spatial import cKDTree
+
+    prims = hard_primitives(scene)
+    x = np.asarray(x, np.float64)
+    best = np.full(len(x), np.inf)
+    for i, p in enumerate(prims):
+        q = primitive_closest(p, x)
+        ok = ~_in_others(prims, q, i, 1e-9)
+        d = np.linalg.norm(q - x, axis=-1)
+        best = np.where(ok, np.minimum(best, d), best)
+    if dense is None:
+        dense = sample_surface(scene, 400_000, np.random.default_rng(0))
+    d_dense, _ = cKDTree(dense).query(x)
+    return np.minimum(best, d_dense)
+
+
+def point_triangle_distance(p: np.ndarray, a: np.ndarray, b: np.ndarray, c: np.ndarray):
+    """Distance ``[...]`` from points ``p [..., 3]`` to triangles ``a, b, c [..., 3]``: to the
+    plane where the projection falls inside, else to the nearest of the three edges."""
+    ab, ac = b - a, c - a
+    n = np.cross(ab, ac)
+    nn = np.sum(n * n, axis=-1)
+    ok = nn > 0
+    nn_safe = np.where(ok, nn, 1.0)
+    ap = p - a
+    # barycentric coordinates of the projection (Cramer's rule on the triangle's plane)
+    v = np.sum(np.cross(ap, ac) * n, axis=-1) / nn_safe
+    w = np.sum(np.cross(ab, ap) * n, axis=-1) / nn_safe
+    inside_t = ok & (v >= 0) & (w >= 0) & (v + w <= 1)
+    plane = np.abs(np.sum(ap * n, axis=-1)) / np.sqrt(nn_safe)
+
+    def seg(p, s0, s1):
+        e = s1 - s0
+        ee = np.sum(e * e, axis=-1)
+        t = np.clip(np.sum((p - s0) * e, axis=-1) / np.where(ee > 0, ee, 1.0), 0.0, 1.0)
+        return np.linalg.norm(p - (s0 + t[..., None] * e), axis=-1)
+
+    edges = np.minimum(np.minimum(seg(p, a, b), seg(p, b, c)), seg(p, c, a))
+    return np.where(inside_t, plane, edges)
+
+
+def mesh_distance(vertices, faces, x, k: int = 8, chunk: int = 4096) -> np.ndarray:
+    """Distance ``[N]`` from points ``x [N, 3]`` to the triangle mesh: the minimum over the
+    triangles incident to the ``k`` nearest vertices (exact for meshes whose triangles are no
+    larger than the spacing of the vertices, as marching cubes' are)."""
+    from scipy.spatial import cKDTree
+
+    vertices, faces, x = np.asarray(vertices, np.float64), np.asarray(faces), np.asarray(x)
+    nv = len(vertices)
+    inc_v = faces.reshape(-1)
+    inc_f = np.repeat(np.arange(len(faces)), 3)
+    order = np.argsort(inc_v, kind="stable")
+    inc_v, inc_f = inc_v[order], inc_f[order]
+    deg = np.bincount(inc_v, minlength=nv)
+    start = np.concatenate([[0], np.cumsum(deg)[:-1]])
+    dmax = int(deg.max())
+    table = np.full((nv, dmax), -1, np.int64)  # incident faces per vertex, -1 padded
+    slot = np.arange(len(inc_v)) - start[inc_v]
+    table[inc_v, slot] = inc_f
+    tree = cKDTree(vertices)
+    k = min(k, nv)
+    out = np.empty(len(x))
+    for i in range(0, len(x), chunk):
+        p = x[i : i + chunk]
+        _, nb = tree.query(p, k=k)
+        nb = nb.reshape(len(p), k)
+        cand = table[nb].reshape(len(p), -1)  # [M, k * dmax]
+        valid = cand >= 0
+        f = faces[np.where(valid, cand, 0)]
+        a, b, c = (vertices[f[..., j]] for j in range(3))
+        d = point_triangle_distance(p[:, None, :], a, b, c)
+        out[i : i + chunk] = np.min(np.where(valid, d, np.inf), axis=-1)
+    return out
+
+
+def _stats(d: np.ndarray) -> dict:
+    return {"mean": float(np.mean(d)), "p95": float(np.percentile(d, 95)), "max": float(d.max())}
+
+
+def mesh_accuracy(scene, vertices, faces, num_samples: int = 100_000, seed: int = 0) -> dict:
+    """Mesh against the scene's true surface: ``vertex_to_surface`` (every mesh vertex to
+    ``dU``) and ``surface_to_mesh`` (``num_samples`` area-uniform points of ``dU`` to the mesh),
+    each with ``mean``, ``p95`` and ``max`` in world units."""
+    rng = np.random.default_rng(seed)
+    dense = sample_surface(scene, 400_000, rng)
+    truth = sample_surface(scene, num_samples, rng)
+    return {
+        "vertex_to_surface": _stats(surface_distance(scene, vertices, dense)),
+        "surface_to_mesh": _stats(mesh_distance(vertices, faces, truth)),
+        "num_vertices": int(len(vertices)),
+        "num_faces": int(len(faces)),
+        "num_surface_samples": int(len(truth)),
+    }
