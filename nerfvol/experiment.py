@@ -8,9 +8,13 @@
   ``train_seconds``, ``steps`` (+ the derived model choices and time-to-PSNR),
 - ``test_XXX.png`` (prediction | ground truth | error x4) and ``depth_XXX.png``
   (prediction | ground truth) per test view, ``summary.png`` (the first three of both side by
-  side), ``orbit.gif``,
+  side), every panel enlarged with nearest neighbour to at least 256 px under a caption row
+  (view, PSNR), ``orbit.gif``,
 - ``checkpoints/step_XXXXXXXXX.npz`` (atomic; the newest two are kept; a fresh run in a used
   folder starts with an empty ``checkpoints/``).
+
+``load_run(run_dir, step=None)`` rebuilds a finished run (its ``Setup`` and a checkpoint's
+parameters) for ``scripts/render.py``, ``eval.py`` and ``export_mesh.py``.
 """
 
 from __future__ import annotations
@@ -19,6 +23,7 @@ import json
 import shutil
 import time
 from pathlib import Path
+from typing import NamedTuple
 
 import imageio.v3 as iio
 import jax
@@ -44,23 +49,71 @@ def _depth_to_rgb(depth, lo, hi):
     return np.repeat((1.0 - x)[..., None], 3, axis=-1) * (np.asarray(depth)[..., None] > 0)
 
 
+# Pictures people can read: every panel is enlarged by an integer factor (nearest neighbour,
+# so each rendered pixel stays one visible block) to at least PANEL_MIN_PX, with a caption row.
+PANEL_MIN_PX = 256
+CAPTION_PX = 24
+
+
+def upscale_factor(height: int, width: int, min_px: int = PANEL_MIN_PX) -> int:
+    """Smallest integer factor that makes the shorter side of an image at least ``min_px``."""
+    return max(1, -(-min_px // max(1, min(height, width))))
+
+
+def upscale(img, factor: int) -> np.ndarray:
+    """Nearest-neighbour enlargement ``[H, W, C] -> [factor H, factor W, C]``."""
+    return np.repeat(np.repeat(np.asarray(img), factor, axis=0), factor, axis=1)
+
+
+def caption_row(width: int, text: str, height: int = CAPTION_PX) -> np.ndarray:
+    """A ``[height, width, 3]`` uint8 strip with ``text`` in light grey on dark grey."""
+    from PIL import Image, ImageDraw, ImageFont
+
+    img = Image.new("RGB", (int(width), int(height)), (32, 32, 36))
+    try:
+        font = ImageFont.load_default(size=int(height * 0.62))
+    except TypeError:  # Pillow without FreeType: the fixed bitmap font
+        font = ImageFont.load_default()
+    ImageDraw.Draw(img).text((6, height // 2), text, fill=(235, 235, 235), font=font, anchor="lm")
+    return np.asarray(img)
+
+
+def captioned(panels: list, caption: str, min_px: int = PANEL_MIN_PX) -> np.ndarray:
+    """Panels (float in [0, 1] or uint8, one height) side by side, each enlarged to at least
+    ``min_px`` with nearest neighbour, under a one-line caption row: uint8 ``[H', W', 3]``."""
+    u8 = [p if np.asarray(p).dtype == np.uint8 else _to_u8(p) for p in panels]
+    f = upscale_factor(*u8[0].shape[:2], min_px)
+    row = np.concatenate([upscale(p, f) for p in u8], axis=1)
+    return np.concatenate([caption_row(row.shape[1], caption), row], axis=0)
+
+
+def view_caption(index: int, psnr: float | None, names: str) -> str:
+    head = f"view {index}" + (f"   PSNR {psnr:.2f} dB" if psnr is not None else "")
+    return f"{head}   |   {names}"
+
+
 def write_view_images(
-    run_dir: Path, index: int, out, gt_color, gt_depth, depth_range
+    run_dir: Path, index: int, out, gt_color, gt_depth, depth_range, psnr: float | None = None
 ) -> np.ndarray:
     """``test_XXX.png`` (prediction | truth | 4x error) and ``depth_XXX.png`` (prediction |
-    truth); returns the row of all five panels (for ``summary.png``)."""
+    truth), panels enlarged to at least ``PANEL_MIN_PX`` under a caption row (view, PSNR);
+    returns the captioned row of all five panels (for ``summary.png``)."""
     err = np.clip(4.0 * np.abs(np.asarray(out.color) - gt_color), 0, 1)
-    colour = np.concatenate([out.color, gt_color, err], axis=1)
-    iio.imwrite(run_dir / f"test_{index:03d}.png", _to_u8(colour))
+    colour = [out.color, gt_color, err]
+    names = "prediction | ground truth | 4x error"
+    iio.imwrite(
+        run_dir / f"test_{index:03d}.png", captioned(colour, view_caption(index, psnr, names))
+    )
     if gt_depth is None:
-        return colour
+        return captioned(colour, view_caption(index, psnr, names))
     op = np.maximum(out.opacity, 1e-6)
     pred_d = np.where(out.opacity > 0.05, out.depth / op, 0.0)  # skip near-empty rays
-    depth = np.concatenate(
-        [_depth_to_rgb(pred_d, *depth_range), _depth_to_rgb(gt_depth, *depth_range)], axis=1
+    depth = [_depth_to_rgb(pred_d, *depth_range), _depth_to_rgb(gt_depth, *depth_range)]
+    d_names = "predicted depth | true depth"
+    iio.imwrite(
+        run_dir / f"depth_{index:03d}.png", captioned(depth, view_caption(index, psnr, d_names))
     )
-    iio.imwrite(run_dir / f"depth_{index:03d}.png", _to_u8(depth))
-    return np.concatenate([colour, depth], axis=1)
+    return captioned(colour + depth, view_caption(index, psnr, f"{names} | {d_names}"))
 
 
 def write_orbit_gif(run_dir: Path, su: T.Setup, scene, params):
@@ -229,7 +282,7 @@ def report(
         "scene": scene.name,
     }
     if write_images:
-        write_test_images(su, scene, images, run_dir, result.state.params)
+        write_test_images(su, scene, images, run_dir, result.state.params, final["per_view_psnr"])
     return summary
 
 
@@ -244,7 +297,18 @@ def derived_choices(su: T.Setup) -> dict:
     }
 
 
-def write_test_images(su: T.Setup, scene, images: list, run_dir: Path, params) -> None:
+def write_test_images(
+    su: T.Setup,
+    scene,
+    images: list,
+    run_dir: Path,
+    params,
+    per_view_psnr: list | None = None,
+    gif: bool = True,
+) -> None:
+    """Per-view PNGs and ``summary.png`` (first three views) of ``images`` (``render_image``
+    outputs of the first test views) in ``run_dir``; ``orbit.gif`` too if ``gif`` and the
+    config asks for frames."""
     test = su.test
     n = len(images)
     gt_depth = [None] * n
@@ -254,13 +318,51 @@ def write_test_images(su: T.Setup, scene, images: list, run_dir: Path, params) -
         gt_depth = np.where(op > 1e-3, test.depth[:n] / np.maximum(op, 1e-6), 0.0)
         valid = gt_depth[gt_depth > 0]
         lo_hi = (float(valid.min()), float(valid.max())) if valid.size else lo_hi
+    psnrs = list(per_view_psnr) if per_view_psnr is not None else [None] * n
     rows = [
-        write_view_images(run_dir, i, out, test.color[i], gt_depth[i], lo_hi)
+        write_view_images(run_dir, i, out, test.color[i], gt_depth[i], lo_hi, psnrs[i])
         for i, out in enumerate(images)
     ]
-    iio.imwrite(run_dir / "summary.png", _to_u8(np.concatenate(rows[:3], axis=0)))
-    if su.cfg.eval.gif_frames:
+    iio.imwrite(run_dir / "summary.png", np.concatenate(rows[:3], axis=0))
+    if gif and su.cfg.eval.gif_frames:
         write_orbit_gif(run_dir, su, scene, params)
+
+
+class LoadedRun(NamedTuple):
+    """A trained run rebuilt from its folder: the ``Setup`` (renderer, field, test split), the
+    scene, the checkpoint's parameters, its step and path."""
+
+    setup: T.Setup
+    scene: object
+    params: dict
+    step: int
+    checkpoint: Path
+
+
+def load_run(run_dir: str | Path, step: int | None = None) -> LoadedRun:
+    """Rebuild the ``Setup`` of the run in ``run_dir`` from its ``config.toml`` and restore the
+    newest checkpoint (or the one of ``step``). Raises ``FileNotFoundError`` naming what is
+    missing (the folder, its config, the checkpoint, with the steps that exist)."""
+    run_dir = Path(run_dir)
+    if not (run_dir / "config.toml").is_file():
+        raise FileNotFoundError(f"{run_dir} is not a run folder (no config.toml in it)")
+    if step is None:
+        path = ckpt.latest(run_dir)
+        if path is None:
+            raise FileNotFoundError(f"no checkpoint in {run_dir / 'checkpoints'}")
+    else:
+        path = run_dir / "checkpoints" / f"step_{int(step):09d}.npz"
+        if not path.is_file():
+            have = sorted(ckpt.step_of(p) for p in (run_dir / "checkpoints").glob("step_*.npz"))
+            raise FileNotFoundError(
+                f"no checkpoint for step {step} in {run_dir / 'checkpoints'}; steps there: "
+                f"{', '.join(map(str, have)) or 'none'}"
+            )
+    cfg = config_lib.load(run_dir / "config.toml")
+    scene, train_split, test_split = load_data(cfg, progress=False)
+    su = T.setup(cfg, scene, train_split, test_split)
+    state, _ = ckpt.load(path, su.state)
+    return LoadedRun(su, scene, state.params, int(state.step), path)
 
 
 def run(

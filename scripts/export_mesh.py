@@ -1,0 +1,129 @@
+"""Export a mesh of a trained run's density (or of a scene's exact field) as PLY or OBJ.
+
+    python scripts/export_mesh.py runs/default --out mesh.ply
+    python scripts/export_mesh.py runs/solid --resolution 192 --out solid.obj
+    python scripts/export_mesh.py --exact synthetic_scenes/solid.toml --out solid_exact.ply
+
+Density on a ``R^3`` grid over the scene box (``--resolution``, default 128) -> marching cubes
+at a density ``--level``. The default level is the density at which one grid cell absorbs half
+the light crossing it, ``log(2) / h`` for spacing ``h`` (``--surface-opacity`` changes the
+half): semi-transparent matter, thinner than that at the grid's scale, needs an explicit
+``--level``. Vertex colours are what a short ray along the inward normal sees through each
+vertex. ``--accuracy`` also prints the distances from the mesh to the scene's true surfaces.
+Bad input is one line on stderr and exit status 2.
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import sys
+from pathlib import Path
+
+sys.path.insert(0, str(Path(__file__).resolve().parents[1]))  # run from a clone without install
+
+
+def build_parser() -> argparse.ArgumentParser:
+    p = argparse.ArgumentParser(
+        description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter
+    )
+    p.add_argument("run_dir", nargs="?", help="run folder (config.toml, checkpoints/)")
+    p.add_argument("--exact", metavar="SCENE.toml", help="mesh the scene's exact field instead")
+    p.add_argument("--step", type=int, help="checkpoint step (default: the newest)")
+    p.add_argument("--out", required=True, help="mesh.ply or mesh.obj")
+    p.add_argument("--resolution", type=int, default=128, help="grid points per axis")
+    p.add_argument("--level", type=float, help="density level (default: see above)")
+    p.add_argument(
+        "--surface-opacity",
+        type=float,
+        default=0.5,
+        help="opacity one grid cell must reach to count as surface (sets the default level)",
+    )
+    p.add_argument("--no-colors", action="store_true", help="skip the vertex colours")
+    p.add_argument(
+        "--accuracy",
+        action="store_true",
+        help="print mean / 95th percentile distances to the scene's true surface (hard "
+        "primitives only)",
+    )
+    return p
+
+
+def export(args) -> dict:
+    from nerfvol import export as E
+
+    if (args.run_dir is None) == (args.exact is None):
+        raise ValueError("give either RUN_DIR or --exact SCENE.toml (one of them)")
+    if args.resolution < 2 or args.resolution > 1024:
+        raise ValueError(f"--resolution must be in 2..1024, got {args.resolution}")
+    if Path(args.out).suffix.lower() not in (".ply", ".obj"):
+        raise ValueError(f"--out must end in .ply or .obj, got {args.out!r}")
+    if args.exact:
+        from nerfvol.scenes import exact_field, load_scene
+
+        scene = load_scene(args.exact)
+        field_fn, params, (lo, hi), source = exact_field(scene), None, scene.bounds, "exact"
+    else:
+        from nerfvol.experiment import load_run
+
+        loaded = load_run(args.run_dir, args.step)
+        su, scene = loaded.setup, loaded.scene
+        field_fn, params = su.field_fn, loaded.params
+        lo, hi = su.renderer.box_min, su.renderer.box_max
+        source = f"{loaded.checkpoint}"
+    mesh, info = E.field_mesh(
+        field_fn,
+        params,
+        lo,
+        hi,
+        args.resolution,
+        level=args.level,
+        opacity=args.surface_opacity,
+        colors=not args.no_colors,
+    )
+    E.write_mesh(args.out, mesh)
+    info.update(
+        source=source,
+        scene=scene.name,
+        out=str(args.out),
+        num_vertices=len(mesh.vertices),
+        num_faces=len(mesh.faces),
+    )
+    if args.accuracy:
+        from nerfvol.surface import mesh_accuracy
+
+        info["accuracy"] = mesh_accuracy(scene, mesh.vertices, mesh.faces)
+    return info
+
+
+def main(argv=None) -> int:
+    args = build_parser().parse_args(argv)
+    from nerfvol import config as config_lib
+    from nerfvol.checkpoint import CheckpointError
+    from nerfvol.data import DatasetError
+    from nerfvol.scenes.loader import SceneError
+
+    try:
+        info = export(args)
+    except (
+        ValueError,
+        FileNotFoundError,
+        CheckpointError,
+        config_lib.ConfigError,
+        SceneError,
+        DatasetError,
+    ) as e:
+        print(f"error: {e}", file=sys.stderr)
+        return 2
+    print(
+        f"{info['num_vertices']} vertices, {info['num_faces']} faces at density level "
+        f"{info['level']:.4g} (grid {info['resolution']}^3, spacing {info['spacing']:.4g}) "
+        f"-> {info['out']}"
+    )
+    if "accuracy" in info:
+        print(json.dumps(info["accuracy"], indent=2))
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())
