@@ -1,0 +1,320 @@
+"""What a user takes away from a run: re-evaluation, renders along camera paths, meshes.
+
+One tiny run (16 x 16 views of the default scene, 60 steps) is trained once for the module;
+the scripts are called in-process through their ``main``. Mesh geometry is checked against
+references that cannot share the code's bugs: brute-force distances to densely parametrised
+surfaces and triangles, closed-form radii, and a file read back byte for byte.
+"""
+
+import json
+import sys
+from argparse import Namespace
+from pathlib import Path
+
+import imageio.v3 as iio
+import numpy as np
+import pytest
+from scipy.spatial import cKDTree
+
+from nerfvol import config as C
+from nerfvol import export as E
+from nerfvol import surface as S
+from nerfvol import video as V
+from nerfvol.experiment import CAPTION_PX, load_run, run
+from nerfvol.rays import Camera
+from nerfvol.render import render_image
+from nerfvol.scenes import Box, Ellipsoid, Scene, Sphere, euler_xyz, exact_field
+
+ROOT = Path(__file__).resolve().parents[1]
+sys.path.insert(0, str(ROOT / "scripts"))
+import eval as eval_script  # noqa: E402
+import export_mesh as mesh_script  # noqa: E402
+import render as render_script  # noqa: E402
+
+
+@pytest.fixture(scope="module")
+def run_dir(tmp_path_factory):
+    tmp = tmp_path_factory.mktemp("outputs")
+    cfg = C.load(
+        ROOT / "configs/quick.toml",
+        [
+            f"scene.cache_dir={json.dumps(str(tmp / 'cache'))}",
+            f"scene.file={json.dumps(str(ROOT / 'synthetic_scenes/default.toml'))}",
+            "scene.resolution=16",
+            "train.steps=60",
+            "train.batch_rays=256",
+            "train.checkpoint_every=20",
+            "eval.num_views=3",
+            "eval.gif_frames=0",
+        ],
+    )
+    run(cfg, run_dir=tmp / "run", progress=False, log=lambda *_: None)
+    return tmp / "run"
+
+
+@pytest.fixture(scope="module")
+def loaded(run_dir):
+    return load_run(run_dir)
+
+
+# ----------------------------------------------------------------------------- eval
+
+
+def test_eval_reproduces_the_training_runs_metrics(run_dir, tmp_path, capsys):
+    assert eval_script.main([str(run_dir), "--images-dir", str(tmp_path / "img")]) == 0
+    trained = json.loads((run_dir / "metrics.json").read_text())
+    again = json.loads((run_dir / "eval.json").read_text())
+    for key in ("test_psnr", "test_ssim", "depth_rmse", "opacity_rmse", "per_view_psnr"):
+        assert again[key] == trained[key], key  # same checkpoint, same renderer: same numbers
+    assert again["step"] == trained["steps"] == 60
+    assert len(again["per_view_psnr"]) == len(again["per_view_ssim"]) == 3
+    assert np.mean(again["per_view_ssim"]) == pytest.approx(again["test_ssim"], rel=1e-12)
+    names = {p.name for p in (tmp_path / "img").iterdir()}
+    assert {"summary.png", "test_000.png", "depth_002.png"} <= names
+    assert "step 60" in capsys.readouterr().out
+
+
+def test_load_run_names_what_is_missing(run_dir, tmp_path):
+    with pytest.raises(FileNotFoundError, match=r"step 7 .*steps there: 40, 60"):
+        load_run(run_dir, step=7)
+    with pytest.raises(FileNotFoundError, match="not a run folder"):
+        load_run(tmp_path)
+    assert eval_script.main([str(tmp_path)]) == 2
+
+
+def test_run_images_are_enlarged_blocks_under_a_caption(run_dir, loaded):
+    """test_000.png: caption row + three 16 px panels enlarged 16x (>= 256 px) with nearest
+    neighbour: every block is one rendered pixel, and the prediction's blocks are exactly the
+    model's render of test view 0."""
+    img = iio.imread(run_dir / "test_000.png")
+    f = 16
+    assert img.shape == (CAPTION_PX + 16 * f, 3 * 16 * f, 3)
+    caption, body = img[:CAPTION_PX], img[CAPTION_PX:]
+    assert caption.max() > 200 and np.median(caption) < 60  # light text on a dark strip
+    blocks = body.reshape(16, f, 3 * 16, f, 3)
+    assert np.all(blocks == blocks[:, :1, :, :1])  # constant within every block
+    su = loaded.setup
+    out = render_image(su.field_fn, loaded.params, su.renderer, su.test.camera, su.test.poses[0])
+    np.testing.assert_array_equal(blocks[:, 0, :16, 0], V.to_u8(out.color))
+    summary = iio.imread(run_dir / "summary.png")
+    assert summary.shape == (3 * (CAPTION_PX + 256), 5 * 256, 3)
+
+
+# ----------------------------------------------------------------------------- render
+
+
+def test_render_test_path_panels_are_the_renderers_output(run_dir, loaded, tmp_path):
+    out_dir = tmp_path / "frames"
+    argv = [str(run_dir), "--path", "test", "--resolution", "24x20", "--depth", "--opacity"]
+    assert render_script.main([*argv, "--out", f"{out_dir}/", "--no-progress"]) == 0
+    frames = sorted(out_dir.glob("frame_*.png"))
+    assert len(frames) == len(loaded.setup.test.poses)
+    f0 = iio.imread(frames[0])
+    assert f0.shape == (20, 3 * 24, 3)  # colour | depth | opacity at the asked resolution
+    su = loaded.setup
+    cam = Camera.from_fov(24, 20, su.test.camera.fov_x)
+    ref = render_image(su.field_fn, loaded.params, su.renderer, cam, su.test.poses[0])
+    np.testing.assert_array_equal(f0[:, :24], V.to_u8(ref.color))
+    np.testing.assert_array_equal(f0[:, 48:, 0], V.to_u8(ref.opacity))
+    empty = ref.opacity <= 0.05
+    assert np.all(f0[:, 24:48][empty] == 0)  # no medium: black depth
+
+
+def test_orbit_above_training_resolution_to_gif(loaded, tmp_path):
+    args = render_script.build_parser().parse_args(
+        ["x", "--frames", "3", "--resolution", "40", "--fov", "50"]
+    )
+    frames = render_script.render_path(loaded, args, progress=False)
+    assert frames.shape == (3, 40, 40, 3) and frames.dtype == np.uint8
+    assert not np.array_equal(frames[0], frames[1])  # the camera moved
+    V.write_frames(tmp_path / "o.gif", frames)
+    back = iio.imread(tmp_path / "o.gif")
+    assert back.shape[:3] == (3, 40, 40)
+
+
+def test_mp4_without_the_plugin_is_a_clear_error(run_dir, tmp_path, monkeypatch, capsys):
+    monkeypatch.setitem(sys.modules, "imageio_ffmpeg", None)  # import fails as if absent
+    assert render_script.main([str(run_dir), "--out", str(tmp_path / "v.mp4")]) == 2
+    err = capsys.readouterr().err
+    assert 'pip install -e ".[video]"' in err and ".gif" in err
+    assert not (tmp_path / "v.mp4").exists()
+    assert render_script.main([str(run_dir), "--out", str(tmp_path / "v.avi")]) == 2
+    with pytest.raises(SystemExit):
+        render_script.main([str(run_dir), "--resolution", "0x5"])
+
+
+def test_camera_paths_look_at_the_target_on_the_rig():
+    rig = Namespace(radius=3.0, elevation_deg=(10.0, 50.0), target=(0.2, -0.1, 0.3))
+    for kind in ("orbit", "spiral"):
+        poses = V.camera_path(kind, rig, 12)
+        eye = poses[:, :3, 3] - np.asarray(rig.target)
+        np.testing.assert_allclose(np.linalg.norm(eye, axis=-1), 3.0, rtol=1e-12)
+        forward = -poses[:, :3, 2]  # OpenGL: the camera looks down its -z axis
+        np.testing.assert_allclose(forward, -eye / 3.0, atol=1e-12)
+        el = np.rad2deg(np.arcsin(eye[:, 2] / 3.0))
+        if kind == "orbit":
+            np.testing.assert_allclose(el, 30.0, atol=1e-9)
+        else:
+            assert el.min() == pytest.approx(10.0, abs=0.5) and el.max() == pytest.approx(
+                50.0, abs=0.5
+            )
+    with pytest.raises(ValueError, match="allowed: orbit, spiral, test"):
+        V.camera_path("circle", rig, 4)
+    with pytest.raises(ValueError, match=r"\(-90, 90\)"):
+        V.camera_path("orbit", rig, 4, elevation_deg=95.0)
+
+
+# ----------------------------------------------------------------------------- meshes
+
+
+def test_default_level_is_where_one_cell_absorbs_the_asked_opacity():
+    lo, hi, res = (-1.0, -1.0, -1.0), (2.0, 1.0, 1.0), 31  # largest spacing 0.1
+    assert E.surface_level(lo, hi, res) == pytest.approx(np.log(2) / 0.1, rel=1e-12)
+    assert E.surface_level(lo, hi, res, opacity=1 - np.exp(-1)) == pytest.approx(10.0, rel=1e-12)
+    # A slab of density just above / below the level: a surface / none.
+    for factor, has_surface in ((1.01, True), (0.99, False)):
+        sc = Scene([Box((0.5, 0.0, 0.0), (1.0, 1.0, 1.0), factor * np.log(2) / 0.1, (1, 1, 1))])
+        sigma, h = E.density_grid(exact_field(sc), None, lo, hi, res)
+        level = E.surface_level(lo, hi, res)
+        if has_surface:
+            assert len(E.extract_mesh(sigma, level, lo, h).faces) > 0
+        else:
+            with pytest.raises(ValueError, match="never exceeds the level"):
+                E.extract_mesh(sigma, level, lo, h)
+
+
+def test_exact_sphere_mesh_lies_within_a_cell_of_the_sphere():
+    c, r, col = np.array([0.1, -0.2, 0.05]), 0.6, (0.9, 0.4, 0.2)
+    sc = Scene([Sphere(tuple(c), r, 1e4, col)], bounds=((-1, -1, -1), (1, 1, 1)))
+    mesh, info = E.field_mesh(exact_field(sc), None, *sc.bounds, resolution=41)
+    h = info["spacing"]
+    rad = np.linalg.norm(mesh.vertices - c, axis=-1)
+    assert np.all(np.abs(rad - r) <= h) and np.mean(np.abs(rad - r)) < 0.6 * h
+    outward = np.sum(mesh.normals * (mesh.vertices - c), axis=-1) / rad
+    assert np.all(outward > 0.5)
+    a, b, cc = (mesh.vertices[mesh.faces[:, i]] for i in range(3))
+    assert np.all(np.sum(np.cross(b - a, cc - a) * (a - c), axis=-1) > 0)  # CCW from outside
+    np.testing.assert_allclose(mesh.colors, np.broadcast_to(col, mesh.colors.shape), atol=1e-5)
+    acc = S.mesh_accuracy(sc, mesh.vertices, mesh.faces, num_samples=5000)
+    # closed form for the vertices; the sampled sphere to the mesh is bounded by a cell too
+    assert acc["vertex_to_surface"]["mean"] == pytest.approx(np.mean(np.abs(rad - r)), rel=1e-6)
+    assert acc["surface_to_mesh"]["p95"] < h
+
+
+def test_ellipsoid_and_box_distances_match_brute_force():
+    rng = np.random.default_rng(3)
+    e = Ellipsoid((0.1, 0.2, 0.3), (0.55, 0.2, 0.3), 1.0, (1, 1, 1), euler_xyz([10, 25, 40]))
+    th, ph = np.meshgrid(np.linspace(0, np.pi, 700), np.linspace(0, 2 * np.pi, 1400), indexing="ij")
+    u = np.stack([np.sin(th) * np.cos(ph), np.sin(th) * np.sin(ph), np.cos(th)], -1).reshape(-1, 3)
+    dense = (u * np.asarray(e.radii)) @ np.asarray(e.rotation).T + np.asarray(e.center)
+    x = np.asarray(e.center) + rng.normal(size=(300, 3)) * 0.4
+    d = np.linalg.norm(S.primitive_closest(e, x) - x, axis=-1)
+    ref, _ = cKDTree(dense).query(x)
+    assert np.all(d <= ref + 1e-12) and np.max(ref - d) < 3e-3  # the grid spacing
+    box = Box((0.0, 0.1, -0.2), (0.8, 0.5, 0.3), 1.0, (1, 1, 1))
+    g = np.linspace(0, 1, 301)
+    lo, hi = box.aabb()
+    faces = []
+    for ax in range(3):
+        o = [i for i in range(3) if i != ax]
+        A, B = np.meshgrid(g, g, indexing="ij")
+        for side in (lo[ax], hi[ax]):
+            p = np.empty((A.size, 3))
+            p[:, ax] = side
+            p[:, o[0]] = lo[o[0]] + A.ravel() * (hi - lo)[o[0]]
+            p[:, o[1]] = lo[o[1]] + B.ravel() * (hi - lo)[o[1]]
+            faces.append(p)
+    x = np.asarray(box.center) + rng.normal(size=(300, 3)) * 0.3
+    d = np.linalg.norm(S.primitive_closest(box, x) - x, axis=-1)
+    ref, _ = cKDTree(np.concatenate(faces)).query(x)
+    assert np.all(d <= ref + 1e-12) and np.max(ref - d) < 3e-3
+
+
+def test_union_surface_excludes_the_parts_inside_other_primitives():
+    a = Sphere((0.0, 0.0, 0.0), 0.5, 1.0, (1, 0, 0))
+    b = Sphere((0.6, 0.0, 0.0), 0.5, 1.0, (0, 1, 0))
+    sc = Scene([a, b])
+    pts = S.sample_surface(sc, 20000, np.random.default_rng(0))
+    ra, rb = (np.linalg.norm(pts - p.center, axis=-1) for p in (a, b))
+    assert np.all((ra >= 0.5 - 1e-12) & (rb >= 0.5 - 1e-12))  # nothing inside the other one
+    # area of two spheres minus two caps of height 0.2 each: 2 (4 pi r^2 - 2 pi r 0.2)
+    frac = np.mean(pts[:, 0] < 0.3)
+    assert frac == pytest.approx(0.5, abs=0.02)
+    # x = 0.3 on the axis sits inside both spheres; the surface nearest to it is the crease
+    # circle x = 0.3, radius sqrt(0.25 - 0.09) = 0.4 (the spheres' own closest points are
+    # inside the other sphere).
+    d = S.surface_distance(sc, np.array([[0.3, 0.0, 0.0], [-0.9, 0.0, 0.0]]))
+    np.testing.assert_allclose(d, [0.4, 0.4], atol=2e-3)
+
+
+def test_point_to_mesh_distance_matches_brute_force():
+    rng = np.random.default_rng(1)
+    a, b, c = rng.normal(size=(3, 3))
+    p = rng.normal(size=(200, 3)) * 1.5
+    d = S.point_triangle_distance(p, a[None], b[None], c[None])
+    u, v = np.meshgrid(np.linspace(0, 1, 801), np.linspace(0, 1, 801))
+    keep = (u + v) <= 1
+    tri = a + u[keep][:, None] * (b - a) + v[keep][:, None] * (c - a)
+    ref, _ = cKDTree(tri).query(p)
+    assert np.all(d <= ref + 1e-12) and np.max(ref - d) < 5e-3
+    sc = Scene([Sphere((0.0, 0.0, 0.0), 0.5, 1e3, (1, 1, 1))], bounds=((-1,) * 3, (1,) * 3))
+    mesh, _ = E.field_mesh(exact_field(sc), None, *sc.bounds, resolution=17, colors=False)
+    q = rng.normal(size=(100, 3)) * 0.5
+    fv = mesh.vertices[mesh.faces]
+    brute = np.min(
+        S.point_triangle_distance(q[:, None], fv[None, :, 0], fv[None, :, 1], fv[None, :, 2]),
+        axis=1,
+    )
+    np.testing.assert_allclose(S.mesh_distance(mesh.vertices, mesh.faces, q), brute, rtol=1e-12)
+
+
+def test_ply_and_obj_files(tmp_path):
+    rng = np.random.default_rng(0)
+    mesh = E.Mesh(
+        rng.normal(size=(5, 3)),
+        np.array([[0, 1, 2], [2, 3, 4]]),
+        np.eye(3)[[0, 1, 2, 0, 1]],
+        rng.random((5, 3)),
+    )
+    back = E.read_ply(E.write_mesh(tmp_path / "m.ply", mesh))
+    np.testing.assert_allclose(back.vertices, mesh.vertices, rtol=1e-7)
+    np.testing.assert_array_equal(back.faces, mesh.faces)
+    np.testing.assert_array_equal(np.round(back.colors * 255), E._u8(mesh.colors))
+    raw = (tmp_path / "m.ply").read_bytes()
+    end = raw.index(b"end_header\n") + 11
+    assert len(raw) - end == 5 * (6 * 4 + 3) + 2 * (1 + 3 * 4)  # the declared binary layout
+    lines = E.write_mesh(tmp_path / "m.obj", mesh).read_text().splitlines()
+    v = np.array([[float(t) for t in l.split()[1:]] for l in lines if l.startswith("v ")])
+    np.testing.assert_allclose(v[:, :3], mesh.vertices, rtol=1e-6)
+    np.testing.assert_allclose(v[:, 3:], mesh.colors, atol=1e-4)
+    assert [l for l in lines if l.startswith("f ")] == ["f 1//1 2//2 3//3", "f 3//3 4//4 5//5"]
+    assert sum(l.startswith("vn ") for l in lines) == 5
+    with pytest.raises(ValueError, match=r"\.ply or \.obj"):
+        E.write_mesh(tmp_path / "m.stl", mesh)
+
+
+def test_export_mesh_exact_scene_and_trained_run(run_dir, loaded, tmp_path, capsys):
+    out = tmp_path / "solid.ply"
+    argv = ["--exact", str(ROOT / "synthetic_scenes/solid.toml"), "--out", str(out)]
+    assert mesh_script.main([*argv, "--resolution", "40", "--accuracy"]) == 0
+    text = capsys.readouterr().out
+    acc = json.loads(text[text.index("{") :])
+    h = 3.0 / 39
+    assert acc["vertex_to_surface"]["p95"] < h and acc["surface_to_mesh"]["p95"] < 1.5 * h
+    mesh = E.read_ply(out)
+    assert len(mesh.faces) > 100 and set(np.unique(mesh.faces)) == set(range(len(mesh.vertices)))
+    # The trained field: a level at half its grid maximum always has a surface.
+    su = loaded.setup
+    sigma, h = E.density_grid(
+        su.field_fn, loaded.params, su.renderer.box_min, su.renderer.box_max, 20
+    )
+    level = 0.5 * float(sigma.max())
+    argv = [str(run_dir), "--out", str(tmp_path / "run.obj"), "--resolution", "20"]
+    assert mesh_script.main([*argv, "--level", str(level)]) == 0
+    lines = (tmp_path / "run.obj").read_text().splitlines()
+    v = np.array([[float(t) for t in l.split()[1:]] for l in lines if l.startswith("v ")])
+    assert len(v) > 0 and np.all(np.isfinite(v)) and np.all((v[:, 3:] >= 0) & (v[:, 3:] <= 1))
+    assert mesh_script.main(["--out", str(tmp_path / "x.ply")]) == 2  # neither source
+    assert mesh_script.main([str(run_dir), "--out", str(tmp_path / "x.stl")]) == 2
+    err = capsys.readouterr().err
+    assert "RUN_DIR or --exact" in err and ".ply or .obj" in err
