@@ -16,12 +16,15 @@ field of a scene, ``nerfvol.scenes.exact_field(scene)``) is exported the same wa
 4. ``write_ply`` (binary little endian, float32 positions and normals, uint8 colours) and
    ``write_obj`` (``v x y z r g b``, ``vn``, ``f a//a b//b c//c``): small writers of our own.
 
-**Default level** (``surface_level``): a grid cell counts as inside a surface when light that
-crosses one cell is absorbed with probability at least ``opacity``: ``1 - exp(-sigma h) >=
-opacity``, i.e. ``sigma >= -log(1 - opacity) / h``. With ``opacity = 0.5`` that is ``log(2) / h``
-(29.4 per unit length for a 3-unit box at R = 128). Coarser grids need denser matter to count
-as a surface; matter that is semi-transparent at the grid's scale (the default scene's sigma 2 at
-R = 128) is not a surface at that resolution: export it with an explicit ``level``.
+**Default level** (``surface_level``): a cell counts as inside a surface when light that crosses
+it is absorbed with probability at least ``opacity``: ``1 - exp(-sigma l) >= opacity``, i.e.
+``sigma >= -log(1 - opacity) / l``. ``l`` is the grid spacing ``h``, or, for a trained model,
+the spacing of the samples it was trained with (``sample_spacing``) where that is coarser: a
+model that marches 32 intervals across a 3-unit box only ever needed ``sigma * 0.094 >> 1`` to
+be opaque, and never learns the 1e4 of a solid. With ``opacity = 0.5`` and the exact field that
+is ``log(2) / h`` (29.4 per unit length for a 3-unit box at R = 128). Matter that is
+semi-transparent at that scale (the default scene's sigma 2 at R = 128) is not a surface there:
+export it with an explicit ``level``.
 """
 
 from __future__ import annotations
@@ -59,13 +62,32 @@ def grid_points(box_min, box_max, resolution: int) -> tuple[np.ndarray, np.ndarr
     return grid, (hi - lo) / (resolution - 1)
 
 
-def surface_level(box_min, box_max, resolution: int, opacity: float = 0.5) -> float:
-    """Density at which one grid cell (the largest spacing) absorbs ``opacity`` of the light
-    crossing it: ``-log(1 - opacity) / h`` (see the module docstring)."""
+def surface_level(
+    box_min, box_max, resolution: int, opacity: float = 0.5, sample_spacing: float | None = None
+) -> float:
+    """Density at which one cell absorbs ``opacity`` of the light crossing it:
+    ``-log(1 - opacity) / l`` with ``l`` the grid's (largest) spacing, or the field's own
+    ``sample_spacing`` where that is coarser (see the module docstring)."""
     if not (0.0 < opacity < 1.0):
         raise ValueError(f"surface opacity must be in (0, 1), got {opacity}")
     _, h = grid_points(box_min, box_max, resolution)
-    return float(-np.log1p(-opacity) / np.max(h))
+    length = float(np.max(h))
+    if sample_spacing is not None:
+        if not (np.isfinite(sample_spacing) and sample_spacing > 0):
+            raise ValueError(f"sample spacing must be a finite length > 0, got {sample_spacing}")
+        length = max(length, float(sample_spacing))
+    return float(-np.log1p(-opacity) / length)
+
+
+def sample_spacing(renderer: Renderer) -> float:
+    """The interval length a renderer marches a ray through the middle of its box with: the
+    box's longest edge over its fenceposts per ray (both passes). A field trained with it needs
+    ``sigma * spacing >> 1``, not ``sigma * h >> 1``, to look opaque: that is the scale at which
+    its surfaces are defined."""
+    edge = float(np.max(np.asarray(renderer.box_max) - np.asarray(renderer.box_min)))
+    if not renderer.use_box_bounds:
+        edge = renderer.far - renderer.near
+    return edge / (renderer.num_samples + renderer.num_fine)
 
 
 @functools.partial(jax.jit, static_argnums=(0,))
@@ -195,10 +217,13 @@ def field_mesh(
     level: float | None = None,
     opacity: float = 0.5,
     colors: bool = True,
+    spacing: float | None = None,
 ) -> tuple[Mesh, dict]:
-    """Grid -> marching cubes -> colours; returns the mesh and ``{level, spacing, resolution}``."""
+    """Grid -> marching cubes -> colours; returns the mesh and ``{level, spacing, resolution}``.
+    ``level=None``: ``surface_level(..., opacity, spacing)`` (``spacing``: the field's own
+    sample spacing, e.g. ``sample_spacing(renderer)`` for a trained model; None: the grid's)."""
     if level is None:
-        level = surface_level(box_min, box_max, resolution, opacity)
+        level = surface_level(box_min, box_max, resolution, opacity, spacing)
     sigma, h = density_grid(field_fn, params, box_min, box_max, resolution)
     mesh = extract_mesh(sigma, level, box_min, h)
     if colors:

@@ -5,10 +5,11 @@
     python scripts/export_mesh.py --exact synthetic_scenes/solid.toml --out solid_exact.ply
 
 Density on a ``R^3`` grid over the scene box (``--resolution``, default 128) -> marching cubes
-at a density ``--level``. The default level is the density at which one grid cell absorbs half
-the light crossing it, ``log(2) / h`` for spacing ``h`` (``--surface-opacity`` changes the
-half): semi-transparent matter, thinner than that at the grid's scale, needs an explicit
-``--level``. Vertex colours are what a short ray along the inward normal sees through each
+at a density ``--level``. The default level is the density at which one cell absorbs half the
+light crossing it, ``log(2) / l`` (``--surface-opacity`` changes the half), ``l`` the grid
+spacing or, for a trained run, the spacing of its training samples where that is coarser (box
+edge / samples per ray): the scale at which the model's surfaces are defined. Semi-transparent
+matter, thinner than that at that scale, needs an explicit ``--level``. Vertex colours are what a short ray along the inward normal sees through each
 vertex. ``--accuracy`` also prints the distances from the mesh to the scene's true surfaces.
 Bad input is one line on stderr and exit status 2.
 """
@@ -63,6 +64,7 @@ def export(args) -> dict:
 
         scene = load_scene(args.exact)
         field_fn, params, (lo, hi), source = exact_field(scene), None, scene.bounds, "exact"
+        spacing = None
     else:
         from nerfvol.experiment import load_run
 
@@ -71,6 +73,7 @@ def export(args) -> dict:
         field_fn, params = su.field_fn, loaded.params
         lo, hi = su.renderer.box_min, su.renderer.box_max
         source = f"{loaded.checkpoint}"
+        spacing = E.sample_spacing(su.renderer)
     mesh, info = E.field_mesh(
         field_fn,
         params,
@@ -80,6 +83,7 @@ def export(args) -> dict:
         level=args.level,
         opacity=args.surface_opacity,
         colors=not args.no_colors,
+        spacing=spacing,
     )
     E.write_mesh(args.out, mesh)
     info.update(

@@ -1,0 +1,260 @@
+"""Mesh accuracy against the analytic surfaces: exact field and trained model, two scenes.
+
+    python scripts/bench_mesh.py            # 128^3 grids, models trained with configs/default.toml
+    python scripts/bench_mesh.py --quick    # 64^3 grids, configs/quick.toml for 300 steps
+
+For the ``solid`` scene (sigma 1e4 .. 5e4, sharp surfaces) and the ``default`` scene (sigma 2 ..
+30, semi-transparent), meshes of (a) the scene's exact field and (b) a model trained on it
+(``--run-solid`` / ``--run-default`` reuse finished run folders; otherwise the script trains
+them under ``runs/mesh_bench/``) are extracted with ``nerfvol.export.field_mesh`` at two
+density levels:
+
+- ``default``: ``log(2) / l``, where one cell absorbs half the light crossing it (``l``: the
+  grid spacing ``h``; for a trained model its training sample spacing where that is coarser);
+- ``half_min_sigma``: half the scene's smallest primitive density (below every primitive, so
+  the true surface is the boundary of the union of all primitives for the exact field).
+
+The true surface is the boundary of the union of the primitives (``nerfvol.surface``: closed
+forms for spheres and boxes, a float64 root for ellipsoids); distances from every vertex to it
+and from 100 k area-uniform surface samples to the mesh: mean and 95th percentile, in world
+units and in grid cells ``h``. Writes ``benchmarks/mesh.json``, ``benchmarks/mesh.md`` and
+``benchmarks/mesh.png`` (the meshes, shaded with their vertex colours).
+"""
+
+from __future__ import annotations
+
+import argparse
+import dataclasses
+import json
+import os
+import platform
+import sys
+import time
+from pathlib import Path
+
+sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
+ROOT = Path(__file__).resolve().parents[1]
+
+
+def train_run(scene_file: Path, quick: bool, run_dir: Path) -> Path:
+    from nerfvol import config as C
+    from nerfvol.experiment import run
+
+    if quick:
+        cfg = C.load(ROOT / "configs/quick.toml", ["train.steps=300"])
+    else:
+        cfg = C.load(ROOT / "configs/default.toml")
+    cfg = C.apply_overrides(cfg, [f"scene.file={json.dumps(str(scene_file))}", "eval.gif_frames=0"])
+    cfg = dataclasses.replace(cfg, train=dataclasses.replace(cfg.train, eval_every=0))
+    print(f"training {scene_file.name} -> {run_dir}", flush=True)
+    run(cfg, run_dir=run_dir, progress=False, write_images=False, log=lambda *_: None)
+    return run_dir
+
+
+def measure(scene, field_fn, params, box, resolution: int, levels: dict, num_samples: int, spacing):
+    import numpy as np
+
+    from nerfvol import export as E
+    from nerfvol.surface import mesh_accuracy
+
+    rows, meshes = [], {}
+    for name, level in levels.items():
+        t0 = time.perf_counter()
+        try:
+            mesh, info = E.field_mesh(
+                field_fn, params, *box, resolution, level=level, spacing=spacing
+            )
+        except ValueError as e:  # the field never reaches the level
+            lv = (
+                E.surface_level(*box, resolution, sample_spacing=spacing)
+                if level is None
+                else level
+            )
+            rows.append({"level_name": name, "level": lv, "error": str(e)})
+            continue
+        t1 = time.perf_counter()
+        acc = mesh_accuracy(scene, mesh.vertices, mesh.faces, num_samples=num_samples)
+        h = info["spacing"]
+        for key in ("vertex_to_surface", "surface_to_mesh"):
+            acc[key].update({f"{k}_cells": acc[key][k] / h for k in ("mean", "p95")})
+        rows.append(
+            {
+                "level_name": name,
+                **info,
+                **acc,
+                "mesh_seconds": t1 - t0,
+                "mean_color": np.mean(mesh.colors, axis=0).tolist(),
+            }
+        )
+        meshes[name] = mesh
+    return rows, meshes
+
+
+def shade(mesh, light=(0.4, -0.5, 0.75)):
+    """Face colours: mean vertex colour x (0.35 + 0.65 max(0, n . light))."""
+    import numpy as np
+
+    fv = mesh.vertices[mesh.faces]
+    n = np.cross(fv[:, 1] - fv[:, 0], fv[:, 2] - fv[:, 0])
+    n /= np.maximum(np.linalg.norm(n, axis=-1, keepdims=True), 1e-12)
+    lam = np.clip(n @ (np.asarray(light) / np.linalg.norm(light)), 0.0, 1.0)
+    c = np.mean(mesh.colors[mesh.faces], axis=1)
+    return np.clip(c * (0.35 + 0.65 * lam)[:, None], 0, 1)
+
+
+def plot(panels, path: Path, box):
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+    from mpl_toolkits.mplot3d.art3d import Poly3DCollection
+
+    fig = plt.figure(figsize=(4.2 * len(panels), 4.6))
+    for i, (title, mesh) in enumerate(panels):
+        ax = fig.add_subplot(1, len(panels), i + 1, projection="3d")
+        if mesh is not None:
+            pc = Poly3DCollection(mesh.vertices[mesh.faces], facecolors=shade(mesh), linewidths=0)
+            ax.add_collection3d(pc)
+        lo, hi = box
+        ax.set_xlim(lo[0], hi[0])
+        ax.set_ylim(lo[1], hi[1])
+        ax.set_zlim(lo[2], hi[2])
+        ax.set_box_aspect((1, 1, 1))
+        ax.view_init(elev=28, azim=-60)
+        ax.set_axis_off()
+        ax.set_title(title, fontsize=10)
+    fig.tight_layout()
+    fig.savefig(path, dpi=110)
+    plt.close(fig)
+
+
+def fmt(x, nd=4):
+    return "—" if x is None else f"{x:.{nd}f}"
+
+
+def write_md(result: dict, path: Path):
+    lines = [
+        "# Mesh accuracy against the analytic surfaces",
+        "",
+        f"`python scripts/bench_mesh.py{' --quick' if result['quick'] else ''}`; grid "
+        f"{result['resolution']}^3 over the scene box (spacing h = {result['spacing']:.4f}); "
+        f"{result['num_surface_samples']} area-uniform samples of the true surface; distances in "
+        "world units (the scenes are 3 units across), in grid cells h in brackets. Load average "
+        f"{result['load_average_before'][0]:.1f} before, {result['load_average_after'][0]:.1f} after.",
+        "",
+        "| scene | field | level | density level | vertices | vertex → surface mean | p95 | "
+        "surface → mesh mean | p95 |",
+        "|---|---|---|---|---|---|---|---|---|",
+    ]
+    for r in result["rows"]:
+        head = f"| {r['scene']} | {r['field']} | {r['level_name']} | {r['level']:.4g} |"
+        if "error" in r:
+            lines.append(head + " 0 | no surface: the field never reaches the level | | | |")
+            continue
+        v, s = r["vertex_to_surface"], r["surface_to_mesh"]
+        lines.append(
+            head + f" {r['num_vertices']} | {fmt(v['mean'])} ({v['mean_cells']:.2f} h) | "
+            f"{fmt(v['p95'])} ({v['p95_cells']:.2f} h) | {fmt(s['mean'])} ({s['mean_cells']:.2f} h)"
+            f" | {fmt(s['p95'])} ({s['p95_cells']:.2f} h) |"
+        )
+    lines += ["", "Trained models:", ""]
+    lines += ["| scene | run | steps | test PSNR |", "|---|---|---|---|"]
+    for name, t in result["trained"].items():
+        lines.append(f"| {name} | `{t['run_dir']}` | {t['steps']} | {t['test_psnr']:.2f} dB |")
+    path.write_text("\n".join(lines) + "\n")
+
+
+def main(argv=None) -> int:
+    p = argparse.ArgumentParser(
+        description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter
+    )
+    p.add_argument("--quick", action="store_true", help="64^3 grids, 300-step quick models")
+    p.add_argument("--resolution", type=int, help="grid points per axis (default 128, quick 64)")
+    p.add_argument("--run-solid", help="a finished run folder trained on the solid scene")
+    p.add_argument("--run-default", help="a finished run folder trained on the default scene")
+    p.add_argument("--samples", type=int, default=100_000, help="true-surface samples")
+    p.add_argument("--out", default=str(ROOT / "benchmarks"))
+    args = p.parse_args(argv)
+
+    import numpy as np
+
+    from nerfvol import export as E
+    from nerfvol.experiment import load_run
+    from nerfvol.scenes import exact_field, load_scene
+
+    load_before = os.getloadavg()
+    res = args.resolution or (64 if args.quick else 128)
+    out = Path(args.out)
+    out.mkdir(parents=True, exist_ok=True)
+    rows, trained, pictures = [], {}, {}
+    given = {"solid": args.run_solid, "default": args.run_default}
+    for name in ("solid", "default"):
+        scene_file = ROOT / "synthetic_scenes" / f"{name}.toml"
+        scene = load_scene(scene_file)
+        box = scene.bounds
+        levels = {"default": None, "half_min_sigma": 0.5 * scene.sigma_range[0]}
+        run_dir = Path(given[name]) if given[name] else None
+        if run_dir is None:
+            tag = "quick" if args.quick else "default"
+            run_dir = train_run(
+                scene_file, args.quick, ROOT / "runs" / "mesh_bench" / f"{name}_{tag}"
+            )
+        loaded = load_run(run_dir)
+        metrics = json.loads((run_dir / "metrics.json").read_text())
+        trained[name] = {
+            "run_dir": str(run_dir.relative_to(ROOT) if run_dir.is_relative_to(ROOT) else run_dir),
+            "steps": loaded.step,
+            "test_psnr": metrics["test_psnr"],
+            "config": str(run_dir / "config.toml"),
+        }
+        fields = {
+            "exact": (exact_field(scene), None, None),
+            "trained": (
+                loaded.setup.field_fn,
+                loaded.params,
+                E.sample_spacing(loaded.setup.renderer),
+            ),
+        }
+        for field_name, (fn, params, spacing) in fields.items():
+            print(f"{name} / {field_name}", flush=True)
+            r, meshes = measure(scene, fn, params, box, res, levels, args.samples, spacing)
+            rows += [{"scene": name, "field": field_name, **x} for x in r]
+            pictures[(name, field_name)] = meshes
+    load_after = os.getloadavg()
+    _, h = E.grid_points(*load_scene(ROOT / "synthetic_scenes/solid.toml").bounds, res)
+    result = {
+        "quick": args.quick,
+        "resolution": res,
+        "spacing": float(np.max(h)),
+        "num_surface_samples": args.samples,
+        "rows": rows,
+        "trained": trained,
+        "load_average_before": list(load_before),
+        "load_average_after": list(load_after),
+        "machine": {"cpus": os.cpu_count(), "platform": platform.platform()},
+        "definitions": {
+            "true surface": "boundary of the union of the scene's primitives (nerfvol.surface)",
+            "vertex_to_surface": "distance from every mesh vertex to the true surface",
+            "surface_to_mesh": "distance from area-uniform samples of the true surface to the mesh (point to triangle)",
+            "default level": "log(2) / l: one cell absorbs half the light crossing it; l = grid spacing h, or a trained model's sample spacing (box edge / samples per ray) where coarser",
+            "half_min_sigma": "half the scene's smallest primitive density",
+        },
+    }
+    (out / "mesh.json").write_text(json.dumps(result, indent=2))
+    write_md(result, out / "mesh.md")
+    panels = []
+    for name, level in (("solid", "default"), ("default", "half_min_sigma")):
+        for field_name in ("exact", "trained"):
+            panels.append(
+                (
+                    f"{name} scene, {field_name} field\nlevel {level}",
+                    pictures[(name, field_name)].get(level),
+                )
+            )
+    plot(panels, out / "mesh.png", load_scene(ROOT / "synthetic_scenes/solid.toml").bounds)
+    print((out / "mesh.md").read_text())
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())
