@@ -21,10 +21,13 @@ it is absorbed with probability at least ``opacity``: ``1 - exp(-sigma l) >= opa
 ``sigma >= -log(1 - opacity) / l``. ``l`` is the grid spacing ``h``, or, for a trained model,
 the spacing of the samples it was trained with (``sample_spacing``) where that is coarser: a
 model that marches 32 intervals across a 3-unit box only ever needed ``sigma * 0.094 >> 1`` to
-be opaque, and never learns the 1e4 of a solid. With ``opacity = 0.5`` and the exact field that
-is ``log(2) / h`` (29.4 per unit length for a 3-unit box at R = 128). Matter that is
-semi-transparent at that scale (the default scene's sigma 2 at R = 128) is not a surface there:
-export it with an explicit ``level``.
+be opaque, and never learns the 1e4 of a solid. ``opacity`` defaults to 0.1, not 0.5: a trained
+model spreads a surface over a few samples that each absorb part of the light, and at 0.5 its
+meshes of the solid and default scenes fall apart into fragments, while at 0.1 they lie within
+about one grid cell of the true surfaces (``benchmarks/mesh.md``). For the exact field of a hard
+solid any level below its density gives the same mesh. Matter that is semi-transparent at the
+scale ``l`` (the default scene's sigma 2 on a 64^3 grid: ``-log(0.9) / 0.048 = 2.2``) is not a
+surface there: export it with an explicit ``level``.
 """
 
 from __future__ import annotations
@@ -63,7 +66,7 @@ def grid_points(box_min, box_max, resolution: int) -> tuple[np.ndarray, np.ndarr
 
 
 def surface_level(
-    box_min, box_max, resolution: int, opacity: float = 0.5, sample_spacing: float | None = None
+    box_min, box_max, resolution: int, opacity: float = 0.1, sample_spacing: float | None = None
 ) -> float:
     """Density at which one cell absorbs ``opacity`` of the light crossing it:
     ``-log(1 - opacity) / l`` with ``l`` the grid's (largest) spacing, or the field's own
@@ -132,7 +135,7 @@ def extract_mesh(sigma: np.ndarray, level: float, box_min, spacing) -> Mesh:
     if not (sigma.max() > level):
         raise ValueError(
             f"no surface: the density never exceeds the level {level:.4g} (grid max "
-            f"{float(sigma.max()):.4g}); pass a lower level (or a higher surface opacity)"
+            f"{float(sigma.max()):.4g}); pass a lower level (or a lower surface opacity)"
         )
     padded = np.pad(sigma, 1, constant_values=0.0)
     spacing = tuple(float(s) for s in np.broadcast_to(spacing, (3,)))
@@ -215,7 +218,7 @@ def field_mesh(
     box_max,
     resolution: int = 128,
     level: float | None = None,
-    opacity: float = 0.5,
+    opacity: float = 0.1,
     colors: bool = True,
     spacing: float | None = None,
 ) -> tuple[Mesh, dict]:

@@ -9,8 +9,10 @@ For the ``solid`` scene (sigma 1e4 .. 5e4, sharp surfaces) and the ``default`` s
 them under ``runs/mesh_bench/``) are extracted with ``nerfvol.export.field_mesh`` at two
 density levels:
 
-- ``default``: ``log(2) / l``, where one cell absorbs half the light crossing it (``l``: the
-  grid spacing ``h``; for a trained model its training sample spacing where that is coarser);
+- ``default``: ``-log(0.9) / l``, where one cell absorbs a tenth of the light crossing it
+  (``l``: the grid spacing ``h``; for a trained model its training sample spacing where that is
+  coarser);
+- ``opacity_0.5``: ``log(2) / l``, where one cell absorbs half (``--surface-opacity 0.5``);
 - ``half_min_sigma``: half the scene's smallest primitive density (below every primitive, so
   the true surface is the boundary of the union of all primitives for the exact field).
 
@@ -52,17 +54,18 @@ def train_run(scene_file: Path, quick: bool, run_dir: Path) -> Path:
 
 
 def measure(scene, field_fn, params, box, resolution: int, levels: dict, num_samples: int, spacing):
+    """``levels``: name -> (density level or None, surface opacity for a None level)."""
     import numpy as np
 
     from nerfvol import export as E
     from nerfvol.surface import mesh_accuracy
 
     rows, meshes = [], {}
-    for name, level in levels.items():
+    for name, (level, opacity) in levels.items():
         t0 = time.perf_counter()
         try:
             mesh, info = E.field_mesh(
-                field_fn, params, *box, resolution, level=level, spacing=spacing
+                field_fn, params, *box, resolution, level=level, opacity=opacity, spacing=spacing
             )
         except ValueError as e:  # the field never reaches the level
             lv = (
@@ -109,9 +112,9 @@ def plot(panels, path: Path, box):
     import matplotlib.pyplot as plt
     from mpl_toolkits.mplot3d.art3d import Poly3DCollection
 
-    fig = plt.figure(figsize=(4.2 * len(panels), 4.6))
+    fig = plt.figure(figsize=(9.0, 9.0))
     for i, (title, mesh) in enumerate(panels):
-        ax = fig.add_subplot(1, len(panels), i + 1, projection="3d")
+        ax = fig.add_subplot(2, 2, i + 1, projection="3d")
         if mesh is not None:
             pc = Poly3DCollection(mesh.vertices[mesh.faces], facecolors=shade(mesh), linewidths=0)
             ax.add_collection3d(pc)
@@ -122,8 +125,8 @@ def plot(panels, path: Path, box):
         ax.set_box_aspect((1, 1, 1))
         ax.view_init(elev=28, azim=-60)
         ax.set_axis_off()
-        ax.set_title(title, fontsize=10)
-    fig.tight_layout()
+        ax.set_title(title, fontsize=11, y=0.95)
+    fig.subplots_adjust(left=0, right=1, bottom=0, top=0.97, wspace=0, hspace=0.02)
     fig.savefig(path, dpi=110)
     plt.close(fig)
 
@@ -192,7 +195,11 @@ def main(argv=None) -> int:
         scene_file = ROOT / "synthetic_scenes" / f"{name}.toml"
         scene = load_scene(scene_file)
         box = scene.bounds
-        levels = {"default": None, "half_min_sigma": 0.5 * scene.sigma_range[0]}
+        levels = {
+            "default": (None, 0.1),
+            "opacity_0.5": (None, 0.5),
+            "half_min_sigma": (0.5 * scene.sigma_range[0], None),
+        }
         run_dir = Path(given[name]) if given[name] else None
         if run_dir is None:
             tag = "quick" if args.quick else "default"
@@ -236,7 +243,8 @@ def main(argv=None) -> int:
             "true surface": "boundary of the union of the scene's primitives (nerfvol.surface)",
             "vertex_to_surface": "distance from every mesh vertex to the true surface",
             "surface_to_mesh": "distance from area-uniform samples of the true surface to the mesh (point to triangle)",
-            "default level": "log(2) / l: one cell absorbs half the light crossing it; l = grid spacing h, or a trained model's sample spacing (box edge / samples per ray) where coarser",
+            "default level": "-log(0.9) / l: one cell absorbs a tenth of the light crossing it; l = grid spacing h, or a trained model's sample spacing (box edge / samples per ray) where coarser",
+            "opacity_0.5": "log(2) / l: one cell absorbs half the light crossing it",
             "half_min_sigma": "half the scene's smallest primitive density",
         },
     }
@@ -245,13 +253,18 @@ def main(argv=None) -> int:
     panels = []
     for name, level in (("solid", "default"), ("default", "half_min_sigma")):
         for field_name in ("exact", "trained"):
+            r = next(
+                x
+                for x in rows
+                if (x["scene"], x["field"], x["level_name"]) == (name, field_name, level)
+            )
             panels.append(
                 (
-                    f"{name} scene, {field_name} field\nlevel {level}",
+                    f"{name} scene, {field_name} field, density level {r['level']:.3g}",
                     pictures[(name, field_name)].get(level),
                 )
             )
-    plot(panels, out / "mesh.png", load_scene(ROOT / "synthetic_scenes/solid.toml").bounds)
+    plot(panels, out / "mesh.png", ((-1.05,) * 3, (1.05,) * 3))
     print((out / "mesh.md").read_text())
     return 0
 

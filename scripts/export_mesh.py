@@ -5,11 +5,11 @@
     python scripts/export_mesh.py --exact synthetic_scenes/solid.toml --out solid_exact.ply
 
 Density on a ``R^3`` grid over the scene box (``--resolution``, default 128) -> marching cubes
-at a density ``--level``. The default level is the density at which one cell absorbs half the
-light crossing it, ``log(2) / l`` (``--surface-opacity`` changes the half), ``l`` the grid
-spacing or, for a trained run, the spacing of its training samples where that is coarser (box
-edge / samples per ray): the scale at which the model's surfaces are defined. Semi-transparent
-matter, thinner than that at that scale, needs an explicit ``--level``. Vertex colours are what a short ray along the inward normal sees through each
+at a density ``--level``. The default level is the density at which one cell absorbs a tenth of
+the light crossing it, ``-log(0.9) / l`` (``--surface-opacity`` changes the tenth), ``l`` the
+grid spacing or, for a trained run, the spacing of its training samples where that is coarser
+(box edge / samples per ray): the scale at which the model's surfaces are defined (see
+``nerfvol.export``). Matter more transparent than that needs an explicit ``--level``. Vertex colours are what a short ray along the inward normal sees through each
 vertex. ``--accuracy`` also prints the distances from the mesh to the scene's true surfaces.
 Bad input is one line on stderr and exit status 2.
 """
@@ -37,8 +37,8 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument(
         "--surface-opacity",
         type=float,
-        default=0.5,
-        help="opacity one grid cell must reach to count as surface (sets the default level)",
+        default=0.1,
+        help="opacity one cell must reach to count as surface (sets the default level)",
     )
     p.add_argument("--no-colors", action="store_true", help="skip the vertex colours")
     p.add_argument(

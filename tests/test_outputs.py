@@ -169,16 +169,18 @@ def test_camera_paths_look_at_the_target_on_the_rig():
 
 def test_default_level_is_where_one_cell_absorbs_the_asked_opacity():
     lo, hi, res = (-1.0, -1.0, -1.0), (2.0, 1.0, 1.0), 31  # largest spacing 0.1
-    assert E.surface_level(lo, hi, res) == pytest.approx(np.log(2) / 0.1, rel=1e-12)
+    assert E.surface_level(lo, hi, res) == pytest.approx(-np.log(0.9) / 0.1, rel=1e-12)
+    assert E.surface_level(lo, hi, res, opacity=0.5) == pytest.approx(np.log(2) / 0.1, rel=1e-12)
     assert E.surface_level(lo, hi, res, opacity=1 - np.exp(-1)) == pytest.approx(10.0, rel=1e-12)
     # a trained model's own (coarser) sample spacing sets the scale; a finer one does not
-    assert E.surface_level(lo, hi, res, sample_spacing=0.25) == pytest.approx(np.log(2) / 0.25)
-    assert E.surface_level(lo, hi, res, sample_spacing=0.01) == pytest.approx(np.log(2) / 0.1)
+    assert E.surface_level(lo, hi, res, 0.5, sample_spacing=0.25) == pytest.approx(np.log(2) / 0.25)
+    assert E.surface_level(lo, hi, res, 0.5, sample_spacing=0.01) == pytest.approx(np.log(2) / 0.1)
     r = Renderer((-1.5,) * 3, (1.5,) * 3, num_samples=24, num_fine=8)
     assert E.sample_spacing(r) == pytest.approx(3.0 / 32)
     # A slab of density just above / below the level: a surface / none.
     for factor, has_surface in ((1.01, True), (0.99, False)):
-        sc = Scene([Box((0.5, 0.0, 0.0), (1.0, 1.0, 1.0), factor * np.log(2) / 0.1, (1, 1, 1))])
+        sigma_box = factor * -np.log(0.9) / 0.1
+        sc = Scene([Box((0.5, 0.0, 0.0), (1.0, 1.0, 1.0), sigma_box, (1, 1, 1))])
         sigma, h = E.density_grid(exact_field(sc), None, lo, hi, res)
         level = E.surface_level(lo, hi, res)
         if has_surface:
