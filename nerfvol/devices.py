@@ -59,8 +59,8 @@ def configure(requested: str | int | None = None) -> dict:
     """Choose the number of host devices and put it into ``XLA_FLAGS`` (before jax starts).
 
     ``requested``: an int, ``"auto"``, or None (read ``NERFVOL_HOST_DEVICES``; default auto).
-    Returns :func:`describe`'s record. Raises RuntimeError if jax is already imported and the
-    request would change its device count (too late to take effect).
+    Returns :func:`describe`'s record. If jax is already running its device count is kept
+    (an explicit integer request that differs from it raises RuntimeError).
     """
     requested = os.environ.get(ENV, "auto") if requested is None else requested
     flags = os.environ.get("XLA_FLAGS", "")
@@ -80,12 +80,19 @@ def configure(requested: str | int | None = None) -> dict:
         if n < 1:
             raise ValueError(f"{ENV} must be 'auto' or a positive integer, got {n}")
         source = f"{ENV}={n}"
-    if user is None and n > 1:
-        if "jax" in sys.modules:
+    if "jax" in sys.modules:
+        # Too late to change XLA's device count: keep the running one. Only an explicit
+        # request that it cannot honour is an error.
+        import jax
+
+        have = len(jax.devices())
+        if user is None and str(requested).strip().lower() != "auto" and n != have:
             raise RuntimeError(
-                "nerfvol.devices.configure must run before jax is imported (XLA fixes the "
-                "number of host devices when it starts)"
+                f"{ENV}={n} cannot take effect: jax is already running with {have} device(s) "
+                "(nerfvol.devices.configure must run before jax is imported)"
             )
+        n, source = have, f"jax already running: its {have} device(s) kept"
+    elif user is None and n > 1:
         os.environ["XLA_FLAGS"] = f"{flags} {FLAG}={n}".strip()
     _decision.clear()
     _decision.update(host_devices=n, usable_cores=cores, source=source)

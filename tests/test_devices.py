@@ -1,0 +1,87 @@
+"""nerfvol.devices: the CPU split into host devices before jax starts, and what it refuses."""
+
+import json
+import os
+import subprocess
+import sys
+from pathlib import Path
+
+import pytest
+
+from nerfvol import checkpoint as ckpt
+from nerfvol import config as C
+from nerfvol import devices
+from nerfvol.experiment import run
+
+ROOT = Path(__file__).resolve().parents[1]
+PROBE = (
+    "import json, nerfvol.devices as d; r = d.configure(); import jax; "
+    "print('R' + json.dumps([len(jax.devices()), r['source']]))"
+)
+
+
+def _probe(env_extra, prefix=()):
+    env = {k: v for k, v in os.environ.items() if k not in ("XLA_FLAGS", devices.ENV)}
+    env.update(env_extra, JAX_PLATFORMS="cpu")
+    p = subprocess.run(
+        [*prefix, sys.executable, "-c", PROBE], capture_output=True, text=True, env=env, timeout=120
+    )
+    assert p.returncode == 0, p.stderr[-2000:]
+    line = next(l for l in p.stdout.splitlines() if l.startswith("R"))
+    return json.loads(line[1:])
+
+
+def test_choose_follows_the_cores():
+    assert devices.choose(1) == 1
+    assert devices.choose(2) == 2 * devices.DEVICES_PER_CORE
+    assert devices.choose(16) == 16 * devices.DEVICES_PER_CORE
+
+
+def test_auto_user_flag_and_off_switch():
+    cores = devices.usable_cores()
+    n, source = _probe({})
+    assert n == devices.choose(cores) and source.startswith("auto")
+    # The user's own XLA_FLAGS device count wins; NERFVOL_HOST_DEVICES=1 turns it off.
+    n, source = _probe({"XLA_FLAGS": "--xla_force_host_platform_device_count=3"})
+    assert n == 3 and "XLA_FLAGS" in source
+    assert _probe({devices.ENV: "1"})[0] == 1
+    assert _probe({devices.ENV: "5"})[0] == 5
+    # Pinned to one core: one device (several would only add overhead).
+    assert _probe({}, prefix=("taskset", "-c", "0"))[0] == 1
+
+
+def test_bad_request_is_a_clear_error():
+    with pytest.raises(ValueError, match="'auto' or a positive integer"):
+        devices.configure("many")
+    with pytest.raises(ValueError, match="positive integer"):
+        devices.configure(0)
+
+
+def test_resume_on_another_device_count_is_refused(tmp_path):
+    cfg = C.load(
+        ROOT / "configs/quick.toml",
+        [
+            f"scene.cache_dir={json.dumps(str(tmp_path / 'cache'))}",
+            "train.steps=4",
+            "eval.gif_frames=0",
+            "field.width=8",
+        ],
+    )
+    quiet = {"progress": False, "write_images": False, "log": lambda *_: None}
+    run_dir = tmp_path / "run"
+    run(cfg, run_dir=run_dir, **quiet)
+    latest = ckpt.latest(run_dir)
+    assert ckpt.meta(latest)["mesh_devices"] >= 1
+    # Pretend the checkpoint came from a mesh of 3 devices.
+    state, meta = ckpt.load(latest, _template(cfg))
+    ckpt.save(latest, state, meta["config"], extra={"mesh_devices": 3})
+    with pytest.raises(C.ConfigError, match="mesh of 3 device"):
+        run(C.apply_overrides(cfg, ["train.steps=6"]), run_dir=run_dir, resume=True, **quiet)
+
+
+def _template(cfg):
+    from nerfvol import train as T
+    from nerfvol.experiment import load_data
+
+    scene, train_split, _ = load_data(cfg, progress=False)
+    return T.setup(cfg, scene, train_split).state
