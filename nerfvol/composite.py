@@ -19,6 +19,15 @@ Notation contract (shared by the whole package):
   between ``t``, ``sigma`` and ``color``.  The last axis (last two for colour) runs along
   the ray.
 
+Quadrature (see :func:`composite`): ``tau_i`` the optical depth of interval i,
+``T_i = exp(-sum_{j<i} tau_j)``, ``alpha_i = -expm1(-tau_i)``, ``w_i = T_i alpha_i``,
+``color = sum_i w_i c_i + T_n L_bg``.  Depth is the expected termination distance with
+the exact in-interval mean of the assumed medium, ``sum_i T_i (t_i alpha_i + delta_i
+h(tau_i))``, ``h(tau) = (1 - e^-tau (1 + tau)) / tau`` (the conditional mean in interval i
+is ``t_i + delta_i (1/tau_i - 1/expm1(tau_i))``, not the midpoint), plus the leftover mass
+``T_n`` at ``t_far`` (``depth_when_empty="far"``), nothing (``"zero"``), or divided by
+the opacity (``"normalized"``).
+
 Where sigma and c are *evaluated* inside an interval is a sampling choice (see
 ``nerfvol.sampling``); this module only integrates the values it is given.
 """
@@ -31,7 +40,12 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
-from nerfvol.numerics import cumsum, max_optical_depth, safe_div
+from nerfvol.numerics import (
+    cumsum,
+    depth_factor,
+    depth_skew_factor,
+    max_optical_depth,
+)
 
 __all__ = ["RULES", "DEPTH_WHEN_EMPTY", "Composited", "check_sorted", "composite"]
 
@@ -53,7 +67,7 @@ class Composited(NamedTuple):
       fencepost_transmittance: ``[..., n + 1]`` ``T(near, t_i)`` of the medium alone, first
         entry 1 (the opaque far plane is not included, so the last entry is the
         transmittance just in front of it).  Non-increasing up to rounding: prefix sums
-        from the tree-shaped cumulative sum may step down by ~log2(n) ulp, so T can rise by a relative
+        (blocked matmul or tree) may step down by a few ulp, so T can rise by a relative
         ~log2(n) eps tau; the weights are non-negative regardless.
     """
 
@@ -71,25 +85,34 @@ def _is_concrete(x) -> bool:
 
 
 def check_sorted(t) -> None:
-    """Raise ValueError if a *concrete* ``t [..., n + 1]`` is not non-decreasing (or NaN).
+    """Raise ValueError if a *concrete* ``t [..., n + 1]`` is not finite and non-decreasing.
 
     Under ``jit``/``vmap``/``grad`` the values are not known at trace time and the check is
     skipped silently (a traced program cannot raise on data).  Inside :func:`composite`
     negative intervals are then clamped to length 0, which is also what absorbs the
-    harmless ``-1 ulp`` deltas that float32 rounding of fenceposts can produce.
+    harmless ``-1 ulp`` deltas that float32 rounding of fenceposts can produce, and a
+    non-finite fencepost is replaced by the ray's largest (``-inf``: smallest) finite one.
     """
     if not _is_concrete(t):
         return
     t = np.asarray(t)
+    finite = np.isfinite(t)
+    if not np.all(finite):
+        idx = tuple(int(i) for i in np.argwhere(~finite)[0])
+        raise ValueError(
+            f"t must be finite (no inf or NaN fenceposts); t has shape {t.shape} and "
+            f"t{list(idx)} = {float(t[idx])}. Clip the far bound to a finite distance (an "
+            "unbounded ray needs a finite far plane; use opaque_far=True for a backdrop)"
+        )
     if t.shape[-1] < 2:
         return
     delta = np.diff(t, axis=-1)
-    bad = ~(delta >= 0)  # catches NaN too
+    bad = ~(delta >= 0)
     if np.any(bad):
         idx = tuple(int(i) for i in np.argwhere(bad)[0])
         batch, i = idx[:-1], idx[-1]
         raise ValueError(
-            f"t must be sorted (non-decreasing, no NaN) along the last axis; t has shape "
+            f"t must be sorted (non-decreasing) along the last axis; t has shape "
             f"{t.shape} and at batch index {batch}: t[{i}] = {float(t[idx])} > "
             f"t[{i + 1}] = {float(t[batch + (i + 1,)])}"
         )
@@ -120,6 +143,63 @@ def _check_shapes(rule, t, sigma, color):
     return batch, n, color.shape[-1]
 
 
+def _normalized_depth(depth_medium, opacity, t_far):
+    """``depth_medium / opacity`` (``t_far`` where opacity <= finfo.tiny), finite gradients.
+
+    The quotient rule's ``-x / y^2`` underflows to ``x / 0 = inf`` once ``y = opacity`` is
+    below ``sqrt(finfo.tiny)`` (sigma ~ 1e-20 in float32), although the true gradient
+    ``(m_i - depth) / opacity`` is finite.  Numerator and denominator are therefore both
+    scaled by ``1 / opacity`` held constant (stop_gradient): the value is unchanged and the
+    denominator that gets squared is ~1.  Opacities at or below ``finfo.tiny`` (denormal,
+    flushed to 0 on the CPU) count as empty.
+    """
+    ok = opacity > float(jnp.finfo(opacity.dtype).tiny)
+    scale = jax.lax.stop_gradient(1 / jnp.where(ok, opacity, 1))
+    return jnp.where(ok, (depth_medium * scale) / jnp.where(ok, opacity * scale, 1), t_far)
+
+
+def _sum_over_samples(p):
+    """``sum_i p[..., i, :]`` for ``p [..., n, C]`` by pairwise halving of the flat last axis.
+
+    XLA on the CPU reduces over a non-minor axis of extent n with a minor axis of C = 3 at a
+    small fraction of memory bandwidth (~50 ms for 2^16 x 64 x 3); adding the two halves of
+    the flattened ``[..., n C]`` array log2(n) times fuses into one pass and is also a
+    pairwise (log-depth, accurate) sum.
+    """
+    *batch, n, c = p.shape
+    x = p.reshape(tuple(batch) + (n * c,))
+    rest = None
+    while n > 1:
+        h = n // 2
+        if n % 2:
+            tail = x[..., 2 * h * c :]
+            rest = tail if rest is None else rest + tail
+        x = x[..., : h * c] + x[..., h * c : 2 * h * c]
+        n = h
+    return x if rest is None else x + rest
+
+
+def _prefix_method(n: int) -> str:
+    """The cumulative-sum method for n samples: blocked matmul up to 256, tree above."""
+    return "blocked" if n <= 256 else "xla"
+
+
+def _transmittance_sums(tau, alpha, color, q):
+    """Transmittance-weighted sums along the ray.
+
+    With ``T_i = exp(-sum_{j<i} tau_j)`` (i = 0..n) and ``w_i = T_i alpha_i`` returns
+    ``(sum_i w_i color_i [..., C], sum_i T_i q_i [...], w [..., n], T_0..T_{n-1} [..., n],
+    T_n [...])``.
+    """
+    method = _prefix_method(tau.shape[-1])
+    trans = jnp.exp(-cumsum(tau, axis=-1, method=method, exclusive=True))
+    t_final = jnp.exp(-jnp.sum(tau, axis=-1))
+    weights = trans * alpha
+    rgb = _sum_over_samples(weights[..., None] * color)
+    depth = jnp.sum(trans * q, axis=-1)
+    return rgb, depth, weights, trans, t_final
+
+
 def composite(
     t: jax.Array,
     sigma: jax.Array,
@@ -136,7 +216,7 @@ def composite(
     Rule ``"constant"`` (NeRF): sigma_i and c_i constant on interval i,
 
         tau_i   = sigma_i delta_i,                   delta_i = t_{i+1} - t_i
-        T_i     = exp(-sum_{j<i} tau_j)              (exclusive cumulative sum, tree-shaped)
+        T_i     = exp(-sum_{j<i} tau_j)              (exclusive cumulative sum, log-depth error)
         alpha_i = 1 - exp(-tau_i) = -expm1(-tau_i)   (exact for tiny tau)
         w_i     = T_i alpha_i,      C = sum_i w_i c_i + T_n L_bg.
 
@@ -154,23 +234,51 @@ def composite(
     interval that enters an opaque surface takes the surface's colour rather than half of
     it (the emission of empty space is 0).
 
-    Depth is the expected termination distance ``sum_i w_i m_i`` with ``m_i`` the interval
-    midpoint (a one-hot weight gives the interval centre), completed according to
-    ``depth_when_empty`` for the probability ``T_final`` of not terminating:
+    Depth is the expected termination distance, with the exact in-interval mean for the
+    medium the rule assumes.  Interval i contributes its first moment
 
-    - ``"far"`` (default): ``sum_i w_i m_i + T_final t_far``, i.e. the leftover mass ends at
-      the far plane.  Smooth in the inputs; equals ``t_far`` for an empty ray.
-    - ``"zero"``: ``sum_i w_i m_i`` (NeRF's depth map); 0 for an empty ray.
-    - ``"normalized"``: ``sum_i w_i m_i / opacity``, the mean depth *given* termination in
-      [near, far]; ``t_far`` where opacity is exactly 0 (guarded, finite gradient).  Its
-      gradient genuinely scales like 1/opacity, so it can overflow for nearly empty rays.
+        E[u; terminate in i] = T_i mu_i,   mu_i = t_i alpha_i + delta_i h(tau_i),
+        h(tau) = (1 - e^-tau (1 + tau)) / tau           (nerfvol.numerics.depth_factor),
+
+    so the mean termination point given termination in i is ``t_i + delta_i g(tau_i)``,
+    ``g = h / alpha = 1/tau - 1/expm1(tau)`` (the midpoint for tau -> 0, ``t_i + 1/sigma_i``
+    for a dense interval).  Rule ``"constant"``: exact for piecewise-constant media with
+    jumps on fenceposts.  Rule ``"linear"``: sigma linear inside the interval adds the
+    first-order term ``r_i K(tau_i)`` to h, ``r_i = (sigma_{i+1} - sigma_i) / (sigma_i +
+    sigma_{i+1})`` (nerfvol.numerics.depth_skew_factor); exact for constant sigma, exact to
+    first order in tau for any r (a thin interval's trapezoid centroid), and with remainder
+    O(r^2 tau^2) delta per interval: for piecewise-linear sigma the depth error falls like
+    delta^4 (tested).  Where sigma jumps from ~0 to a large value inside one interval (r ~ 1,
+    tau >> 1) the offset from t_i is ~2 delta / tau against the true ~0.886 delta /
+    sqrt(tau): a small fraction of delta either way.  ``D = sum_i T_i mu_i`` is completed
+    according to ``depth_when_empty`` for the probability ``T_final`` of not terminating:
+
+    - ``"far"`` (default): ``D + T_final t_far``, i.e. the leftover mass ends at the far
+      plane.  Smooth in the inputs; equals ``t_far`` for an empty ray.
+    - ``"zero"``: ``D`` (NeRF's depth map); 0 for an empty ray.
+    - ``"normalized"``: ``D / opacity``, the mean depth *given* termination in [near, far];
+      ``t_far`` where opacity <= finfo.tiny.  Finite gradients down to that opacity (the
+      quotient is taken on operands rescaled by 1/opacity, so no ``opacity^2`` underflows:
+      sigma = 1e-20 is fine in float32); the gradient genuinely scales like 1/opacity.
+    - with ``opaque_far`` the leftover mass ends at ``t_far`` (as ``"far"``).
 
     Numerics: per-interval optical depths are saturated at
     :func:`nerfvol.numerics.max_optical_depth` (about 105 in float32), where ``exp(-tau)``
     is already exactly 0, so no output or gradient changes, but ``sigma = 1e30`` times
     ``delta = 1e10`` (``inf`` in float32) never reaches the cumulative sum and no backward
-    pass sees ``inf * 0``.  Negative deltas (unsorted t) are clamped to 0; with
-    ``validate=True`` a concrete unsorted ``t`` raises instead (skipped under jit).
+    pass sees ``inf * 0`` (the depth moment uses the unsaturated tau, where ``h`` handles
+    ``inf``).  Negative deltas (unsorted t) are clamped to 0; with ``validate=True`` a
+    concrete unsorted or non-finite ``t`` raises instead (skipped under jit).  Under jit a
+    non-finite fencepost is replaced by the ray's largest finite fencepost (``-inf`` by the
+    smallest; NaN counts as ``+inf``): ``t_far = inf`` acts as a far plane at the last
+    finite fencepost, the intervals reaching it are empty (the background shows through
+    what is left), and every output and gradient is finite.  (Clamping to ``finfo.max``
+    instead would make the true gradient w.r.t. sigma of that interval overflow.)
+
+    The cumulative sum is :func:`nerfvol.numerics.cumsum` ``method="blocked"`` for n <= 256
+    (triangular-matmul blocks, as accurate as the tree and faster on the CPU) and the
+    tree above; the colour sum over samples is a pairwise halving (accurate and, on XLA's
+    CPU backend, much faster than a reduction over the sample axis).
 
     Args:
       t: ``[..., n + 1]`` sorted fenceposts, n >= 1.
@@ -187,8 +295,8 @@ def composite(
         weight (so ``sum(w) = 1``, ``transmittance = 0``), placed at ``t_far`` (not the
         interval midpoint) in the depth, and the background contributes nothing.
       depth_when_empty: ``"far"``, ``"zero"`` or ``"normalized"``, see above.
-      validate: check that a concrete ``t`` is sorted and a concrete ``sigma`` is
-        non-negative, raising ValueError (eager calls only; silently skipped when traced).
+      validate: check that a concrete ``t`` is finite and sorted and a concrete ``sigma``
+        is non-negative, raising ValueError (eager calls only; silently skipped when traced).
 
     Returns:
       :class:`Composited` with ``color [..., C]``, ``depth [...]``, ``opacity [...]``,
@@ -196,16 +304,19 @@ def composite(
 
     Raises:
       ValueError: at trace time for an unknown rule/option or inconsistent shapes (the
-        message names the shapes); eagerly for unsorted t or negative sigma if validate.
+        message names the shapes); eagerly for non-finite or unsorted t or negative sigma
+        if validate.
 
-    Example: one interval of length 1 with sigma = ln 2 has tau = ln 2, alpha = 0.5:
+    Example: one interval of length 1 with sigma = ln 2 has tau = ln 2, alpha = 0.5; the
+    terminating half ends on average at g(ln 2) = 1/ln 2 - 1 = 0.4427 (not the midpoint),
+    the other half at t_far = 1, so depth = 0.5 * 0.4427 + 0.5 * 1:
 
     >>> import jax.numpy as jnp
     >>> out = composite(jnp.array([0.0, 1.0]), jnp.array([jnp.log(2.0)]),
     ...                 jnp.array([[1.0, 0.0, 0.0]]), background=jnp.array([0.0, 0.0, 1.0]))
     >>> out.weights, out.opacity, out.transmittance, out.depth
     (Array([0.5], dtype=float32), Array(0.5, dtype=float32), Array(0.5, dtype=float32), \
-Array(0.75, dtype=float32))
+Array(0.7213475, dtype=float32))
     >>> out.color  # half red from the medium, half blue from the background
     Array([0.5, 0. , 0.5], dtype=float32)
     """
@@ -238,55 +349,69 @@ Array(0.75, dtype=float32))
                 f"(min {np.nanmin(np.asarray(sigma))!r}); use density_activation"
             )
 
+    # Non-finite fenceposts (only reachable under jit, or with validate=False) are replaced by
+    # the ray's largest finite fencepost (-inf by its smallest; NaN counts as +inf): an
+    # infinite far plane acts as a far plane at the last finite fencepost, the intervals
+    # reaching it are empty, and every value and gradient stays finite (see the docstring).
+    fmax = float(jnp.finfo(dtype).max)
+    finite = jnp.isfinite(t)
+    any_finite = jnp.any(finite, axis=-1, keepdims=True)
+    hi = jnp.where(any_finite, jnp.max(jnp.where(finite, t, -fmax), -1, keepdims=True), 0)
+    lo = jnp.where(any_finite, jnp.min(jnp.where(finite, t, fmax), -1, keepdims=True), 0)
+    t = jnp.where(finite, t, jnp.where(t == -jnp.inf, lo, hi))
     # Interval lengths; a negative delta (unsorted t, or float32 rounding) counts as 0.  The
     # `where` (not `maximum`) keeps the full derivative of the sorted side at delta = 0.
     delta = t[..., 1:] - t[..., :-1]
     delta = jnp.where(delta >= 0, delta, 0)
+    t_left = t[..., :-1]
     if rule == "constant":
-        tau = sigma * delta
+        tau_raw = sigma * delta
         c_interval = color
     else:
         # Average first so that sigma_i + sigma_{i+1} cannot overflow.
         mean_sigma = 0.5 * sigma[..., :-1] + 0.5 * sigma[..., 1:]
-        tau = mean_sigma * delta
+        tau_raw = mean_sigma * delta
         # Density-weighted end colours (the trapezoid rule on sigma*c over the trapezoid rule on
         # sigma): an interval entering an opaque surface takes the surface's colour, not half
         # of it; empty intervals (both ends sigma = 0) fall back to the plain mean.
-        # The weight's gradient is ~ sigma / mean^2: keep the mean's square inside the float
-        # range (sqrt(tiny) .. sqrt(max)) so the backward pass never meets inf * 0.  Densities
-        # past sqrt(max) / 2 all weigh the same; below sqrt(tiny) the colour is the plain mean.
-        fi = jnp.finfo(dtype)
-        s_c = jnp.minimum(sigma, 0.5 * float(np.sqrt(fi.max)))
-        m_c = 0.5 * s_c[..., :-1] + 0.5 * s_c[..., 1:]
-        big_enough = m_c > float(np.sqrt(fi.tiny))
-        a = jnp.where(big_enough, safe_div(0.5 * s_c[..., :-1], jnp.where(big_enough, m_c, 1)), 0.5)
+        # The weight a = s0 / (s0 + s1) is taken on operands rescaled by 1 / mean (held
+        # constant), so its gradient ~ 1 / mean never squares a tiny or huge mean: finite
+        # for every mean above finfo.tiny (below, denormal: the plain mean).
+        ok = mean_sigma > float(jnp.finfo(dtype).tiny)
+        scale = jax.lax.stop_gradient(1 / jnp.where(ok, mean_sigma, 1))
+        left = 0.5 * sigma[..., :-1] * scale
+        a = jnp.where(ok, left / jnp.where(ok, mean_sigma * scale, 1), 0.5)
         c_interval = a[..., None] * color[..., :-1, :] + (1 - a)[..., None] * color[..., 1:, :]
     # Saturate where exp(-tau) is exactly 0 already: same values, no inf downstream.
-    tau = jnp.minimum(tau, max_optical_depth(dtype))
-
-    # T(near, t_i) for i = 0..n from a tree-shaped cumulative sum (no cumprod, no epsilon).
-    zero = jnp.zeros(batch + (1,), dtype)
-    cum_tau = jnp.concatenate([zero, cumsum(tau, axis=-1)], axis=-1)
-    fence_trans = jnp.exp(-cum_tau)
+    tau = jnp.minimum(tau_raw, max_optical_depth(dtype))
     alpha = -jnp.expm1(-tau)
-    weights = fence_trans[..., :-1] * alpha
-    t_final = fence_trans[..., -1]
+    # Depth moment of interval i: E[u 1{terminate in i}] / T_i = t_i alpha_i + delta_i h,
+    # h from the unsaturated tau (a dense interval's offset is ~ delta / tau, not delta / cap).
+    # Rule "linear" adds the first-order skew term r K(tau), r = (s1 - s0) / (s1 + s0) = 1 - 2a.
+    moment = depth_factor(tau_raw, alpha)
+    skew = None
+    if rule == "linear":
+        skew = 1 - 2 * a
+        moment = moment + skew * depth_skew_factor(tau_raw, alpha)
+    offset = delta * moment
+    q = t_left * alpha + offset
 
+    rgb_medium, depth_medium, weights, trans, t_final = _transmittance_sums(
+        tau, alpha, c_interval, q
+    )
+    fence_trans = jnp.concatenate([trans, t_final[..., None]], axis=-1)
     t_far = t[..., -1]
-    midpoint = 0.5 * t[..., :-1] + 0.5 * t[..., 1:]
-    depth_medium = jnp.sum(weights * midpoint, axis=-1)
-    color_medium = jnp.sum(weights[..., None] * c_interval, axis=-2)
 
     if opaque_far:
         far_color = color[..., -1, :]
-        rgb = color_medium + t_final[..., None] * far_color
+        rgb = rgb_medium + t_final[..., None] * far_color
         depth = depth_medium + t_final * t_far
         last = jnp.concatenate([jnp.zeros(batch + (n - 1,), dtype), t_final[..., None]], -1)
         weights = weights + last
         opacity = jnp.sum(weights, axis=-1)
         transmittance = jnp.zeros_like(t_final)
     else:
-        rgb = color_medium + t_final[..., None] * background
+        rgb = rgb_medium + t_final[..., None] * background
         opacity = jnp.sum(weights, axis=-1)
         transmittance = t_final
         if depth_when_empty == "far":
@@ -294,7 +419,7 @@ Array(0.75, dtype=float32))
         elif depth_when_empty == "zero":
             depth = depth_medium
         else:  # "normalized"
-            depth = jnp.where(opacity > 0, safe_div(depth_medium, opacity), t_far)
+            depth = _normalized_depth(depth_medium, opacity, t_far)
     return Composited(
         color=rgb,
         depth=depth,

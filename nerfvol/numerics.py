@@ -22,6 +22,8 @@ import numpy as np
 __all__ = [
     "color_activation",
     "cumsum",
+    "depth_factor",
+    "depth_skew_factor",
     "density_activation",
     "exclusive_cumsum",
     "max_optical_depth",
@@ -50,37 +52,182 @@ def max_optical_depth(dtype) -> float:
     return float(np.ceil(-np.log(float(fi.smallest_subnormal)))) + 1.0
 
 
-def cumsum(x: jax.Array, axis: int = -1, *, method: str = "xla") -> jax.Array:
-    """Inclusive cumulative sum with O(log n) rounding error per prefix, not O(n).
+CUMSUM_METHODS = ("xla", "pairwise", "blocked")
+
+
+def cumsum(
+    x: jax.Array,
+    axis: int = -1,
+    *,
+    method: str = "xla",
+    reverse: bool = False,
+    exclusive: bool = False,
+) -> jax.Array:
+    """Cumulative sum with O(log n) rounding error per prefix, not O(n).
 
     Exists for accuracy: a sequential float32 running sum of n terms drifts by up to
     ``n * eps`` relative, which for 4096 samples is ~5e-4 in a transmittance.
-    ``method="xla"`` (default) is ``jnp.cumsum``: this jax lowers it to a reduce-window
-    that XLA rewrites into a log-depth tree, and its transpose is again a cumsum, which
-    makes the backward pass ~1.3x faster than differentiating an explicit scan.  The
-    n = 4096 test in tests/test_extremes.py guards that accuracy.  ``method="pairwise"``
-    is an explicit ``associative_scan`` tree, for backends whose cumsum is sequential.
+    ``reverse=True`` gives suffix sums ``y_i = sum_{j >= i} x_j``; ``exclusive=True`` leaves
+    out ``x_i`` itself (``y_i = sum_{j < i} x_j``, or ``j > i`` reversed) by a shift or a
+    strictly triangular block, never by subtracting ``x_i`` (see :func:`exclusive_cumsum`).
+
+    - ``method="xla"`` (default) is ``jnp.cumsum``: this jax lowers it to a reduce-window
+      that XLA rewrites into a log-depth tree (max relative error ~2.5e-7 for float32 at
+      any n up to 4096, see tests/test_numerics.py).
+    - ``method="pairwise"`` is an explicit ``associative_scan`` tree, for backends whose
+      cumsum is sequential.
+    - ``method="blocked"`` exists for speed on XLA's CPU backend, where the reduce-window
+      tree makes several passes over the data (~7 ms for 2^16 x 64 float32): the axis is
+      cut into blocks of ``b`` (16 up to n = 64, else 32) elements, each block's prefix
+      sums are one matmul with a (strictly, if exclusive) triangular ones matrix (``b``
+      fused multiply-adds per output, run by the CPU's matmul kernel), and each block is
+      offset by the tree-summed exclusive prefix of the block totals (each total a
+      separate ``sum``).  As accurate as the tree for n <= 256 (tested against float64)
+      and ~3x faster at n = 64; meant for n <= 256 (the work grows like n b).  Inputs must
+      be finite: the matmul multiplies every entry by 0 or 1, and ``inf * 0`` is NaN.
+      Its transpose (the backward pass) is again a blocked matmul.
     """
+    if method not in CUMSUM_METHODS:
+        raise ValueError(f"cumsum: unknown method {method!r}; allowed: {CUMSUM_METHODS}")
+    x = jnp.asarray(x)
+    axis = axis % x.ndim
+    if method == "blocked":
+        y = jnp.moveaxis(x, axis, -1) if axis != x.ndim - 1 else x
+        y = _blocked_cumsum_last(y, reverse, exclusive)
+        return jnp.moveaxis(y, -1, axis) if axis != x.ndim - 1 else y
     if method == "xla":
-        return jnp.cumsum(x, axis=axis)
-    if method == "pairwise":
-        return jax.lax.associative_scan(jnp.add, x, axis=axis)
-    raise ValueError(f"cumsum: unknown method {method!r}; allowed: ('xla', 'pairwise')")
+        xs = jnp.flip(x, axis) if reverse else x
+        y = jnp.cumsum(xs, axis=axis)
+    else:
+        y = jax.lax.associative_scan(jnp.add, x, axis=axis, reverse=reverse)
+    if exclusive:
+        y = jnp.moveaxis(_shift(jnp.moveaxis(y, axis, -1), reverse and method != "xla"), -1, axis)
+    return jnp.flip(y, axis) if (method == "xla" and reverse) else y
 
 
-def exclusive_cumsum(x: jax.Array, axis: int = -1) -> jax.Array:
+def _blocked_cumsum_last(x: jax.Array, reverse: bool, exclusive: bool) -> jax.Array:
+    """:func:`cumsum` ``method="blocked"`` along the last axis."""
+    n = x.shape[-1]
+    if n == 0:
+        return x
+    b = min(16 if n <= 64 else 32, n)
+    n_blocks = -(-n // b)
+    pad = n_blocks * b - n
+    batch = x.shape[:-1]
+    if pad:
+        widths = [(0, 0)] * (x.ndim - 1) + ([(pad, 0)] if reverse else [(0, pad)])
+        x = jnp.pad(x, widths)
+    xb = x.reshape(batch + (n_blocks, b))
+    ones = np.triu(np.ones((b, b), x.dtype), k=1 if exclusive else 0)  # [j, i]: j <= i (<)
+    tri = jnp.asarray(ones.T if reverse else ones)
+    within = jax.lax.dot_general(
+        xb, tri, (((xb.ndim - 1,), (0,)), ((), ())), precision=jax.lax.Precision.HIGHEST
+    )
+    if n_blocks > 1:
+        totals = jnp.sum(xb, axis=-1)
+        carry = cumsum(totals, axis=-1, method="xla", reverse=reverse, exclusive=True)
+        within = within + carry[..., None]
+    out = within.reshape(batch + (n_blocks * b,))
+    if pad:
+        out = out[..., pad:] if reverse else out[..., :n]
+    return out
+
+
+def _shift(inclusive: jax.Array, reverse: bool) -> jax.Array:
+    """Exclusive prefix (or suffix) from an inclusive one by a shift, not a subtraction."""
+    zero = jnp.zeros_like(inclusive[..., :1])
+    if reverse:
+        return jnp.concatenate([inclusive[..., 1:], zero], axis=-1)
+    return jnp.concatenate([zero, inclusive[..., :-1]], axis=-1)
+
+
+def exclusive_cumsum(x: jax.Array, axis: int = -1, *, method: str = "xla") -> jax.Array:
     """``y_i = sum_{j < i} x_j`` along ``axis`` (same shape as ``x``; ``y_0 = 0``).
 
     Exists because transmittance T_i = exp(-sum_{j<i} sigma_j delta_j) needs the sum of the
     intervals *before* i, and writing it as ``cumsum(x) - x`` cancels catastrophically
-    (``(1e30 + 1) - 1e30 = 0``, ``inf - inf = nan``).  As accurate as :func:`cumsum`.
+    (``(1e30 + 1) - 1e30 = 0``, ``inf - inf = nan``).  As accurate as :func:`cumsum`, whose
+    ``method`` it takes.
     """
-    x = jnp.asarray(x)
-    axis = axis % x.ndim
-    inclusive = cumsum(x, axis=axis)
-    n = x.shape[axis]
-    zeros = jnp.zeros_like(jax.lax.slice_in_dim(x, 0, 1, axis=axis))
-    return jnp.concatenate([zeros, jax.lax.slice_in_dim(inclusive, 0, n - 1, axis=axis)], axis)
+    return cumsum(x, axis=axis, method=method, exclusive=True)
+
+
+def _series_coeffs(kind: str, dtype) -> np.ndarray:
+    """Taylor coefficients of tau^1, tau^2, ... for :func:`depth_factor` / skew factor."""
+    from math import factorial
+
+    f64 = np.dtype(dtype) == np.float64
+    if kind == "depth":  # sum_{k>=2} (-1)^k (k - 1) tau^(k-1) / k!
+        terms = 14 if f64 else 8  # truncation < eps / 4 relative below the switch 0.25
+        return np.array([(-1) ** k * (k - 1) / factorial(k) for k in range(2, terms + 2)])
+    # skew: sum_{k>=0} (-1)^k tau^(k+1) / (k! (k+2) (k+3)), truncation < eps / 4 below 1
+    terms = 18 if f64 else 11
+    return np.array([(-1) ** k / (factorial(k) * (k + 2) * (k + 3)) for k in range(terms)])
+
+
+def _horner_times_tau(coeffs: np.ndarray, ts: jax.Array) -> jax.Array:
+    """``sum_k coeffs[k] ts^(k + 1)`` by Horner's rule."""
+    acc = jnp.full_like(ts, coeffs[-1])
+    for c in coeffs[-2::-1]:
+        acc = acc * ts + c
+    return acc * ts
+
+
+_DEPTH_SWITCH = 0.25
+_SKEW_SWITCH = 1.0
+
+
+def depth_factor(tau: jax.Array, alpha: jax.Array | None = None) -> jax.Array:
+    """``h(tau) = (1 - e^-tau (1 + tau)) / tau`` for ``tau >= 0`` (``h(0) = 0``, ``-> 1/tau``).
+
+    The depth moment of a homogeneous interval: with density sigma on ``[a, a + D]``,
+    ``tau = sigma D``, ``int_a^(a+D) (u - a) sigma e^(-sigma (u - a)) du = D h(tau)``, so the
+    mean termination point *given* termination in the interval is ``a + D g(tau)`` with
+    ``g(tau) = h(tau) / alpha = 1/tau - 1/expm1(tau)`` (1/2 at 0, ~1/tau for large tau).
+    Shared by the exact solver and the compositing kernel.
+
+    Exists because the closed form cancels catastrophically as tau -> 0 (``1 - e^-tau (1 +
+    tau)`` ~ tau^2 / 2) and is ``inf * 0`` at tau = inf.  Taylor series below 0.25 (8 terms
+    in float32, 14 in float64: truncation below eps / 4), ``(alpha - tau (1 - alpha)) / tau``
+    above (``alpha = -expm1(-tau)``, passed in when known; at most a factor ~8 cancellation
+    at the switch), with tau clipped to ``finfo.max`` in that branch so that an overflowed
+    ``sigma * delta = inf`` gives 0, not NaN.  Value and gradient are finite for every tau
+    in ``[0, inf]``; both branches are evaluated on guarded arguments.
+    """
+    tau = jnp.asarray(tau, _float_dtype(tau))
+    if alpha is None:
+        alpha = -jnp.expm1(-tau)
+    small = tau < _DEPTH_SWITCH
+    ts = jnp.where(small, tau, 0)
+    tl = jnp.where(small, 1, jnp.minimum(tau, float(jnp.finfo(tau.dtype).max)))
+    direct = (alpha - tl * (1 - alpha)) / tl
+    return jnp.where(small, _horner_times_tau(_series_coeffs("depth", tau.dtype), ts), direct)
+
+
+def depth_skew_factor(tau: jax.Array, alpha: jax.Array | None = None) -> jax.Array:
+    """``K(tau) = (tau - 2 + (tau + 2) e^-tau) / tau^2`` for ``tau >= 0`` (``K(0) = 0``).
+
+    ``K = tau J(tau)`` with ``J(tau) = int_0^1 x (1 - x) e^(-tau x) dx``: the first-order
+    change of the depth moment :func:`depth_factor` when the density inside an interval
+    is linear instead of constant (same optical depth tau).  With end densities s0, s1 and
+    ``r = (s1 - s0) / (s1 + s0)`` in [-1, 1], the moment is ``h(tau) + r K(tau) +
+    O(r^2)``: exact for r = 0 and, to first order in tau, for every r (the centroid of a
+    trapezoid).  ``0 <= K <= min(tau / 6, 1 / tau)``.
+
+    Exists for the same reasons as :func:`depth_factor`: the closed form cancels like
+    tau^3 / tau^3 as tau -> 0 and overflows as tau -> inf.  Taylor series below 1 (11
+    terms in float32, 18 in float64), ``((1 - 2/tau) + (1 + 2/tau)(1 - alpha)) / tau``
+    above (at most ~20x cancellation at the switch), tau clipped to ``finfo.max`` there.
+    """
+    tau = jnp.asarray(tau, _float_dtype(tau))
+    if alpha is None:
+        alpha = -jnp.expm1(-tau)
+    small = tau < _SKEW_SWITCH
+    ts = jnp.where(small, tau, 0)
+    tl = jnp.where(small, 1, jnp.minimum(tau, float(jnp.finfo(tau.dtype).max)))
+    inv = 1 / tl
+    direct = ((1 - 2 * inv) + (1 + 2 * inv) * (1 - alpha)) * inv
+    return jnp.where(small, _horner_times_tau(_series_coeffs("skew", tau.dtype), ts), direct)
 
 
 def safe_exp(x: jax.Array) -> jax.Array:

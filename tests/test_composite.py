@@ -11,8 +11,8 @@ from jax.test_util import check_grads
 from nerfvol.composite import Composited
 from nerfvol.composite import composite as composite_eager
 
-# Eager calls dispatch the pairwise scan op by op (slow to compile); tests that do not test
-# eager validation use the jitted kernel.
+# Eager calls dispatch the kernel op by op (slow); tests that do not test eager validation
+# use the jitted kernel.
 composite = jax.jit(
     composite_eager, static_argnames=("rule", "opaque_far", "depth_when_empty", "validate")
 )
@@ -100,8 +100,59 @@ def test_linear_rule_is_exact_for_linear_sigma(n):
         assert abs(float(const.opacity) - (1 - np.exp(-integral))) > 1e-3
 
 
+def conditional_mean_offset(tau):
+    """g(tau) = 1/tau - 1/expm1(tau) in float64 numpy (the closed form, no series)."""
+    tau = np.asarray(tau, np.float64)
+    return 1 / tau - np.exp(-tau) / -np.expm1(-tau)  # 1 / expm1(tau) without overflow
+
+
+def brute_force_depth(t, sigma, rule, substeps=20000):
+    """Float64 ``sum_i T_i mu_i`` (depth mode "zero") and opacity on a fine sub-grid.
+
+    Each interval is cut into ``substeps`` equal pieces; a piece gets the density at its
+    midpoint (exact optical depth for constant and for linear sigma), and its mass sits at
+    the piece's exact constant-density mean.  Independent of the kernel's closed forms up
+    to O(piece^2) (~1e-10 here).
+    """
+    t, sigma = np.asarray(t, np.float64), np.asarray(sigma, np.float64)
+    depth, trans = 0.0, 1.0
+    for i in range(len(t) - 1):
+        h = (t[i + 1] - t[i]) / substeps
+        x = (np.arange(substeps) + 0.5) / substeps
+        if rule == "constant":
+            sig = np.full(substeps, sigma[i])
+        else:
+            sig = sigma[i] + (sigma[i + 1] - sigma[i]) * x
+        tau = sig * h
+        before = np.concatenate([[0.0], np.cumsum(tau)[:-1]])
+        w = trans * np.exp(-before) * -np.expm1(-tau)
+        small = tau < 1e-4
+        g = np.where(small, 0.5 - tau / 12, conditional_mean_offset(np.where(small, 1, tau)))
+        depth += np.sum(w * (t[i] + h * (np.arange(substeps) + g)))
+        trans *= np.exp(-np.sum(tau))
+    return depth, 1 - trans
+
+
+def test_slab_depth_is_exact_in_float64():
+    # A sigma = 50 slab filling [1, 2] exactly: depth 1 + g(50) = 1.02, not the midpoint.
+    with jax.enable_x64(True):
+        t = jnp.array([0.0, 1.0, 2.0, 3.0])
+        sigma = jnp.array([0.0, 50.0, 0.0])
+        alpha = -np.expm1(-50.0)
+        mean = 1 + conditional_mean_offset(50.0)
+        assert abs(mean - 1.02) < 1e-15  # 1/50 - 1/expm1(50) = 0.02 - 2e-22
+        for mode, expected in [
+            ("normalized", mean),
+            ("zero", alpha * mean),
+            ("far", alpha * mean + (1 - alpha) * 3.0),
+        ]:
+            out = composite(t, sigma, jnp.ones((3, 3)), depth_when_empty=mode)
+            assert out.depth.dtype == jnp.float64
+            np.testing.assert_allclose(float(out.depth), expected, rtol=0, atol=1e-12)
+
+
 @pytest.mark.parametrize("rule", ["constant", "linear"])
-def test_depth_of_one_hot_weights_is_interval_centre(rule):
+def test_depth_of_one_hot_weights_is_the_interval_mean(rule):
     t = jnp.array([1.0, 1.5, 2.5, 4.0, 4.25])
     for k in range(4):
         if rule == "constant":
@@ -110,9 +161,60 @@ def test_depth_of_one_hot_weights_is_interval_centre(rule):
             sigma = jnp.zeros(5).at[k + 1].set(1e6)
         m = 4 if rule == "constant" else 5
         out = composite(t, sigma, jnp.ones((m, 3)), rule=rule, depth_when_empty="zero")
-        one_hot = np.eye(4)[k]
-        np.testing.assert_allclose(out.weights, one_hot, atol=1e-6)
-        np.testing.assert_allclose(out.depth, 0.5 * (t[k] + t[k + 1]), rtol=1e-6)
+        np.testing.assert_allclose(out.weights, np.eye(4)[k], atol=1e-6)
+        delta = float(t[k + 1] - t[k])
+        if rule == "constant":  # t_k + delta g(sigma delta) = t_k + 1/sigma, exactly
+            expected = float(t[k]) + delta * conditional_mean_offset(1e4 * delta)
+            np.testing.assert_allclose(out.depth, expected, rtol=1e-6)
+        else:  # sigma ramps 0 -> 1e6: true offset ~0.886 delta / sqrt(tau), ours ~2 delta / tau
+            with jax.enable_x64(True):
+                ref, _ = brute_force_depth(np.asarray(t), np.asarray(sigma), "linear", 200000)
+            tau = 0.5e6 * delta
+            assert float(t[k]) <= float(out.depth) <= ref
+            assert ref - float(out.depth) < 0.9 * delta / np.sqrt(tau)  # << midpoint's delta/2
+
+
+def test_piecewise_constant_depth_is_exact():
+    # Jumps on fenceposts, densities from empty to opaque, non-uniform intervals, float64.
+    rng = np.random.default_rng(7)
+    with jax.enable_x64(True):
+        for _ in range(3):
+            t = np.concatenate([[0.3], 0.3 + np.cumsum(rng.uniform(0.01, 0.6, 9))])
+            sigma = np.where(rng.uniform(size=9) < 0.3, 0.0, 10 ** rng.uniform(-3, 1.5, 9))
+            ref, ref_opacity = brute_force_depth(t, sigma, "constant")
+            out = composite(jnp.asarray(t), jnp.asarray(sigma), jnp.ones((9, 1)))
+            zero = composite(
+                jnp.asarray(t), jnp.asarray(sigma), jnp.ones((9, 1)), depth_when_empty="zero"
+            )
+            np.testing.assert_allclose(float(zero.depth), ref, rtol=1e-9)
+            np.testing.assert_allclose(float(out.opacity), ref_opacity, rtol=1e-12)
+            far = ref + (1 - ref_opacity) * t[-1]
+            np.testing.assert_allclose(float(out.depth), far, rtol=1e-9)
+
+
+def test_linear_rule_depth_error_falls_like_delta_to_the_fourth():
+    # Piecewise-linear sigma with kinks on the coarse fenceposts: refining keeps the medium
+    # (transmittance exact), and the depth's first-order skew term leaves O(delta^4).
+    with jax.enable_x64(True):
+        tk, sk = np.array([0.5, 1.0, 1.7, 2.5]), np.array([0.0, 3.0, 0.5, 2.0])
+        ref, ref_opacity = brute_force_depth(tk, sk, "linear", 200000)
+        errors = []
+        for k in (2, 4, 8):
+            t = np.concatenate([np.linspace(a, b, k + 1)[:-1] for a, b in zip(tk, tk[1:])])
+            t = np.concatenate([t, tk[-1:]])
+            s = np.interp(t, tk, sk)
+            out = composite(
+                jnp.asarray(t),
+                jnp.asarray(s),
+                jnp.ones((len(t), 1)),
+                rule="linear",
+                depth_when_empty="zero",
+            )
+            np.testing.assert_allclose(float(out.opacity), ref_opacity, rtol=1e-12)
+            errors.append(abs(float(out.depth) - ref))
+        orders = np.log2(np.array(errors[:-1]) / np.array(errors[1:]))
+        assert np.all(orders > 3.8), (errors, orders)
+        assert errors[-1] < 2e-6
 
 
 @pytest.mark.parametrize("batch", [(), (5,), (2, 3)])
@@ -134,9 +236,10 @@ def test_depth_modes():
         for m in ("far", "zero", "normalized")
     }
     w1 = 1 - np.exp(-0.7)
-    np.testing.assert_allclose(out["zero"].depth, w1 * 2.5, rtol=1e-6)
-    np.testing.assert_allclose(out["far"].depth, w1 * 2.5 + (1 - w1) * 3.0, rtol=1e-6)
-    np.testing.assert_allclose(out["normalized"].depth, 2.5, rtol=1e-6)
+    mean = 2.0 + conditional_mean_offset(0.7)  # 2.4427..., below the midpoint 2.5
+    np.testing.assert_allclose(out["zero"].depth, w1 * mean, rtol=1e-6)
+    np.testing.assert_allclose(out["far"].depth, w1 * mean + (1 - w1) * 3.0, rtol=1e-6)
+    np.testing.assert_allclose(out["normalized"].depth, mean, rtol=1e-6)
 
 
 # --- options -----------------------------------------------------------------------------

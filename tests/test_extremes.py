@@ -281,3 +281,59 @@ def test_shapes_rules_random_wide_inputs(rule, n, batch):
         assert_all_finite(out, grads)
         assert_conservation(out, tol=1e-5)
         assert_non_increasing(out.fencepost_transmittance)
+
+
+# 11. -------------------------------------------------------------------------------------
+@pytest.mark.parametrize("rule", ["constant", "linear"])
+@pytest.mark.parametrize("dtype", DTYPES)
+def test_normalized_depth_gradient_at_tiny_density(dtype, rule):
+    """sigma = 1e-20: opacity ~1e-20, whose square underflows float32; the gradient of the
+    normalized depth (~(m_i - depth) / opacity * d w_i) is finite and equals float64's."""
+    n = 6
+    m = n if rule == "constant" else n + 1
+    t = np.linspace(0.5, 3.0, n + 1)
+    sigma = 1e-20 * np.linspace(1.0, 2.0, m)
+
+    def grads(dt):
+        with precision(dt) as d:
+            args = (jnp.asarray(t, d), jnp.asarray(sigma, d), jnp.ones((m, 3), d), jnp.zeros(3, d))
+            out, g = evaluate(*args, rule=rule, depth_when_empty="normalized")
+            assert_all_finite(out, g)
+            return out, [np.asarray(x, np.float64) for x in g]
+
+    out32, g32 = grads(dtype)
+    out64, g64 = grads("float64")
+    # Linear rule in float32: end densities below sqrt(finfo.tiny) weigh equally (documented),
+    # which drops the in-interval skew term: a ~0.2% depth change here.
+    rtol = 1e-5 if rule == "constant" or dtype == "float64" else 5e-3
+    np.testing.assert_allclose(out32.depth, out64.depth, rtol=rtol)
+    assert 0.5 < float(out32.depth) < 3.0
+    for a, b in zip(g32, g64, strict=True):
+        np.testing.assert_allclose(a, b, rtol=2e-3, atol=max(1e-6, rtol) * np.max(np.abs(b)))
+    assert np.max(np.abs(g32[1])) > 1e18  # the 1/opacity scaling is real, not clipped
+
+
+# 12. -------------------------------------------------------------------------------------
+@pytest.mark.parametrize("far", [np.inf, np.nan])
+@pytest.mark.parametrize("rule", ["constant", "linear"])
+@pytest.mark.parametrize("dtype", DTYPES)
+def test_non_finite_far_plane(dtype, rule, far):
+    """Eagerly a clear error; under jit clamped to finfo.max: finite, documented values."""
+    with precision(dtype) as dt:
+        t = jnp.asarray([0.0, 1.0, 2.0, far], dt)
+        m = 3 if rule == "constant" else 4
+        color = jnp.asarray([[0.1, 0.2, 0.3]] * (m - 1) + [[0.9, 0.5, 0.25]], dt)
+        with pytest.raises(ValueError, match=r"t must be finite .*t\[3\] = (inf|nan)"):
+            composite(t, jnp.ones((m,), dt), color, rule=rule)
+        bg = jnp.asarray([0.0, 1.0, 0.0], dt)
+        # Under jit: the far plane moves to the last finite fencepost (t = [0, 1, 2, 2]), the
+        # interval reaching "infinity" is empty, values and gradients are finite.
+        same = jnp.asarray([0.0, 1.0, 2.0, 2.0], dt)
+        for sigma in (jnp.asarray([0.0, 1.5, 2.0, 2.0][:m], dt), jnp.zeros((m,), dt)):
+            for mode in ("far", "zero", "normalized"):
+                out, grads = evaluate(t, sigma, color, bg, rule=rule, depth_when_empty=mode)
+                assert_all_finite(out, grads)
+                ref, _ = evaluate(same, sigma, color, bg, rule=rule, depth_when_empty=mode)
+                for a, b in zip(out, ref, strict=True):
+                    np.testing.assert_array_equal(a, b)
+        np.testing.assert_allclose(out.color, bg)  # the empty ray shows the background

@@ -52,7 +52,7 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
-from nerfvol.numerics import exclusive_cumsum
+from nerfvol.numerics import depth_factor, exclusive_cumsum
 from nerfvol.rays import check_directions
 from nerfvol.scenes import primitives as P
 
@@ -78,36 +78,6 @@ class GroundTruth(NamedTuple):
 
 
 # ----------------------------------------------------------------------------- closed forms
-
-
-def _g_series_coeffs(n_terms: int) -> np.ndarray:
-    # g(tau) = sum_{n>=2} (-1)^n (n - 1) tau^(n-1) / n!  ->  coefficients of tau^1 .. tau^n_terms
-    from math import factorial
-
-    return np.array([(-1) ** n * (n - 1) / factorial(n) for n in range(2, n_terms + 2)])
-
-
-_G_SWITCH = 0.25
-_G_COEFFS = _g_series_coeffs(14)  # truncation < 1e-17 relative below _G_SWITCH
-
-
-def depth_factor(tau, alpha=None):
-    """``g(tau) = (1 - e^-tau (1 + tau)) / tau`` for ``tau >= 0`` (``g(0) = 0``, ``g -> 1/tau``).
-
-    ``int_0^D t sigma e^(-sigma t) dt = D g(sigma D)``. Taylor series below 0.25 (no
-    cancellation as sigma -> 0), ``(alpha - tau (1 - alpha)) / tau`` above (``alpha =
-    -expm1(-tau)``, passed in when known; at most a factor ~8 cancellation at the switch).
-    """
-    if alpha is None:
-        alpha = -jnp.expm1(-tau)
-    small = tau < _G_SWITCH
-    ts = jnp.where(small, tau, 0.0)
-    acc = jnp.zeros_like(ts) + _G_COEFFS[-1]
-    for c in _G_COEFFS[-2::-1]:
-        acc = acc * ts + c
-    tl = jnp.where(small, 1.0, tau)
-    direct = (alpha - tl * (1.0 - alpha)) / tl
-    return jnp.where(small, acc * ts, direct)
 
 
 def _batcher_layers(n: int) -> list[list[tuple[int, int]]]:
