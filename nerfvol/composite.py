@@ -158,27 +158,6 @@ def _normalized_depth(depth_medium, opacity, t_far):
     return jnp.where(ok, (depth_medium * scale) / jnp.where(ok, opacity * scale, 1), t_far)
 
 
-def _sum_over_samples(p):
-    """``sum_i p[..., i, :]`` for ``p [..., n, C]`` by pairwise halving of the flat last axis.
-
-    XLA on the CPU reduces over a non-minor axis of extent n with a minor axis of C = 3 at a
-    small fraction of memory bandwidth (~50 ms for 2^16 x 64 x 3); adding the two halves of
-    the flattened ``[..., n C]`` array log2(n) times fuses into one pass and is also a
-    pairwise (log-depth, accurate) sum.
-    """
-    *batch, n, c = p.shape
-    x = p.reshape(tuple(batch) + (n * c,))
-    rest = None
-    while n > 1:
-        h = n // 2
-        if n % 2:
-            tail = x[..., 2 * h * c :]
-            rest = tail if rest is None else rest + tail
-        x = x[..., : h * c] + x[..., h * c : 2 * h * c]
-        n = h
-    return x if rest is None else x + rest
-
-
 def _prefix_method(n: int) -> str:
     """The cumulative-sum method for n samples: blocked matmul up to 256, tree above."""
     return "blocked" if n <= 256 else "xla"
@@ -195,7 +174,10 @@ def _transmittance_sums(tau, alpha, color, q):
     trans = jnp.exp(-cumsum(tau, axis=-1, method=method, exclusive=True))
     t_final = jnp.exp(-jnp.sum(tau, axis=-1))
     weights = trans * alpha
-    rgb = _sum_over_samples(weights[..., None] * color)
+    # A contraction (dot_general), not sum(w[..., None] * c, -2): XLA on the CPU reduces over
+    # a non-minor axis with a minor axis of C = 3 at a small fraction of memory bandwidth,
+    # and the contraction's transpose (the backward pass) is again one contraction.
+    rgb = jnp.einsum("...n,...nc->...c", weights, color, precision=jax.lax.Precision.HIGHEST)
     depth = jnp.sum(trans * q, axis=-1)
     return rgb, depth, weights, trans, t_final
 
@@ -277,8 +259,8 @@ def composite(
 
     The cumulative sum is :func:`nerfvol.numerics.cumsum` ``method="blocked"`` for n <= 256
     (triangular-matmul blocks, as accurate as the tree and faster on the CPU) and the
-    tree above; the colour sum over samples is a pairwise halving (accurate and, on XLA's
-    CPU backend, much faster than a reduction over the sample axis).
+    tree above; the colour sum over samples is one contraction (``einsum``), which XLA on
+    the CPU runs several times faster than a reduction over the sample axis.
 
     Args:
       t: ``[..., n + 1]`` sorted fenceposts, n >= 1.
@@ -354,10 +336,11 @@ Array(0.7213475, dtype=float32))
     # infinite far plane acts as a far plane at the last finite fencepost, the intervals
     # reaching it are empty, and every value and gradient stays finite (see the docstring).
     fmax = float(jnp.finfo(dtype).max)
+    # (A ray without finite fenceposts gets -+finfo.max: reversed, so all its intervals are
+    # empty.)
     finite = jnp.isfinite(t)
-    any_finite = jnp.any(finite, axis=-1, keepdims=True)
-    hi = jnp.where(any_finite, jnp.max(jnp.where(finite, t, -fmax), -1, keepdims=True), 0)
-    lo = jnp.where(any_finite, jnp.min(jnp.where(finite, t, fmax), -1, keepdims=True), 0)
+    hi = jnp.max(jnp.where(finite, t, -fmax), -1, keepdims=True)
+    lo = jnp.min(jnp.where(finite, t, fmax), -1, keepdims=True)
     t = jnp.where(finite, t, jnp.where(t == -jnp.inf, lo, hi))
     # Interval lengths; a negative delta (unsorted t, or float32 rounding) counts as 0.  The
     # `where` (not `maximum`) keeps the full derivative of the sorted side at delta = 0.

@@ -1,26 +1,35 @@
-"""Throughput of nerfvol.composite against baselines measured in the same run.
+"""Throughput of nerfvol.composite against a baseline and two measured ceilings, one process.
 
-Measures samples/s (rays * n / time) of the jitted kernel, forward and forward+backward
-(grad of sum(color) w.r.t. sigma and color), for n = 64 and 256 samples on 2^16 float32
-rays, against, on the same inputs:
+Samples/s (rays * n / time) of the jitted kernel, forward and forward+backward (grad of
+sum(color) w.r.t. sigma and color), for n = 64 and 256 samples on 2^16 float32 rays, both
+rules, against, on the same inputs:
 
-(a) the classic NeRF formulation (alpha = 1 - exp(-sigma delta) with a 1e10 last delta,
-    T = exclusive cumprod(1 - alpha + 1e-10)), and
-(b) a memory-bound "roofline" operation reading the same arrays (t, sigma, color) once and
-    writing a [rays, 3] result: a single fused reduction, the speed of light for any kernel
-    that must read its inputs.
+- **baseline**: jaxnerf's classic formulation (``alpha = 1 - exp(-sigma delta)`` with a 1e10
+  last delta, ``T = exclusive cumprod(1 - alpha + 1e-10)``), what a user would otherwise run;
+- **ceiling (a), memory read bandwidth**: a plain reduction over the same bytes (t, sigma,
+  colour each summed), the time any kernel needs just to read its inputs;
+- **ceiling (b), irreducible compute**: the kernel's cumulative sum and its two
+  exponentials alone, on the same arrays (``exp(-cumsum(tau))``, ``expm1(-tau)``, reduced per
+  ray so that nothing else is written), with the faster of XLA's ``cumsum`` and
+  nerfvol's blocked prefix sum.  fwd+bwd: the gradient of that function.
 
-Every function is jitted, warmed up, timed with block_until_ready, median of repeats.
-Writes benchmarks/composite.json and benchmarks/composite.md.
+plus a breakdown of where the kernel's time goes (each stage alone, same arrays).
+Every function is jitted, warmed up, timed with ``block_until_ready``, repetitions
+interleaved round-robin (so load drift hits every variant alike), median reported; the
+1-minute load average is recorded before and after.  Writes benchmarks/composite.json,
+benchmarks/composite.md and benchmarks/composite.png.
 
-    python scripts/bench_composite.py [--rays 65536] [--repeats 7]
+    python scripts/bench_composite.py            # 2^16 rays, n = 64 and 256, 7 repeats
+    python scripts/bench_composite.py --quick    # 2^14 rays, 3 repeats (a smoke run)
 """
 
 from __future__ import annotations
 
 import argparse
 import json
+import os
 import platform
+import sys
 import time
 from pathlib import Path
 
@@ -28,13 +37,15 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
-from nerfvol.composite import composite
-
 ROOT = Path(__file__).resolve().parents[1]
+sys.path.insert(0, str(ROOT))
+
+from nerfvol.composite import composite  # noqa: E402
+from nerfvol.numerics import cumsum, depth_factor  # noqa: E402
 
 
 def classic_nerf(t, sigma, color):
-    """NeRF's raw2outputs (2020): cumprod with an epsilon and a 1e10 last interval."""
+    """jaxnerf / NeRF 2020 raw2outputs: cumprod with an epsilon and a 1e10 last interval."""
     z = t[..., :-1]
     delta = jnp.concatenate(
         [z[..., 1:] - z[..., :-1], jnp.full(z.shape[:-1] + (1,), 1e10, z.dtype)], -1
@@ -50,14 +61,83 @@ def classic_nerf(t, sigma, color):
 
 
 def ours(t, sigma, color):
-    out = composite(t, sigma, color)
+    """What the renderer and training call."""
+    out = composite(t, sigma, color, depth_when_empty="zero", validate=False)
     return out.color, out.depth, out.opacity
 
 
-def roofline(t, sigma, color):
-    """Reads t, sigma and color once, writes [rays, 3] and two [rays]: memory-bound."""
-    rgb = jnp.sum(sigma[..., None] * color, -2)
-    return rgb, jnp.sum(t, -1), jnp.sum(sigma, -1)
+def ours_linear(t, sigma, color):
+    """Rule "linear" on per-fencepost inputs (sigma, colour with the last sample repeated)."""
+    sigma = jnp.concatenate([sigma, sigma[..., -1:]], -1)
+    color = jnp.concatenate([color, color[..., -1:, :]], -2)
+    out = composite(t, sigma, color, rule="linear", depth_when_empty="zero", validate=False)
+    return out.color, out.depth, out.opacity
+
+
+def ceiling_memory_read(t, sigma, color):
+    """Ceiling (a): one plain reduction over each input array (reads every byte once)."""
+    return jnp.sum(t, -1), jnp.sum(sigma, -1), jnp.sum(color.reshape(color.shape[0], -1), -1)
+
+
+def _irreducible(method):
+    def fn(t, sigma, color):
+        del t, color
+        trans = jnp.exp(-cumsum(sigma, axis=-1, method=method, exclusive=True))
+        alpha = -jnp.expm1(-sigma)
+        return (jnp.sum(trans * alpha, -1),)
+
+    fn.__name__ = f"irreducible_{method}"
+    return fn
+
+
+# --- stages of the kernel alone (the breakdown) ------------------------------------------
+
+
+def stage_intervals(t, sigma, color):
+    """delta, tau, alpha and the depth moment (elementwise), reduced per ray."""
+    delta = t[..., 1:] - t[..., :-1]
+    delta = jnp.where(delta >= 0, delta, 0)
+    tau = sigma * delta
+    alpha = -jnp.expm1(-jnp.minimum(tau, 104.0))
+    q = t[..., :-1] * alpha + delta * depth_factor(tau, alpha)
+    return (jnp.sum(q + alpha, -1),)
+
+
+def stage_prefix_xla(t, sigma, color):
+    return (jnp.sum(jnp.exp(-cumsum(sigma, method="xla", exclusive=True)), -1),)
+
+
+def stage_prefix_blocked(t, sigma, color):
+    return (jnp.sum(jnp.exp(-cumsum(sigma, method="blocked", exclusive=True)), -1),)
+
+
+def stage_color_sum_axis(t, sigma, color):
+    """sum_i w_i c_i as a reduction over the sample axis (what the baseline does)."""
+    return (jnp.sum(sigma[..., None] * color, -2),)
+
+
+def stage_color_sum_einsum(t, sigma, color):
+    """sum_i w_i c_i as one contraction (what the kernel does)."""
+    hi = jax.lax.Precision.HIGHEST
+    return (jnp.einsum("...n,...nc->...c", sigma, color, precision=hi),)
+
+
+FORWARD = {
+    "ours": ours,
+    "ours_linear": ours_linear,
+    "baseline_classic": classic_nerf,
+    "ceiling_memory_read": ceiling_memory_read,
+    "ceiling_compute_xla_cumsum": _irreducible("xla"),
+    "ceiling_compute_blocked_cumsum": _irreducible("blocked"),
+}
+STAGES = {
+    "intervals_alpha_depth_moment": stage_intervals,
+    "prefix_sum_and_exp_xla": stage_prefix_xla,
+    "prefix_sum_and_exp_blocked": stage_prefix_blocked,
+    "color_sum_over_axis": stage_color_sum_axis,
+    "color_sum_einsum": stage_color_sum_einsum,
+}
+BACKWARD = ["ours", "ours_linear", "baseline_classic", "ceiling_compute_blocked_cumsum"]
 
 
 def fwdbwd(fn):
@@ -93,28 +173,72 @@ def make_inputs(rays, n, key=0):
 def bench(rays, n, repeats):
     args = make_inputs(rays, n)
     samples = rays * n
-    names = ["ours", "classic", "roofline"]
-    impls = [ours, classic_nerf, roofline]
-    fwd = timeit_interleaved([jax.jit(f) for f in impls], [args] * 3, repeats)
+    names = list(FORWARD) + list(STAGES)
+    fns = [jax.jit(f) for f in list(FORWARD.values()) + list(STAGES.values())]
+    fwd = dict(zip(names, timeit_interleaved(fns, [args] * len(fns), repeats), strict=True))
     grad_args = (args[1], args[2], args[0])
-    bwd = timeit_interleaved([jax.jit(fwdbwd(f)) for f in impls], [grad_args] * 3, repeats)
-    res = {f"{k}_fwd_s": v for k, v in zip(names, fwd, strict=True)}
-    res |= {f"{k}_fwdbwd_s": v for k, v in zip(names, bwd, strict=True)}
-    nbytes = sum(a.size * a.dtype.itemsize for a in args) + rays * 5 * 4
-    return {
+    bfns = [jax.jit(fwdbwd(FORWARD[k])) for k in BACKWARD]
+    bwd = dict(
+        zip(BACKWARD, timeit_interleaved(bfns, [grad_args] * len(bfns), repeats), strict=True)
+    )
+    nbytes = sum(a.size * a.dtype.itemsize for a in args)
+    compute_fwd = min(fwd["ceiling_compute_xla_cumsum"], fwd["ceiling_compute_blocked_cumsum"])
+    base = fwd["baseline_classic"]
+    row = {
         "n": n,
         "rays": rays,
-        "samples_per_s_fwd": samples / res["ours_fwd_s"],
-        "samples_per_s_fwdbwd": samples / res["ours_fwdbwd_s"],
-        "classic_samples_per_s_fwd": samples / res["classic_fwd_s"],
-        "classic_samples_per_s_fwdbwd": samples / res["classic_fwdbwd_s"],
-        "ratio_vs_classic_fwd": res["classic_fwd_s"] / res["ours_fwd_s"],
-        "ratio_vs_classic_fwdbwd": res["classic_fwdbwd_s"] / res["ours_fwdbwd_s"],
-        "fraction_of_copy_bandwidth": res["roofline_fwd_s"] / res["ours_fwd_s"],
-        "fraction_of_copy_bandwidth_fwdbwd": res["roofline_fwdbwd_s"] / res["ours_fwdbwd_s"],
-        "roofline_GB_per_s_fwd": nbytes / res["roofline_fwd_s"] / 1e9,
-        "times_s": res,
+        "samples_per_s_fwd": samples / fwd["ours"],
+        "samples_per_s_fwdbwd": samples / bwd["ours"],
+        "linear_samples_per_s_fwd": samples / fwd["ours_linear"],
+        "linear_samples_per_s_fwdbwd": samples / bwd["ours_linear"],
+        "baseline_classic_samples_per_s_fwd": samples / base,
+        "baseline_classic_samples_per_s_fwdbwd": samples / bwd["baseline_classic"],
+        "speedup_vs_baseline_classic_fwd": base / fwd["ours"],
+        "speedup_vs_baseline_classic_fwdbwd": bwd["baseline_classic"] / bwd["ours"],
+        "linear_speedup_vs_baseline_classic_fwd": base / fwd["ours_linear"],
+        "linear_speedup_vs_baseline_classic_fwdbwd": bwd["baseline_classic"] / bwd["ours_linear"],
+        "fraction_of_ceiling_compute_fwd": compute_fwd / fwd["ours"],
+        "fraction_of_ceiling_compute_fwdbwd": bwd["ceiling_compute_blocked_cumsum"] / bwd["ours"],
+        "fraction_of_ceiling_memory_read_fwd": fwd["ceiling_memory_read"] / fwd["ours"],
+        "ceiling_memory_read_GB_per_s": nbytes / fwd["ceiling_memory_read"] / 1e9,
+        "ours_GB_per_s_fwd": nbytes / fwd["ours"] / 1e9,
+        "times_fwd_s": fwd,
+        "times_fwdbwd_s": bwd,
     }
+    return row
+
+
+def write_png(per_n, path):
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    keys = [
+        ("ours", "ours (constant)"),
+        ("ours_linear", "ours (linear)"),
+        ("baseline_classic", "baseline: classic"),
+        ("ceiling_compute_blocked_cumsum", "ceiling: cumsum + exps"),
+        ("ceiling_memory_read", "ceiling: memory read"),
+    ]
+    fig, axes = plt.subplots(1, 2, figsize=(10, 3.6))
+    for ax, which in zip(axes, ("times_fwd_s", "times_fwdbwd_s"), strict=True):
+        width = 0.8 / len(keys)
+        for j, (k, label) in enumerate(keys):
+            xs, ys = [], []
+            for i, r in enumerate(per_n.values()):
+                if k in r[which]:
+                    xs.append(i + j * width)
+                    ys.append(r["n"] * r["rays"] / r[which][k] / 1e6)
+            ax.bar(xs, ys, width, label=label)
+        ax.set_xticks([i + 0.4 - width / 2 for i in range(len(per_n))])
+        ax.set_xticklabels([f"n = {r['n']}" for r in per_n.values()])
+        ax.set_ylabel("Msamples/s")
+        ax.set_title("forward" if which == "times_fwd_s" else "forward + backward")
+    axes[0].legend(fontsize=7)
+    fig.tight_layout()
+    fig.savefig(path, dpi=120)
+    plt.close(fig)
 
 
 def main():
@@ -122,16 +246,21 @@ def main():
     ap.add_argument("--rays", type=int, default=2**16)
     ap.add_argument("--ns", type=int, nargs="+", default=[64, 256])
     ap.add_argument("--repeats", type=int, default=7)
+    ap.add_argument("--quick", action="store_true", help="2^14 rays, 3 repeats")
     ap.add_argument("--out", type=Path, default=ROOT / "benchmarks")
     a = ap.parse_args()
+    if a.quick:
+        a.rays, a.repeats = 2**14, 3
+    load_before = os.getloadavg()[0]
     per_n = {str(n): bench(a.rays, n, a.repeats) for n in a.ns}
     head = per_n[str(a.ns[0])]
     keys = [
         "samples_per_s_fwd",
         "samples_per_s_fwdbwd",
-        "ratio_vs_classic_fwd",
-        "ratio_vs_classic_fwdbwd",
-        "fraction_of_copy_bandwidth",
+        "speedup_vs_baseline_classic_fwd",
+        "speedup_vs_baseline_classic_fwdbwd",
+        "fraction_of_ceiling_compute_fwd",
+        "fraction_of_ceiling_memory_read_fwd",
     ]
     result = {
         **{k: head[k] for k in keys},
@@ -139,57 +268,73 @@ def main():
         "per_n": per_n,
         "machine": {
             "device": str(jax.devices()[0]),
-            "cpu_count": __import__("os").cpu_count(),
+            "cpu_count": os.cpu_count(),
             "platform": platform.platform(),
             "jax": jax.__version__,
             "dtype": "float32",
-            "load_average_1min_at_end": __import__("os").getloadavg()[0],
+            "repeats": a.repeats,
+            "load_average_1min_before": load_before,
+            "load_average_1min_after": os.getloadavg()[0],
         },
     }
     a.out.mkdir(parents=True, exist_ok=True)
     (a.out / "composite.json").write_text(json.dumps(result, indent=2) + "\n")
+    write_png(per_n, a.out / "composite.png")
     rows = [
-        "| n | rays | ours fwd (Msamples/s) | ours fwd+bwd | classic fwd | classic fwd+bwd "
-        "| ratio fwd | ratio fwd+bwd | fraction of roofline fwd | fwd+bwd |",
-        "|---|---|---|---|---|---|---|---|---|---|",
+        "| n | rays | rule | fwd (Msamples/s) | fwd+bwd | baseline classic fwd | fwd+bwd "
+        "| speedup fwd | speedup fwd+bwd | fraction of compute ceiling fwd | fwd+bwd "
+        "| fraction of memory-read ceiling fwd |",
+        "|---|---|---|---|---|---|---|---|---|---|---|---|",
     ]
     for r in per_n.values():
-        rows.append(
-            f"| {r['n']} | {r['rays']} | {r['samples_per_s_fwd'] / 1e6:.1f} "
-            f"| {r['samples_per_s_fwdbwd'] / 1e6:.1f} | {r['classic_samples_per_s_fwd'] / 1e6:.1f} "
-            f"| {r['classic_samples_per_s_fwdbwd'] / 1e6:.1f} | {r['ratio_vs_classic_fwd']:.2f} "
-            f"| {r['ratio_vs_classic_fwdbwd']:.2f} | {r['fraction_of_copy_bandwidth']:.2f} "
-            f"| {r['fraction_of_copy_bandwidth_fwdbwd']:.2f} |"
-        )
-    load = result["machine"]["load_average_1min_at_end"]
+        for rule, p in (("constant", ""), ("linear", "linear_")):
+            comp = (
+                f"{r['fraction_of_ceiling_compute_fwd']:.2f} "
+                f"| {r['fraction_of_ceiling_compute_fwdbwd']:.2f} "
+                f"| {r['fraction_of_ceiling_memory_read_fwd']:.2f}"
+                if rule == "constant"
+                else "- | - | -"
+            )
+            rows.append(
+                f"| {r['n']} | {r['rays']} | {rule} | {r[p + 'samples_per_s_fwd'] / 1e6:.1f} "
+                f"| {r[p + 'samples_per_s_fwdbwd'] / 1e6:.1f} "
+                f"| {r['baseline_classic_samples_per_s_fwd'] / 1e6:.1f} "
+                f"| {r['baseline_classic_samples_per_s_fwdbwd'] / 1e6:.1f} "
+                f"| {r[p + 'speedup_vs_baseline_classic_fwd']:.2f} "
+                f"| {r[p + 'speedup_vs_baseline_classic_fwdbwd']:.2f} | {comp} |"
+            )
+    stage_rows = ["| n | " + " | ".join(STAGES) + " | ours fwd (whole) |"]
+    stage_rows.append("|---" * (len(STAGES) + 2) + "|")
+    for r in per_n.values():
+        cells = " | ".join(f"{r['times_fwd_s'][k] * 1e3:.1f}" for k in STAGES)
+        stage_rows.append(f"| {r['n']} | {cells} | {r['times_fwd_s']['ours'] * 1e3:.1f} |")
+    m = result["machine"]
     notes = [
         "# composite benchmark",
         "",
-        f"`python scripts/bench_composite.py` on {result['machine']['device']}, "
-        f"{result['machine']['cpu_count']} cores, jax {jax.__version__}, float32, "
-        f"{a.rays} rays; median of {a.repeats} interleaved repeats, jitted, warm, "
-        f"`block_until_ready`. 1-min load average at the end: {load:.1f}.",
+        f"`python scripts/bench_composite.py` on {m['device']}, {m['cpu_count']} cores, "
+        f"jax {jax.__version__}, float32, {a.rays} rays; median of {a.repeats} interleaved "
+        f"repeats, jitted, warm, `block_until_ready`. 1-min load average before / after: "
+        f"{m['load_average_1min_before']:.1f} / {m['load_average_1min_after']:.1f}.",
         "",
-        "- *classic*: NeRF 2020 `raw2outputs` (1e10 last delta, exclusive "
+        "- *baseline classic*: jaxnerf's `raw2outputs` (1e10 last delta, exclusive "
         "`cumprod(1 - alpha + 1e-10)`), same inputs, same outputs (colour, depth, opacity).",
-        "- *roofline*: one fused reduction reading t, sigma, colour once (memory-bound); "
-        "*fraction* = roofline time / our time. fwd+bwd: grad of sum(colour) w.r.t. sigma, "
-        "colour for every column.",
+        "- *compute ceiling*: the kernel's irreducible compute, `exp(-exclusive cumsum(tau))` "
+        "and `expm1(-tau)` alone on the same arrays (faster of XLA's cumsum and the blocked "
+        "one); *fraction* = ceiling time / kernel time.",
+        "- *memory-read ceiling*: a plain reduction over the same input bytes "
+        f"({head['ceiling_memory_read_GB_per_s']:.1f} GB/s at n = {head['n']}).",
+        "- fwd+bwd: grad of sum(colour) w.r.t. sigma and colour.",
         "",
         *rows,
         "",
-        "What limits it: per sample the kernel evaluates two transcendentals (exp of the "
-        "cumulative optical depth and expm1 of the interval's), where the classic one has "
-        "one, and a log-depth cumulative sum that XLA on the CPU runs as several passes "
-        "over the data, so it is compute/pass-bound rather than at the single-pass "
-        "roofline; its backward is a second scan plus re-reads, hence the lower fwd+bwd "
-        "fraction. The tree-shaped cumulative sum is kept on purpose (accuracy, see "
-        "nerfvol/numerics.py). Ratios near 1 are within the noise of a shared 2-core "
-        "machine: rerun on an idle machine before reading more than +-15% into them.",
+        "Where the forward time goes (ms, each stage alone on the same arrays):",
+        "",
+        *stage_rows,
     ]
     (a.out / "composite.md").write_text("\n".join(notes) + "\n")
-    print("\n".join(rows))
-    return result, rows
+    print("\n".join(rows + [""] + stage_rows))
+    return result
 
 
 if __name__ == "__main__":
