@@ -143,14 +143,17 @@ def test_estimate_bounds_slab_error_float64(rule):
 
 def test_linear_rule_without_refinement_is_the_uniform_grid():
     """With nothing to refine, the linear rule's answer is ``render_rays`` with 2 n intervals
-    (the fenceposts and midpoints are that grid)."""
-    r, o, d = _slab_setup("linear")
-    p = slab(0.123, 0.456, 3.0)
-    out = render_to_tolerance(slab_field, p, r, o, d, 10.0, background=BG)
-    ref = render_rays(slab_field, p, dataclasses.replace(r, num_samples=16), o, d, background=BG)
-    assert int(out.rounds) == 0 and np.all(np.asarray(out.samples_used) == 17)
-    np.testing.assert_allclose(out.color, ref.color, atol=2e-6)
-    np.testing.assert_allclose(out.opacity, ref.opacity, atol=2e-6)
+    (the fenceposts and midpoints are that grid). Float64, sharing the bound test's program."""
+    with jax.enable_x64(True):
+        r, o, d = _slab_setup("linear", jnp.float64)
+        p = slab(0.123, 0.456, 3.0, jnp.float64)
+        out = render_to_tolerance(slab_field, p, r, o, d, 1e3, background=BG)
+        ref = render_rays(
+            slab_field, p, dataclasses.replace(r, num_samples=16), o, d, background=BG
+        )
+        assert int(out.rounds) == 0 and np.all(np.asarray(out.samples_used) == 17)
+        np.testing.assert_allclose(out.color, ref.color, atol=1e-12)
+        np.testing.assert_allclose(out.opacity, ref.opacity, atol=1e-12)
 
 
 def test_homogeneous_and_empty_rays_need_no_refinement():
