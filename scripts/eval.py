@@ -76,6 +76,9 @@ def evaluate_run(loaded, views: int | None = None, images_dir: Path | None = Non
 
 def main(argv=None) -> int:
     args = build_parser().parse_args(argv)
+    from nerfvol import devices  # before jax starts
+
+    devices.configure()
     from nerfvol import config as config_lib
     from nerfvol.checkpoint import CheckpointError
     from nerfvol.data import DatasetError

@@ -102,6 +102,9 @@ def export(args) -> dict:
 
 def main(argv=None) -> int:
     args = build_parser().parse_args(argv)
+    from nerfvol import devices  # before jax starts
+
+    devices.configure()
     from nerfvol import config as config_lib
     from nerfvol.checkpoint import CheckpointError
     from nerfvol.data import DatasetError

@@ -50,6 +50,16 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--fps", type=float, default=12.0)
     p.add_argument("--chunk", type=int, default=4096, help="rays per rendering chunk")
     p.add_argument("--out", help="FILE.gif, FILE.mp4 or DIR/ (default RUN_DIR/<path>_render.gif)")
+    p.add_argument(
+        "--tol",
+        type=float,
+        help="render every pixel to this quadrature tolerance (absolute, per colour channel; "
+        "nerfvol.adaptive) instead of the training sample count; the reference is the trained "
+        "field's own converged integral",
+    )
+    p.add_argument(
+        "--max-samples", type=int, default=1025, help="with --tol: field evaluations per ray cap"
+    )
     p.add_argument("--no-progress", action="store_true")
     return p
 
@@ -74,10 +84,31 @@ def render_path(loaded, args, progress: bool = True):
         args.path, scene.rig, args.frames, args.elevation, args.radius, su.test.poses
     )
     layers = ("color",) + ("depth",) * args.depth + ("opacity",) * args.opacity
-    outs = []
+    outs, stats = [], []
     for pose in tqdm(poses, desc="render", unit="frame", disable=not progress, dynamic_ncols=True):
-        out = render_image(su.field_fn, loaded.params, su.renderer, camera, pose, args.chunk)
+        if args.tol is None:
+            out = render_image(su.field_fn, loaded.params, su.renderer, camera, pose, args.chunk)
+        else:
+            from nerfvol.adaptive import render_image_to_tolerance
+
+            out = render_image_to_tolerance(
+                su.field_fn,
+                loaded.params,
+                su.renderer,
+                camera,
+                pose,
+                args.tol,
+                max_samples=args.max_samples,
+                chunk=min(args.chunk, 1024),
+            )
+            stats.append((float(np.mean(out.samples_used)), float(np.mean(out.flagged))))
         outs.append(out)
+    if stats:
+        mean_samples, flagged = np.mean(stats, axis=0)
+        print(
+            f"--tol {args.tol:g}: {mean_samples:.0f} field evaluations per ray on average, "
+            f"{100 * flagged:.2f} % of pixels flagged (hit --max-samples before meeting tol)"
+        )
     depth_range = (0.0, 1.0)
     if args.depth:  # one range for the whole path, so the grey levels do not flicker
         d = np.concatenate([normalized_depth(o).ravel() for o in outs])
@@ -88,6 +119,9 @@ def render_path(loaded, args, progress: bool = True):
 
 def main(argv=None) -> int:
     args = build_parser().parse_args(argv)
+    from nerfvol import devices  # before jax starts
+
+    devices.configure()
     from nerfvol import config as config_lib
     from nerfvol.checkpoint import CheckpointError
     from nerfvol.data import DatasetError

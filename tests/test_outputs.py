@@ -120,6 +120,27 @@ def test_render_test_path_panels_are_the_renderers_output(run_dir, loaded, tmp_p
     assert np.all(f0[:, 24:48][empty] == 0)  # no medium: black depth
 
 
+def test_render_to_a_tolerance_matches_the_fields_converged_integral(loaded, capsys):
+    """--tol renders the trained field to a quadrature tolerance: against the same field
+    marched with 4096 uniform midpoint samples (its converged integral), every pixel is within
+    tol up to 8-bit rounding, while the training sample count is visibly further off."""
+    import dataclasses
+
+    tol = 1e-2
+    args = render_script.build_parser().parse_args(
+        ["x", "--path", "test", "--resolution", "12", "--tol", str(tol)]
+    )
+    frames = render_script.render_path(loaded, args, progress=False)
+    assert "field evaluations per ray" in capsys.readouterr().out
+    su = loaded.setup
+    cam = Camera.from_fov(12, 12, su.test.camera.fov_x)
+    fine = dataclasses.replace(su.renderer, num_samples=4096, num_fine=0, placement="midpoint")
+    for frame, pose in zip(frames[:2], su.test.poses[:2]):
+        ref = render_image(su.field_fn, loaded.params, fine, cam, pose).color
+        err = np.abs(frame.astype(np.float64) / 255.0 - np.clip(ref, 0, 1))
+        assert err.max() <= tol + 1 / 255, err.max()
+
+
 def test_orbit_above_training_resolution_to_gif(loaded, tmp_path):
     args = render_script.build_parser().parse_args(
         ["x", "--frames", "3", "--resolution", "40", "--fov", "50"]
