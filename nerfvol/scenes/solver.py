@@ -44,6 +44,7 @@ chunks. Inputs may be any float dtype; outputs are float64 numpy arrays.
 
 from __future__ import annotations
 
+import math
 import os
 from concurrent.futures import ThreadPoolExecutor
 from typing import NamedTuple
@@ -51,6 +52,7 @@ from typing import NamedTuple
 import jax
 import jax.numpy as jnp
 import numpy as np
+from jax.scipy.special import erfc
 
 from nerfvol.numerics import exclusive_cumsum
 from nerfvol.rays import check_directions
@@ -58,7 +60,7 @@ from nerfvol.scenes import primitives as P
 
 CHUNK = 1 << 13  # rays per jitted call (padded): fixed shapes, no retracing
 SMALL_CHUNK = 1 << 11  # shape used when all rays fit in it
-PANEL_CHUNK = 1 << 15  # quadrature panels per jitted call
+PANEL_CHUNK = 1 << 14  # quadrature panels per jitted call
 MAX_LEVELS = 48
 
 
@@ -287,51 +289,168 @@ def _solve_hard(p, o, d, near, far, background):
     return (*color, opacity, depth)
 
 
+# ----------------------------------------------------------------------------- blob panels
+
+BREAK_U = (-8.0, -5.0, -2.5, 0.0, 2.5, 5.0, 8.0)  # breakpoints, in along-ray std
+TAIL_U = 8.0  # beyond +-TAIL_U along-ray std a blob's density leaves the integrand (not T)
+TAIL_FRACTION = math.erfc(TAIL_U / math.sqrt(2.0))  # share of a blob's depth beyond +-TAIL_U
+
+
+def _blob_depth_soa(blobs, t1, e1, u1, t2):
+    """Optical depth of all blobs over ``[t1, t2]`` (``[R]`` arrays, ``t1 <= t2``) from the
+    closed form ``A sqrt(pi) / (2 k) (erf(u2) - erf(u1))`` (see ``_panel_eval``), given
+    ``e1 = erfc(|u1|)``, ``u1`` per blob at ``t1``. ``blobs`` is a list of ``(tc, k, A)``."""
+    tau = jnp.zeros_like(t1)
+    for (tc, k, A), e1j, u1j in zip(blobs, e1, u1, strict=True):
+        u2 = k * (t2 - tc)
+        diff = _erf_diff_at_nodes(u1j, e1j, u2, erfc(jnp.abs(u2)))
+        tau = tau + A * (0.5 * np.sqrt(np.pi)) / k * diff
+    return tau
+
+
 @jax.jit
-def _solve_blob_segments(p, o, d, near, far, background):
-    """Segments ``[R, S]`` with the exact blob optical depth; ``opacity`` is exact."""
+def _blob_panels(p, o, d, near, far):
+    """Panels of the blob quadrature for rays ``o, d [R, 3]`` over ``[near, far] [R]``.
+
+    Every constant segment ``[a, b]`` of the hard primitives (tiling ``[near, far]``) is split
+    at every blob's ``tc + u std`` for ``u`` in ``BREAK_U`` (``tc`` the closest approach along
+    the ray, ``std = 1 / (sqrt(2) k)`` the blob's standard deviation along the ray), clipped to
+    ``[a, b]``: ``lo, hi [R, S, M + 1]`` (``M = G len(BREAK_U)``; most are empty, a panel never
+    contains a breakpoint). ``T_lo [R, S, M + 1]`` is the transmittance at ``lo`` (closed-form
+    blob optical depth), ``s, sc [R, S(, 3)]`` the segment's hard density and emission,
+    ``total [R]`` the exact optical depth of the ray (``P.gauss_optical_depth``: accurate also
+    far in the tails), ``line [R, G]`` each blob's optical depth along the whole line.
+    """
     a, b, s, sc = _segments(p, list(o.T), list(d.T), near, far, cover=True)
     g = P.gauss_on_ray(p, o, d)  # [R, G]
-    a, b, s = (jnp.stack(v, axis=-1) for v in (a, b, s))
-    sc = jnp.stack([jnp.stack(v, axis=-1) for v in sc], axis=1)  # [R, S, 3]
+    G = g.tc.shape[1]
+    A = g.peak * jnp.exp(-0.5 * g.qmin)
+    blobs = [(g.tc[:, j], g.k[:, j], A[:, j]) for j in range(G)]
+    a_st, b_st = jnp.stack(a, axis=-1), jnp.stack(b, axis=-1)  # [R, S]
     g_s = P.GaussRay(*(x[:, None, :] for x in g))  # [R, 1, G]
-    tau_g = jnp.sum(P.gauss_optical_depth(g_s, a, b), axis=-1)  # [R, S]
-    tau = s * (b - a) + tau_g
+    tau = jnp.stack(s, axis=-1) * (b_st - a_st)
+    tau = tau + jnp.sum(P.gauss_optical_depth(g_s, a_st, b_st), axis=-1)  # [R, S]
     before = exclusive_cumsum(tau, axis=-1)  # not cumsum - tau: no cancellation
-    T = jnp.exp(-before)  # at each segment start
     total = before[:, -1] + tau[:, -1]
-    return a, b, s, sc, T, total, -jnp.expm1(-total), g
+    beta = [tc + u / (np.sqrt(2.0) * k) for tc, k, _ in blobs for u in BREAK_U]
+    beta = _sort_columns(beta)
+    lo, hi, T_lo = [], [], []
+    for i in range(len(a)):
+        edges = [a[i], *(jnp.clip(x, a[i], b[i]) for x in beta), b[i]]
+        u1 = [k * (a[i] - tc) for tc, k, _ in blobs]
+        e1 = [erfc(jnp.abs(u)) for u in u1]
+        lo.append(jnp.stack(edges[:-1], axis=-1))
+        hi.append(jnp.stack(edges[1:], axis=-1))
+        T_lo.append(
+            jnp.stack(
+                [
+                    jnp.exp(
+                        -(
+                            before[:, i]
+                            + s[i] * (x - a[i])
+                            + _blob_depth_soa(blobs, a[i], e1, u1, x)
+                        )
+                    )
+                    for x in edges[:-1]
+                ],
+                axis=-1,
+            )
+        )
+    s = jnp.stack(s, axis=-1)
+    sc = jnp.stack([jnp.stack(v, axis=-1) for v in sc], axis=1)  # [R, S, 3]
+    line = A * np.sqrt(np.pi) / g.k  # [R, G]
+    return jnp.stack(lo, 1), jnp.stack(hi, 1), jnp.stack(T_lo, 1), s, sc, total, g, line
 
 
 # ----------------------------------------------------------------------------- quadrature
 
-_X8, _W8 = np.polynomial.legendre.leggauss(8)
-_X16, _W16 = np.polynomial.legendre.leggauss(16)
+
+def _gauss_kronrod(n: int) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """Gauss-Kronrod rule on ``[-1, 1]``: ``2 n + 1`` ascending nodes, their Kronrod weights
+    (exact for polynomials of degree ``3 n + 1``) and the ``n``-point Gauss weights on the odd
+    nodes (degree ``2 n - 1``).
+
+    The ``n + 1`` new nodes interlace with the Gauss nodes; they (and all weights) are found by
+    Newton's method on the exactness conditions for Legendre polynomials of degree ``2 n + 1 ..
+    3 n + 1`` (the weights solve those of degree ``0 .. 2 n``), started from the midpoints.
+    """
+    leg = np.polynomial.legendre
+    xg, wg = leg.leggauss(n)
+    m = 3 * n + 2
+    rhs = np.zeros(m)
+    rhs[0] = 2.0
+
+    def solve_weights(y):
+        x = np.concatenate([xg, y])
+        V = leg.legvander(x, m - 1).T  # [m, 2n + 1]
+        w = np.linalg.solve(V[: 2 * n + 1], rhs[: 2 * n + 1])
+        return x, w, V[2 * n + 1 :] @ w - rhs[2 * n + 1 :]
+
+    ends = np.concatenate([[-1.0], xg, [1.0]])
+    y = 0.5 * (ends[:-1] + ends[1:])
+    for _ in range(60):
+        r = solve_weights(y)[2]
+        h = 1e-7
+        J = np.stack([(solve_weights(y + h * e)[2] - r) / h for e in np.eye(n + 1)], axis=1)
+        step = np.linalg.solve(J, -r)
+        y = y + step
+        if np.max(np.abs(step)) < 1e-15:
+            break
+    x, w, r = solve_weights(y)
+    order = np.argsort(x)
+    x, w = x[order], w[order]
+    x, w = 0.5 * (x - x[::-1]), 0.5 * (w + w[::-1])  # exactly symmetric
+    if np.max(np.abs(r)) > 1e-13 or np.any(w <= 0) or not np.allclose(x[1::2], xg, atol=1e-14):
+        raise RuntimeError(f"Gauss-Kronrod {n}/{2 * n + 1} construction failed")
+    return x, w, wg
+
+
+GK_N = 10  # Gauss 10 / Kronrod 21: the Kronrod value is kept, |K21 - G10| is the estimate
+_XK, _WK, _WG = _gauss_kronrod(GK_N)
+
+
+def _erf_diff_at_nodes(u1, e1, u2, e2):
+    """``erf(u2) - erf(u1)`` for ``u1 <= u2`` from ``e = erfc(|u|)``: the difference of the two
+    small tails when both ends are on one side of 0 (no ``1 - erfc`` cancellation in the
+    tails), ``2 - e1 - e2`` when they straddle it."""
+    return jnp.where(u1 >= 0, e1 - e2, jnp.where(u2 <= 0, e2 - e1, 2.0 - e1 - e2))
 
 
 @jax.jit
-def _panel_eval(g: P.GaussRay, gcolor, a, Ta, s, sc, lo, hi):
-    """Integrate ``[T sigma c, t sigma T]`` over panels ``[lo, hi]`` (all ``[P]``; ``g [P, G]``).
+def _panel_eval(g: P.GaussRay, gcolor, lo, hi, T_lo, s, sc, near):
+    """Integrate ``[T sigma c, (t - near) T sigma]`` over panels ``[lo, hi]`` (all ``[P]``,
+    ``sc [P, 3]``, ``g [P, G]``) with Gauss-Kronrod 21 and its embedded Gauss 10.
 
-    ``T(t) = Ta exp(-(s (t - a) + sum_g tau_g(a, t)))`` with the closed-form blob depth.
-    Returns the 16-point values ``[P, 4]`` and the error estimate ``|Q16 - Q8|`` max over
-    components ``[P]``, and ``sum |Q16|`` ``[P]`` (for the rounding floor).
+    ``T(t) = T_lo exp(-(s (t - lo) + sum_g tau_g(lo, t)))`` at every node, with the closed-form
+    blob depth ``tau_g(lo, t) = A_g sqrt(pi) / (2 k_g) (erf(u(t)) - erf(u(lo)))``, ``u = k_g (t -
+    tc_g)``, ``A_g = peak_g exp(-qmin_g / 2)``, density ``sigma_g = A_g exp(-u^2)`` (dropped
+    beyond ``TAIL_U`` standard deviations). One blob at a time on ``[P, 21]`` arrays (XLA on
+    the CPU is slow on small trailing axes). Returns the Kronrod values ``[P, 4]``, the
+    estimate ``|K21 - G10|`` (max over components) ``[P]``, ``sum |K21|`` ``[P]`` (for the
+    rounding floor) and ``T`` at the panel's midpoint ``[P]`` (a Kronrod node: where a bisected
+    panel's right half starts).
     """
-    x = jnp.concatenate([jnp.asarray(_X8), jnp.asarray(_X16)])  # [24]
     mid, half = 0.5 * (lo + hi), 0.5 * (hi - lo)
-    t = mid[:, None] + half[:, None] * x[None, :]  # [P, 24]
-    gg = P.GaussRay(*(q[:, None, :] for q in g))  # [P, 1, G]
-    aa = jnp.broadcast_to(a[:, None], t.shape)
-    tau = s[:, None] * (t - aa) + jnp.sum(P.gauss_optical_depth(gg, aa, t), axis=-1)
-    T = Ta[:, None] * jnp.exp(-tau)
-    sg = P.gauss_sigma_at(gg, t)  # [P, 24, G]
-    sigma = s[:, None] + jnp.sum(sg, axis=-1)
-    sigc = sc[:, None, :] + jnp.einsum("png,gc->pnc", sg, gcolor)
-    f = jnp.concatenate([T[..., None] * sigc, (t * T * sigma)[..., None]], axis=-1)  # [P,24,4]
-    q8 = jnp.einsum("pnc,n->pc", f[:, :8], jnp.asarray(_W8)) * half[:, None]
-    q16 = jnp.einsum("pnc,n->pc", f[:, 8:], jnp.asarray(_W16)) * half[:, None]
-    err = jnp.max(jnp.abs(q16 - q8), axis=-1)
-    return q16, err, jnp.sum(jnp.abs(q16), axis=-1)
+    t = mid[:, None] + half[:, None] * jnp.asarray(_XK)[None, :]  # [P, 2 N + 1]
+    tau = s[:, None] * (t - lo[:, None])
+    sigma = jnp.broadcast_to(s[:, None], t.shape)
+    sigc = [jnp.broadcast_to(sc[:, c, None], t.shape) for c in range(3)]
+    for j in range(g.tc.shape[1]):
+        k, tc = g.k[:, j], g.tc[:, j]
+        A = g.peak[:, j] * jnp.exp(-0.5 * g.qmin[:, j])
+        u1 = k * (lo - tc)
+        u2 = k[:, None] * (t - tc[:, None])
+        diff = _erf_diff_at_nodes(u1[:, None], erfc(jnp.abs(u1))[:, None], u2, erfc(jnp.abs(u2)))
+        tau = tau + (A * (0.5 * np.sqrt(np.pi)) / k)[:, None] * diff
+        sg = jnp.where(u2 * u2 <= 0.5 * TAIL_U * TAIL_U, A[:, None] * jnp.exp(-u2 * u2), 0.0)
+        sigma = sigma + sg
+        sigc = [sigc[c] + sg * gcolor[j, c] for c in range(3)]
+    T = T_lo[:, None] * jnp.exp(-tau)
+    f = [T * sigc[c] for c in range(3)] + [(t - near[:, None]) * T * sigma]
+    q = jnp.stack([jnp.dot(fc, jnp.asarray(_WK)) for fc in f], axis=-1) * half[:, None]
+    q_g = jnp.stack([jnp.dot(fc[:, 1::2], jnp.asarray(_WG)) for fc in f], axis=-1)
+    err = jnp.max(jnp.abs(q - q_g * half[:, None]), axis=-1)
+    return q, err, jnp.sum(jnp.abs(q), axis=-1), T[:, GK_N]
 
 
 def _pad_to(n: int, cap: int) -> int:
@@ -341,7 +460,7 @@ def _pad_to(n: int, cap: int) -> int:
     return size
 
 
-def _eval_panels(g, gcolor, a, Ta, s, sc, lo, hi):
+def _eval_panels(g, gcolor, lo, hi, T_lo, s, sc, near):
     """``_panel_eval`` in padded power-of-two chunks (bounded memory, few compilations)."""
     n = len(lo)
     outs = []
@@ -356,40 +475,49 @@ def _eval_panels(g, gcolor, a, Ta, s, sc, lo, hi):
             return np.pad(x, width, constant_values=fill)
 
         gp = P.GaussRay(pad(g.tc), pad(g.k, 1.0), pad(g.qmin), pad(g.peak))
-        r = _panel_eval(gp, gcolor, pad(a), pad(Ta), pad(s), pad(sc), pad(lo), pad(hi))
+        r = _panel_eval(gp, gcolor, pad(lo), pad(hi), pad(T_lo), pad(s), pad(sc), pad(near))
         outs.append([np.asarray(v)[:m] for v in r])
     return [np.concatenate(v) for v in zip(*outs, strict=True)]
 
 
-def _integrate_numerically(g, gcolor, a, b, s, sc, T, near, far, tol):
-    """Adaptive bisection over all (ray, segment) pairs at once. Returns ``[R, 4]``, ``[R]``."""
-    R = a.shape[0]
-    ray, seg = np.nonzero((b > a) & (T > 0))
-    length = np.maximum(far - near, np.finfo(np.float64).tiny)
-    g_all = g
-    p_ray, p_a, p_Ta = ray, a[ray, seg], T[ray, seg]
-    p_s, p_sc, p_lo, p_hi = s[ray, seg], sc[ray, seg], a[ray, seg], b[ray, seg]
-    value = np.zeros((R, 4))
-    bound = np.zeros(R)
+def _integrate_panels(g, gcolor, lo, hi, T_lo, s, sc, near, tol):
+    """Integrate all non-empty panels of ``_blob_panels``; bisect those whose estimate fails.
+
+    A ray's ``tol`` is shared equally by its initial panels and halved at each bisection, so the
+    accepted estimates of a ray sum to at most ``tol`` (unless the rounding floor, ``64 eps
+    sum |Q|`` per panel, dominates: it is then what is added). Returns ``[R, 4]``, ``[R]``,
+    and the number of panel evaluations.
+    """
+    R = lo.shape[0]
+    ray, seg, k = np.nonzero((hi > lo) & (T_lo > 0))
+    count = np.bincount(ray, minlength=R)
+    p_ray = ray
+    p_lo, p_hi, p_T = lo[ray, seg, k], hi[ray, seg, k], T_lo[ray, seg, k]
+    p_s, p_sc = s[ray, seg], sc[ray, seg]
+    p_allowed = tol / np.maximum(count[ray], 1)
+    value, bound = np.zeros((R, 4)), np.zeros(R)
     eps = np.finfo(np.float64).eps
+    evaluated = 0
     for level in range(MAX_LEVELS):
         if len(p_ray) == 0:
             break
-        gp = P.GaussRay(*(np.asarray(x)[p_ray] for x in g_all))
-        q, err, qabs = _eval_panels(gp, gcolor, p_a, p_Ta, p_s, p_sc, p_lo, p_hi)
-        allowed = tol * (p_hi - p_lo) / length[p_ray]
+        evaluated += len(p_ray)
+        gp = P.GaussRay(*(np.asarray(x)[p_ray] for x in g))
+        q, err, qabs, T_mid = _eval_panels(gp, gcolor, p_lo, p_hi, p_T, p_s, p_sc, near[p_ray])
         floor = 64 * eps * qabs
-        ok = (err <= np.maximum(allowed, floor)) | (level == MAX_LEVELS - 1)
-        np.add.at(value, p_ray[ok], q[ok])
-        np.add.at(bound, p_ray[ok], np.maximum(err[ok], floor[ok]))
+        ok = (err <= np.maximum(p_allowed, floor)) | (level == MAX_LEVELS - 1)
+        r_ok = p_ray[ok]
+        for c in range(4):
+            value[:, c] += np.bincount(r_ok, weights=q[ok, c], minlength=R)
+        bound += np.bincount(r_ok, weights=np.maximum(err[ok], floor[ok]), minlength=R)
         keep = ~ok
         mid = 0.5 * (p_lo[keep] + p_hi[keep])
         p_lo = np.concatenate([p_lo[keep], mid])
         p_hi = np.concatenate([mid, p_hi[keep]])
-        p_ray, p_a, p_Ta, p_s, p_sc = (
-            np.concatenate([x[keep], x[keep]]) for x in (p_ray, p_a, p_Ta, p_s, p_sc)
-        )
-    return value, bound
+        p_T = np.concatenate([p_T[keep], T_mid[keep]])
+        p_ray, p_s, p_sc = (np.concatenate([x[keep], x[keep]]) for x in (p_ray, p_s, p_sc))
+        p_allowed = np.concatenate([p_allowed[keep], p_allowed[keep]]) * 0.5
+    return value, bound, evaluated
 
 
 # ----------------------------------------------------------------------------- entry point
@@ -415,6 +543,36 @@ def _run_parallel(work, items) -> None:
         list(pool.map(work, items))
 
 
+DIRECTION_TOL = 1e-5  # | |d| - 1 | accepted (and renormalised); beyond it a ValueError
+
+
+def _validate(o, d, near, far):
+    """The input contract of ``solve`` (see its docstring); returns unit ``d`` (float64)."""
+    for name, v in (("origins", o), ("directions", d), ("near", near), ("far", far)):
+        bad = ~np.isfinite(v)
+        if v.ndim > 1:
+            bad = np.any(bad, axis=-1)
+        if np.any(bad):
+            first = int(np.flatnonzero(bad)[0])
+            raise ValueError(
+                f"solve: {int(bad.sum())} ray(s) have a NaN or infinite {name} (first: ray "
+                f"{first}); origins, directions, near and far must all be finite"
+            )
+    check_directions(d)
+    norm = np.linalg.norm(d, axis=-1)
+    off = np.abs(norm - 1.0) > DIRECTION_TOL
+    if np.any(off):
+        worst = float(norm[off][np.argmax(np.abs(norm[off] - 1.0))])
+        raise ValueError(
+            f"solve: {int(off.sum())} direction(s) are not unit length (|d| = {worst!r}); "
+            f"|d| must be 1 within {DIRECTION_TOL:g} (t is a distance along the ray)"
+        )
+    if np.any(far < near):
+        i = int(np.flatnonzero(far < near)[0])
+        raise ValueError(f"solve: far < near for some rays (ray {i}: near {near[i]}, far {far[i]})")
+    return d / norm[:, None]
+
+
 def solve(
     scene,
     origins,
@@ -429,6 +587,13 @@ def solve(
 
     Float64 throughout; see the module docstring for the definitions and the method. ``tol`` is
     the absolute error target per ray for the numerical parts (blob scenes only).
+
+    Input contract: origins, directions, near and far must be finite (NaN or inf is a
+    ``ValueError`` naming which and how many). Directions must have length 1 within
+    ``DIRECTION_TOL = 1e-5`` (float32-normalised vectors are within ~3e-7); they are then
+    renormalised in float64, so ``t`` is exactly a distance and ``depth`` does not move with the
+    rounding of ``|d|``. A longer or shorter direction is a ``ValueError`` (it would make ``t``
+    a non-distance), as is ``far < near``.
     """
     with jax.enable_x64(True):
         o = np.asarray(origins, dtype=np.float64)
@@ -437,12 +602,26 @@ def solve(
             raise ValueError(f"origins {o.shape} and directions {d.shape} must both be [..., 3]")
         shape = o.shape[:-1]
         o, d = o.reshape(-1, 3), d.reshape(-1, 3)
-        check_directions(d)
-        bad = np.abs(np.linalg.norm(d, axis=-1) - 1.0) > 1e-6
-        if np.any(bad):
-            raise ValueError(
-                f"solve: {int(bad.sum())} direction(s) are not unit length (|d| must be 1: t is a distance)"
-            )
+        for name, v in (("near", near), ("far", far)):
+            if v is not None and np.shape(v) != () and np.shape(v) != shape:
+                try:
+                    np.broadcast_to(np.asarray(v), shape)
+                except ValueError:
+                    raise ValueError(
+                        f"solve: {name} {np.shape(v)} does not broadcast to the rays' shape {shape}"
+                    ) from None
+        zeros = np.zeros(o.shape[0])
+        _validate(
+            o,
+            d,
+            zeros
+            if near is None
+            else np.broadcast_to(np.asarray(near, np.float64), shape).reshape(-1),
+            zeros
+            if far is None
+            else np.broadcast_to(np.asarray(far, np.float64), shape).reshape(-1),
+        )
+        d = d / np.linalg.norm(d, axis=-1, keepdims=True)
         if near is None or far is None:
             n0, f0, _ = scene.ray_bounds(o, d)
             near = np.asarray(n0).reshape(shape) if near is None else near
@@ -450,8 +629,10 @@ def solve(
         near = np.broadcast_to(np.asarray(near, np.float64), shape).reshape(-1)
         far = np.broadcast_to(np.asarray(far, np.float64), shape).reshape(-1)
         if np.any(far < near):
-            raise ValueError("solve: far < near for some rays")
-        far = np.maximum(far, near)
+            i = int(np.flatnonzero(far < near)[0])
+            raise ValueError(
+                f"solve: far < near for some rays (ray {i}: near {near[i]}, far {far[i]})"
+            )
         packed = P.cast(scene.packed, jnp.float64)
         bg = jnp.asarray(scene.background, jnp.float64)
         n = o.shape[0]
@@ -475,28 +656,35 @@ def solve(
                 color[sl] = np.stack(out[:3], axis=-1)
                 opacity[sl], depth[sl] = out[3], out[4]
 
-            _run_parallel(work, list(_chunks(n)))
         else:
             single = scene.single_color
             emit = [pr.color for pr in scene.primitives if pr.sigma > 0]
             c_single = np.asarray(emit[0] if emit else (0.0, 0.0, 0.0))
-            for sl in _chunks(n):
-                m, oo, dd, nn, ff = padded(sl)
-                out = _solve_blob_segments(packed, oo, dd, nn, ff, bg)
-                a, b, s, sc, T, total, op, g = (
-                    jax.tree_util.tree_map(lambda v, m=m: np.asarray(v)[:m], x) for x in out
-                )
-                val, err = _integrate_numerically(
-                    g, packed.gauss_color, a, b, s, sc, T, near[sl], far[sl], tol
-                )
+            bg_np = np.asarray(bg)
+            gcolor = np.asarray(packed.gauss_color)
+            c_max = max(1.0, float(np.max(np.abs(gcolor))))
+
+            def work(sl):
+                with jax.enable_x64(True):
+                    m, oo, dd, nn, ff = padded(sl)
+                    out = _blob_panels(packed, oo, dd, nn, ff)
+                    lo, hi, T_lo, s, sc, total, g, line = (
+                        jax.tree_util.tree_map(lambda v, m=m: np.asarray(v)[:m], x) for x in out
+                    )
+                    val, err, _ = _integrate_panels(g, gcolor, lo, hi, T_lo, s, sc, near[sl], tol)
+                op = -np.expm1(-total)
                 T_end = np.exp(-total)
                 opacity[sl] = op
-                depth[sl] = val[:, 3]
+                depth[sl] = near[sl] * op + val[:, 3]
                 if single:
-                    color[sl] = c_single * op[:, None] + T_end[:, None] * np.asarray(bg)
+                    color[sl] = c_single * op[:, None] + T_end[:, None] * bg_np
                 else:
-                    color[sl] = val[:, :3] + T_end[:, None] * np.asarray(bg)
-                bound[sl] = err
+                    color[sl] = val[:, :3] + T_end[:, None] * bg_np
+                # The blob tails beyond +-TAIL_U std left out of the integrand (module docstring).
+                scale = np.maximum(c_max, far[sl] - near[sl])
+                bound[sl] = err + TAIL_FRACTION * np.sum(line, axis=-1) * scale
+
+        _run_parallel(work, list(_chunks(n)))
         ok = opacity > 0
         depth_n = np.where(ok, depth / np.where(ok, opacity, 1.0), 0.0)
         return GroundTruth(
