@@ -328,3 +328,114 @@ def test_field_queries_jit_vmap_float32():
     col = sum(p.sigma * np.asarray(p.color) for p in inside) / sig
     assert float(s[0]) == pytest.approx(sig, rel=1e-6)
     np.testing.assert_allclose(np.asarray(c[0]), col, rtol=1e-6)
+
+
+# ------------------------------------------------------- narrow blobs: graded brute force
+
+
+def along_ray(blob, o, d):
+    """Closest approach ``tc`` and along-ray standard deviation of ``blob`` on ``o + t d``,
+    from its covariance (independent of the solver's whitening)."""
+    Ci = np.linalg.inv(blob.covariance())
+    a = d @ Ci @ d
+    return -(d @ Ci @ (o - np.asarray(blob.center))) / a, 1.0 / np.sqrt(a)
+
+
+def graded_reference(scene, o, d, n_global=4000, n_local=4000, span=14.0):
+    """Per-cell alpha compositing of the raw field queries (midpoint samples, float64) on a
+    grid of ``n_global`` uniform cells over ``[near, far]`` merged with ``n_local`` cells over
+    ``tc +- span std`` of every blob; three levels (each cell split 1, 2, 4 times) and
+    Richardson extrapolation (second-order scheme). Returns ``(color, opacity, depth)`` of the
+    finest extrapolation and their uncertainty ``|ref(2, 4) - ref(1, 2)|``, per ray."""
+    q = jax.jit(lambda x: (scene.density(x), scene.emission(x)))
+    out, unc = [], []
+    for r in range(len(o)):
+        with jax.enable_x64(True):
+            near, far, _ = (float(v[0]) for v in scene.ray_bounds(o[r : r + 1], d[r : r + 1]))
+        edges = [np.linspace(near, far, n_global + 1)]
+        for blob in scene.primitives:
+            tc, std = along_ray(blob, o[r], d[r])
+            edges.append(np.clip(tc + std * np.linspace(-span, span, n_local + 1), near, far))
+        base = np.unique(np.concatenate(edges))
+        levels = []
+        for split in (1, 2, 4):
+            u = np.arange(split + 1) / split
+            t = np.unique((base[:-1, None] + np.diff(base)[:, None] * u[None, :]).ravel())
+            mid, h = 0.5 * (t[:-1] + t[1:]), np.diff(t)
+            with jax.enable_x64(True):
+                sig, col = (np.asarray(v) for v in q(jnp.asarray(o[r] + mid[:, None] * d[r])))
+            # Sums in extended precision: ~1e5 cells would otherwise round at ~1e-12.
+            tau = sig.astype(np.longdouble) * h
+            T = np.exp(-(np.cumsum(tau) - tau))
+            w = T * -np.expm1(-tau)
+            total = np.sum(tau)
+            color = w @ col.astype(np.longdouble) + np.exp(-total) * np.asarray(scene.background)
+            levels.append(np.concatenate([color, [-np.expm1(-total), w @ mid]]))
+        r1 = (4 * levels[1] - levels[0]) / 3
+        r2 = (4 * levels[2] - levels[1]) / 3
+        out.append(r2)
+        unc.append(np.abs(r2 - r1))
+    return np.array(out), np.array(unc)
+
+
+def narrow_case(rel_std, tau, offset=0.0):
+    """A blob of along-ray std ``rel_std`` times the 3-unit segment and optical depth ``tau``
+    inside a wide blob of another colour; rays along +y at ``x = 0.123`` (+ ``offset``)."""
+    std = rel_std * 3.0
+    peak = tau / (np.sqrt(2 * np.pi) * std)
+    scene = Scene(
+        [
+            GaussianBlob((0.123, 0.0, 0.0), (std, std, std), peak, (1.0, 0.1, 0.0)),
+            GaussianBlob((0.0, 0.0, 0.0), (0.8, 0.8, 0.8), 0.2, (0.0, 0.2, 1.0)),
+        ],
+        background=(0.05, 0.05, 0.1),
+        bounds=BOUNDS,
+    )
+    o = np.array([[0.123, -2.9, 0.0], [0.123 + offset * std, -2.9, 0.0]])
+    return scene, o, np.tile([0.0, 1.0, 0.0], (2, 1))
+
+
+SHEET = Scene(
+    [
+        GaussianBlob((0.0, 0.0, 0.0), (0.5, 0.5, 5e-4), 398.9, (1.0, 0.3, 0.1)),
+        GaussianBlob((0.3, 0.0, 0.0), (0.4, 0.4, 0.4), 1.0, (0.1, 0.8, 0.3)),
+    ],
+    background=(0.05, 0.05, 0.1),
+    bounds=BOUNDS,
+)
+
+
+def sheet_case(grazing: bool):
+    if grazing:  # nearly in the sheet's plane: along-ray std from 0.05 to 0.5
+        d = unit([[1.0, 0.0, 1e-3], [1.0, 0.3, 1e-2], [1.0, 0.0, 1e-1]])
+        o = np.array([[-3.0, 0.05, -3e-3], [-3.0, -0.7, -3e-2], [-3.0, 0.1, -0.3]])
+    else:  # face-on: a camera in front of the sheet
+        o = np.tile([0.0, 0.0, -3.2], (3, 1))
+        d = unit(np.array([[0.5, 0.5, 0.3], [0.3, 0.2, 0.0], [-0.4, 0.1, 0.05]]) - o)
+    return SHEET, o, d
+
+
+CASES = {
+    "issue: std 1e-3 tau 0.1 in a wide blob": lambda: narrow_case(1e-3 / 3, 0.1, 2.0),
+    "std 1e-2 of the segment, tau 3": lambda: narrow_case(1e-2, 3.0, 1.5),
+    "std 1e-4 of the segment, tau 1": lambda: narrow_case(1e-4, 1.0, 0.7),
+    "std 1e-6 of the segment, tau 0.5": lambda: narrow_case(1e-6, 0.5, 3.0),
+    "std 1e-5 of the segment, tau 30 (refined)": lambda: narrow_case(1e-5, 30.0, 0.3),
+    "sheet face-on (issue)": lambda: sheet_case(False),
+    "sheet at grazing angles": lambda: sheet_case(True),
+}
+
+
+@pytest.mark.parametrize("case", list(CASES))
+def test_narrow_blobs_within_error_bound_of_graded_brute_force(case):
+    scene, o, d = CASES[case]()
+    gt = solve(scene, o, d)
+    ref, unc = graded_reference(scene, o, d)
+    got = np.concatenate([gt.color, gt.opacity[:, None], gt.depth[:, None]], axis=-1)
+    assert np.all(unc < 1e-10), unc  # the reference itself has converged
+    assert np.all(gt.error_bound < 1e-10) and np.all(gt.error_bound > 0)
+    # Opacity is a closed form; colour and depth are within the bound (+ the referee's own
+    # uncertainty and rounding of its sums).
+    np.testing.assert_allclose(got[:, 3], ref[:, 3], rtol=1e-12, atol=2 * unc[:, 3].max())
+    slack = gt.error_bound[:, None] + 2 * unc + 1e-13
+    assert np.all(np.abs(got - ref) <= slack), (np.abs(got - ref), slack)

@@ -44,7 +44,6 @@ chunks. Inputs may be any float dtype; outputs are float64 numpy arrays.
 
 from __future__ import annotations
 
-import math
 import os
 from concurrent.futures import ThreadPoolExecutor
 from typing import NamedTuple
@@ -291,21 +290,34 @@ def _solve_hard(p, o, d, near, far, background):
 
 # ----------------------------------------------------------------------------- blob panels
 
-BREAK_U = (-8.0, -5.0, -2.5, 0.0, 2.5, 5.0, 8.0)  # breakpoints, in along-ray std
-TAIL_U = 8.0  # beyond +-TAIL_U along-ray std a blob's density leaves the integrand (not T)
-TAIL_FRACTION = math.erfc(TAIL_U / math.sqrt(2.0))  # share of a blob's depth beyond +-TAIL_U
+BREAK_U = (0.0, 2.5, 5.0, 8.0)  # breakpoints at +-these along-ray std, then +-(8 + W) / 2, +-W
+TAIL_U = 8.0  # the window W: at least this many std ...
+TAIL_DEPTH = 1e-13  # ... and enough that the optical depth left outside it is below this
 
 
-def _blob_depth_soa(blobs, t1, e1, u1, t2):
-    """Optical depth of all blobs over ``[t1, t2]`` (``[R]`` arrays, ``t1 <= t2``) from the
-    closed form ``A sqrt(pi) / (2 k) (erf(u2) - erf(u1))`` (see ``_panel_eval``), given
-    ``e1 = erfc(|u1|)``, ``u1`` per blob at ``t1``. ``blobs`` is a list of ``(tc, k, A)``."""
-    tau = jnp.zeros_like(t1)
-    for (tc, k, A), e1j, u1j in zip(blobs, e1, u1, strict=True):
-        u2 = k * (t2 - tc)
-        diff = _erf_diff_at_nodes(u1j, e1j, u2, erfc(jnp.abs(u2)))
-        tau = tau + A * (0.5 * np.sqrt(np.pi)) / k * diff
-    return tau
+def _window(k, A):
+    """Half-width ``W`` (in along-ray std) of each blob's window: ``max(TAIL_U, sqrt(2
+    ln(tau_line / TAIL_DEPTH)))``, so ``tau_line erfc(W / sqrt 2) <= TAIL_DEPTH`` for a blob of
+    line optical depth ``tau_line = A sqrt(pi) / k`` (``erfc(x) <= exp(-x^2)``). Outside it the
+    blob's density leaves the integrand (never ``T``); what that drops is added to the bound."""
+    line = A * np.sqrt(np.pi) / k
+    w = jnp.sqrt(2.0 * jnp.log(jnp.maximum(line, TAIL_DEPTH) / TAIL_DEPTH))
+    return jnp.maximum(w, TAIL_U)
+
+
+def _break_offsets(W):
+    """All breakpoint offsets of one blob, in along-ray std (list of arrays like ``W``)."""
+    inner = [jnp.full_like(W, u) for u in BREAK_U[:-1]]
+    outer = [0.5 * (TAIL_U + W), W]
+    pos = [*inner[1:], jnp.full_like(W, TAIL_U), *outer]
+    return [-x for x in pos[::-1]] + [inner[0]] + pos
+
+
+def _erf_diff_at_nodes(u1, e1, u2, e2):
+    """``erf(u2) - erf(u1)`` for ``u1 <= u2`` from ``e = erfc(|u|)``: the difference of the two
+    small tails when both ends are on one side of 0 (no ``1 - erfc`` cancellation in the
+    tails), ``2 - e1 - e2`` when they straddle it."""
+    return jnp.where(u1 >= 0, e1 - e2, jnp.where(u2 <= 0, e2 - e1, 2.0 - e1 - e2))
 
 
 @jax.jit
@@ -313,53 +325,40 @@ def _blob_panels(p, o, d, near, far):
     """Panels of the blob quadrature for rays ``o, d [R, 3]`` over ``[near, far] [R]``.
 
     Every constant segment ``[a, b]`` of the hard primitives (tiling ``[near, far]``) is split
-    at every blob's ``tc + u std`` for ``u`` in ``BREAK_U`` (``tc`` the closest approach along
-    the ray, ``std = 1 / (sqrt(2) k)`` the blob's standard deviation along the ray), clipped to
-    ``[a, b]``: ``lo, hi [R, S, M + 1]`` (``M = G len(BREAK_U)``; most are empty, a panel never
+    at every blob's ``tc + u std`` for ``u`` in ``_break_offsets`` (``tc`` the closest approach
+    along the ray, ``std = 1 / (sqrt(2) k)`` the blob's standard deviation along the ray),
+    clipped to ``[a, b]``: ``lo, hi [R, S, M + 1]`` (``M = 11 G``; most are empty, no panel
     contains a breakpoint). ``T_lo [R, S, M + 1]`` is the transmittance at ``lo`` (closed-form
     blob optical depth), ``s, sc [R, S(, 3)]`` the segment's hard density and emission,
     ``total [R]`` the exact optical depth of the ray (``P.gauss_optical_depth``: accurate also
-    far in the tails), ``line [R, G]`` each blob's optical depth along the whole line.
+    far in the tails), ``tail [R, G]`` each blob's optical depth outside its window.
     """
     a, b, s, sc = _segments(p, list(o.T), list(d.T), near, far, cover=True)
     g = P.gauss_on_ray(p, o, d)  # [R, G]
-    G = g.tc.shape[1]
-    A = g.peak * jnp.exp(-0.5 * g.qmin)
-    blobs = [(g.tc[:, j], g.k[:, j], A[:, j]) for j in range(G)]
-    a_st, b_st = jnp.stack(a, axis=-1), jnp.stack(b, axis=-1)  # [R, S]
+    a, b, s = (jnp.stack(v, axis=-1) for v in (a, b, s))  # [R, S]
+    sc = jnp.stack([jnp.stack(v, axis=-1) for v in sc], axis=1)  # [R, S, 3]
     g_s = P.GaussRay(*(x[:, None, :] for x in g))  # [R, 1, G]
-    tau = jnp.stack(s, axis=-1) * (b_st - a_st)
-    tau = tau + jnp.sum(P.gauss_optical_depth(g_s, a_st, b_st), axis=-1)  # [R, S]
+    tau = s * (b - a) + jnp.sum(P.gauss_optical_depth(g_s, a, b), axis=-1)  # [R, S]
     before = exclusive_cumsum(tau, axis=-1)  # not cumsum - tau: no cancellation
     total = before[:, -1] + tau[:, -1]
-    beta = [tc + u / (np.sqrt(2.0) * k) for tc, k, _ in blobs for u in BREAK_U]
-    beta = _sort_columns(beta)
-    lo, hi, T_lo = [], [], []
-    for i in range(len(a)):
-        edges = [a[i], *(jnp.clip(x, a[i], b[i]) for x in beta), b[i]]
-        u1 = [k * (a[i] - tc) for tc, k, _ in blobs]
-        e1 = [erfc(jnp.abs(u)) for u in u1]
-        lo.append(jnp.stack(edges[:-1], axis=-1))
-        hi.append(jnp.stack(edges[1:], axis=-1))
-        T_lo.append(
-            jnp.stack(
-                [
-                    jnp.exp(
-                        -(
-                            before[:, i]
-                            + s[i] * (x - a[i])
-                            + _blob_depth_soa(blobs, a[i], e1, u1, x)
-                        )
-                    )
-                    for x in edges[:-1]
-                ],
-                axis=-1,
-            )
-        )
-    s = jnp.stack(s, axis=-1)
-    sc = jnp.stack([jnp.stack(v, axis=-1) for v in sc], axis=1)  # [R, S, 3]
+    A = g.peak * jnp.exp(-0.5 * g.qmin)  # [R, G]
+    W = _window(g.k, A)
+    beta = [g.tc + u / (np.sqrt(2.0) * g.k) for u in _break_offsets(W)]
+    beta = jnp.sort(jnp.concatenate(beta, axis=-1), axis=-1)  # [R, M]
+    inner = jnp.clip(beta[:, None, :], a[..., None], b[..., None])  # [R, S, M]
+    edges = jnp.concatenate([a[..., None], inner, b[..., None]], axis=-1)  # [R, S, M + 2]
+    lo, hi = edges[..., :-1], edges[..., 1:]
+    tau_lo = s[..., None] * (lo - a[..., None])
+    for j in range(g.tc.shape[1]):
+        k, tc = g.k[:, j, None, None], g.tc[:, j, None, None]  # [R, 1, 1]
+        u1 = k * (a[..., None] - tc)  # [R, S, 1]
+        u2 = k * (lo - tc)
+        diff = _erf_diff_at_nodes(u1, erfc(jnp.abs(u1)), u2, erfc(jnp.abs(u2)))
+        tau_lo = tau_lo + A[:, j, None, None] * (0.5 * np.sqrt(np.pi)) / k * diff
+    T_lo = jnp.exp(-(before[..., None] + tau_lo))
     line = A * np.sqrt(np.pi) / g.k  # [R, G]
-    return jnp.stack(lo, 1), jnp.stack(hi, 1), jnp.stack(T_lo, 1), s, sc, total, g, line
+    tail = line * erfc(_window(g.k, A) / np.sqrt(2.0))  # [R, G], depth outside the windows
+    return lo, hi, T_lo, s, sc, total, g, tail
 
 
 # ----------------------------------------------------------------------------- quadrature
@@ -409,13 +408,6 @@ GK_N = 10  # Gauss 10 / Kronrod 21: the Kronrod value is kept, |K21 - G10| is th
 _XK, _WK, _WG = _gauss_kronrod(GK_N)
 
 
-def _erf_diff_at_nodes(u1, e1, u2, e2):
-    """``erf(u2) - erf(u1)`` for ``u1 <= u2`` from ``e = erfc(|u|)``: the difference of the two
-    small tails when both ends are on one side of 0 (no ``1 - erfc`` cancellation in the
-    tails), ``2 - e1 - e2`` when they straddle it."""
-    return jnp.where(u1 >= 0, e1 - e2, jnp.where(u2 <= 0, e2 - e1, 2.0 - e1 - e2))
-
-
 @jax.jit
 def _panel_eval(g: P.GaussRay, gcolor, lo, hi, T_lo, s, sc, near):
     """Integrate ``[T sigma c, (t - near) T sigma]`` over panels ``[lo, hi]`` (all ``[P]``,
@@ -427,30 +419,42 @@ def _panel_eval(g: P.GaussRay, gcolor, lo, hi, T_lo, s, sc, near):
     beyond ``TAIL_U`` standard deviations). One blob at a time on ``[P, 21]`` arrays (XLA on
     the CPU is slow on small trailing axes). Returns the Kronrod values ``[P, 4]``, the
     estimate ``|K21 - G10|`` (max over components) ``[P]``, ``sum |K21|`` ``[P]`` (for the
-    rounding floor) and ``T`` at the panel's midpoint ``[P]`` (a Kronrod node: where a bisected
-    panel's right half starts).
+    rounding floor) and ``T`` at the panel's float midpoint ``lo + half`` ``[P]`` (where a
+    bisected panel's right half starts).
     """
-    mid, half = 0.5 * (lo + hi), 0.5 * (hi - lo)
-    t = mid[:, None] + half[:, None] * jnp.asarray(_XK)[None, :]  # [P, 2 N + 1]
-    tau = s[:, None] * (t - lo[:, None])
-    sigma = jnp.broadcast_to(s[:, None], t.shape)
-    sigc = [jnp.broadcast_to(sc[:, c, None], t.shape) for c in range(3)]
+    half = 0.5 * (hi - lo)
+    # Node offsets from lo: every distance below is (lo - reference) + offset, so that a panel
+    # much narrower than |t| keeps its nodes exactly where the rule puts them.
+    off = half[:, None] * jnp.asarray(1.0 + _XK)[None, :]  # t - lo, [P, 2 N + 1]
+    tau = s[:, None] * off
+    # The float midpoint lo + half (where a bisected panel's right half starts), as an exact
+    # offset: T there must belong to that float, not to the real lo + half.
+    off_mid = (lo + half) - lo
+    tau_mid = s * off_mid
+    sigma = jnp.broadcast_to(s[:, None], off.shape)
+    sigc = [jnp.broadcast_to(sc[:, c, None], off.shape) for c in range(3)]
     for j in range(g.tc.shape[1]):
         k, tc = g.k[:, j], g.tc[:, j]
         A = g.peak[:, j] * jnp.exp(-0.5 * g.qmin[:, j])
         u1 = k * (lo - tc)
-        u2 = k[:, None] * (t - tc[:, None])
+        u2 = k[:, None] * ((lo - tc)[:, None] + off)
         diff = _erf_diff_at_nodes(u1[:, None], erfc(jnp.abs(u1))[:, None], u2, erfc(jnp.abs(u2)))
-        tau = tau + (A * (0.5 * np.sqrt(np.pi)) / k)[:, None] * diff
-        sg = jnp.where(u2 * u2 <= 0.5 * TAIL_U * TAIL_U, A[:, None] * jnp.exp(-u2 * u2), 0.0)
+        coef = A * (0.5 * np.sqrt(np.pi)) / k
+        tau = tau + coef[:, None] * diff
+        u_mid = k * ((lo - tc) + off_mid)
+        tau_mid = tau_mid + coef * _erf_diff_at_nodes(
+            u1, erfc(jnp.abs(u1)), u_mid, erfc(jnp.abs(u_mid))
+        )
+        W = _window(k, A)
+        sg = jnp.where(u2 * u2 <= (0.5 * W * W)[:, None], A[:, None] * jnp.exp(-u2 * u2), 0.0)
         sigma = sigma + sg
         sigc = [sigc[c] + sg * gcolor[j, c] for c in range(3)]
     T = T_lo[:, None] * jnp.exp(-tau)
-    f = [T * sigc[c] for c in range(3)] + [(t - near[:, None]) * T * sigma]
+    f = [T * sigc[c] for c in range(3)] + [((lo - near)[:, None] + off) * T * sigma]
     q = jnp.stack([jnp.dot(fc, jnp.asarray(_WK)) for fc in f], axis=-1) * half[:, None]
     q_g = jnp.stack([jnp.dot(fc[:, 1::2], jnp.asarray(_WG)) for fc in f], axis=-1)
     err = jnp.max(jnp.abs(q - q_g * half[:, None]), axis=-1)
-    return q, err, jnp.sum(jnp.abs(q), axis=-1), T[:, GK_N]
+    return q, err, jnp.sum(jnp.abs(q), axis=-1), T_lo * jnp.exp(-tau_mid)
 
 
 def _pad_to(n: int, cap: int) -> int:
@@ -511,7 +515,7 @@ def _integrate_panels(g, gcolor, lo, hi, T_lo, s, sc, near, tol):
             value[:, c] += np.bincount(r_ok, weights=q[ok, c], minlength=R)
         bound += np.bincount(r_ok, weights=np.maximum(err[ok], floor[ok]), minlength=R)
         keep = ~ok
-        mid = 0.5 * (p_lo[keep] + p_hi[keep])
+        mid = p_lo[keep] + 0.5 * (p_hi[keep] - p_lo[keep])  # the kernel's middle node, bit for bit
         p_lo = np.concatenate([p_lo[keep], mid])
         p_hi = np.concatenate([mid, p_hi[keep]])
         p_T = np.concatenate([p_T[keep], T_mid[keep]])
@@ -668,7 +672,7 @@ def solve(
                 with jax.enable_x64(True):
                     m, oo, dd, nn, ff = padded(sl)
                     out = _blob_panels(packed, oo, dd, nn, ff)
-                    lo, hi, T_lo, s, sc, total, g, line = (
+                    lo, hi, T_lo, s, sc, total, g, tail = (
                         jax.tree_util.tree_map(lambda v, m=m: np.asarray(v)[:m], x) for x in out
                     )
                     val, err, _ = _integrate_panels(g, gcolor, lo, hi, T_lo, s, sc, near[sl], tol)
@@ -680,9 +684,10 @@ def solve(
                     color[sl] = c_single * op[:, None] + T_end[:, None] * bg_np
                 else:
                     color[sl] = val[:, :3] + T_end[:, None] * bg_np
-                # The blob tails beyond +-TAIL_U std left out of the integrand (module docstring).
+                # Blob tails outside the windows, left out of the integrand (module docstring):
+                # each adds at most its optical depth times the largest colour or distance.
                 scale = np.maximum(c_max, far[sl] - near[sl])
-                bound[sl] = err + TAIL_FRACTION * np.sum(line, axis=-1) * scale
+                bound[sl] = err + np.sum(tail, axis=-1) * scale
 
         _run_parallel(work, list(_chunks(n)))
         ok = opacity > 0
