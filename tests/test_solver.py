@@ -439,3 +439,101 @@ def test_narrow_blobs_within_error_bound_of_graded_brute_force(case):
     np.testing.assert_allclose(got[:, 3], ref[:, 3], rtol=1e-12, atol=2 * unc[:, 3].max())
     slack = gt.error_bound[:, None] + 2 * unc + 1e-13
     assert np.all(np.abs(got - ref) <= slack), (np.abs(got - ref), slack)
+
+
+def test_gauss_kronrod_rule_exactness():
+    from nerfvol.scenes.solver import _WG, _WK, _XK, GK_N
+
+    assert len(_XK) == 2 * GK_N + 1 and np.all(np.diff(_XK) > 0) and _XK[GK_N] == 0.0
+    xg, wg = np.polynomial.legendre.leggauss(GK_N)
+    np.testing.assert_allclose(_XK[1::2], xg, atol=1e-15)  # Gauss nodes embedded
+    np.testing.assert_allclose(_WG, wg, rtol=1e-14)
+    for p in range(3 * GK_N + 4):
+        exact = 2.0 / (p + 1) if p % 2 == 0 else 0.0
+        k, g = _WK @ _XK**p, _WG @ _XK[1::2] ** p
+        if p <= 3 * GK_N + 1:
+            assert k == pytest.approx(exact, abs=1e-14), p
+        if p <= 2 * GK_N - 1:
+            assert g == pytest.approx(exact, abs=1e-14), p
+    assert _WK @ _XK ** (3 * GK_N + 3) != pytest.approx(2.0 / (3 * GK_N + 4), abs=1e-10)
+
+
+def test_extreme_blob_densities_finite_and_bounded():
+    # Peak densities 1e30 (opaque at ~11 std before the centre) and 1e-30, std 1e-4.
+    for peak, wide in ((1e30, 0.2), (1e-30, 1e-30)):
+        scene = Scene(
+            [
+                GaussianBlob((0.0, 0.0, 0.0), (1e-4, 1e-4, 1e-4), peak, (1.0, 0.0, 0.0)),
+                GaussianBlob((0.0, 0.0, 0.0), (0.8, 0.8, 0.8), wide, (0.0, 0.0, 1.0)),
+            ],
+            background=(0.0, 1.0, 0.0),
+            bounds=BOUNDS,
+        )
+        o, d = np.array([[0.0, -2.9, 0.0]]), np.array([[0.0, 1.0, 0.0]])
+        gt = solve(scene, o, d)
+        assert np.all(np.isfinite(gt.color)) and np.isfinite(gt.depth).all()
+        assert gt.error_bound[0] < 1e-10
+        if peak > 1:
+            # Everything behind the opaque blob is hidden. It stops the ray where its own
+            # optical depth reaches ~1 (t1, ~11 std before its centre); its colour is weighted
+            # by the wide blob's transmittance there.
+            tc, std = along_ray(scene.primitives[0], o[0], d[0])
+            lo_, hi_ = tc - 20 * std, tc
+            for _ in range(
+                200
+            ):  # bisection for peak std sqrt(pi/2) erfc(-(t - tc)/(std sqrt2)) = 1
+                mid = 0.5 * (lo_ + hi_)
+                depth_n = (
+                    peak * std * np.sqrt(np.pi / 2) * math.erfc(-(mid - tc) / (std * np.sqrt(2)))
+                )
+                lo_, hi_ = (mid, hi_) if depth_n < 1 else (lo_, mid)
+            t1 = lo_
+            assert tc - 12 * std < t1 < tc - 10 * std
+            s = 0.8 * np.sqrt(2.0)
+            tau_w = wide * 0.8 * np.sqrt(np.pi / 2) * (math.erf((t1 - 2.9) / s) + math.erf(1.5 / s))
+            assert gt.opacity[0] == 1.0 and gt.color[0, 1] == 0.0
+            assert gt.color[0, 0] == pytest.approx(math.exp(-tau_w), abs=3 * std * wide)
+            # depth: the wide blob's share in front (midpoint rule, smooth) + red at ~t1.
+            t = 1.4 + (np.arange(100_000) + 0.5) / 100_000 * (t1 - 1.4)
+            sw = wide * np.exp(-0.5 * ((t - 2.9) / 0.8) ** 2)
+            Tw = np.exp(-(np.cumsum(sw) - 0.5 * sw) * (t1 - 1.4) / 100_000)
+            front = np.sum(t * sw * Tw) * (t1 - 1.4) / 100_000
+            assert gt.depth[0] == pytest.approx(front + gt.color[0, 0] * t1, abs=3 * std)
+        else:
+            np.testing.assert_allclose(gt.color[0], [0.0, 1.0, 0.0], atol=1e-28)
+
+
+# ----------------------------------------------------------------------- input contract
+
+
+def test_solve_rejects_non_finite_input():
+    o, d = np.array([[0.0, -2.9, 0.0], [0.1, -2.9, 0.0]]), np.array([[0.0, 1.0, 0.0]] * 2)
+    for field, bad in (("origins", np.nan), ("origins", np.inf), ("directions", np.nan)):
+        oo, dd = o.copy(), d.copy()
+        (oo if field == "origins" else dd)[1, 0] = bad
+        with pytest.raises(ValueError, match=field):
+            solve(BLOBS, oo, dd)
+    for kw in ({"near": np.array([0.0, np.nan])}, {"far": np.array([np.inf, 4.0])}):
+        with pytest.raises(ValueError, match="near" if "near" in kw else "far"):
+            solve(HARD, o, d, **kw)
+    with pytest.raises(ValueError, match="far < near"):
+        solve(HARD, o, d, near=2.0, far=1.0)
+    with pytest.raises(ValueError, match="zero length"):
+        solve(HARD, o, np.array([[0.0, 1.0, 0.0], [0.0, 0.0, 0.0]]))
+
+
+def test_solve_renormalises_directions_within_tolerance_and_rejects_beyond():
+    from nerfvol.scenes.solver import DIRECTION_TOL
+
+    rng = np.random.default_rng(5)
+    o = rng.normal(size=(4, 3)) * 0.2 + [0.0, -3.5, 0.2]
+    d = unit(-o + rng.normal(size=(4, 3)) * 0.2)
+    for scene in (HARD, BLOBS):
+        ref = solve(scene, o, d)
+        # |d| = 1 + 9e-7 (the issue) and 1 - 0.9 DIRECTION_TOL: the same ray, the same answer.
+        for scale in (1 + 9e-7, 1 - 0.9 * DIRECTION_TOL):
+            got = solve(scene, o, d * scale)
+            np.testing.assert_allclose(got.depth, ref.depth, rtol=1e-13, atol=1e-15)
+            np.testing.assert_allclose(got.color, ref.color, rtol=1e-13, atol=1e-15)
+        with pytest.raises(ValueError, match="not unit length"):
+            solve(scene, o, d * (1 + 2 * DIRECTION_TOL))
