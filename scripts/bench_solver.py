@@ -1,13 +1,17 @@
 """Throughput of the exact solver (float64, CPU), written to benchmarks/solver.{json,md}.
 
-    python scripts/bench_solver.py [--rays 1048576] [--repeats 3] [--out benchmarks]
+    python scripts/bench_solver.py [--quick] [--rays 1048576] [--blob-rays 262144] [--repeats 3]
+                                   [--out benchmarks]
+
+``--quick`` (~1 min on 2 cores): 2^17 rays for hard scenes, 2^15 for blob scenes, 2 repeats.
 
 Scenes of 1, 2, 4 and 8 piecewise-constant primitives (spheres, boxes, rotated ellipsoids,
 shells; overlapping, with rays from an orbit camera through the bounds) and the shipped scene
 files. Warm (compiled) timings, best of ``repeats``, ``solve`` end to end (numpy in, numpy
-out). The baseline measured in the same run is the ray/bounds-box slab test alone
+out); for blob scenes also the largest ``error_bound`` of the timed rays. The baseline measured in the same run is the ray/bounds-box slab test alone
 (``nerfvol.rays.intersect_box``, float64, jitted): ``x baseline`` says how many slab tests one
-solved ray costs. The machine's load average is recorded: the 2-core box is shared.
+solved ray costs. The machine's load average is recorded before and after: the 2-core box is
+shared, and a figure measured under load should be rerun.
 """
 
 from __future__ import annotations
@@ -70,10 +74,15 @@ def best_time(fn, repeats: int) -> float:
 
 def main(argv=None) -> int:
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    ap.add_argument("--quick", action="store_true", help="fewer rays and repeats (~1 min)")
     ap.add_argument("--rays", type=int, default=1 << 20)
+    ap.add_argument("--blob-rays", type=int, default=1 << 18)
     ap.add_argument("--repeats", type=int, default=3)
     ap.add_argument("--out", default="benchmarks")
     args = ap.parse_args(argv)
+    if args.quick:
+        args.rays, args.blob_rays, args.repeats = 1 << 17, 1 << 15, 2
+    load_before = os.getloadavg()
     o, d = orbit_rays(args.rays)
 
     with jax.enable_x64(True):
@@ -85,10 +94,11 @@ def main(argv=None) -> int:
     cases.append(("8 primitives incl. 2 shells", synthetic_scene(8, True), args.rays))
     for f in scene_files():
         s = load_scene(f)
-        n = args.rays if not s.has_blobs else min(args.rays, 1 << 16)
+        n = args.rays if not s.has_blobs else min(args.rays, args.blob_rays)
         cases.append((f"scene {s.name}", s, n))
     for name, scene, n in cases:
         t = best_time(lambda scene=scene, n=n: solve(scene, o[:n], d[:n]), args.repeats)
+        bound = float(np.max(solve(scene, o[:n], d[:n]).error_bound)) if scene.has_blobs else 0.0
         kind = scene.ground_truth_kind()
         rows.append(
             {
@@ -102,6 +112,7 @@ def main(argv=None) -> int:
                 "seconds": t,
                 "rays_per_s": n / t,
                 "x_baseline": (t / n) / (t_base / args.rays),
+                "max_error_bound": bound,
             }
         )
         print(f"{name:32s} {n / t:12.4g} rays/s", flush=True)
@@ -111,29 +122,36 @@ def main(argv=None) -> int:
         "machine": {
             "cpus": os.cpu_count(),
             "platform": platform.platform(),
-            "load_average_1min": os.getloadavg()[0],
+            "load_average_before": list(load_before),
+            "load_average_after": list(os.getloadavg()),
             "jax": jax.__version__,
         },
+        "quick": args.quick,
+        "previous_blob_path": "adaptive Gauss-Legendre 8/16 bisection from [near, far]: 1.41e4 "
+        "rays/s on blobs, 1.38e4 on blobs_mixed (commit a4a7988, load 2.2)",
         "rows": rows,
     }
     out = Path(args.out)
     out.mkdir(parents=True, exist_ok=True)
     (out / "solver.json").write_text(json.dumps(doc, indent=1))
+    la, lb = doc["machine"]["load_average_before"][0], doc["machine"]["load_average_after"][0]
     lines = [
         "# Exact solver throughput",
         "",
-        f"float64 on {os.cpu_count()} CPU cores (load average {os.getloadavg()[0]:.1f} at the end of",
-        "the run: the machine is shared), warm, best of "
+        f"float64 on {os.cpu_count()} CPU cores (1-min load average {la:.1f} before, {lb:.1f} after",
+        f"the run: the machine is shared){', quick run' if args.quick else ''}, warm, best of "
         f"{args.repeats}, `solve()` end to end. Baseline in the same run: the ray/bounds slab test",
-        f"alone, {args.rays / t_base:.3g} rays/s.",
+        f"alone, {args.rays / t_base:.3g} rays/s. Blob scenes: largest `error_bound` of the timed",
+        "rays (tol 1e-11). Before the panel quadrature the blob path ran 1.4e4 rays/s (load 2.2).",
         "",
-        "| case | primitives | intervals | ground truth | rays | rays/s | x baseline |",
-        "|---|---:|---:|---|---:|---:|---:|",
+        "| case | primitives | intervals | ground truth | rays | rays/s | x baseline | max bound |",
+        "|---|---:|---:|---|---:|---:|---:|---:|",
     ]
     for r in rows:
         lines.append(
-            f"| {r['case']} | {r['primitives']} | {r['intervals']} | {r['ground_truth']} | {r['rays']} "
-            f"| {r['rays_per_s']:.3g} | {r['x_baseline']:.1f} |"
+            f"| {r['case']} | {r['primitives']} | {r['intervals']} | {r['ground_truth']} "
+            f"| {r['rays']} | {r['rays_per_s']:.3g} | {r['x_baseline']:.1f} "
+            f"| {r['max_error_bound']:.1e} |"
         )
     (out / "solver.md").write_text("\n".join(lines) + "\n")
     print(f"wrote {out / 'solver.json'} and {out / 'solver.md'}")

@@ -31,12 +31,34 @@ to float64 rounding.
 Gaussian blobs add a smooth density whose optical depth over any ``[a, b]`` is a closed form in
 ``erf`` (``primitives.gauss_optical_depth``), so ``T`` and ``opacity`` stay exact. When all
 emitting matter shares one colour ``c``, ``color = c opacity + L_bg T`` is exact too. Otherwise
-(and for ``depth`` whenever blobs are present) the integrals over each constant segment are
-computed by vectorised adaptive bisection with Gauss-Legendre rules of order 8 and 16 (the
-difference is the error estimate; the 16-point value is kept), using the closed-form ``T`` at
-every node. A panel is accepted when its estimate is below ``tol * (panel length) / (far -
-near)``; ``error_bound`` is the per-ray sum of accepted estimates (``<= tol`` unless the
-rounding floor of the integrand dominates, which is added to the bound).
+(and for ``depth = near opacity + int (t - near) T sigma dt`` whenever blobs are present) the
+integrals are numerical, on *panels*:
+
+- Breakpoints. Along a ray, blob ``g`` is ``A exp(-(t - tc)^2 / (2 s^2))`` (closest approach
+  ``tc``, along-ray standard deviation ``s``). Every constant segment of the hard primitives is
+  split at ``tc +- u s`` for ``u`` in ``0, 2.5, 5, 8, (8 + W) / 2, W`` for every blob, so each
+  panel is smooth on its own scale however narrow a blob is (a std of 1e-6 of the segment, a
+  sheet seen face-on). ``W = max(8, sqrt(2 ln(tau_line / 1e-13)))`` is the blob's window:
+  outside it the blob's density leaves the integrand (never ``T``); the optical depth dropped,
+  ``tau_line erfc(W / sqrt 2)`` per blob, times the largest colour or distance, is added to
+  ``error_bound``.
+- Rule. Gauss-Kronrod 21 with its embedded Gauss 10 on every panel at once (static shapes, one
+  jitted kernel); the Kronrod value is kept and ``|K21 - G10|`` is the estimate (that of the
+  10-point rule: pessimistic for the 21-point value). ``T`` at every node is the closed form
+  from the panel start (exact ``T`` there), with node offsets taken from the panel start so
+  that panels much narrower than ``|t|`` keep their nodes where the rule puts them.
+- Refinement. A ray's ``tol`` is shared equally by its panels; a panel whose estimate exceeds
+  its share (or a rounding floor ``64 eps sum |Q|``) is bisected at its float midpoint (where
+  ``T`` is computed exactly too), each half getting half the share. On the shipped scenes no
+  panel needs it; dense blobs (optical depth >~ 10) do.
+- ``error_bound`` is the per-ray sum of the accepted estimates (``<= tol`` unless the rounding
+  floor dominates) plus the window term. It is tested against a graded float64 brute force
+  (``tests/test_solver.py``) on narrow blobs, sheets face-on and at grazing angles, blobs inside
+  blobs, std down to 1e-6 of the segment.
+
+Input contract (``solve``): origins, directions, near and far must be finite; directions must
+have length 1 within ``DIRECTION_TOL = 1e-5`` and are renormalised in float64; ``far >= near``.
+Anything else is a ``ValueError`` naming the input.
 
 Everything runs in float64 (``jax.enable_x64``), vectorised over rays, in fixed-size jitted
 chunks. Inputs may be any float dtype; outputs are float64 numpy arrays.
@@ -46,6 +68,7 @@ from __future__ import annotations
 
 import os
 from concurrent.futures import ThreadPoolExecutor
+from functools import partial
 from typing import NamedTuple
 
 import jax
@@ -408,8 +431,8 @@ GK_N = 10  # Gauss 10 / Kronrod 21: the Kronrod value is kept, |K21 - G10| is th
 _XK, _WK, _WG = _gauss_kronrod(GK_N)
 
 
-@jax.jit
-def _panel_eval(g: P.GaussRay, gcolor, lo, hi, T_lo, s, sc, near):
+@partial(jax.jit, static_argnames="depth_only")
+def _panel_eval(g: P.GaussRay, gcolor, lo, hi, T_lo, s, sc, near, depth_only=False):
     """Integrate ``[T sigma c, (t - near) T sigma]`` over panels ``[lo, hi]`` (all ``[P]``,
     ``sc [P, 3]``, ``g [P, G]``) with Gauss-Kronrod 21 and its embedded Gauss 10.
 
@@ -448,12 +471,17 @@ def _panel_eval(g: P.GaussRay, gcolor, lo, hi, T_lo, s, sc, near):
         W = _window(k, A)
         sg = jnp.where(u2 * u2 <= (0.5 * W * W)[:, None], A[:, None] * jnp.exp(-u2 * u2), 0.0)
         sigma = sigma + sg
-        sigc = [sigc[c] + sg * gcolor[j, c] for c in range(3)]
+        if not depth_only:
+            sigc = [sigc[c] + sg * gcolor[j, c] for c in range(3)]
     T = T_lo[:, None] * jnp.exp(-tau)
-    f = [T * sigc[c] for c in range(3)] + [((lo - near)[:, None] + off) * T * sigma]
+    f = [((lo - near)[:, None] + off) * T * sigma]
+    if not depth_only:  # single-colour scenes: colour is a closed form, only depth is integrated
+        f = [T * sigc[c] for c in range(3)] + f
     q = jnp.stack([jnp.dot(fc, jnp.asarray(_WK)) for fc in f], axis=-1) * half[:, None]
     q_g = jnp.stack([jnp.dot(fc[:, 1::2], jnp.asarray(_WG)) for fc in f], axis=-1)
     err = jnp.max(jnp.abs(q - q_g * half[:, None]), axis=-1)
+    if depth_only:
+        q = jnp.concatenate([jnp.zeros_like(q), jnp.zeros_like(q), jnp.zeros_like(q), q], axis=-1)
     return q, err, jnp.sum(jnp.abs(q), axis=-1), T_lo * jnp.exp(-tau_mid)
 
 
@@ -464,7 +492,7 @@ def _pad_to(n: int, cap: int) -> int:
     return size
 
 
-def _eval_panels(g, gcolor, lo, hi, T_lo, s, sc, near):
+def _eval_panels(g, gcolor, lo, hi, T_lo, s, sc, near, depth_only=False):
     """``_panel_eval`` in padded power-of-two chunks (bounded memory, few compilations)."""
     n = len(lo)
     outs = []
@@ -479,12 +507,14 @@ def _eval_panels(g, gcolor, lo, hi, T_lo, s, sc, near):
             return np.pad(x, width, constant_values=fill)
 
         gp = P.GaussRay(pad(g.tc), pad(g.k, 1.0), pad(g.qmin), pad(g.peak))
-        r = _panel_eval(gp, gcolor, pad(lo), pad(hi), pad(T_lo), pad(s), pad(sc), pad(near))
+        r = _panel_eval(
+            gp, gcolor, pad(lo), pad(hi), pad(T_lo), pad(s), pad(sc), pad(near), depth_only
+        )
         outs.append([np.asarray(v)[:m] for v in r])
     return [np.concatenate(v) for v in zip(*outs, strict=True)]
 
 
-def _integrate_panels(g, gcolor, lo, hi, T_lo, s, sc, near, tol):
+def _integrate_panels(g, gcolor, lo, hi, T_lo, s, sc, near, tol, depth_only=False):
     """Integrate all non-empty panels of ``_blob_panels``; bisect those whose estimate fails.
 
     A ray's ``tol`` is shared equally by its initial panels and halved at each bisection, so the
@@ -507,7 +537,9 @@ def _integrate_panels(g, gcolor, lo, hi, T_lo, s, sc, near, tol):
             break
         evaluated += len(p_ray)
         gp = P.GaussRay(*(np.asarray(x)[p_ray] for x in g))
-        q, err, qabs, T_mid = _eval_panels(gp, gcolor, p_lo, p_hi, p_T, p_s, p_sc, near[p_ray])
+        q, err, qabs, T_mid = _eval_panels(
+            gp, gcolor, p_lo, p_hi, p_T, p_s, p_sc, near[p_ray], depth_only
+        )
         floor = 64 * eps * qabs
         ok = (err <= np.maximum(p_allowed, floor)) | (level == MAX_LEVELS - 1)
         r_ok = p_ray[ok]
@@ -675,7 +707,9 @@ def solve(
                     lo, hi, T_lo, s, sc, total, g, tail = (
                         jax.tree_util.tree_map(lambda v, m=m: np.asarray(v)[:m], x) for x in out
                     )
-                    val, err, _ = _integrate_panels(g, gcolor, lo, hi, T_lo, s, sc, near[sl], tol)
+                    val, err, _ = _integrate_panels(
+                        g, gcolor, lo, hi, T_lo, s, sc, near[sl], tol, single
+                    )
                 op = -np.expm1(-total)
                 T_end = np.exp(-total)
                 opacity[sl] = op
