@@ -344,18 +344,10 @@ def _erf_diff_at_nodes(u1, e1, u2, e2):
 
 
 @jax.jit
-def _blob_panels(p, o, d, near, far):
-    """Panels of the blob quadrature for rays ``o, d [R, 3]`` over ``[near, far] [R]``.
-
-    Every constant segment ``[a, b]`` of the hard primitives (tiling ``[near, far]``) is split
-    at every blob's ``tc + u std`` for ``u`` in ``_break_offsets`` (``tc`` the closest approach
-    along the ray, ``std = 1 / (sqrt(2) k)`` the blob's standard deviation along the ray),
-    clipped to ``[a, b]``: ``lo, hi [R, S, M + 1]`` (``M = 11 G``; most are empty, no panel
-    contains a breakpoint). ``T_lo [R, S, M + 1]`` is the transmittance at ``lo`` (closed-form
-    blob optical depth), ``s, sc [R, S(, 3)]`` the segment's hard density and emission,
-    ``total [R]`` the exact optical depth of the ray (``P.gauss_optical_depth``: accurate also
-    far in the tails), ``tail [R, G]`` each blob's optical depth outside its window.
-    """
+def _blob_segments(p, o, d, near, far):
+    """First half of ``_blob_panels``: the constant segments ``a, b, s [R, S]``, ``sc [R, S,
+    3]``, the exact optical depth before each segment and ``total [R]`` of the ray, the blobs on
+    the rays ``g``, their ``A [R, G]``, the unsorted breakpoints ``beta [R, M]`` and ``tail``."""
     a, b, s, sc = _segments(p, list(o.T), list(d.T), near, far, cover=True)
     g = P.gauss_on_ray(p, o, d)  # [R, G]
     a, b, s = (jnp.stack(v, axis=-1) for v in (a, b, s))  # [R, S]
@@ -367,7 +359,16 @@ def _blob_panels(p, o, d, near, far):
     A = g.peak * jnp.exp(-0.5 * g.qmin)  # [R, G]
     W = _window(g.k, A)
     beta = [g.tc + u / (np.sqrt(2.0) * g.k) for u in _break_offsets(W)]
-    beta = jnp.sort(jnp.concatenate(beta, axis=-1), axis=-1)  # [R, M]
+    beta = jnp.concatenate(beta, axis=-1)  # [R, M], unsorted: numpy sorts ~20x faster
+    line = A * np.sqrt(np.pi) / g.k  # [R, G]
+    tail = line * erfc(W / np.sqrt(2.0))  # [R, G], depth outside the windows
+    return a, b, s, sc, before, total, g, A, beta, tail
+
+
+@jax.jit
+def _blob_panel_starts(a, b, s, before, g, A, beta):
+    """Second half of ``_blob_panels``: panels and exact ``T`` at their starts from the sorted
+    breakpoints ``beta [R, M]``."""
     inner = jnp.clip(beta[:, None, :], a[..., None], b[..., None])  # [R, S, M]
     edges = jnp.concatenate([a[..., None], inner, b[..., None]], axis=-1)  # [R, S, M + 2]
     lo, hi = edges[..., :-1], edges[..., 1:]
@@ -378,10 +379,27 @@ def _blob_panels(p, o, d, near, far):
         u2 = k * (lo - tc)
         diff = _erf_diff_at_nodes(u1, erfc(jnp.abs(u1)), u2, erfc(jnp.abs(u2)))
         tau_lo = tau_lo + A[:, j, None, None] * (0.5 * np.sqrt(np.pi)) / k * diff
-    T_lo = jnp.exp(-(before[..., None] + tau_lo))
-    line = A * np.sqrt(np.pi) / g.k  # [R, G]
-    tail = line * erfc(_window(g.k, A) / np.sqrt(2.0))  # [R, G], depth outside the windows
-    return lo, hi, T_lo, s, sc, total, g, tail
+    return lo, hi, jnp.exp(-(before[..., None] + tau_lo))
+
+
+def _blob_panels(p, o, d, near, far):
+    """Panels of the blob quadrature for rays ``o, d [R, 3]`` over ``[near, far] [R]``.
+
+    Every constant segment ``[a, b]`` of the hard primitives (tiling ``[near, far]``) is split
+    at every blob's ``tc + u std`` for ``u`` in ``_break_offsets`` (``tc`` the closest approach
+    along the ray, ``std = 1 / (sqrt(2) k)`` the blob's standard deviation along the ray),
+    clipped to ``[a, b]``: ``lo, hi [R, S, M + 1]`` (``M = 11 G``; most are empty, no panel
+    contains a breakpoint). ``T_lo [R, S, M + 1]`` is the transmittance at ``lo`` (closed-form
+    blob optical depth), ``s, sc [R, S(, 3)]`` the segment's hard density and emission,
+    ``total [R]`` the exact optical depth of the ray (``P.gauss_optical_depth``: accurate also
+    far in the tails), ``g`` the blobs on the rays, ``tail [R, G]`` each blob's optical depth
+    outside its window. Numpy arrays (the breakpoints are sorted by numpy between two jits).
+    """
+    a, b, s, sc, before, total, g, A, beta, tail = _blob_segments(p, o, d, near, far)
+    beta = np.sort(np.asarray(beta), axis=-1)
+    lo, hi, T_lo = _blob_panel_starts(a, b, s, before, g, A, beta)
+    g = P.GaussRay(*(np.asarray(x) for x in g))
+    return tuple(np.asarray(x) for x in (lo, hi, T_lo, s, sc, total)) + (g, np.asarray(tail))
 
 
 # ----------------------------------------------------------------------------- quadrature
@@ -705,7 +723,7 @@ def solve(
                     m, oo, dd, nn, ff = padded(sl)
                     out = _blob_panels(packed, oo, dd, nn, ff)
                     lo, hi, T_lo, s, sc, total, g, tail = (
-                        jax.tree_util.tree_map(lambda v, m=m: np.asarray(v)[:m], x) for x in out
+                        jax.tree_util.tree_map(lambda v, m=m: v[:m], x) for x in out
                     )
                     val, err, _ = _integrate_panels(
                         g, gcolor, lo, hi, T_lo, s, sc, near[sl], tol, single
