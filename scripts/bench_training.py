@@ -283,7 +283,7 @@ def write_outputs(result, out_dir: Path):
     lines = [
         "# Training trade (default scene)",
         "",
-        f"`python scripts/bench_training.py{' --quick' if result['quick'] else ''}` on {result['machine']}; "
+        f"`python scripts/bench_training.py{' --quick' if result['quick'] else ''} --budget {result['budget_s']:g}` on {result['machine']}; "
         f"{result['budget_s']:.0f} s training budget per configuration, evaluation on held-out test views "
         f"against the exact ground truth (evaluation time excluded). Whole run: {result['wall_seconds'] / 60:.1f} min.",
         "",

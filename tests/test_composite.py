@@ -385,7 +385,7 @@ def test_weight_properties(gaps, log_sigma, zero_mask, linear):
     ft = np.asarray(out.fencepost_transmittance)
     assert np.all(np.isfinite(w)) and np.all(w >= 0)
     assert w.sum() <= 1 + 1e-6
-    # Non-increasing up to the rounding of the pairwise optical-depth sum.
+    # Non-increasing up to the rounding of the prefix sum of optical depths.
     assert np.all(
         np.diff(ft) <= 1e-6 * np.maximum(1, -np.log(np.maximum(ft[:-1], 1e-30))) * ft[:-1]
     )

@@ -141,3 +141,15 @@ def test_content_hash_tracks_file_content(tmp_path):
     a = load_scene(write(tmp_path, MINIMAL))
     b = load_scene(write(tmp_path, MINIMAL + "\n# comment\n"))
     assert a.content_hash != b.content_hash
+
+
+def test_the_format_example_in_the_loader_docstring_is_a_valid_scene(tmp_path):
+    """The documented example is real TOML that loads (docs that match the code)."""
+    import nerfvol.scenes.loader as L
+
+    example = L.__doc__.split("::\n", 1)[1].split("\nPer kind")[0]
+    text = "\n".join(line[4:] for line in example.splitlines())
+    path = tmp_path / "example.toml"
+    path.write_text(text)
+    scene = L.load_scene(path)
+    assert scene.name == "default" and scene.rig.train == 24 and len(scene.primitives) == 1

@@ -16,9 +16,15 @@ and the 8-bit images store ``clip(color, 0, 1)``)::
     isotropic = true                      # no view-dependent radiance
 
     [rig]                                 # orbit cameras looking at `target`
-    train = 24, val = 4, test = 8         # views per split (train and test >= 1, val >= 0)
-    width = 64, height = 64, fov_x_deg = 40.0
-    radius = 4.0, elevation_deg = [10.0, 60.0], target = [0, 0, 0]
+    train = 24                            # views per split (train and test >= 1, val >= 0)
+    val = 4
+    test = 8
+    width = 64
+    height = 64
+    fov_x_deg = 40.0
+    radius = 4.0
+    elevation_deg = [10.0, 60.0]
+    target = [0, 0, 0]
 
     [[primitive]]
     kind = "sphere"                       # sphere | box | ellipsoid | shell | gaussian

@@ -14,7 +14,7 @@ Kinds
   spheres): piecewise constant, solved exactly (``solver.py``).
 - ``GaussianBlob(center, std, rotation)`` or with a full ``covariance``: smooth density
   ``sigma_k exp(-1/2 (x - mu)^T Sigma^-1 (x - mu))``; its optical depth along a ray is a closed
-  form in ``erf`` (``gaussian_optical_depth``).
+  form in ``erf`` (``gauss_optical_depth``).
 
 Rotations are 3x3 matrices ``R`` mapping the primitive's local axes to world axes; TOML files
 give them as ``rotation_deg = [rx, ry, rz]``, composed as ``R = Rz @ Ry @ Rx`` (``euler_xyz``).
@@ -389,7 +389,8 @@ def hard_intervals_soa(p: PackedScene, o: list, d: list) -> list:
     """Hard-primitive intervals for rays given as ``o, d``: lists of 3 ``[R]`` arrays.
 
     Returns a list of ``(enter, exit, hit, sigma, sigma * color)`` per interval (``[R]``
-    arrays, then a scalar and a ``[3]`` vector), same order and meaning as ``hard_intervals``.
+    arrays, then a scalar and a ``[3]`` vector), one entry per hard primitive in packing order
+    (ellipsoids, boxes, shells; a shell gives its outer and inner spheres).
     """
     out = []
     for e in range(len(p.ell_sigma)):

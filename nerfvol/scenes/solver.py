@@ -21,7 +21,8 @@ medium is constant (``sigma_i``, ``c_i``) and each segment ``[a_i, b_i]`` (``D_i
     color  += T_i alpha_i c_i
     depth  += T_i (a_i alpha_i + D_i g(tau_i)),   g(tau) = (1 - e^-tau (1 + tau)) / tau
 
-with ``g`` from its Taylor series for ``tau < 0.5`` (no cancellation as sigma -> 0) and
+with ``g`` = ``nerfvol.numerics.depth_factor`` (its series below ``tau = 0.25``: no
+cancellation as sigma -> 0) and
 ``-expm1`` for ``alpha``. Membership of a segment in an interval is decided on the event values
 themselves (each event carries its interval's bit through the sort; the running XOR is the set
 of intervals containing the segment), never by evaluating the field, and each segment's
