@@ -44,6 +44,7 @@ from nerfvol.numerics import (
     cumsum,
     depth_factor,
     depth_skew_factor,
+    is_concrete,
     max_optical_depth,
 )
 
@@ -79,11 +80,6 @@ class Composited(NamedTuple):
     fencepost_transmittance: jax.Array
 
 
-def _is_concrete(x) -> bool:
-    """True when ``x`` holds values we can look at now (not a tracer under jit/vmap/grad)."""
-    return not isinstance(x, jax.core.Tracer)
-
-
 def check_sorted(t) -> None:
     """Raise ValueError if a *concrete* ``t [..., n + 1]`` is not finite and non-decreasing.
 
@@ -93,7 +89,7 @@ def check_sorted(t) -> None:
     harmless ``-1 ulp`` deltas that float32 rounding of fenceposts can produce, and a
     non-finite fencepost is replaced by the ray's largest (``-inf``: smallest) finite one.
     """
-    if not _is_concrete(t):
+    if not is_concrete(t):
         return
     t = np.asarray(t)
     finite = np.isfinite(t)
@@ -325,7 +321,7 @@ Array(0.7213475, dtype=float32))
     background = jnp.broadcast_to(background, batch + (n_channels,))
     if validate:
         check_sorted(t)
-        if _is_concrete(sigma) and not np.all(np.asarray(sigma) >= 0):
+        if is_concrete(sigma) and not np.all(np.asarray(sigma) >= 0):
             raise ValueError(
                 f"composite(rule={rule!r}): sigma must be non-negative and not NaN "
                 f"(min {np.nanmin(np.asarray(sigma))!r}); use density_activation"

@@ -299,3 +299,9 @@ def color_activation(raw: jax.Array) -> jax.Array:
     """
     raw = jnp.asarray(raw, _float_dtype(raw))
     return jax.nn.sigmoid(raw)
+
+
+def is_concrete(x) -> bool:
+    """True when ``x`` holds values we can look at now (not a tracer under jit/vmap/grad):
+    eager input checks run only then, since a traced program cannot raise on data."""
+    return not isinstance(x, jax.core.Tracer)

@@ -20,7 +20,7 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
-from nerfvol.numerics import safe_normalize
+from nerfvol.numerics import is_concrete, safe_normalize
 
 Array = jax.Array
 
@@ -70,13 +70,9 @@ class Rays(NamedTuple):
         return Rays(self.origins.reshape(*shape, 3), self.directions.reshape(*shape, 3))
 
 
-def _is_concrete(x) -> bool:
-    return not isinstance(x, jax.core.Tracer)
-
-
 def _check_pose(c2w: Array) -> Array:
     """Shape check (always) and finiteness check (for concrete arrays; skipped under jit)."""
-    if _is_concrete(c2w):
+    if is_concrete(c2w):
         arr = np.asarray(c2w)
         if arr.shape[-2:] in ((4, 4), (3, 4)) and not np.all(np.isfinite(arr)):
             raise ValueError(
@@ -93,7 +89,7 @@ def _check_pose(c2w: Array) -> Array:
 def check_directions(directions: Array) -> None:
     """Raise ``ValueError`` if concrete ``directions [..., 3]`` hold a zero-length or non-finite
     vector (no-op under jit, where values are unknown)."""
-    if not _is_concrete(directions):
+    if not is_concrete(directions):
         return
     d = np.asarray(directions)
     if d.shape[-1:] != (3,):

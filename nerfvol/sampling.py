@@ -28,6 +28,8 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
+from nerfvol.numerics import is_concrete
+
 Array = jax.Array
 
 PLACEMENTS = ("midpoint", "left", "jitter")
@@ -71,10 +73,6 @@ DISPARITY_NEAR_FRACTION = 1e-3
 near end of its fencepost grid (see ``stratified``)."""
 
 
-def _is_concrete(x) -> bool:
-    return not isinstance(x, jax.core.Tracer)
-
-
 def stratified(
     key,
     near: Array,
@@ -106,7 +104,7 @@ def stratified(
         raise ValueError(f"n must be a positive int, got {n!r}")
     if spacing not in SPACINGS:
         raise ValueError(f"unknown spacing {spacing!r}; allowed: {', '.join(SPACINGS)}")
-    if spacing == "disparity" and _is_concrete(near) and _is_concrete(far):
+    if spacing == "disparity" and is_concrete(near) and is_concrete(far):
         bad_near = ~(np.asarray(near) > 0)
         bad_far = ~(np.asarray(far) > 0)
         if np.any(bad_near) or np.any(bad_far):

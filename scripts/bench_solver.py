@@ -29,7 +29,7 @@ import numpy as np
 from nerfvol.rays import intersect_box
 from nerfvol.scenes import Box, Ellipsoid, Scene, Shell, Sphere, euler_xyz, solve
 from nerfvol.scenes.loader import load_scene, scene_files
-from nerfvol.scenes.primitives import _m3
+from nerfvol.scenes.primitives import as_matrix3
 
 
 def synthetic_scene(n: int, with_shells: bool, seed: int = 0) -> Scene:
@@ -47,7 +47,9 @@ def synthetic_scene(n: int, with_shells: bool, seed: int = 0) -> Scene:
             prims.append(Box(c, (0.5, 0.6, 0.4), sigma, col))
         elif kind == "ellipsoid":
             prims.append(
-                Ellipsoid(c, (0.3, 0.5, 0.4), sigma, col, _m3(euler_xyz(rng.uniform(0, 90, 3))))
+                Ellipsoid(
+                    c, (0.3, 0.5, 0.4), sigma, col, as_matrix3(euler_xyz(rng.uniform(0, 90, 3)))
+                )
             )
         else:
             prims.append(Shell(c, 0.25, 0.4, sigma, col))

@@ -147,7 +147,7 @@ def _primitive(ctx: _Ctx, i: int, t) -> P.Primitive:
     center = ctx.vec(where, "center", t["center"])
     rot = P._IDENTITY
     if "rotation_deg" in t:
-        rot = P._m3(P.euler_xyz(ctx.vec(where, "rotation_deg", t["rotation_deg"])))
+        rot = P.as_matrix3(P.euler_xyz(ctx.vec(where, "rotation_deg", t["rotation_deg"])))
     if kind == "sphere":
         return P.Sphere(
             center, ctx.number(where, "radius", t["radius"], positive=True), sigma, color

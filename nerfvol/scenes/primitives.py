@@ -55,7 +55,7 @@ def _t3(v) -> Vec3:
     return (float(a[0]), float(a[1]), float(a[2]))
 
 
-def _m3(m) -> tuple[Vec3, Vec3, Vec3]:
+def as_matrix3(m) -> tuple[Vec3, Vec3, Vec3]:
     a = np.asarray(m, dtype=np.float64).reshape(3, 3)
     return (_t3(a[0]), _t3(a[1]), _t3(a[2]))
 
@@ -154,7 +154,9 @@ class GaussianBlob:
             raise ValueError(f"covariance must be symmetric positive definite, eigenvalues {evals}")
         if np.linalg.det(evecs) < 0:
             evecs[:, 0] *= -1
-        return GaussianBlob(_t3(center), _t3(np.sqrt(evals)), float(sigma), _t3(color), _m3(evecs))
+        return GaussianBlob(
+            _t3(center), _t3(np.sqrt(evals)), float(sigma), _t3(color), as_matrix3(evecs)
+        )
 
     def covariance(self) -> np.ndarray:
         R = np.asarray(self.rotation)
