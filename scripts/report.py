@@ -159,12 +159,110 @@ def quadrature_slopes() -> str:
     return "\n".join(_table(["config"] + scenes, rows) + ["", _src("quadrature.json")])
 
 
+def composite_speed() -> str:
+    c = _load("composite.json")
+    rows = []
+    for n, r in c["per_n"].items():
+        rows.append(
+            [
+                n,
+                f"{r['samples_per_s_fwd'] / 1e6:.1f}",
+                f"{r['samples_per_s_fwdbwd'] / 1e6:.1f}",
+                f"{r['speedup_vs_baseline_classic_fwd']:.2f}",
+                f"{r['speedup_vs_baseline_classic_fwdbwd']:.2f}",
+                f"{r['fraction_of_ceiling_compute_fwd']:.2f}",
+                f"{r['fraction_of_ceiling_memory_read_fwd']:.3f}",
+            ]
+        )
+    head = [
+        "n",
+        "Msamples/s fwd",
+        "fwd+bwd",
+        "x classic fwd",
+        "x classic fwd+bwd",
+        "of compute ceiling (fwd)",
+        "of memory-read ceiling (fwd)",
+    ]
+    return "\n".join(_table(head, rows) + ["", _src("composite.json")])
+
+
+def solver_speed() -> str:
+    s = _load("solver.json")
+    rows = [
+        [
+            r["case"],
+            r["ground_truth"],
+            f"{r['rays_per_s']:.2e}",
+            _s(r.get("max_error_bound"), "{:.1e}"),
+        ]
+        for r in s["rows"]
+    ]
+    head = ["case (float64, solve() end to end)", "ground truth", "rays/s", "max error bound"]
+    return "\n".join(_table(head, rows) + ["", _src("solver.json")])
+
+
+def adaptive() -> str:
+    a = _load("adaptive.json")
+    rows = []
+    for r in a["results"]:
+        if r.get("tol") != 1e-3:
+            continue
+        lb = r.get("ratio_lower_bound")
+        ratio = r.get("ratio")
+        saving = f"{ratio:.1f}x" if ratio is not None else (f"> {lb:.1f}x" if lb else "—")
+        rows.append(
+            [
+                r["scene"],
+                r["rule"],
+                f"{r['adaptive_evaluations']:.0f}",
+                f"{r['adaptive_p99']:.1e}",
+                f"{100 * r['within_tol']:.1f} %",
+                _s(r.get("uniform_evaluations"), "{:.0f}"),
+                saving,
+            ]
+        )
+    head = [
+        "scene",
+        "rule",
+        "evals/ray (tol 1e-3)",
+        "p99 error",
+        "rays within tol",
+        "uniform evals, same p99",
+        "saving",
+    ]
+    return "\n".join(_table(head, rows) + ["", _src("adaptive.json")])
+
+
+def mesh() -> str:
+    m = _load("mesh.json")
+    rows = []
+    for r in m["rows"]:
+        if r["level_name"] not in ("default", "half_min_sigma") or "error" in r:
+            continue
+        v, s = r["vertex_to_surface"], r["surface_to_mesh"]
+        rows.append(
+            [
+                f"{r['scene']} / {r['field']}",
+                f"{r['level']:.2f} ({r['level_name']})",
+                f"{v['mean_cells']:.2f} / {v['p95_cells']:.2f}",
+                f"{s['mean_cells']:.2f} / {s['p95_cells']:.2f}",
+            ]
+        )
+    head = ["scene / field", "density level", "vertex → surface mean / p95", "surface → mesh"]
+    note = f"Distances in grid cells ({m['resolution']}^3 grid, cell {m['spacing']:.3f})."
+    return "\n".join(_table(head, rows) + ["", note + " " + _src("mesh.json")])
+
+
 TABLES = {
     "main-job": main_job,
     "training": training,
     "devices": devices,
     "throughput": throughput,
     "quadrature-slopes": quadrature_slopes,
+    "composite": composite_speed,
+    "solver": solver_speed,
+    "adaptive": adaptive,
+    "mesh": mesh,
 }
 
 

@@ -90,7 +90,7 @@ HARD = Scene(
             (0.25, 0.6, 0.3),
             12.0,
             (1.0, 1.0, 0.0),
-            P._m3(euler_xyz((20, 30, 40))),
+            P.as_matrix3(euler_xyz((20, 30, 40))),
         ),
     ],
     background=(0.2, 0.3, 0.4),
@@ -238,7 +238,7 @@ def test_shell_seen_through_its_cavity():
 
 def test_gaussian_optical_depth_closed_form_including_far_tails():
     blob = GaussianBlob(
-        (0.0, 0.0, 0.0), (0.1, 0.2, 0.15), 7.0, (1, 1, 1), P._m3(euler_xyz((10, 50, -20)))
+        (0.0, 0.0, 0.0), (0.1, 0.2, 0.15), 7.0, (1, 1, 1), P.as_matrix3(euler_xyz((10, 50, -20)))
     )
     p = P.pack([blob])
     with jax.enable_x64(True):
