@@ -26,6 +26,17 @@ Sampling (notation of ``nerfvol.sampling``: fenceposts ``t [..., n + 1]``, sampl
 - ``num_fine > 0`` adds a hierarchical pass: ``num_fine`` fenceposts drawn from the coarse
   weights (inverse CDF), merged with the coarse ones, composited with the same rule.
 
+Empty-space skipping (``skip_candidates = M > 0``, with a ``grid=`` from ``nerfvol.occupancy``):
+each ray is marched in ``M`` fine candidate intervals (stratified, placed as above); only
+candidates whose sample lies in an occupied cell reach the field, at most ``num_samples`` of
+them per ray (``skip_packing = "ray"``: the first ones along the ray) or ``num_samples`` per ray
+on average over the batch (``"batch"``: one packed budget, overflow dropping the farthest
+candidates first); every other candidate interval has density exactly 0, and the ``M``
+intervals go through the one ``composite``. So with a grid that skips only empty cells the
+result equals the ``num_samples = M`` render without skipping (same candidates, same
+quadrature) while the field is evaluated ``num_samples`` times per ray; the bound on what
+skipping costs otherwise is in ``nerfvol.occupancy``'s docstring. Constant rule, single pass.
+
 Model only what the scene requires: with ``use_box_bounds`` (the default for a scene with
 bounds) each ray is sampled only on its segment inside the box; rays that miss the box get
 ``near = far = 0``, every interval has zero length and they return the background *exactly*.
@@ -42,9 +53,19 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
+from nerfvol import occupancy
 from nerfvol.composite import RULES, composite
 from nerfvol.rays import Camera, camera_rays, intersect_box
-from nerfvol.sampling import PLACEMENTS, hierarchical, jitter_fenceposts, stratified
+from nerfvol.sampling import (
+    PLACEMENTS,
+    hierarchical,
+    jitter_fenceposts,
+    keep_first,
+    keep_packed,
+    stratified,
+)
+
+SKIP_PACKINGS = ("ray", "batch")
 
 Field = Callable[[object, jax.Array, jax.Array | None], tuple[jax.Array, jax.Array]]
 
@@ -57,6 +78,9 @@ class Renderer:
     ``num_samples`` times, the linear rule ``num_samples + 1``); ``num_fine`` extra fenceposts
     for a hierarchical second pass (0: single pass). ``use_box_bounds``: per-ray segment inside
     ``box_min .. box_max``; otherwise one global ``near .. far`` for every ray.
+    ``skip_candidates > 0``: empty-space skipping over that many candidate intervals per ray,
+    ``num_samples`` of them evaluated per ray (``skip_packing``: per ray or per batch; see the
+    module docstring); ``render_rays`` then needs the occupancy ``grid``.
     """
 
     box_min: tuple[float, float, float]
@@ -69,8 +93,11 @@ class Renderer:
     use_box_bounds: bool = True
     near: float = 0.0
     far: float = 0.0
+    skip_candidates: int = 0
+    skip_packing: str = "ray"
 
     def __post_init__(self):
+        self._check_skip()
         if not self.use_box_bounds and not (0.0 <= self.near < self.far):
             raise ValueError(
                 f"global bounds need 0 <= near < far, got near={self.near}, far={self.far}"
@@ -85,6 +112,28 @@ class Renderer:
             raise ValueError(f"num_samples must be an int >= 1, got {self.num_samples!r}")
         if not (isinstance(self.num_fine, int) and self.num_fine >= 0):
             raise ValueError(f"num_fine must be an int >= 0, got {self.num_fine!r}")
+
+    def _check_skip(self):
+        if not (isinstance(self.skip_candidates, int) and self.skip_candidates >= 0):
+            raise ValueError(f"skip_candidates must be an int >= 0, got {self.skip_candidates!r}")
+        if self.skip_packing not in SKIP_PACKINGS:
+            raise ValueError(
+                f"unknown skip_packing {self.skip_packing!r}; allowed: {', '.join(SKIP_PACKINGS)}"
+            )
+        if self.skip_candidates and (
+            self.rule != "constant" or self.num_fine or self.num_samples > self.skip_candidates
+        ):
+            raise ValueError(
+                "empty-space skipping (skip_candidates > 0) needs rule 'constant', num_fine = 0 "
+                f"and num_samples <= skip_candidates; got rule {self.rule!r}, num_fine "
+                f"{self.num_fine}, num_samples {self.num_samples}, skip_candidates "
+                f"{self.skip_candidates}"
+            )
+
+    @property
+    def skip(self) -> bool:
+        """Whether this renderer skips empty space (and so needs an occupancy grid)."""
+        return self.skip_candidates > 0
 
     @property
     def samples_per_ray(self) -> int:
@@ -148,6 +197,48 @@ def _pass(field_fn, params, renderer, origins, directions, t, s, background):
     )
 
 
+def _skip_pass(field_fn, params, renderer, origins, directions, t, s, background, grid):
+    """Composite ``M`` candidate intervals ``t [..., M + 1]``, ``s [..., M]``, evaluating the
+    field only at candidates in occupied cells (at most the renderer's budget)."""
+    batch, m = s.shape[:-1], s.shape[-1]
+    k = renderer.num_samples
+    o, d, s2 = origins.reshape(-1, 3), directions.reshape(-1, 3), s.reshape(-1, m)
+    r = o.shape[0]
+    x = o[:, None, :] + s2[..., None] * d[:, None, :]
+    occ = occupancy.occupied(grid, jax.lax.stop_gradient(x))  # [r, m]
+    sigma = jnp.zeros((r, m), o.dtype)
+    rgb = jnp.zeros((r, m, 3), o.dtype)
+    if renderer.skip_packing == "ray":
+        idx, _ = keep_first(occ, k)  # [r, k]; m in unused slots
+        s_k = jnp.take_along_axis(s2, jnp.minimum(idx, m - 1), axis=-1)
+        sig_k, rgb_k = query(field_fn, params, o, d, s_k)
+        rows = jnp.broadcast_to(jnp.arange(r)[:, None], idx.shape)
+        sigma = sigma.at[rows, idx].set(sig_k, mode="drop")
+        rgb = rgb.at[rows, idx].set(rgb_k, mode="drop")
+    else:
+        ray, cand, _ = keep_packed(occ, k * r)  # ray = r in unused slots
+        rc = jnp.minimum(ray, r - 1)
+        d_p = d[rc]
+        x_p = o[rc] + s2[rc, cand][:, None] * d_p
+        sig_p, rgb_p = field_fn(params, x_p, d_p)
+        if sig_p.shape != (k * r,) or rgb_p.shape != (k * r, 3):
+            raise ValueError(
+                f"field_fn returned sigma {sig_p.shape} and rgb {rgb_p.shape} for positions "
+                f"{x_p.shape}; expected sigma {(k * r,)} and rgb {(k * r, 3)}"
+            )
+        sigma = sigma.at[ray, cand].set(sig_p, mode="drop")
+        rgb = rgb.at[ray, cand].set(rgb_p, mode="drop")
+    return composite(
+        t,
+        sigma.reshape(batch + (m,)),
+        rgb.reshape(batch + (m, 3)),
+        rule="constant",
+        background=background,
+        depth_when_empty="zero",
+        validate=False,
+    )
+
+
 def _placement(renderer: Renderer, key) -> str:
     return "midpoint" if key is None and renderer.placement == "jitter" else renderer.placement
 
@@ -163,13 +254,15 @@ def render_rays(
     near=None,
     far=None,
     background=None,
+    grid: occupancy.Grid | None = None,
 ) -> RenderOutput:
     """Render rays ``origins, directions [..., 3]`` (unit directions) through ``field_fn``.
 
     ``key`` jitters the samples (training; see the module docstring); ``key=None`` renders
     deterministically. ``near, far [...]`` override the renderer's bounds per ray (e.g. a
     caller that knows each ray's segment); ``background [3]`` or ``[..., 3]`` overrides the
-    renderer's background. Dtype follows ``origins``.
+    renderer's background. Dtype follows ``origins``. ``grid`` (an ``occupancy.Grid``) is
+    required by, and only accepted by, a renderer with ``skip_candidates > 0``.
     """
     origins = jnp.asarray(origins)
     directions = jnp.asarray(directions, origins.dtype)
@@ -180,6 +273,12 @@ def render_rays(
         )
     if (near is None) != (far is None):
         raise ValueError("render_rays: pass both near and far, or neither")
+    if renderer.skip != (grid is not None):
+        raise ValueError(
+            "render_rays: a renderer with skip_candidates > 0 needs grid= (an occupancy.Grid); "
+            "one without skipping takes no grid"
+            f" (skip_candidates = {renderer.skip_candidates}, grid given: {grid is not None})"
+        )
     if near is None:
         near, far = ray_bounds(renderer, origins, directions)
     else:
@@ -195,6 +294,10 @@ def render_rays(
     k_coarse = k_fine = None
     if key is not None and placement == "jitter":
         k_coarse, k_fine = jax.random.split(key)
+    if renderer.skip:
+        t, s = stratified(k_coarse, near, far, renderer.skip_candidates, placement=placement)
+        out = _skip_pass(field_fn, params, renderer, origins, directions, t, s, bg, grid)
+        return RenderOutput(out.color, out.depth, out.opacity, out.color, out.weights, t)
     if renderer.rule == "linear":
         t, _ = stratified(None, near, far, renderer.num_samples, placement="left")
         t = jitter_fenceposts(k_coarse, t) if k_coarse is not None else t
@@ -214,15 +317,22 @@ def render_rays(
 
 
 @functools.partial(jax.jit, static_argnums=(0, 2))
-def _render_chunk(field_fn, params, renderer, origins, directions):
-    out = render_rays(field_fn, params, renderer, origins, directions, None)
+def _render_chunk(field_fn, params, renderer, origins, directions, grid=None):
+    out = render_rays(field_fn, params, renderer, origins, directions, None, grid=grid)
     return out._replace(weights=None, t=None)
 
 
 def render_flat(
-    field_fn: Field, params, renderer: Renderer, origins, directions, chunk: int = 4096
+    field_fn: Field,
+    params,
+    renderer: Renderer,
+    origins,
+    directions,
+    chunk: int = 4096,
+    grid: occupancy.Grid | None = None,
 ) -> RenderOutput:
-    """Deterministic render of many rays ``[N, 3]`` in fixed chunks (one compilation)."""
+    """Deterministic render of many rays ``[N, 3]`` in fixed chunks (one compilation);
+    ``grid``: the occupancy grid of a skipping renderer."""
     n = origins.shape[0]
     chunk = int(min(chunk, max(n, 1)))
     pad = (-n) % chunk
@@ -232,14 +342,20 @@ def render_flat(
 
     o, d = padded(jnp.asarray(origins)), padded(jnp.asarray(directions))
     outs = [
-        _render_chunk(field_fn, params, renderer, o[i : i + chunk], d[i : i + chunk])
+        _render_chunk(field_fn, params, renderer, o[i : i + chunk], d[i : i + chunk], grid)
         for i in range(0, n + pad, chunk)
     ]
     return jax.tree_util.tree_map(lambda *xs: jnp.concatenate(xs)[:n], *outs)
 
 
 def render_image(
-    field_fn: Field, params, renderer: Renderer, camera: Camera, c2w, chunk: int = 4096
+    field_fn: Field,
+    params,
+    renderer: Renderer,
+    camera: Camera,
+    c2w,
+    chunk: int = 4096,
+    grid: occupancy.Grid | None = None,
 ) -> RenderOutput:
     """Render one view: colour ``[H, W, 3]``, depth and opacity ``[H, W]`` (numpy)."""
     rays = camera_rays(camera, jnp.asarray(c2w, jnp.float32))
@@ -250,6 +366,7 @@ def render_image(
         rays.origins.reshape(-1, 3),
         rays.directions.reshape(-1, 3),
         chunk,
+        grid,
     )
     h, w = camera.height, camera.width
     return RenderOutput(

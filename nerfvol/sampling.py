@@ -230,3 +230,57 @@ def jitter_fenceposts(key, t: Array) -> Array:
     u = jax.random.uniform(key, lo.shape, dtype=t.dtype)
     inner = jnp.clip(lo + (hi - lo) * u, lo, hi)
     return jnp.concatenate([t[..., :1], inner, t[..., -1:]], axis=-1)
+
+
+# ----------------------------------------------------------------------------- empty-space skipping
+
+
+def keep_first(mask: Array, k: int) -> tuple[Array, Array]:
+    """Indices of the first ``k`` True entries of ``mask [..., m]`` along the last axis.
+
+    Returns ``(idx [..., k], count [...])``: ``idx`` is increasing in its used slots and holds
+    ``m`` (one past the end: an out-of-range index, for scatters with ``mode="drop"``) in the
+    unused ones; ``count = min(sum(mask), k)``. True entries after the ``k``-th are dropped
+    (``sum(mask) - count`` of them). Static shapes: the per-ray sample budget of the skipping
+    renderer.
+
+    >>> keep_first(jnp.array([False, True, True, False, True]), 2)[0]
+    Array([1, 2], dtype=int32)
+    """
+    mask = jnp.asarray(mask, bool)
+    if mask.ndim < 1 or not (isinstance(k, int) and k >= 1):
+        raise ValueError(
+            f"keep_first: mask must be [..., m] and k an int >= 1, got {mask.shape}, {k!r}"
+        )
+    m = mask.shape[-1]
+    batch = mask.shape[:-1]
+    flat = mask.reshape(-1, m)
+    rank = jnp.cumsum(flat, axis=-1, dtype=jnp.int32) - 1
+    slot = jnp.where(flat & (rank < k), rank, k)  # slot k is out of range: dropped
+    rows = jnp.broadcast_to(jnp.arange(flat.shape[0], dtype=jnp.int32)[:, None], flat.shape)
+    cols = jnp.broadcast_to(jnp.arange(m, dtype=jnp.int32)[None, :], flat.shape)
+    idx = jnp.full((flat.shape[0], k), m, jnp.int32).at[rows, slot].set(cols, mode="drop")
+    count = jnp.minimum(jnp.sum(flat, axis=-1, dtype=jnp.int32), k)
+    return idx.reshape(batch + (k,)), count.reshape(batch)
+
+
+def keep_packed(mask: Array, budget: int) -> tuple[Array, Array, Array]:
+    """One sample budget for a whole batch: the first ``budget`` True entries of
+    ``mask [r, m]`` in candidate-major order (every ray's first candidate, then every ray's
+    second, ...), so an overflow drops the *farthest* candidates of the longest rays first.
+
+    Returns ``(ray [budget], cand [budget], valid [budget])``; unused slots have
+    ``ray = r`` (out of range, for ``mode="drop"`` scatters), ``cand = 0`` and
+    ``valid = False``.
+    """
+    mask = jnp.asarray(mask, bool)
+    if mask.ndim != 2 or not (isinstance(budget, int) and budget >= 1):
+        raise ValueError(
+            f"keep_packed: mask must be [r, m] and budget an int >= 1, got {mask.shape}, {budget!r}"
+        )
+    r, m = mask.shape
+    (flat,) = jnp.nonzero(mask.T.reshape(-1), size=budget, fill_value=r * m)
+    valid = flat < r * m
+    ray = jnp.where(valid, flat % r, r).astype(jnp.int32)
+    cand = jnp.where(valid, flat // r, 0).astype(jnp.int32)
+    return ray, cand, valid
