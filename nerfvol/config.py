@@ -52,6 +52,33 @@ class SamplingConfig:
     )
     near: float = spec(0.0, range=(0.0, 1e6), doc="global near (bounds = global); 0 = derived")
     far: float = spec(0.0, range=(0.0, 1e6), doc="global far (bounds = global); 0 = derived")
+    skip: str = spec(
+        "auto",
+        choices=("auto", "grid", "none"),
+        doc="empty-space skipping with a learned occupancy grid; auto = grid where it is "
+        "measured to pay (box bounds, constant rule, single pass)",
+    )
+    skip_candidates: int = spec(
+        0,
+        range=(0, 8192),
+        doc="with skipping: fine candidate steps per ray, of which num_samples are evaluated; "
+        "0 = 4 x num_samples",
+    )
+    skip_packing: str = spec(
+        "ray",
+        choices=("ray", "batch"),
+        doc="with skipping: num_samples per ray (first occupied candidates), or one packed "
+        "budget of num_samples x batch_rays for the batch",
+    )
+    grid_resolution: int = spec(32, range=(1, 512), doc="occupancy grid cells per axis")
+    grid_threshold: float = spec(
+        0.01, range=(0.0, 0.999), doc="occupied when one candidate step's opacity exceeds this"
+    )
+    grid_update_every: int = spec(16, range=(1, 10**6), doc="grid update period in steps")
+    grid_warmup: int = spec(
+        64, range=(0, 10**8), doc="steps during which every grid cell counts as occupied"
+    )
+    grid_decay: float = spec(0.95, range=(0.0, 1.0), doc="running-max decay per grid update")
 
 
 @dataclasses.dataclass(frozen=True)

@@ -83,6 +83,7 @@ def write_orbit_gif(run_dir: Path, su: T.Setup, scene, params):
                     su.test.camera,
                     look_at(eye, target),
                     chunk,
+                    su.eval_grid(params),
                 ).color
             )
         )

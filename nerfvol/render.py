@@ -28,14 +28,17 @@ Sampling (notation of ``nerfvol.sampling``: fenceposts ``t [..., n + 1]``, sampl
 
 Empty-space skipping (``skip_candidates = M > 0``, with a ``grid=`` from ``nerfvol.occupancy``):
 each ray is marched in ``M`` fine candidate intervals (stratified, placed as above); only
-candidates whose sample lies in an occupied cell reach the field, at most ``num_samples`` of
-them per ray (``skip_packing = "ray"``: the first ones along the ray) or ``num_samples`` per ray
-on average over the batch (``"batch"``: one packed budget, overflow dropping the farthest
-candidates first); every other candidate interval has density exactly 0, and the ``M``
-intervals go through the one ``composite``. So with a grid that skips only empty cells the
-result equals the ``num_samples = M`` render without skipping (same candidates, same
-quadrature) while the field is evaluated ``num_samples`` times per ray; the bound on what
-skipping costs otherwise is in ``nerfvol.occupancy``'s docstring. Constant rule, single pass.
+candidates whose sample lies in an occupied cell reach the field, and every other candidate
+interval has density exactly 0. The budget is static: ``num_samples`` evaluations per ray
+(``skip_packing = "ray"``), or ``num_samples x rays`` for the whole batch (``"batch"``: a ray
+with more occupied candidates may use what a ray with fewer leaves). When a ray has more
+occupied candidates than its budget they are thinned evenly (``sampling.thin_occupied``):
+each evaluated candidate also stands for the occupied candidates after it up to the next one,
+so the occupied length is covered by coarser intervals, never cut off. The ``M`` intervals go
+through the one ``composite``. So where the budget suffices and the grid skips only empty
+cells, the colour equals the ``num_samples = M`` render without skipping (same candidates,
+same quadrature); what skipping costs otherwise is bounded in ``nerfvol.occupancy``'s
+docstring. Constant rule, single pass.
 
 Model only what the scene requires: with ``use_box_bounds`` (the default for a scene with
 bounds) each ray is sampled only on its segment inside the box; rays that miss the box get
@@ -60,9 +63,8 @@ from nerfvol.sampling import (
     PLACEMENTS,
     hierarchical,
     jitter_fenceposts,
-    keep_first,
-    keep_packed,
     stratified,
+    thin_occupied,
 )
 
 SKIP_PACKINGS = ("ray", "batch")
@@ -197,37 +199,54 @@ def _pass(field_fn, params, renderer, origins, directions, t, s, background):
     )
 
 
-def _skip_pass(field_fn, params, renderer, origins, directions, t, s, background, grid):
+def _skip_pass(field_fn, params, renderer, origins, directions, t, s, background, grid, key):
     """Composite ``M`` candidate intervals ``t [..., M + 1]``, ``s [..., M]``, evaluating the
-    field only at candidates in occupied cells (at most the renderer's budget)."""
+    field only at (thinned) candidates in occupied cells; see the module docstring."""
     batch, m = s.shape[:-1], s.shape[-1]
     k = renderer.num_samples
     o, d, s2 = origins.reshape(-1, 3), directions.reshape(-1, 3), s.reshape(-1, m)
     r = o.shape[0]
     x = o[:, None, :] + s2[..., None] * d[:, None, :]
     occ = occupancy.occupied(grid, jax.lax.stop_gradient(x))  # [r, m]
-    sigma = jnp.zeros((r, m), o.dtype)
-    rgb = jnp.zeros((r, m, 3), o.dtype)
+    rows = jnp.broadcast_to(jnp.arange(r, dtype=jnp.int32)[:, None], (r, m))
+    cols = jnp.broadcast_to(jnp.arange(m, dtype=jnp.int32)[None, :], (r, m))
     if renderer.skip_packing == "ray":
-        idx, _ = keep_first(occ, k)  # [r, k]; m in unused slots
+        slot, rep, _ = thin_occupied(key, occ, k)
+        # Representative candidate of each of the k slots per ray (m: unused slot).
+        idx = (
+            jnp.full((r, k), m, jnp.int32).at[rows, jnp.where(rep, slot, k)].set(cols, mode="drop")
+        )
         s_k = jnp.take_along_axis(s2, jnp.minimum(idx, m - 1), axis=-1)
-        sig_k, rgb_k = query(field_fn, params, o, d, s_k)
-        rows = jnp.broadcast_to(jnp.arange(r)[:, None], idx.shape)
-        sigma = sigma.at[rows, idx].set(sig_k, mode="drop")
-        rgb = rgb.at[rows, idx].set(rgb_k, mode="drop")
+        sig_k, rgb_k = query(field_fn, params, o, d, s_k)  # [r, k], [r, k, 3]
+        sig = jnp.take_along_axis(sig_k, slot, axis=-1)
+        col = jnp.take_along_axis(rgb_k, slot[..., None], axis=-2)
     else:
-        ray, cand, _ = keep_packed(occ, k * r)  # ray = r in unused slots
+        budget = k * r
+        count = jnp.sum(occ, axis=-1, dtype=jnp.int32)
+        total = jnp.sum(count)
+        # Everything fits: every occupied candidate. Else every ray thinned by the same
+        # factor, at least one sample per ray with any occupied candidate (sum <= budget).
+        share = (count.astype(jnp.float32) * (budget - r) / jnp.maximum(total, 1)).astype(jnp.int32)
+        k_r = jnp.where(total <= budget, count, jnp.maximum(share, 1))
+        slot, rep, kept = thin_occupied(key, occ, k_r)
+        offset = jnp.cumsum(kept) - kept  # exclusive: first global slot of each ray
+        g = jnp.broadcast_to(offset[:, None], (r, m)) + slot
+        g_rep = jnp.where(rep, g, budget)  # budget: out of range, dropped
+        ray = jnp.full((budget,), r, jnp.int32).at[g_rep].set(rows, mode="drop")
+        cand = jnp.zeros((budget,), jnp.int32).at[g_rep].set(cols, mode="drop")
         rc = jnp.minimum(ray, r - 1)
         d_p = d[rc]
         x_p = o[rc] + s2[rc, cand][:, None] * d_p
         sig_p, rgb_p = field_fn(params, x_p, d_p)
-        if sig_p.shape != (k * r,) or rgb_p.shape != (k * r, 3):
+        if sig_p.shape != (budget,) or rgb_p.shape != (budget, 3):
             raise ValueError(
                 f"field_fn returned sigma {sig_p.shape} and rgb {rgb_p.shape} for positions "
-                f"{x_p.shape}; expected sigma {(k * r,)} and rgb {(k * r, 3)}"
+                f"{x_p.shape}; expected sigma {(budget,)} and rgb {(budget, 3)}"
             )
-        sigma = sigma.at[ray, cand].set(sig_p, mode="drop")
-        rgb = rgb.at[ray, cand].set(rgb_p, mode="drop")
+        gi = jnp.minimum(g, budget - 1)
+        sig, col = sig_p[gi], rgb_p[gi]
+    sigma = jnp.where(occ, sig, 0.0)
+    rgb = jnp.where(occ[..., None], col, 0.0)
     return composite(
         t,
         sigma.reshape(batch + (m,)),
@@ -296,7 +315,7 @@ def render_rays(
         k_coarse, k_fine = jax.random.split(key)
     if renderer.skip:
         t, s = stratified(k_coarse, near, far, renderer.skip_candidates, placement=placement)
-        out = _skip_pass(field_fn, params, renderer, origins, directions, t, s, bg, grid)
+        out = _skip_pass(field_fn, params, renderer, origins, directions, t, s, bg, grid, k_fine)
         return RenderOutput(out.color, out.depth, out.opacity, out.color, out.weights, t)
     if renderer.rule == "linear":
         t, _ = stratified(None, near, far, renderer.num_samples, placement="left")

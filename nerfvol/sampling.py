@@ -235,52 +235,55 @@ def jitter_fenceposts(key, t: Array) -> Array:
 # ----------------------------------------------------------------------------- empty-space skipping
 
 
-def keep_first(mask: Array, k: int) -> tuple[Array, Array]:
-    """Indices of the first ``k`` True entries of ``mask [..., m]`` along the last axis.
+def thin_occupied(key, mask: Array, k: Array) -> tuple[Array, Array, Array]:
+    """Choose at most ``k`` representatives among the True candidates of each row of
+    ``mask [r, m]`` (``k [r]`` ints >= 1, or a scalar), evenly spread along the row.
 
-    Returns ``(idx [..., k], count [...])``: ``idx`` is increasing in its used slots and holds
-    ``m`` (one past the end: an out-of-range index, for scatters with ``mode="drop"``) in the
-    unused ones; ``count = min(sum(mask), k)``. True entries after the ``k``-th are dropped
-    (``sum(mask) - count`` of them). Static shapes: the per-ray sample budget of the skipping
-    renderer.
+    A row with ``c <= k`` True entries keeps them all. A row with more keeps the ranks
+    ``floor((j + u) c / k)``, ``j < k`` (systematic sampling: ``u`` uniform per row with a
+    key, 1/2 without), and every True candidate is assigned to the nearest representative
+    by rank (ties: the earlier): each representative stands for a run of about ``c / k``
+    consecutive occupied candidates, so the occupied part of the ray is covered by ``k``
+    samples instead of being cut off.
 
-    >>> keep_first(jnp.array([False, True, True, False, True]), 2)[0]
-    Array([1, 2], dtype=int32)
+    Returns ``(slot [r, m], rep [r, m], kept [r])``: ``slot`` in ``[0, k)`` is the
+    representative each candidate uses (meaningful where ``mask``), ``rep`` marks the
+    representatives themselves (a subset of ``mask``), ``kept = min(c, k)`` of them.
+
+    >>> slot, rep, kept = thin_occupied(None, jnp.ones((1, 8), bool), 2)
+    >>> slot, rep, kept
+    (Array([[0, 0, 0, 0, 0, 1, 1, 1]], dtype=int32), Array([[False, False,  True, False, False, False,  True, False]], dtype=bool), Array([2], dtype=int32))
     """
     mask = jnp.asarray(mask, bool)
-    if mask.ndim < 1 or not (isinstance(k, int) and k >= 1):
-        raise ValueError(
-            f"keep_first: mask must be [..., m] and k an int >= 1, got {mask.shape}, {k!r}"
-        )
-    m = mask.shape[-1]
-    batch = mask.shape[:-1]
-    flat = mask.reshape(-1, m)
-    rank = jnp.cumsum(flat, axis=-1, dtype=jnp.int32) - 1
-    slot = jnp.where(flat & (rank < k), rank, k)  # slot k is out of range: dropped
-    rows = jnp.broadcast_to(jnp.arange(flat.shape[0], dtype=jnp.int32)[:, None], flat.shape)
-    cols = jnp.broadcast_to(jnp.arange(m, dtype=jnp.int32)[None, :], flat.shape)
-    idx = jnp.full((flat.shape[0], k), m, jnp.int32).at[rows, slot].set(cols, mode="drop")
-    count = jnp.minimum(jnp.sum(flat, axis=-1, dtype=jnp.int32), k)
-    return idx.reshape(batch + (k,)), count.reshape(batch)
-
-
-def keep_packed(mask: Array, budget: int) -> tuple[Array, Array, Array]:
-    """One sample budget for a whole batch: the first ``budget`` True entries of
-    ``mask [r, m]`` in candidate-major order (every ray's first candidate, then every ray's
-    second, ...), so an overflow drops the *farthest* candidates of the longest rays first.
-
-    Returns ``(ray [budget], cand [budget], valid [budget])``; unused slots have
-    ``ray = r`` (out of range, for ``mode="drop"`` scatters), ``cand = 0`` and
-    ``valid = False``.
-    """
-    mask = jnp.asarray(mask, bool)
-    if mask.ndim != 2 or not (isinstance(budget, int) and budget >= 1):
-        raise ValueError(
-            f"keep_packed: mask must be [r, m] and budget an int >= 1, got {mask.shape}, {budget!r}"
-        )
+    if mask.ndim != 2:
+        raise ValueError(f"thin_occupied: mask must be [r, m], got {mask.shape}")
     r, m = mask.shape
-    (flat,) = jnp.nonzero(mask.T.reshape(-1), size=budget, fill_value=r * m)
-    valid = flat < r * m
-    ray = jnp.where(valid, flat % r, r).astype(jnp.int32)
-    cand = jnp.where(valid, flat // r, 0).astype(jnp.int32)
-    return ray, cand, valid
+    k = jnp.broadcast_to(jnp.asarray(k, jnp.int32), (r,))
+    count = jnp.sum(mask, axis=-1, dtype=jnp.int32)
+    rank = jnp.cumsum(mask, axis=-1, dtype=jnp.int32) - 1  # rank of each True candidate
+    if key is None:
+        u = jnp.full((r, 1), 0.5, jnp.float32)
+    else:
+        u = jax.random.uniform(key, (r, 1), jnp.float32)
+    j = jnp.broadcast_to(jnp.arange(m, dtype=jnp.int32)[None, :], (r, m))
+    kk = jnp.maximum(k, 1)[:, None]
+    stride = jnp.maximum(count[:, None], kk).astype(jnp.float32) / kk.astype(jnp.float32)
+    rep_rank = jnp.floor((j.astype(jnp.float32) + u) * stride).astype(jnp.int32)
+    rep_rank = jnp.where(stride > 1.0, rep_rank, j)  # c <= k: every rank (exact integers)
+    use = (j < kk) & (rep_rank < count[:, None])
+    rows = jnp.broadcast_to(jnp.arange(r, dtype=jnp.int32)[:, None], (r, m))
+    is_rep_rank = (
+        jnp.zeros((r, m), bool).at[rows, jnp.where(use, rep_rank, m)].set(True, mode="drop")
+    )
+    kept = jnp.minimum(count, k)
+    q = jnp.clip(rank, 0, m - 1)
+    prev = jnp.take_along_axis(
+        jnp.maximum(jnp.cumsum(is_rep_rank, axis=-1, dtype=jnp.int32) - 1, 0), q, axis=-1
+    )
+    nxt = jnp.minimum(prev + 1, jnp.maximum(kept[:, None] - 1, 0))
+    r_prev = jnp.take_along_axis(rep_rank, prev, axis=-1)
+    r_next = jnp.take_along_axis(rep_rank, nxt, axis=-1)
+    # The nearest representative (ties: the one before); ranks before the first use the first.
+    slot = jnp.where((q > r_prev) & (r_next - q < q - r_prev), nxt, prev)
+    rep = mask & jnp.take_along_axis(is_rep_rank, q, axis=-1)
+    return slot, rep, kept

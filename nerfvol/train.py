@@ -27,7 +27,7 @@ import optax
 from jax.sharding import Mesh, NamedSharding, PartitionSpec
 
 from nerfvol import field as field_lib
-from nerfvol import metrics
+from nerfvol import metrics, occupancy
 from nerfvol.config import Config, ConfigError
 from nerfvol.field import FieldConfig
 from nerfvol.rays import camera_rays, intersect_box
@@ -43,6 +43,7 @@ class TrainState(NamedTuple):
     opt_state: optax.OptState
     step: jax.Array  # int32 scalar
     key: jax.Array  # PRNG key the step keys are folded from
+    grid: occupancy.Grid | None = None  # occupancy grid of a skipping renderer
 
 
 class RayData(NamedTuple):
@@ -65,6 +66,10 @@ def resolve(cfg: Config, scene) -> tuple[Renderer, FieldConfig]:
       ``"global"`` uses one near/far for every ray: each of ``sampling.near`` and
       ``sampling.far`` that is set (> 0) is used as given, the other is derived from the
       camera rig's distance to the box (radius -/+ half the box diagonal).
+    - ``sampling.skip = "auto"``: empty-space skipping with a learned occupancy grid wherever
+      it applies (box bounds, rule "constant", no fine pass), measured to reach a PSNR sooner
+      on every benchmarked scene (``benchmarks/skipping.md``); ``"grid"`` insists (an error
+      says why where it cannot), ``"none"`` marches ``num_samples`` uniform samples.
     """
     s, f = cfg.sampling, cfg.field
     viewdirs = (not scene.requirements.isotropic) if f.viewdirs == "auto" else bool(f.viewdirs)
@@ -87,6 +92,19 @@ def resolve(cfg: Config, scene) -> tuple[Renderer, FieldConfig]:
             raise ConfigError(
                 f"sampling.near ({near}) must be < sampling.far ({far}) for global bounds"
             )
+    can_skip = use_box and s.rule == "constant" and s.num_fine == 0
+    if s.skip == "grid" and not can_skip:
+        raise ConfigError(
+            'sampling.skip = "grid" needs box bounds, rule = "constant" and num_fine = 0; got '
+            f"bounds = {s.bounds!r}, rule = {s.rule!r}, num_fine = {s.num_fine}"
+        )
+    skip = s.skip == "grid" or (s.skip == "auto" and can_skip)
+    candidates = (s.skip_candidates or 4 * s.num_samples) if skip else 0
+    if skip and candidates < s.num_samples:
+        raise ConfigError(
+            f"sampling.skip_candidates ({candidates}) must be >= sampling.num_samples "
+            f"({s.num_samples}): the evaluated samples are chosen among the candidates"
+        )
     renderer = Renderer(
         box_min=box_min,
         box_max=box_max,
@@ -98,9 +116,28 @@ def resolve(cfg: Config, scene) -> tuple[Renderer, FieldConfig]:
         use_box_bounds=use_box,
         near=float(near),
         far=float(far),
+        skip_candidates=candidates,
+        skip_packing=s.skip_packing,
     )
     field_cfg = dataclasses.replace(f, viewdirs=viewdirs)
     return renderer, field_cfg
+
+
+def grid_rule(cfg: Config, renderer: Renderer) -> occupancy.UpdateRule | None:
+    """How the training step learns the occupancy grid (None without skipping). The marching
+    step the opacity threshold refers to is the box diagonal over the candidate count: the
+    longest candidate interval any ray can have (so the density threshold is the lowest)."""
+    if not renderer.skip:
+        return None
+    s = cfg.sampling
+    diag = float(np.linalg.norm(np.subtract(renderer.box_max, renderer.box_min)))
+    return occupancy.UpdateRule(
+        step_size=diag / renderer.skip_candidates,
+        threshold=s.grid_threshold,
+        decay=s.grid_decay,
+        warmup=s.grid_warmup,
+        every=s.grid_update_every,
+    )
 
 
 # ----------------------------------------------------------------------------- data
@@ -155,9 +192,11 @@ def init_state(seed: int, field_cfg: FieldConfig, optimizer) -> TrainState:
     return TrainState(params, optimizer.init(params), jnp.asarray(0, jnp.int32), k_train)
 
 
-def loss_fn(field_fn: Field, params, renderer: Renderer, origins, directions, colors, key):
+def loss_fn(
+    field_fn: Field, params, renderer: Renderer, origins, directions, colors, key, grid=None
+):
     """Mean squared colour error (fine + coarse when hierarchical). Returns (loss, fine mse)."""
-    out = render_rays(field_fn, params, renderer, origins, directions, key)
+    out = render_rays(field_fn, params, renderer, origins, directions, key, grid=grid)
     fine = jnp.mean((out.color - colors) ** 2)
     loss = fine + jnp.mean((out.coarse_color - colors) ** 2) if renderer.num_fine else fine
     return loss, fine
@@ -176,6 +215,7 @@ def make_step(
     mesh: Mesh | None = None,
     *,
     sharded_data: bool = False,
+    grid_rule: occupancy.UpdateRule | None = None,
 ) -> Callable:
     """A jitted ``step(state, data) -> (state, {"loss", "mse"})``, data-parallel over ``mesh``.
 
@@ -188,7 +228,13 @@ def make_step(
     ``sharded_data=True`` (multi-host, see ``shard_training_rays``): the training rays are a
     global array split across the mesh, each host holding only its share; the same global
     indices are drawn and XLA gathers the selected rows across hosts.
+
+    A skipping renderer needs ``grid_rule`` and a state with a ``grid``: every
+    ``grid_rule.every`` steps (``lax.cond``: one program, no recompilation) the grid is updated
+    from the current parameters before the batch is rendered through it.
     """
+    if renderer.skip and grid_rule is None:
+        raise ValueError("make_step: a skipping renderer needs grid_rule (occupancy.UpdateRule)")
     mesh = mesh if mesh is not None else data_mesh()
     n_dev = mesh.devices.size
     if batch_rays % n_dev:
@@ -204,14 +250,22 @@ def make_step(
         k_batch, k_render = jax.random.split(key)
         idx = jax.random.randint(k_batch, (batch_rays,), 0, data.origins.shape[0])
         o, d, c = (jax.lax.with_sharding_constraint(x[idx], split) for x in data)
+        grid = state.grid
+        if renderer.skip:
+            k_grid = jax.random.fold_in(key, 0x6F63)  # leaves the batch/render keys unchanged
+
+            def refresh(g):
+                return occupancy.update(g, k_grid, field_fn, state.params, state.step, grid_rule)
+
+            grid = jax.lax.cond(state.step % grid_rule.every == 0, refresh, lambda g: g, grid)
         grad_fn = jax.value_and_grad(loss_fn, argnums=1, has_aux=True)
-        (loss, mse), grads = grad_fn(field_fn, state.params, renderer, o, d, c, k_render)
+        (loss, mse), grads = grad_fn(field_fn, state.params, renderer, o, d, c, k_render, grid)
         updates, opt_state = optimizer.update(grads, state.opt_state, state.params)
         params = optax.apply_updates(state.params, updates)
         # A finite loss with non-finite gradients would poison the parameters (and the next
         # checkpoint) one step before the loss shows it: report both.
         metrics = {"loss": loss, "mse": mse, "grad_norm": optax.tree.norm(grads)}
-        return TrainState(params, opt_state, state.step + 1, state.key), metrics
+        return TrainState(params, opt_state, state.step + 1, state.key, grid), metrics
 
     data_sharding = split if sharded_data else replicated
     jitted = jax.jit(
@@ -262,8 +316,10 @@ def evaluate(
     truth,
     chunk: int = 4096,
     keep_images: bool = False,
+    grid: occupancy.Grid | None = None,
 ) -> dict:
-    """Render ``poses`` and compare with exact ground truth.
+    """Render ``poses`` and compare with exact ground truth (``grid``: a skipping renderer's
+    occupancy grid).
 
     ``truth`` is a dict of float arrays: ``color [N, H, W, 3]`` and, where known,
     ``depth [N, H, W]`` (unnormalised expected termination distance) and ``opacity``.
@@ -271,7 +327,7 @@ def evaluate(
     """
     psnrs, ssims, d_err, a_err, images = [], [], [], [], []
     for i, pose in enumerate(poses):
-        out = render_image(field_fn, params, renderer, camera, pose, chunk)
+        out = render_image(field_fn, params, renderer, camera, pose, chunk, grid)
         gt = np.asarray(truth["color"][i])
         psnrs.append(metrics.psnr(np.clip(out.color, 0, 1), gt))
         ssims.append(metrics.ssim(np.clip(out.color, 0, 1), np.clip(gt, 0, 1)))
@@ -449,8 +505,9 @@ class Setup:
     """Everything a training run needs, built once by :func:`setup`.
 
     ``step(state, data) -> (state, metrics)`` is the jitted data-parallel step;
-    ``evaluate(params, views=0, keep_images=False)`` renders the first ``views`` test views
-    (0: all) and compares them with the test split.
+    ``evaluate(params, views=0, keep_images=False, grid=None)`` renders the first ``views``
+    test views (0: all) and compares them with the test split; a skipping renderer renders
+    through ``grid``, by default ``eval_grid(params)``: the occupancy of those parameters.
     """
 
     cfg: Config
@@ -463,8 +520,20 @@ class Setup:
     data: RayData
     mesh: Mesh
     test: object | None = None
+    grid_rule: occupancy.UpdateRule | None = None
 
-    def evaluate(self, params, views: int = 0, keep_images: bool = False) -> dict:
+    def eval_grid(self, params) -> occupancy.Grid | None:
+        """The occupancy grid of ``params`` now (4 jittered points per cell, max; None without
+        skipping): what evaluation renders through when it is not given the training grid."""
+        if not self.renderer.skip:
+            return None
+        return occupancy.of_field(
+            jax.random.PRNGKey(0), self.field_fn, params, self.state.grid, rule=self.grid_rule
+        )
+
+    def evaluate(self, params, views: int = 0, keep_images: bool = False, grid=None) -> dict:
+        if grid is None:
+            grid = self.eval_grid(params)
         if self.test is None:
             raise ValueError("this setup has no test split to evaluate on")
         t = self.test
@@ -483,6 +552,7 @@ class Setup:
             truth,
             self.cfg.eval.chunk,
             keep_images=keep_images,
+            grid=grid,
         )
 
 
@@ -507,7 +577,20 @@ def setup(cfg: Config, scene, train_split, test_split=None, *, mesh: Mesh | None
         data = rays_from_views(train_split.camera, train_split.poses, train_split.color, renderer)
     optimizer = make_optimizer(cfg.optim, cfg.train.steps)
     state = init_state(cfg.train.seed, field_cfg, optimizer)
+    rule = grid_rule(cfg, renderer)
+    if rule is not None:  # a fresh grid: every cell occupied
+        state = state._replace(
+            grid=occupancy.init(renderer.box_min, renderer.box_max, cfg.sampling.grid_resolution)
+        )
     step = make_step(
-        field_fn, renderer, optimizer, cfg.train.batch_rays, mesh, sharded_data=n_proc > 1
+        field_fn,
+        renderer,
+        optimizer,
+        cfg.train.batch_rays,
+        mesh,
+        sharded_data=n_proc > 1,
+        grid_rule=rule,
     )
-    return Setup(cfg, renderer, field_cfg, field_fn, optimizer, state, step, data, mesh, test_split)
+    return Setup(
+        cfg, renderer, field_cfg, field_fn, optimizer, state, step, data, mesh, test_split, rule
+    )
