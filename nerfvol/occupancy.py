@@ -10,10 +10,12 @@ box_min [3], box_max [3])``. Cell ``(i, j, k)`` covers
   at one jittered point of every cell (or of a random subset of ``rule.fraction`` of the
   cells), folded into a running maximum that decays by ``rule.decay`` per update; a cell is
   occupied when ``1 - exp(-density * rule.step_size) > rule.threshold`` (opacity of one
-  marching step), i.e. ``density > sigma_th = -log(1 - threshold) / step_size``. The
-  threshold used is ``min(sigma_th, mean density)`` and the densest cell always counts, so
-  the grid is never empty, even for a field whose densities are all tiny. For the first
-  ``rule.warmup`` steps every cell counts as occupied.
+  marching step), i.e. ``density > sigma_th = -log(1 - threshold) / step_size``. While no
+  cell exceeds ``sigma_th`` every cell counts as occupied, so the grid is never empty, and a
+  field whose densities all start tiny trains as without skipping until it commits to matter
+  somewhere (instant-ngp's ``min(threshold, mean density)`` instead locks in whichever cells
+  happen to be above the mean: measured to stall such a run, ``tests/test_occupancy.py``).
+  For the first ``rule.warmup`` steps every cell counts as occupied.
 - ``occupied(grid, x)``: ``bool [...]`` for points ``x [..., 3]``; points outside the box are
   empty (the scene is the box).
 - ``from_scene(scene, resolution, threshold)``: the exact grid of an analytic scene, from
@@ -155,11 +157,12 @@ def occupied(grid: Grid, x: Array) -> Array:
 
 
 def mark(density: Array, rule: UpdateRule, step) -> Array:
-    """Occupancy from cell densities: ``density > min(sigma_th, mean)``, the densest cell
-    always, and every cell before ``rule.warmup`` steps."""
-    th = jnp.minimum(jnp.asarray(rule.density_threshold, density.dtype), jnp.mean(density))
-    occ = (density > th) | (density >= jnp.max(density))
-    return occ | (jnp.asarray(step) < rule.warmup)
+    """Occupancy from cell densities: ``density > sigma_th``; every cell while no cell
+    exceeds ``sigma_th`` (the field has not committed to matter anywhere yet: skipping would
+    skip out of ignorance), and every cell before ``rule.warmup`` steps."""
+    th = jnp.asarray(rule.density_threshold, density.dtype)
+    occ = density > th
+    return occ | ~jnp.any(occ) | (jnp.asarray(step) < rule.warmup)
 
 
 def _cell_points(grid: Grid, key, cells: Array) -> Array:

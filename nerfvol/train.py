@@ -527,8 +527,10 @@ class Setup:
         skipping): what evaluation renders through when it is not given the training grid."""
         if not self.renderer.skip:
             return None
+        r = self.renderer
+        cells = occupancy.init(r.box_min, r.box_max, self.cfg.sampling.grid_resolution)
         return occupancy.of_field(
-            jax.random.PRNGKey(0), self.field_fn, params, self.state.grid, rule=self.grid_rule
+            jax.random.PRNGKey(0), self.field_fn, params, cells, rule=self.grid_rule
         )
 
     def evaluate(self, params, views: int = 0, keep_images: bool = False, grid=None) -> dict:
