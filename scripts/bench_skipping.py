@@ -199,7 +199,8 @@ def write_markdown(result, path):
         f"{result['loadavg_before'][0]:.2f}, after {result['loadavg_after'][0]:.2f}. Baseline: "
         "the same job without skipping. FN cells: occupied in the scene's exact grid at the "
         "learned grid's density threshold, skipped by the learned grid; FN colour: RMSE those "
-        "cells cost the exact field.",
+        "cells cost the exact field. Periodic evaluations use 2 test views, the final PSNR all "
+        "of them.",
         "",
         "| scene | configuration | field evals/ray | evaluated share of candidates | steps/s "
         "| to 25 dB | to 30 dB | to 35 dB | PSNR @20 s | @60 s | @120 s | final PSNR "
