@@ -36,9 +36,10 @@ radiance and background in [0, 1], each colour channel changes by at most
     |C_skip - C| <= 1 - exp(-sigma_th * l) <= sigma_th * l,    l <= the ray's length in the box,
 
 and not at all (same candidates, same quadrature) when every skipped cell is truly empty
-(``threshold = 0`` on a piecewise-constant scene). The same argument bounds dropping the
-tail of a ray (a full per-ray sample budget): the error is at most the transmittance in front
-of the first dropped sample. A *learned* grid keeps this bound only for the densities it has
+(``threshold = 0`` on a piecewise-constant scene). A ray with more occupied candidates than
+its sample budget is not cut off: its occupied candidates are thinned evenly (each evaluated
+one stands for its neighbours), which is the quadrature error of the coarser spacing over the
+occupied length, not a loss of matter. A *learned* grid keeps this bound only for the densities it has
 seen: a cell whose density no jittered point caught (a false negative) is outside it, which is
 why the learned grid is compared with ``from_scene``'s exact grid (``false_negatives``).
 
