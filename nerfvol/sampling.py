@@ -278,3 +278,60 @@ def jitter_fenceposts(key, t: Array) -> Array:
     u = jax.random.uniform(key, lo.shape, dtype=t.dtype)
     inner = jnp.clip(lo + (hi - lo) * u, lo, hi)
     return jnp.concatenate([t[..., :1], inner, t[..., -1:]], axis=-1)
+
+
+# ----------------------------------------------------------------------------- empty-space skipping
+
+
+def thin_occupied(key, mask: Array, k: Array) -> tuple[Array, Array, Array]:
+    """Choose at most ``k`` representatives among the True candidates of each row of
+    ``mask [r, m]`` (``k [r]`` ints >= 1, or a scalar), evenly spread along the row.
+
+    A row with ``c <= k`` True entries keeps them all. A row with more keeps the ranks
+    ``floor((j + u) c / k)``, ``j < k`` (systematic sampling: ``u`` uniform per row with a
+    key, 1/2 without), and every True candidate is assigned to the nearest representative
+    by rank (ties: the earlier): each representative stands for a run of about ``c / k``
+    consecutive occupied candidates, so the occupied part of the ray is covered by ``k``
+    samples instead of being cut off.
+
+    Returns ``(slot [r, m], rep [r, m], kept [r])``: ``slot`` in ``[0, k)`` is the
+    representative each candidate uses (meaningful where ``mask``), ``rep`` marks the
+    representatives themselves (a subset of ``mask``), ``kept = min(c, k)`` of them.
+
+    >>> slot, rep, kept = thin_occupied(None, jnp.ones((1, 8), bool), 2)
+    >>> slot, rep, kept
+    (Array([[0, 0, 0, 0, 0, 1, 1, 1]], dtype=int32), Array([[False, False,  True, False, False, False,  True, False]], dtype=bool), Array([2], dtype=int32))
+    """
+    mask = jnp.asarray(mask, bool)
+    if mask.ndim != 2:
+        raise ValueError(f"thin_occupied: mask must be [r, m], got {mask.shape}")
+    r, m = mask.shape
+    k = jnp.broadcast_to(jnp.asarray(k, jnp.int32), (r,))
+    count = jnp.sum(mask, axis=-1, dtype=jnp.int32)
+    rank = jnp.cumsum(mask, axis=-1, dtype=jnp.int32) - 1  # rank of each True candidate
+    if key is None:
+        u = jnp.full((r, 1), 0.5, jnp.float32)
+    else:
+        u = jax.random.uniform(key, (r, 1), jnp.float32)
+    j = jnp.broadcast_to(jnp.arange(m, dtype=jnp.int32)[None, :], (r, m))
+    kk = jnp.maximum(k, 1)[:, None]
+    stride = jnp.maximum(count[:, None], kk).astype(jnp.float32) / kk.astype(jnp.float32)
+    rep_rank = jnp.floor((j.astype(jnp.float32) + u) * stride).astype(jnp.int32)
+    rep_rank = jnp.where(stride > 1.0, rep_rank, j)  # c <= k: every rank (exact integers)
+    use = (j < kk) & (rep_rank < count[:, None])
+    rows = jnp.broadcast_to(jnp.arange(r, dtype=jnp.int32)[:, None], (r, m))
+    is_rep_rank = (
+        jnp.zeros((r, m), bool).at[rows, jnp.where(use, rep_rank, m)].set(True, mode="drop")
+    )
+    kept = jnp.minimum(count, k)
+    q = jnp.clip(rank, 0, m - 1)
+    prev = jnp.take_along_axis(
+        jnp.maximum(jnp.cumsum(is_rep_rank, axis=-1, dtype=jnp.int32) - 1, 0), q, axis=-1
+    )
+    nxt = jnp.minimum(prev + 1, jnp.maximum(kept[:, None] - 1, 0))
+    r_prev = jnp.take_along_axis(rep_rank, prev, axis=-1)
+    r_next = jnp.take_along_axis(rep_rank, nxt, axis=-1)
+    # The nearest representative (ties: the one before); ranks before the first use the first.
+    slot = jnp.where((q > r_prev) & (r_next - q < q - r_prev), nxt, prev)
+    rep = mask & jnp.take_along_axis(is_rep_rank, q, axis=-1)
+    return slot, rep, kept
