@@ -350,21 +350,33 @@ def render_flat(
     chunk: int = 4096,
     grid: occupancy.Grid | None = None,
 ) -> RenderOutput:
-    """Deterministic render of many rays ``[N, 3]`` in fixed chunks (one compilation);
-    ``grid``: the occupancy grid of a skipping renderer."""
+    """Deterministic render of many rays ``[N, 3]`` in fixed chunks (one compilation per
+    device); ``grid``: the occupancy grid of a skipping renderer.
+
+    With several local devices (see ``nerfvol.devices``) the chunks go round-robin to all of
+    them (at most ``ceil(N / devices)`` rays each), so that every core renders; each ray's
+    result does not depend on the chunk it lands in. Returns numpy arrays."""
     n = origins.shape[0]
-    chunk = int(min(chunk, max(n, 1)))
+    devs = jax.local_devices()
+    chunk = int(min(chunk, max(-(-n // len(devs)), 1)))
     pad = (-n) % chunk
 
     def padded(a):
-        return jnp.concatenate([a, jnp.broadcast_to(a[:1], (pad, 3))]) if pad else a
+        a = np.asarray(a)
+        return np.concatenate([a, np.broadcast_to(a[:1], (pad, 3))]) if pad else a
 
-    o, d = padded(jnp.asarray(origins)), padded(jnp.asarray(directions))
-    outs = [
-        _render_chunk(field_fn, params, renderer, o[i : i + chunk], d[i : i + chunk], grid)
-        for i in range(0, n + pad, chunk)
-    ]
-    return jax.tree_util.tree_map(lambda *xs: jnp.concatenate(xs)[:n], *outs)
+    o, d = padded(origins), padded(directions)
+    n_chunks = (n + pad) // chunk
+    used = devs[: min(len(devs), n_chunks)]
+    on = [jax.device_put((params, grid), dev) for dev in used]
+    outs = []
+    for k, i in enumerate(range(0, n + pad, chunk)):
+        j = k % len(used)
+        oi, di = (jax.device_put(a[i : i + chunk], used[j]) for a in (o, d))
+        outs.append(_render_chunk(field_fn, on[j][0], renderer, oi, di, on[j][1]))
+    return jax.tree_util.tree_map(
+        lambda *xs: np.concatenate([np.asarray(x) for x in xs])[:n], *outs
+    )
 
 
 def render_image(
