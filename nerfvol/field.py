@@ -5,16 +5,26 @@ bounding box to [-1, 1]^3), ``d [..., 3]`` unit view directions. ``apply`` retur
 ``(sigma [...], rgb [..., 3])``: density in 1/world-length (``>= 0``) and linear radiance in
 [0, 1].
 
-Architecture: positional encoding -> ``depth`` dense layers of ``width`` (ReLU) -> a linear
+Architecture: an encoding of x -> a trunk of dense layers of ``width`` (ReLU) -> a linear
 density head and either
 
 - a colour head straight from the trunk (isotropic emission: no view input at all), or, when
   ``cfg.viewdirs`` is on, a bottleneck concatenated with the encoded direction and one more
   hidden layer of ``width // 2`` (NeRF's view-dependent branch).
 
-Everything the ``apply`` function needs is in the parameter pytree's shapes (the number of
-frequencies follows from the first layer's fan-in; the view branch exists iff its weights do),
-so ``apply`` takes no config and cannot disagree with ``init``.
+The encoding is ``cfg.encoding``:
+
+- ``"frequency"`` (default): positional encoding with ``num_freqs`` frequencies and a trunk of
+  ``depth`` layers (the NeRF MLP);
+- ``"hashgrid"``: the multiresolution grid of ``nerfvol.encoding`` (``grid_levels`` levels of
+  ``grid_features`` features from ``grid_min_res`` to ``grid_max_res`` cells per axis, hashed
+  levels of ``2^grid_log2_size`` rows) decoded by a tiny trunk of ``grid_depth`` layers.
+  Most of the scene lives in the tables; the decoder only maps features to density/colour.
+
+Everything the ``apply`` function needs is in the parameter pytree (the number of frequencies
+follows from the first layer's fan-in; a grid's level layout is the static part of its
+``GridTables`` node; the view branch exists iff its weights do), so ``apply`` takes no config
+and cannot disagree with ``init``.
 
 Density activation: ``numerics.density_activation`` (a shifted softplus: never flat, so no
 "dead density" collapse where ReLU outputs 0 everywhere and gradients vanish); the density
@@ -30,7 +40,13 @@ import dataclasses
 import jax
 import jax.numpy as jnp
 
-from nerfvol.encoding import encode, encoded_size
+from nerfvol.encoding import (
+    encode,
+    encoded_size,
+    grid_spec,
+    hashgrid_encode,
+    init_hashgrid,
+)
 from nerfvol.numerics import color_activation, density_activation
 
 
@@ -67,6 +83,28 @@ class FieldConfig:
     density_bias: float = spec(
         -1.0, range=(-20.0, 20.0), doc="initial density-head bias (softplus(-1) ~ 0.31)"
     )
+    encoding: str = spec(
+        "frequency",
+        choices=("frequency", "hashgrid"),
+        doc="position encoding: frequency (NeRF PE + depth-layer MLP) or hashgrid (tables + tiny MLP)",
+    )
+    grid_levels: int = spec(8, range=(1, 32), doc="hashgrid: resolution levels")
+    grid_features: int = spec(2, range=(1, 16), doc="hashgrid: features per level")
+    grid_min_res: int = spec(8, range=(1, 2**16), doc="hashgrid: cells per axis, coarsest level")
+    grid_max_res: int = spec(128, range=(1, 2**16), doc="hashgrid: cells per axis, finest level")
+    grid_log2_size: int = spec(
+        15, range=(4, 24), doc="hashgrid: log2 of a hashed level's rows (denser levels fit)"
+    )
+    grid_depth: int = spec(1, range=(1, 32), doc="hashgrid: hidden layers of the decoder MLP")
+    grid_init_scale: float = spec(
+        1e-4, range=(0.0, 1.0), doc="hashgrid: tables start uniform in +-this"
+    )
+    grid_lr_scale: float = spec(
+        1.0, range=(0.0, 1e4), doc="hashgrid: tables' learning rate = optim.lr * this"
+    )
+    grid_eps: float = spec(
+        1e-15, range=(0.0, 1.0), doc="hashgrid: Adam epsilon of the tables (sparse gradients)"
+    )
 
 
 def _dense_init(key, fan_in: int, fan_out: int, dtype) -> dict:
@@ -83,27 +121,45 @@ def init(key, cfg: FieldConfig, dtype=jnp.float32) -> dict:
             f"field.init: viewdirs must be True or False, got {cfg.viewdirs!r} "
             '("auto" is decided from the scene by nerfvol.train.resolve)'
         )
-    if cfg.width < 1 or cfg.depth < 1:
-        raise ValueError(f"field width and depth must be >= 1, got {cfg.width} x {cfg.depth}")
-    keys = jax.random.split(key, cfg.depth + 4)
+    if cfg.encoding not in ("frequency", "hashgrid"):
+        raise ValueError(
+            f"field.init: unknown encoding {cfg.encoding!r}; allowed: frequency, hashgrid"
+        )
+    grid = cfg.encoding == "hashgrid"
+    depth = cfg.grid_depth if grid else cfg.depth
+    if cfg.width < 1 or depth < 1:
+        raise ValueError(f"field width and depth must be >= 1, got {cfg.width} x {depth}")
+    keys = jax.random.split(key, depth + 5)
+    params = {}
+    if grid:
+        spec_ = grid_spec(
+            cfg.grid_levels,
+            cfg.grid_min_res,
+            cfg.grid_max_res,
+            cfg.grid_log2_size,
+            cfg.grid_features,
+        )
+        params["grid"] = init_hashgrid(keys[depth + 4], spec_, cfg.grid_init_scale, dtype)
+        fan_in = spec_.output_size
+    else:
+        fan_in = encoded_size(3, cfg.num_freqs)
     trunk = []
-    fan_in = encoded_size(3, cfg.num_freqs)
-    for i in range(cfg.depth):
+    for i in range(depth):
         trunk.append(_dense_init(keys[i], fan_in, cfg.width, dtype))
         fan_in = cfg.width
-    sigma = _dense_init(keys[cfg.depth], cfg.width, 1, dtype)
+    sigma = _dense_init(keys[depth], cfg.width, 1, dtype)
     sigma["w"] = sigma["w"] * 0.1
     sigma["b"] = jnp.full((1,), cfg.density_bias, dtype)
-    params = {"trunk": trunk, "sigma": sigma}
+    params.update(trunk=trunk, sigma=sigma)
     if cfg.viewdirs:
         half = max(1, cfg.width // 2)
-        params["bottleneck"] = _dense_init(keys[cfg.depth + 1], cfg.width, cfg.width, dtype)
+        params["bottleneck"] = _dense_init(keys[depth + 1], cfg.width, cfg.width, dtype)
         params["view"] = _dense_init(
-            keys[cfg.depth + 2], cfg.width + encoded_size(3, cfg.num_dir_freqs), half, dtype
+            keys[depth + 2], cfg.width + encoded_size(3, cfg.num_dir_freqs), half, dtype
         )
-        params["rgb"] = _dense_init(keys[cfg.depth + 3], half, 3, dtype)
+        params["rgb"] = _dense_init(keys[depth + 3], half, 3, dtype)
     else:
-        params["rgb"] = _dense_init(keys[cfg.depth + 3], cfg.width, 3, dtype)
+        params["rgb"] = _dense_init(keys[depth + 3], cfg.width, 3, dtype)
     return params
 
 
@@ -126,7 +182,10 @@ def apply(params: dict, x: jax.Array, d: jax.Array | None = None) -> tuple[jax.A
     if has_view and d.shape != x.shape:
         raise ValueError(f"field.apply: d must have the shape of x {x.shape}, got {d.shape}")
     trunk = params["trunk"]
-    h = encode(x, _freqs_from_fan_in(trunk[0]["w"].shape[0]))
+    if "grid" in params:
+        h = hashgrid_encode(params["grid"], x)
+    else:
+        h = encode(x, _freqs_from_fan_in(trunk[0]["w"].shape[0]))
     for layer in trunk:
         h = jax.nn.relu(_dense(layer, h))
     sigma = density_activation(_dense(params["sigma"], h)[..., 0], bias=0.0)  # shift: head bias
@@ -136,6 +195,11 @@ def apply(params: dict, x: jax.Array, d: jax.Array | None = None) -> tuple[jax.A
         h = jax.nn.relu(_dense(params["view"], jnp.concatenate([b, encode(d, n_dir)], axis=-1)))
     rgb = color_activation(_dense(params["rgb"], h))
     return sigma, rgb
+
+
+def is_grid_table(path) -> bool:
+    """Whether a leaf's key path (``jax.tree_util`` path) is a grid encoding's table."""
+    return any(getattr(k, "key", None) == "grid" for k in path)
 
 
 def num_params(params) -> int:

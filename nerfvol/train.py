@@ -119,21 +119,47 @@ def rays_from_views(camera, poses, images, renderer: Renderer | None = None) -> 
 # ----------------------------------------------------------------------------- optimisation
 
 
-def make_optimizer(cfg, steps: int) -> optax.GradientTransformation:
-    """Adam with linear warm-up then log-linear (exponential) decay to ``lr_final``."""
+def make_optimizer(
+    cfg, steps: int, field: FieldConfig | None = None
+) -> optax.GradientTransformation:
+    """Adam with linear warm-up then log-linear (exponential) decay to ``lr_final``.
+
+    With a grid field (``field.encoding == "hashgrid"``) the tables get their own Adam
+    (``optax.multi_transform``): learning rate ``lr * field.grid_lr_scale`` on the same
+    schedule and epsilon ``field.grid_eps``. A table row receives gradient only from the
+    points in the 8 cells around it, so its gradients are small and sparse and Adam's
+    ``sqrt(v)`` for it is tiny (~1e-6..1e-9 here); optax's default ``eps = 1e-8`` would then
+    dominate the denominator and shrink the table's steps by orders of magnitude, so tables
+    use ``eps ~ 1e-15`` (instant-ngp's choice). Global-norm clipping stays over everything.
+    """
     warm = min(cfg.warmup_steps, max(steps - 1, 0))
     decay_steps = max(steps - warm, 1)
-    schedule = optax.join_schedules(
-        [
-            optax.linear_schedule(cfg.lr * 1e-2, cfg.lr, max(warm, 1)),
-            optax.exponential_decay(
-                cfg.lr, decay_steps, max(cfg.lr_final, 1e-12) / cfg.lr if cfg.lr > 0 else 1.0
-            ),
-        ],
-        [warm],
-    )
+
+    def schedule_for(lr):
+        return optax.join_schedules(
+            [
+                optax.linear_schedule(lr * 1e-2, lr, max(warm, 1)),
+                optax.exponential_decay(
+                    lr, decay_steps, max(cfg.lr_final, 1e-12) / cfg.lr if cfg.lr > 0 else 1.0
+                ),
+            ],
+            [warm],
+        )
+
     parts = [optax.clip_by_global_norm(cfg.grad_clip)] if cfg.grad_clip > 0 else []
-    parts.append(optax.adam(schedule, b1=cfg.b1, b2=cfg.b2))
+    adam = optax.adam(schedule_for(cfg.lr), b1=cfg.b1, b2=cfg.b2)
+    if field is not None and field.encoding == "hashgrid":
+        tables = optax.adam(
+            schedule_for(cfg.lr * field.grid_lr_scale), b1=cfg.b1, b2=cfg.b2, eps=field.grid_eps
+        )
+
+        def labels(params):
+            return jax.tree_util.tree_map_with_path(
+                lambda path, _: "grid" if field_lib.is_grid_table(path) else "mlp", params
+            )
+
+        adam = optax.multi_transform({"grid": tables, "mlp": adam}, labels)
+    parts.append(adam)
     return optax.chain(*parts)
 
 

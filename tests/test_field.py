@@ -1,5 +1,7 @@
 """Field, encoding and renderer: shapes, the isotropic default, exact background for misses."""
 
+import dataclasses
+
 import jax
 import jax.numpy as jnp
 import numpy as np
@@ -105,3 +107,80 @@ def test_render_flat_chunking_matches_direct():
 def test_global_bounds_need_valid_range():
     with pytest.raises(ValueError, match="near"):
         _renderer(use_box_bounds=False, near=2.0, far=1.0)
+
+
+# ----------------------------------------------------------------------------- grid field
+
+GRID = dict(encoding="hashgrid", grid_levels=4, grid_min_res=4, grid_max_res=32, grid_log2_size=10)
+
+
+@pytest.mark.parametrize("viewdirs", [False, True])
+def test_hashgrid_field_shapes_ranges_and_view_branch(viewdirs):
+    cfg = field.FieldConfig(width=16, viewdirs=viewdirs, num_dir_freqs=2, **GRID)
+    params = field.init(jax.random.PRNGKey(0), cfg)
+    assert "grid" in params and len(params["trunk"]) == cfg.grid_depth == 1
+    assert ("view" in params) == viewdirs
+    assert params["trunk"][0]["w"].shape == (4 * cfg.grid_features, 16)
+    x = jax.random.uniform(jax.random.PRNGKey(1), (5, 7, 3), minval=-1, maxval=1)
+    d = x / jnp.linalg.norm(x, axis=-1, keepdims=True)
+    apply = jax.jit(field.apply)  # needs no config: the grid's layout is in the pytree
+    sigma, rgb = apply(params, x, d if viewdirs else None)
+    assert sigma.shape == (5, 7) and rgb.shape == (5, 7, 3)
+    assert bool(jnp.all(sigma >= 0)) and bool(jnp.all((rgb >= 0) & (rgb <= 1)))
+    if viewdirs:
+        assert not bool(jnp.allclose(rgb, apply(params, x, -d)[1]))
+
+
+def test_hashgrid_field_gradients_finite_at_faces_and_outside():
+    params = field.init(jax.random.PRNGKey(0), field.FieldConfig(width=16, **GRID))
+    x = jnp.array([[1.0, 1.0, 1.0], [-1.0, -1.0, -1.0], [1e6, -1e6, 3.0], [0.0, 0.0, 0.0]])
+
+    def loss(p):
+        s, c = field.apply(p, x)
+        return jnp.sum(s) + jnp.sum(c)
+
+    g = jax.jit(jax.grad(loss))(params)
+    assert all(bool(jnp.all(jnp.isfinite(v))) for v in jax.tree_util.tree_leaves(g))
+    assert float(jnp.abs(g["grid"].table).max()) > 0
+
+
+def test_grid_tables_get_their_own_adam_epsilon():
+    # A table row's gradient is small and sparse; with eps = 1e-8 Adam's step for a gradient of
+    # 1e-12 is ~1e-4 of the learning rate, with the tables' eps = 1e-15 it is the full rate.
+    from nerfvol.config import OptimConfig
+    from nerfvol.train import make_optimizer
+
+    fcfg = field.FieldConfig(width=8, **GRID)
+    params = field.init(jax.random.PRNGKey(0), fcfg)
+    grads = jax.tree_util.tree_map(lambda p: jnp.full_like(p, 1e-12), params)
+    ocfg = OptimConfig(lr=1e-2, warmup_steps=0, grad_clip=0.0)
+
+    def first_step(opt):
+        upd, _ = opt.update(grads, opt.init(params), params)
+        return float(jnp.abs(upd["grid"].table).max()), float(jnp.abs(upd["sigma"]["w"]).max())
+
+    table_sep, mlp_sep = first_step(make_optimizer(ocfg, 10, fcfg))
+    table_one, mlp_one = first_step(make_optimizer(ocfg, 10))
+    np.testing.assert_allclose(table_sep, 1e-2, rtol=1e-3)  # |m / sqrt(v)| = 1 at step 1
+    assert table_one < 1e-5 and mlp_sep == pytest.approx(mlp_one)
+    scaled = make_optimizer(ocfg, 10, dataclasses.replace(fcfg, grid_lr_scale=3.0))
+    assert first_step(scaled)[0] == pytest.approx(3e-2, rel=1e-3)
+
+
+def test_hashgrid_config_keys_and_checkpoint_round_trip(tmp_path):
+    from nerfvol import checkpoint
+    from nerfvol.config import Config as TrainingConfig
+    from nerfvol.config import ConfigError, apply_overrides
+
+    cfg = apply_overrides(TrainingConfig(), ["field.encoding=hashgrid", "field.grid_levels=4"])
+    assert cfg.field.encoding == "hashgrid" and cfg.field.grid_levels == 4
+    with pytest.raises(ConfigError, match="frequency"):
+        apply_overrides(TrainingConfig(), ["field.encoding=grid"])
+    with pytest.raises(ValueError, match="min_res"):
+        field.init(jax.random.PRNGKey(0), field.FieldConfig(**{**GRID, "grid_min_res": 64}))
+    params = field.init(jax.random.PRNGKey(0), field.FieldConfig(width=8, **GRID))
+    path = checkpoint.save(tmp_path / "c.npz", params, {})
+    template = field.init(jax.random.PRNGKey(1), field.FieldConfig(width=8, **GRID))
+    restored, _ = checkpoint.load(path, template)
+    np.testing.assert_array_equal(restored["grid"].table, params["grid"].table)
+    assert restored["grid"].spec == params["grid"].spec
