@@ -88,10 +88,10 @@ class FieldConfig:
         choices=("frequency", "hashgrid"),
         doc="position encoding: frequency (NeRF PE + depth-layer MLP) or hashgrid (tables + tiny MLP)",
     )
-    grid_levels: int = spec(8, range=(1, 32), doc="hashgrid: resolution levels")
+    grid_levels: int = spec(4, range=(1, 32), doc="hashgrid: resolution levels")
     grid_features: int = spec(2, range=(1, 16), doc="hashgrid: features per level")
     grid_min_res: int = spec(8, range=(1, 2**16), doc="hashgrid: cells per axis, coarsest level")
-    grid_max_res: int = spec(128, range=(1, 2**16), doc="hashgrid: cells per axis, finest level")
+    grid_max_res: int = spec(64, range=(1, 2**16), doc="hashgrid: cells per axis, finest level")
     grid_log2_size: int = spec(
         15, range=(4, 24), doc="hashgrid: log2 of a hashed level's rows (denser levels fit)"
     )
@@ -100,7 +100,7 @@ class FieldConfig:
         1e-4, range=(0.0, 1.0), doc="hashgrid: tables start uniform in +-this"
     )
     grid_lr_scale: float = spec(
-        1.0, range=(0.0, 1e4), doc="hashgrid: tables' learning rate = optim.lr * this"
+        10.0, range=(0.0, 1e4), doc="hashgrid: tables' learning rate = optim.lr * this"
     )
     grid_eps: float = spec(
         1e-15, range=(0.0, 1.0), doc="hashgrid: Adam epsilon of the tables (sparse gradients)"

@@ -16,6 +16,7 @@ from __future__ import annotations
 
 import dataclasses
 import time
+import warnings
 from collections.abc import Callable
 from typing import NamedTuple
 
@@ -159,8 +160,28 @@ def make_optimizer(
             )
 
         adam = optax.multi_transform({"grid": tables, "mlp": adam}, labels)
+    elif field is None:
+        adam = _warn_if_grid(adam)
     parts.append(adam)
     return optax.chain(*parts)
+
+
+def _warn_if_grid(opt: optax.GradientTransformation) -> optax.GradientTransformation:
+    """``opt``, warning at ``init`` if the parameters hold grid tables: without the field's
+    config ``make_optimizer`` cannot apply ``field.grid_lr_scale`` / ``field.grid_eps``."""
+
+    def init(params):
+        paths = jax.tree_util.tree_flatten_with_path(params)[0]
+        if any(field_lib.is_grid_table(path) for path, _ in paths):
+            warnings.warn(
+                "make_optimizer(cfg, steps) without field=: the grid tables are trained with "
+                "the MLP's Adam (field.grid_lr_scale and field.grid_eps are not applied); "
+                "pass make_optimizer(cfg.optim, steps, cfg.field)",
+                stacklevel=2,
+            )
+        return opt.init(params)
+
+    return optax.GradientTransformation(init, opt.update)
 
 
 def init_state(seed: int, field_cfg: FieldConfig, optimizer) -> TrainState:

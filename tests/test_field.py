@@ -150,7 +150,7 @@ def test_grid_tables_get_their_own_adam_epsilon():
     from nerfvol.config import OptimConfig
     from nerfvol.train import make_optimizer
 
-    fcfg = field.FieldConfig(width=8, **GRID)
+    fcfg = field.FieldConfig(width=8, grid_lr_scale=1.0, **GRID)
     params = field.init(jax.random.PRNGKey(0), fcfg)
     grads = jax.tree_util.tree_map(lambda p: jnp.full_like(p, 1e-12), params)
     ocfg = OptimConfig(lr=1e-2, warmup_steps=0, grad_clip=0.0)
@@ -160,7 +160,8 @@ def test_grid_tables_get_their_own_adam_epsilon():
         return float(jnp.abs(upd["grid"].table).max()), float(jnp.abs(upd["sigma"]["w"]).max())
 
     table_sep, mlp_sep = first_step(make_optimizer(ocfg, 10, fcfg))
-    table_one, mlp_one = first_step(make_optimizer(ocfg, 10))
+    with pytest.warns(UserWarning, match="grid_lr_scale"):  # the tables' settings need field=
+        table_one, mlp_one = first_step(make_optimizer(ocfg, 10))
     np.testing.assert_allclose(table_sep, 1e-2, rtol=1e-3)  # |m / sqrt(v)| = 1 at step 1
     assert table_one < 1e-5 and mlp_sep == pytest.approx(mlp_one)
     scaled = make_optimizer(ocfg, 10, dataclasses.replace(fcfg, grid_lr_scale=3.0))
