@@ -129,7 +129,7 @@ def init(key, cfg: FieldConfig, dtype=jnp.float32) -> dict:
     depth = cfg.grid_depth if grid else cfg.depth
     if cfg.width < 1 or depth < 1:
         raise ValueError(f"field width and depth must be >= 1, got {cfg.width} x {depth}")
-    keys = jax.random.split(key, depth + 5)
+    keys = jax.random.split(key, depth + 4)  # the PE field's keys, unchanged by the grid option
     params = {}
     if grid:
         spec_ = grid_spec(
@@ -139,7 +139,8 @@ def init(key, cfg: FieldConfig, dtype=jnp.float32) -> dict:
             cfg.grid_log2_size,
             cfg.grid_features,
         )
-        params["grid"] = init_hashgrid(keys[depth + 4], spec_, cfg.grid_init_scale, dtype)
+        k_grid = jax.random.fold_in(key, depth + 4)
+        params["grid"] = init_hashgrid(k_grid, spec_, cfg.grid_init_scale, dtype)
         fan_in = spec_.output_size
     else:
         fan_in = encoded_size(3, cfg.num_freqs)

@@ -165,7 +165,16 @@ def train_curve(name, budget, eval_every, splits, log):
         )
         return {"test_psnr": ev["test_psnr"]}
 
-    res = T.fit(state, step, data, steps, eval_every=eval_every, eval_fn=eval_fn, progress=False)
+    res = T.fit(
+        state,
+        step,
+        data,
+        steps,
+        eval_every=eval_every,
+        eval_fn=eval_fn,
+        progress=False,
+        max_seconds=budget,  # the load can change after the probe: the budget is the budget
+    )
     final = T.evaluate(
         res.state.params, renderer, test_split.camera, test_split.poses, truth, cfg.eval.chunk
     )
