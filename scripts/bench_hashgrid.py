@@ -9,8 +9,8 @@ Writes benchmarks/hashgrid.json, benchmarks/hashgrid.md and benchmarks/hashgrid_
 Profile: for each field setting, the warm jitted training step (batch_rays x samples points)
 and its parts measured on the same points: the field's forward, forward+backward, and for grid
 fields the encoding's forward and its gradient (the gather and the scatter-add into the table).
-Times are medians of repeated calls, and every setting's step is a ratio against the PE
-baseline's step measured in the same run.
+Times are minima over rounds that visit every setting in turn (a change of load hits them
+all alike); every setting's step is a ratio against the PE baseline's step in the same run.
 
 Training: each setting trains the default config (configs/default.toml) plus its overrides
 for a fixed time budget (the step count is set from the measured warm step rate so the
@@ -79,16 +79,6 @@ def _loadavg():
     return list(os.getloadavg())
 
 
-def _median_time(fn, *args, n=7):
-    jax.block_until_ready(fn(*args))
-    times = []
-    for _ in range(n):
-        t0 = time.perf_counter()
-        jax.block_until_ready(fn(*args))
-        times.append(time.perf_counter() - t0)
-    return float(np.median(times))
-
-
 def _setup(overrides, splits, steps):
     scene, train_split, _ = splits
     cfg = C.load(ROOT / "configs/default.toml", overrides)
@@ -110,35 +100,58 @@ def _step_time(step, state, data, n=7):
     return float(np.median(times)), state
 
 
-def profile(names, splits, log):
-    rows = {}
+def profile(names, splits, log, rounds=5):
+    """Per setting: its jitted step and parts, timed round-robin across the settings (so a
+    change of load hits them all alike); each figure is the minimum over ``rounds``."""
+    cases = {}
     for name in names:
         cfg, renderer, fcfg, data, opt = _setup(SETTINGS[name], splits, 100)
+        step = T.make_step(renderer, opt, cfg.train.batch_rays)
         state = T.init_state(0, fcfg, opt)
-        step_s, state = _step_time(T.make_step(renderer, opt, cfg.train.batch_rays), state, data)
+        state, m = step(state, data)  # compile; the step donates its input state
+        jax.block_until_ready(m)
         n_pts = cfg.train.batch_rays * renderer.samples_per_ray
         x = jax.random.uniform(jax.random.PRNGKey(0), (n_pts, 3), minval=-1, maxval=1)
-        p = state.params
-        fwd = jax.jit(lambda p, x: F.apply(p, x))
-        both = jax.jit(jax.grad(lambda p, x: sum(jnp.sum(o) for o in F.apply(p, x))))
-        row = {
-            "overrides": SETTINGS[name],
-            "num_params": F.num_params(p),
-            "points_per_step": n_pts,
-            "step_ms": 1e3 * step_s,
-            "field_fwd_ms": 1e3 * _median_time(fwd, p, x),
-            "field_fwd_bwd_ms": 1e3 * _median_time(both, p, x),
+        p = jax.tree_util.tree_map(jnp.copy, state.params)  # the step donates its state
+        parts = {
+            "field_fwd_ms": (jax.jit(lambda p, x: F.apply(p, x)), p),
+            "field_fwd_bwd_ms": (
+                jax.jit(jax.grad(lambda p, x: sum(jnp.sum(o) for o in F.apply(p, x)))),
+                p,
+            ),
         }
         if "grid" in p:
-            enc = jax.jit(hashgrid_encode)
-            enc_grad = jax.jit(jax.grad(lambda g, x: jnp.sum(hashgrid_encode(g, x) ** 2)))
-            row["encode_fwd_ms"] = 1e3 * _median_time(enc, p["grid"], x)
-            row["encode_grad_ms"] = 1e3 * _median_time(enc_grad, p["grid"], x)
+            parts["encode_fwd_ms"] = (jax.jit(hashgrid_encode), p["grid"])
+            parts["encode_grad_ms"] = (
+                jax.jit(jax.grad(lambda g, x: jnp.sum(hashgrid_encode(g, x) ** 2))),
+                p["grid"],
+            )
+        for fn, arg in parts.values():
+            jax.block_until_ready(fn(arg, x))
+        row = {"overrides": SETTINGS[name], "num_params": F.num_params(p), "points_per_step": n_pts}
+        if "grid" in p:
             row["grid_resolutions"] = list(p["grid"].spec.resolutions)
             row["grid_dense_levels"] = int(sum(p["grid"].spec.dense))
+        cases[name] = dict(row=row, step=step, state=[state], data=data, x=x, parts=parts)
+    times = {n: {} for n in names}
+    for _ in range(rounds):
+        for name, c in cases.items():
+            t0 = time.perf_counter()
+            st, m = c["step"](c["state"][0], c["data"])
+            jax.block_until_ready(m)
+            c["state"][0] = st
+            times[name].setdefault("step_ms", []).append(time.perf_counter() - t0)
+            for key, (fn, arg) in c["parts"].items():
+                t0 = time.perf_counter()
+                jax.block_until_ready(fn(arg, c["x"]))
+                times[name].setdefault(key, []).append(time.perf_counter() - t0)
+    rows = {}
+    for name, c in cases.items():
+        row = c["row"]
+        row.update({k: 1e3 * min(v) for k, v in times[name].items()})
         rows[name] = row
         log(f"{name:42s} " + " ".join(f"{k} {v:.1f}" for k, v in row.items() if k.endswith("_ms")))
-    base = rows[next(iter(rows))]["step_ms"]
+    base = rows[names[0]]["step_ms"]
     for r in rows.values():
         r["step_time_vs_baseline"] = r["step_ms"] / base
     return rows
@@ -216,7 +229,7 @@ def write_outputs(result, out_dir: Path):
     ]
     if result.get("profile"):
         lines += [
-            "## Where a training step's time goes (median ms, warm, jitted)",
+            "## Where a training step's time goes (ms, min over round-robin rounds, warm, jitted)",
             "",
             "| setting | params | step | vs baseline | field fwd | field fwd+bwd "
             "| encode fwd | encode grad |",
