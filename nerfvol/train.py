@@ -629,7 +629,7 @@ def setup(cfg: Config, scene, train_split, test_split=None, *, mesh: Mesh | None
         data = shard_training_rays(local, mesh)
     else:
         data = rays_from_views(train_split.camera, train_split.poses, train_split.color, renderer)
-    optimizer = make_optimizer(cfg.optim, cfg.train.steps)
+    optimizer = make_optimizer(cfg.optim, cfg.train.steps, field_cfg)
     state = init_state(cfg.train.seed, field_cfg, optimizer)
     rule = grid_rule(cfg, renderer)
     if rule is not None:  # a fresh grid: every cell occupied

@@ -243,6 +243,20 @@ def run(args):
                 m: fit([r["n"] for r in res], [r[m] for r in res])
                 for m in ("color_rmse", "color_max", "opacity_rmse", "depth_rmse")
             }
+    # Depth at n = 32 (midpoint rule, the main job's sample count): the exact in-interval
+    # termination point that composite uses now, against the interval midpoints it used before.
+    depth_cfg = Q.Config("constant", "midpoint")
+    for s in scenes:
+        fn = Q.make_renderer(fields[s.name], 32, depth_cfg)
+        o, d, near, far = rays[s.name]
+        out = fn(None, params[s.name], o, d, near, far, jnp.asarray(s.background, dtype))
+        t, w = np.asarray(out.t, np.float64), np.asarray(out.weights, np.float64)
+        midpoint_depth = np.sum(w * (0.5 * t[..., :-1] + 0.5 * t[..., 1:]), axis=-1)
+        gt = np.asarray(gts[s.name].depth, np.float64)
+        data[s.name]["depth_n32_midpoint_rule"] = {
+            "exact_in_interval_rmse": float(np.sqrt(np.mean((np.asarray(out.depth) - gt) ** 2))),
+            "interval_midpoint_rmse": float(np.sqrt(np.mean((midpoint_depth - gt) ** 2))),
+        }
     total = time.perf_counter() - t_start
     meta = {
         "dtype": str(jnp.dtype(dtype)),

@@ -28,6 +28,7 @@ import platform
 import subprocess
 import sys
 import time
+import tomllib
 from pathlib import Path
 
 ROOT = Path(__file__).resolve().parents[1]
@@ -48,19 +49,28 @@ from nerfvol.composite import composite
 from nerfvol.encoding import encode, encoded_size
 from nerfvol.experiment import load_data, time_to_psnr
 
-CONFIGS = {
-    "default (32 samples)": [],
-    "16 samples": ["sampling.num_samples=16"],
-    "64 samples": ["sampling.num_samples=64"],
-    "128 samples": ["sampling.num_samples=128"],
-    "hierarchical 16+16": ["sampling.num_samples=16", "sampling.num_fine=16"],
-    "linear rule": ["sampling.rule=linear"],
-    "view-direction branch": ["field.viewdirs=true"],
-    "global near/far": ["sampling.bounds=global"],
-    "width 32": ["field.width=32"],
-    "width 128": ["field.width=128"],
+
+def _preset(name: str) -> list[str]:
+    """A preset config file's [field] section as overrides of the default config."""
+    field = tomllib.loads((ROOT / "configs" / name).read_text())["field"]
+    return [f"field.{k}={json.dumps(v)}" for k, v in field.items()]
+
+
+GRID = _preset("hashgrid.toml")
+SKIP_16 = ["sampling.num_samples=16", "sampling.skip_candidates=128"]
+PE = ["field.encoding=frequency", "field.width=64", "field.depth=4"]
+CONFIGS = {  # overrides of configs/default.toml; the first row is the baseline
+    "PE, no skipping (previous default)": [*PE, "sampling.skip=none"],
+    "PE + skipping, 32 of 128": [*PE, "sampling.skip=grid"],
+    "PE + skipping, 16 of 128": [*PE, "sampling.skip=grid", *SKIP_16],
+    "linear rule (jittered fenceposts)": [*PE, "sampling.rule=linear", "sampling.skip=none"],
+    "view-direction branch": [*PE, "field.viewdirs=true", "sampling.skip=none"],
+    "global near/far": [*PE, "sampling.bounds=global", "sampling.skip=none"],
+    "hashgrid, no skipping": [*GRID, "sampling.skip=none"],
+    "hashgrid + skipping, 32 of 128": [*GRID, "sampling.skip=grid"],
+    "hashgrid + skipping, 16 of 128": [*GRID, "sampling.skip=grid", *SKIP_16],
 }
-QUICK = ["default (32 samples)", "16 samples", "view-direction branch"]
+QUICK = ["PE, no skipping (previous default)", "hashgrid + skipping, 32 of 128"]
 THRESHOLDS = (25.0, 30.0, 35.0)
 EVAL_SECONDS = 2.5  # periodic evaluation every this many seconds of training
 PSNR_AT = (30.0, 60.0, 120.0)
@@ -160,11 +170,15 @@ def matmul_ceiling(size=2048, dtype=jnp.float32) -> float:
 
 
 def throughput(splits, log):
-    """Training-step samples/s against a same-shape *baseline* (the field's dense layers alone,
-    jitted, forward + backward) and the machine's *ceiling* (its large-matmul FLOP rate)."""
+    """Training-step samples/s (PE field, one device) against a same-shape *baseline* (the
+    field's dense layers alone, jitted, forward + backward) and the machine's *ceiling* (its
+    large-matmul FLOP rate, XLA's threaded matmul on all cores)."""
     scene, train_split, _ = splits
-    cfg = C.load(ROOT / "configs/default.toml")
-    su = T.setup(_with(cfg, steps=1000), scene, train_split)
+    cfg = C.load(ROOT / "configs/default.toml", CONFIGS["PE, no skipping (previous default)"])
+    # One device, so that the step and its parts below are timed alike (the device table
+    # measures what several host devices add).
+    su = T.setup(_with(cfg, steps=1000), scene, train_split, mesh=T.data_mesh(jax.devices()[:1]))
+    params = jax.tree_util.tree_map(jnp.copy, su.state.params)  # the step donates its state
     rate, _ = _step_rate(su.step, su.state, su.data, 20)
     m = cfg.train.batch_rays * su.renderer.samples_per_ray
     step_sps = rate * m
@@ -192,7 +206,6 @@ def throughput(splits, log):
     # Breakdown: positional encoding, MLP (incl. encoding), composite, the full step.
     pts = jax.random.uniform(key, (m, 3), minval=-1, maxval=1)
     t_enc = _timed(jax.grad(lambda p: jnp.sum(encode(p, f.num_freqs))), pts)
-    params = su.state.params
     t_field = _timed(
         jax.grad(lambda p, x: sum(jnp.sum(o) for o in field_lib.apply(p, x))),
         params,
@@ -265,7 +278,11 @@ def _devices_child():
     cfg = C.load(ROOT / "configs/default.toml")
     scene, train_split, _ = load_data(cfg, progress=False)
     su = T.setup(_with(cfg, steps=1000), scene, train_split)
-    rate = max(_step_rate(su.step, su.state, su.data, 30)[0] for _ in range(3))
+    rates, state = [], su.state
+    for _ in range(3):  # best of 3 (the step donates its state: carry it on)
+        rate, state = _step_rate(su.step, state, su.data, 30)
+        rates.append(rate)
+    rate = max(rates)
     sps = rate * cfg.train.batch_rays * su.renderer.samples_per_ray
     rec = {
         "devices": len(jax.devices()),
@@ -372,7 +389,7 @@ def main():
     if args._devices:
         return _devices_child()
     wall0 = time.perf_counter()
-    budget = args.budget or (20.0 if args.quick else 120.0)
+    budget = args.budget or (20.0 if args.quick else 60.0)
     splits = load_data(C.load(ROOT / "configs/default.toml"))
     names = args.only or (QUICK if args.quick else list(CONFIGS))
     result = {

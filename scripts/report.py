@@ -253,12 +253,29 @@ def mesh() -> str:
     return "\n".join(_table(head, rows) + ["", note + " " + _src("mesh.json")])
 
 
+def depth() -> str:
+    q = _load("quadrature.json")
+    rows = []
+    for name, sc in q["scenes"].items():
+        d = sc["depth_n32_midpoint_rule"]
+        rows.append(
+            [name, f"{d['interval_midpoint_rmse']:.4f}", f"{d['exact_in_interval_rmse']:.4f}"]
+        )
+    head = [
+        "scene (true field, n = 32, midpoint rule)",
+        "depth RMSE, interval midpoints (before)",
+        "exact in-interval depth (now)",
+    ]
+    return "\n".join(_table(head, rows) + ["", _src("quadrature.json")])
+
+
 TABLES = {
     "main-job": main_job,
     "training": training,
     "devices": devices,
     "throughput": throughput,
     "quadrature-slopes": quadrature_slopes,
+    "depth": depth,
     "composite": composite_speed,
     "solver": solver_speed,
     "adaptive": adaptive,

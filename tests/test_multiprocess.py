@@ -91,6 +91,7 @@ def _free_port() -> int:
 def _start(cwd: Path, args: list[str]) -> subprocess.Popen:
     env = dict(os.environ, JAX_PLATFORMS="cpu", JAX_CPU_COLLECTIVES_IMPLEMENTATION="gloo")
     env.pop("XLA_FLAGS", None)  # one CPU device per process
+    env["NERFVOL_HOST_DEVICES"] = "1"
     # The single run fills a compilation cache that the pair reuses for what they share
     # (parameter init, ray generation, rendering): a shorter test, the same programs.
     env["JAX_COMPILATION_CACHE_DIR"] = str(cwd / "jax-cache")
