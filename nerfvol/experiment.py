@@ -44,7 +44,17 @@ from nerfvol import field as field_lib
 from nerfvol import train as T
 from nerfvol.rays import look_at
 from nerfvol.render import render_image
-from nerfvol.scenes.loader import load_scene
+from nerfvol.scenes.loader import SceneError, load_scene
+
+# What a user's input can raise (a config, a scene or data folder, a checkpoint, a path): the
+# scripts turn these into one line on stderr and exit status 2.
+INPUT_ERRORS = (
+    config_lib.ConfigError,
+    SceneError,
+    data_lib.DatasetError,
+    ckpt.CheckpointError,
+    OSError,  # a missing file, a folder that cannot be created, a full disk
+)
 
 
 def _to_u8(img):

@@ -54,11 +54,6 @@ VARIANTS = {
         "sampling.num_samples=16",
         "sampling.skip_candidates=128",
     ],
-    "grid, 32 of 128": [
-        "sampling.skip=grid",
-        "sampling.num_samples=32",
-        "sampling.skip_candidates=128",
-    ],
     "grid, 16 of 128, batch budget": [
         "sampling.skip=grid",
         "sampling.num_samples=16",

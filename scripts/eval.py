@@ -79,25 +79,14 @@ def main(argv=None) -> int:
     from nerfvol import devices  # before jax starts
 
     devices.configure()
-    from nerfvol import config as config_lib
-    from nerfvol.checkpoint import CheckpointError
-    from nerfvol.data import DatasetError
-    from nerfvol.experiment import load_run
-    from nerfvol.scenes.loader import SceneError
+    from nerfvol.experiment import INPUT_ERRORS, load_run
 
     run_dir = Path(args.run_dir)
     images_dir = None if args.no_images else Path(args.images_dir or run_dir / "eval")
     try:
         loaded = load_run(run_dir, args.step)
         result = evaluate_run(loaded, args.views, images_dir)
-    except (
-        ValueError,
-        FileNotFoundError,
-        CheckpointError,
-        config_lib.ConfigError,
-        SceneError,
-        DatasetError,
-    ) as e:
+    except (ValueError, *INPUT_ERRORS) as e:
         print(f"error: {e}", file=sys.stderr)
         return 2
     (run_dir / "eval.json").write_text(json.dumps(result, indent=2))

@@ -105,21 +105,11 @@ def main(argv=None) -> int:
     from nerfvol import devices  # before jax starts
 
     devices.configure()
-    from nerfvol import config as config_lib
-    from nerfvol.checkpoint import CheckpointError
-    from nerfvol.data import DatasetError
-    from nerfvol.scenes.loader import SceneError
+    from nerfvol.experiment import INPUT_ERRORS
 
     try:
         info = export(args)
-    except (
-        ValueError,
-        FileNotFoundError,
-        CheckpointError,
-        config_lib.ConfigError,
-        SceneError,
-        DatasetError,
-    ) as e:
+    except (ValueError, *INPUT_ERRORS) as e:
         print(f"error: {e}", file=sys.stderr)
         return 2
     print(

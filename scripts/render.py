@@ -122,11 +122,7 @@ def main(argv=None) -> int:
     from nerfvol import devices  # before jax starts
 
     devices.configure()
-    from nerfvol import config as config_lib
-    from nerfvol.checkpoint import CheckpointError
-    from nerfvol.data import DatasetError
-    from nerfvol.experiment import load_run
-    from nerfvol.scenes.loader import SceneError
+    from nerfvol.experiment import INPUT_ERRORS, load_run
     from nerfvol.video import VideoError, check_writable, write_frames
 
     out = args.out or str(Path(args.run_dir) / f"{args.path}_render.gif")
@@ -137,15 +133,7 @@ def main(argv=None) -> int:
         loaded = load_run(args.run_dir, args.step)
         frames = render_path(loaded, args, progress=not args.no_progress)
         path = write_frames(out, frames, args.fps)
-    except (
-        ValueError,
-        VideoError,
-        FileNotFoundError,
-        CheckpointError,
-        config_lib.ConfigError,
-        SceneError,
-        DatasetError,
-    ) as e:
+    except (ValueError, VideoError, *INPUT_ERRORS) as e:
         print(f"error: {e}", file=sys.stderr)
         return 2
     print(

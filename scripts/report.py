@@ -269,6 +269,89 @@ def depth() -> str:
     return "\n".join(_table(head, rows) + ["", _src("quadrature.json")])
 
 
+def skipping() -> str:
+    k = _load("skipping.json")
+    rows = []
+    for scene, runs in k["scenes"].items():
+        for name, r in runs.items():
+            tt, at, g = r["time_to_psnr"], r["psnr_at_s"], r.get("grid")
+            rows.append(
+                [
+                    scene,
+                    name,
+                    r["field_evals_per_ray"],
+                    f"{r['steps_per_s']:.1f}",
+                    _s(tt.get("25")),
+                    _s(tt.get("30")),
+                    _s(tt.get("35")),
+                    _s(at.get("60"), "{:.2f}"),
+                    f"{r['final_psnr']:.2f}",
+                    "—" if not g else f"{g['false_negative_cells']} ({g['fn_colour_rmse']:.1e})",
+                ]
+            )
+    head = [
+        "scene",
+        "run",
+        "field evals/ray",
+        "steps/s",
+        "to 25 dB",
+        "to 30 dB",
+        "to 35 dB",
+        "PSNR at 60 s",
+        f"PSNR after {k['budget_s']:.0f} s",
+        "false-negative cells (their colour RMSE)",
+    ]
+    return "\n".join(_table(head, rows) + ["", _src("skipping.json")])
+
+
+def hashgrid_profile() -> str:
+    h = _load("hashgrid.json")
+    rows = [
+        [
+            name,
+            r["num_params"],
+            f"{r['step_ms']:.0f}",
+            f"{r['step_time_vs_baseline']:.2f}",
+            f"{r['field_fwd_bwd_ms']:.0f}",
+            _s(r.get("encode_grad_ms"), "{:.0f}"),
+        ]
+        for name, r in h["profile"].items()
+    ]
+    head = [
+        "field",
+        "parameters",
+        "step ms",
+        "x baseline step",
+        "field fwd+bwd ms",
+        "encoding grad ms",
+    ]
+    return "\n".join(_table(head, rows) + ["", _src("hashgrid.json")])
+
+
+def quadrature_picks() -> str:
+    """Per scene and colour-RMSE target: the measured configuration of least time per ray
+    that meets it (classic 1e10 excluded: biased by construction)."""
+    q = _load("quadrature.json")
+    eps_list = (1e-2, 1e-3)
+    rows = []
+    for name, sc in q["scenes"].items():
+        row = [name]
+        for eps in eps_list:
+            best = None
+            for cname, c in sc["configs"].items():
+                if c["classic_1e10"]:
+                    continue
+                for r in c["results"]:
+                    if r["color_rmse"] <= eps and (
+                        best is None or r["time_per_ray_s"] < best[1]["time_per_ray_s"]
+                    ):
+                        best = (cname, r)
+            row.append("not reached" if best is None else f"{best[0]}, n = {best[1]['n']}")
+        rows.append(row)
+    head = ["scene", "colour RMSE <= 1e-2", "colour RMSE <= 1e-3"]
+    return "\n".join(_table(head, rows) + ["", _src("quadrature.json")])
+
+
 TABLES = {
     "main-job": main_job,
     "training": training,
@@ -276,6 +359,9 @@ TABLES = {
     "throughput": throughput,
     "quadrature-slopes": quadrature_slopes,
     "depth": depth,
+    "quadrature-picks": quadrature_picks,
+    "skipping": skipping,
+    "hashgrid-profile": hashgrid_profile,
     "composite": composite_speed,
     "solver": solver_speed,
     "adaptive": adaptive,

@@ -82,10 +82,7 @@ def main(argv=None) -> int:
         jax.distributed.initialize(args.coordinator, int(args.num_processes), int(args.process_id))
 
     from nerfvol import config as config_lib
-    from nerfvol.checkpoint import CheckpointError
-    from nerfvol.data import DatasetError
-    from nerfvol.experiment import run
-    from nerfvol.scenes.loader import SceneError
+    from nerfvol.experiment import INPUT_ERRORS, run
     from nerfvol.train import TrainingError
 
     try:
@@ -108,13 +105,7 @@ def main(argv=None) -> int:
                     cfg, train=dataclasses.replace(cfg.train, name=name or Path(args.config).stem)
                 )
             run(cfg, run_dir=args.out, progress=not args.no_progress)
-    except (
-        config_lib.ConfigError,
-        SceneError,
-        DatasetError,
-        CheckpointError,
-        OSError,  # e.g. --out names a file, or the run folder cannot be created
-    ) as e:
+    except INPUT_ERRORS as e:
         print(f"error: {e}", file=sys.stderr)
         return 2
     except TrainingError as e:
