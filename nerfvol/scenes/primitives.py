@@ -36,6 +36,10 @@ import jax.numpy as jnp
 import numpy as np
 from jax.scipy.special import erfc, erfcx
 
+# The exact solver's default absolute error target per ray for its numerical parts (blob
+# colour and depth); one definition, used by ``solve`` and ``Scene.ground_truth_kind``.
+SOLVER_TOL = 1e-11
+
 Array = jax.Array
 Vec3 = tuple[float, float, float]
 

@@ -128,7 +128,7 @@ class Scene:
         cols = {tuple(p.color) for p in self.primitives if p.sigma > 0}
         return len(cols) <= 1
 
-    def ground_truth_kind(self, tol: float = 1e-11) -> GroundTruthKind:
+    def ground_truth_kind(self, tol: float = P.SOLVER_TOL) -> GroundTruthKind:
         if not self.has_blobs:
             return GroundTruthKind("exact", "exact", 0.0)
         color = "exact" if self.single_color else "numerical"

@@ -613,7 +613,7 @@ def solve(
     near=None,
     far=None,
     *,
-    tol: float = 1e-11,
+    tol: float = P.SOLVER_TOL,
 ) -> GroundTruth:
     """Ground truth for rays ``origins, directions [..., 3]`` (unit directions) over
     ``[near, far] [...]`` (default: the scene's bounds box, ``scene.ray_bounds``).
