@@ -412,6 +412,9 @@ def derived_choices(su: T.Setup) -> dict:
         "near": r.near,
         "far": r.far,
         "background": r.background,
+        "skip": bool(r.skip_candidates),
+        "skip_candidates": r.skip_candidates,
+        "field_evaluations_per_ray": r.samples_per_ray,
     }
 
 
