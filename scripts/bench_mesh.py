@@ -37,6 +37,10 @@ from pathlib import Path
 sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
 ROOT = Path(__file__).resolve().parents[1]
 
+from nerfvol import devices  # before jax starts: the training runs use every core
+
+devices.configure()
+
 
 def train_run(scene_file: Path, quick: bool, run_dir: Path) -> Path:
     from nerfvol import config as C

@@ -33,6 +33,10 @@ from pathlib import Path
 ROOT = Path(__file__).resolve().parents[1]
 sys.path.insert(0, str(ROOT))
 
+from nerfvol import devices  # before jax starts: the training runs use every core
+
+devices.configure()
+
 import jax
 import jax.numpy as jnp
 import numpy as np
