@@ -101,8 +101,8 @@ class SamplingConfig:
     skip: str = spec(
         "auto",
         choices=("auto", "grid", "none"),
-        doc="empty-space skipping with a learned occupancy grid; auto = grid where it is "
-        "measured to pay (box bounds, constant rule, single pass)",
+        doc="empty-space skipping with a learned occupancy grid (box bounds, constant rule, "
+        "single pass); auto = off: measured not to pay on the default scene",
     )
     skip_candidates: int = spec(
         0,

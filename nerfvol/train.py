@@ -68,10 +68,12 @@ def resolve(cfg: Config, scene) -> tuple[Renderer, FieldConfig]:
       ``"global"`` uses one near/far for every ray: each of ``sampling.near`` and
       ``sampling.far`` that is set (> 0) is used as given, the other is derived from the
       camera rig's distance to the box (radius -/+ half the box diagonal).
-    - ``sampling.skip = "auto"``: empty-space skipping with a learned occupancy grid wherever
-      it applies (box bounds, rule "constant", no fine pass), measured to reach a PSNR sooner
-      on every benchmarked scene (``benchmarks/skipping.md``); ``"grid"`` insists (an error
-      says why where it cannot), ``"none"`` marches ``num_samples`` uniform samples.
+    - ``sampling.skip = "auto"``: no empty-space skipping. Measured on the default scene
+      (``benchmarks/training.json``, ``benchmarks/skipping.json``): at equal training time a
+      learned grid reached 30 dB no sooner and ended lower than uniform sampling, for the PE
+      and the grid field alike, so it stays opt-in. ``"grid"`` turns it on where it applies
+      (box bounds, rule "constant", no fine pass; an error says why elsewhere), ``"none"``
+      marches ``num_samples`` uniform samples.
     """
     s, f = cfg.sampling, cfg.field
     viewdirs = (not scene.requirements.isotropic) if f.viewdirs == "auto" else bool(f.viewdirs)
@@ -100,7 +102,7 @@ def resolve(cfg: Config, scene) -> tuple[Renderer, FieldConfig]:
             'sampling.skip = "grid" needs box bounds, rule = "constant" and num_fine = 0; got '
             f"bounds = {s.bounds!r}, rule = {s.rule!r}, num_fine = {s.num_fine}"
         )
-    skip = s.skip == "grid" or (s.skip == "auto" and can_skip)
+    skip = s.skip == "grid"  # "auto": off, by measurement (see the docstring)
     candidates = (s.skip_candidates or 4 * s.num_samples) if skip else 0
     if skip and candidates < s.num_samples:
         raise ConfigError(

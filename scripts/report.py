@@ -104,8 +104,8 @@ def training() -> str:
         "to 25 dB",
         "to 30 dB",
         "to 35 dB",
-        "PSNR at 60 s",
-        f"PSNR after {t['budget_s']:.0f} s",
+        "PSNR at 60 s (2 views)",
+        f"final PSNR after {t['budget_s']:.0f} s (8 views)",
     ]
     note = (
         f"{t['cores']} cores, {t['host_devices']['host_devices']} host devices; "
@@ -125,7 +125,7 @@ def devices() -> str:
         ]
         for k, v in t["devices"].items()
     ]
-    head = ["how it ran (default config)", "devices", "steps/s", "vs pinned to one core"]
+    head = ["how it ran (PE 4x64, 32 samples)", "devices", "steps/s", "vs pinned to one core"]
     return "\n".join(_table(head, rows) + ["", f"{t['cores']} cores. " + _src("training.json")])
 
 
@@ -297,8 +297,8 @@ def skipping() -> str:
         "to 25 dB",
         "to 30 dB",
         "to 35 dB",
-        "PSNR at 60 s",
-        f"PSNR after {k['budget_s']:.0f} s",
+        "PSNR at 60 s (2 views)",
+        f"final PSNR after {k['budget_s']:.0f} s (all views)",
         "false-negative cells (their colour RMSE)",
     ]
     return "\n".join(_table(head, rows) + ["", _src("skipping.json")])

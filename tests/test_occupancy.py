@@ -440,6 +440,7 @@ TINY = C.apply_overrides(
         "field.depth=2",
         "field.num_freqs=3",
         "sampling.num_samples=8",
+        "sampling.skip=grid",
         "sampling.skip_candidates=32",
         "sampling.grid_resolution=16",
         "sampling.grid_update_every=4",
@@ -464,7 +465,8 @@ def _split(scene, which="train"):
 
 
 def test_skip_config_resolves_and_refuses_what_it_cannot_do():
-    r, _ = T.resolve(C.Config(), TRAIN_SCENE)  # auto: skipping where it applies
+    assert not T.resolve(C.Config(), TRAIN_SCENE)[0].skip  # auto: off, by measurement
+    r, _ = T.resolve(C.apply_overrides(C.Config(), ["sampling.skip=grid"]), TRAIN_SCENE)
     assert r.skip and r.skip_candidates == 4 * r.num_samples
     assert not T.resolve(C.apply_overrides(C.Config(), ["sampling.skip=none"]), TRAIN_SCENE)[0].skip
     assert not T.resolve(C.apply_overrides(C.Config(), ["sampling.rule=linear"]), TRAIN_SCENE)[
