@@ -57,7 +57,7 @@ def _grid(levels, max_res, features=2, log2=15, lr_scale=10.0, eps=1e-15):
 
 BASELINE = "PE MLP 4x64 (baseline)"
 SETTINGS = {  # every grid key explicit, so a table row does not change with the defaults
-    BASELINE: [],
+    BASELINE: ["field.encoding=frequency", "field.width=64", "field.depth=4"],
     "grid L4 F2 T2^15 8..64 lr x10 (preset)": _grid(4, 64),
     "grid L4 F2 T2^15 8..64 lr x10 eps 1e-8": _grid(4, 64, eps=1e-8),
     "grid L4 F2 T2^15 8..64 lr x3": _grid(4, 64, lr_scale=3.0),
@@ -80,7 +80,8 @@ def _setup(overrides, splits, steps):
     scene, train_split, _ = splits
     cfg = C.load(ROOT / "configs/default.toml", [*overrides, "sampling.skip=none"])
     cfg = dataclasses.replace(cfg, train=dataclasses.replace(cfg.train, steps=steps))
-    return T.setup(cfg, scene, train_split)
+    # One device, so that the step and its parts are timed alike.
+    return T.setup(cfg, scene, train_split, mesh=T.data_mesh(jax.devices()[:1]))
 
 
 def _step_time(step, state, data, n=7):

@@ -73,7 +73,7 @@ def main_job() -> str:
         "steps",
         "training time",
         "time to 30 dB",
-        "wall time",
+        "wall time (dataset render included)",
         "host devices",
     ]
     return "\n".join(_table(head, rows) + ["", _src("main_job.json")])
@@ -104,12 +104,14 @@ def training() -> str:
         "to 25 dB",
         "to 30 dB",
         "to 35 dB",
-        "PSNR at 60 s (2 views)",
-        f"final PSNR after {t['budget_s']:.0f} s (8 views)",
+        "PSNR at 60 s",
+        f"final PSNR after {t['budget_s']:.0f} s",
     ]
     note = (
         f"{t['cores']} cores, {t['host_devices']['host_devices']} host devices; "
-        f"{t['budget_s']:.0f} s budget per configuration."
+        f"{t['budget_s']:.0f} s budget per configuration. Periodic evaluations (every few "
+        "seconds of training) use 2 test views, the final one all 8; time to a PSNR is the "
+        "first evaluation at or above it."
     )
     return "\n".join(_table(head, rows) + ["", note + " " + _src("training.json")])
 
@@ -297,8 +299,8 @@ def skipping() -> str:
         "to 25 dB",
         "to 30 dB",
         "to 35 dB",
-        "PSNR at 60 s (2 views)",
-        f"final PSNR after {k['budget_s']:.0f} s (all views)",
+        "PSNR at 60 s",
+        f"final PSNR after {k['budget_s']:.0f} s",
         "false-negative cells (their colour RMSE)",
     ]
     return "\n".join(_table(head, rows) + ["", _src("skipping.json")])
