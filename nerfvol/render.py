@@ -341,6 +341,18 @@ def _render_chunk(field_fn, params, renderer, origins, directions, grid=None):
     return out._replace(weights=None, t=None)
 
 
+def _local_copy(tree, device):
+    """``tree`` on ``device``; a replicated array that spans several processes (multi-host
+    training) is taken from this process's own copy."""
+
+    def one(a):
+        if isinstance(a, jax.Array) and not a.is_fully_addressable:
+            a = a.addressable_data(0)
+        return jax.device_put(a, device)
+
+    return jax.tree_util.tree_map(one, tree)
+
+
 def render_flat(
     field_fn: Field,
     params,
@@ -368,7 +380,7 @@ def render_flat(
     o, d = padded(origins), padded(directions)
     n_chunks = (n + pad) // chunk
     used = devs[: min(len(devs), n_chunks)]
-    on = [jax.device_put((params, grid), dev) for dev in used]
+    on = [_local_copy((params, grid), dev) for dev in used]
     outs = []
     for k, i in enumerate(range(0, n + pad, chunk)):
         j = k % len(used)
