@@ -303,7 +303,11 @@ def skipping() -> str:
         f"final PSNR after {k['budget_s']:.0f} s",
         "false-negative cells (their colour RMSE)",
     ]
-    return "\n".join(_table(head, rows) + ["", _src("skipping.json")])
+    note = (
+        f"{k['budget_s']:.0f} s of training per run, the shipped field. Periodic evaluations "
+        "use 2 test views, the final one all of them."
+    )
+    return "\n".join(_table(head, rows) + ["", note + " " + _src("skipping.json")])
 
 
 def hashgrid_profile() -> str:
