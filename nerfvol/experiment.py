@@ -161,6 +161,25 @@ def write_orbit_gif(run_dir: Path, su: T.Setup, scene, params):
     iio.imwrite(run_dir / "orbit.gif", np.stack(imgs), duration=80, loop=0)
 
 
+def step_rate(step, state, data, n: int = 10, warmup: int = 1):
+    """Warm steps per second of a jitted ``step(state, data)`` (``warmup`` calls first, one
+    of them compiles) and the state after them (the step donates its input state)."""
+    for _ in range(warmup):
+        state, m = step(state, data)
+    jax.block_until_ready(m)
+    t0 = time.perf_counter()
+    for _ in range(n):
+        state, m = step(state, data)
+    jax.block_until_ready(m)
+    return n / (time.perf_counter() - t0), state
+
+
+def psnr_at(curve, seconds):
+    """PSNR of the last ``(train_seconds, psnr)`` point at or before ``seconds`` (None: none)."""
+    hit = [p for t, p in curve if t <= seconds]
+    return hit[-1] if hit else None
+
+
 def time_to_psnr(evals: list, thresholds=(25.0, 30.0, 35.0)) -> dict:
     """First training time at which the periodic evaluation reached each PSNR (None: never)."""
     out = {}

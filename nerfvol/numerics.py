@@ -177,6 +177,22 @@ _DEPTH_SWITCH = 0.25
 _SKEW_SWITCH = 1.0
 
 
+def _series_or_closed_form(tau, alpha, switch, kind, closed):
+    """``kind``'s Taylor series below ``switch``, ``closed(tau, alpha)`` above, each branch on
+    a guarded argument (series: 0 above the switch; closed form: 1 below it, and tau clipped
+    to ``finfo.max`` so that an overflowed ``sigma * delta = inf`` stays finite): finite
+    value and gradient for every tau in ``[0, inf]``. ``alpha = -expm1(-tau)`` if None."""
+    tau = jnp.asarray(tau, _float_dtype(tau))
+    if alpha is None:
+        alpha = -jnp.expm1(-tau)
+    small = tau < switch
+    ts = jnp.where(small, tau, 0)
+    tl = jnp.where(small, 1, jnp.minimum(tau, float(jnp.finfo(tau.dtype).max)))
+    return jnp.where(
+        small, _horner_times_tau(_series_coeffs(kind, tau.dtype), ts), closed(tl, alpha)
+    )
+
+
 def depth_factor(tau: jax.Array, alpha: jax.Array | None = None) -> jax.Array:
     """``h(tau) = (1 - e^-tau (1 + tau)) / tau`` for ``tau >= 0`` (``h(0) = 0``, ``-> 1/tau``).
 
@@ -194,14 +210,9 @@ def depth_factor(tau: jax.Array, alpha: jax.Array | None = None) -> jax.Array:
     ``sigma * delta = inf`` gives 0, not NaN.  Value and gradient are finite for every tau
     in ``[0, inf]``; both branches are evaluated on guarded arguments.
     """
-    tau = jnp.asarray(tau, _float_dtype(tau))
-    if alpha is None:
-        alpha = -jnp.expm1(-tau)
-    small = tau < _DEPTH_SWITCH
-    ts = jnp.where(small, tau, 0)
-    tl = jnp.where(small, 1, jnp.minimum(tau, float(jnp.finfo(tau.dtype).max)))
-    direct = (alpha - tl * (1 - alpha)) / tl
-    return jnp.where(small, _horner_times_tau(_series_coeffs("depth", tau.dtype), ts), direct)
+    return _series_or_closed_form(
+        tau, alpha, _DEPTH_SWITCH, "depth", lambda t, a: (a - t * (1 - a)) / t
+    )
 
 
 def depth_skew_factor(tau: jax.Array, alpha: jax.Array | None = None) -> jax.Array:
@@ -219,15 +230,12 @@ def depth_skew_factor(tau: jax.Array, alpha: jax.Array | None = None) -> jax.Arr
     terms in float32, 18 in float64), ``((1 - 2/tau) + (1 + 2/tau)(1 - alpha)) / tau``
     above (at most ~20x cancellation at the switch), tau clipped to ``finfo.max`` there.
     """
-    tau = jnp.asarray(tau, _float_dtype(tau))
-    if alpha is None:
-        alpha = -jnp.expm1(-tau)
-    small = tau < _SKEW_SWITCH
-    ts = jnp.where(small, tau, 0)
-    tl = jnp.where(small, 1, jnp.minimum(tau, float(jnp.finfo(tau.dtype).max)))
-    inv = 1 / tl
-    direct = ((1 - 2 * inv) + (1 + 2 * inv) * (1 - alpha)) * inv
-    return jnp.where(small, _horner_times_tau(_series_coeffs("skew", tau.dtype), ts), direct)
+
+    def closed(t, a):
+        inv = 1 / t
+        return ((1 - 2 * inv) + (1 + 2 * inv) * (1 - a)) * inv
+
+    return _series_or_closed_form(tau, alpha, _SKEW_SWITCH, "skew", closed)
 
 
 def safe_exp(x: jax.Array) -> jax.Array:

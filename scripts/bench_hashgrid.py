@@ -16,7 +16,6 @@ training configurations by ``scripts/bench_training.py``.
 from __future__ import annotations
 
 import argparse
-import dataclasses
 import json
 import os
 import platform
@@ -33,7 +32,6 @@ devices.configure()
 
 import jax
 import jax.numpy as jnp
-import numpy as np
 
 from nerfvol import config as C
 from nerfvol import field as F
@@ -78,22 +76,11 @@ def _loadavg():
 
 def _setup(overrides, splits, steps):
     scene, train_split, _ = splits
-    cfg = C.load(ROOT / "configs/default.toml", [*overrides, "sampling.skip=none"])
-    cfg = dataclasses.replace(cfg, train=dataclasses.replace(cfg.train, steps=steps))
+    cfg = C.load(
+        ROOT / "configs/default.toml", [*overrides, "sampling.skip=none", f"train.steps={steps}"]
+    )
     # One device, so that the step and its parts are timed alike.
     return T.setup(cfg, scene, train_split, mesh=T.data_mesh(jax.devices()[:1]))
-
-
-def _step_time(step, state, data, n=7):
-    state, m = step(state, data)  # compile
-    jax.block_until_ready(m)
-    times = []
-    for _ in range(n):
-        t0 = time.perf_counter()
-        state, m = step(state, data)
-        jax.block_until_ready(m)
-        times.append(time.perf_counter() - t0)
-    return float(np.median(times)), state
 
 
 def profile(names, splits, log, rounds=5):

@@ -27,7 +27,6 @@ import json
 import os
 import platform
 import sys
-import time
 from pathlib import Path
 
 ROOT = Path(__file__).resolve().parents[1]
@@ -44,7 +43,7 @@ import numpy as np
 from nerfvol import config as C
 from nerfvol import occupancy as O
 from nerfvol import train as T
-from nerfvol.experiment import load_data, time_to_psnr
+from nerfvol.experiment import load_data, psnr_at, step_rate, time_to_psnr
 from nerfvol.rays import camera_rays
 from nerfvol.render import render_rays
 from nerfvol.scenes import exact_field
@@ -73,25 +72,7 @@ PSNR_AT = (20.0, 60.0, 120.0)
 
 
 def _with(cfg, **train):
-    return dataclasses.replace(cfg, train=dataclasses.replace(cfg.train, **train))
-
-
-def _step_rate(su, n=15):
-    state, m = su.step(su.state, su.data)  # compile
-    jax.block_until_ready(m)
-    for _ in range(3):
-        state, m = su.step(state, su.data)
-    jax.block_until_ready(m)
-    t0 = time.perf_counter()
-    for _ in range(n):
-        state, m = su.step(state, su.data)
-    jax.block_until_ready(m)
-    return n / (time.perf_counter() - t0)
-
-
-def psnr_at(curve, seconds):
-    hit = [p for t, p in curve if t <= seconds]
-    return hit[-1] if hit else None
+    return C.apply_overrides(cfg, [f"train.{k}={v}" for k, v in train.items()])
 
 
 def grid_report(su, state, scene, test_split) -> dict:
@@ -144,7 +125,7 @@ def run_one(name, overrides, scene_file, budget, data, log) -> dict:
         ROOT / "configs/default.toml", [f"scene.file={json.dumps(scene_file)}", *overrides]
     )
     probe = T.setup(_with(cfg, steps=1000), scene, train_split)
-    rate = _step_rate(probe)
+    rate, _ = step_rate(probe.step, probe.state, probe.data, 15, warmup=4)
     steps = max(int(rate * budget), 50)
     su = T.setup(_with(cfg, steps=steps), scene, train_split, test_split)
     k = cfg.eval.periodic_views

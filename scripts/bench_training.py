@@ -21,7 +21,6 @@ the devices share the cores, so this measures correctness and overhead, not spee
 from __future__ import annotations
 
 import argparse
-import dataclasses
 import json
 import os
 import platform
@@ -47,7 +46,7 @@ from nerfvol import field as field_lib
 from nerfvol import train as T
 from nerfvol.composite import composite
 from nerfvol.encoding import encode, encoded_size
-from nerfvol.experiment import load_data, time_to_psnr
+from nerfvol.experiment import load_data, psnr_at, step_rate, time_to_psnr
 
 
 def _preset(name: str) -> list[str]:
@@ -76,28 +75,8 @@ EVAL_SECONDS = 2.5  # periodic evaluation every this many seconds of training
 PSNR_AT = (30.0, 60.0, 120.0)
 
 
-def _block(tree):
-    return jax.tree_util.tree_map(lambda x: x.block_until_ready(), tree)
-
-
-def _step_rate(step, state, data, n=10):
-    state, m = step(state, data)  # compile
-    _block(m)
-    t0 = time.perf_counter()
-    for _ in range(n):
-        state, m = step(state, data)
-    _block(m)
-    return n / (time.perf_counter() - t0), state
-
-
 def _with(cfg, **train):
-    return dataclasses.replace(cfg, train=dataclasses.replace(cfg.train, **train))
-
-
-def psnr_at(curve, seconds):
-    """PSNR of the last evaluation at or before ``seconds`` of training (None: none yet)."""
-    hit = [p for t, p in curve if t <= seconds]
-    return hit[-1] if hit else None
+    return C.apply_overrides(cfg, [f"train.{k}={v}" for k, v in train.items()])
 
 
 def train_curve(name, overrides, budget, splits, log):
@@ -107,7 +86,7 @@ def train_curve(name, overrides, budget, splits, log):
     cfg = C.load(ROOT / "configs/default.toml", overrides)
     # Measure the warm step rate once, then fit the schedule into the budget.
     probe = T.setup(_with(cfg, steps=100), scene, train_split)
-    rate, _ = _step_rate(probe.step, probe.state, probe.data)
+    rate, _ = step_rate(probe.step, probe.state, probe.data)
     steps = max(int(rate * budget), 20)
     su = T.setup(_with(cfg, steps=steps), scene, train_split, test_split)
     k = cfg.eval.periodic_views
@@ -153,11 +132,11 @@ def _mlp_flops_per_sample(cfg) -> float:
 
 def _timed(fn, *args, n=10):
     fn = jax.jit(fn)
-    _block(fn(*args))
+    jax.block_until_ready(fn(*args))
     t0 = time.perf_counter()
     for _ in range(n):
         out = fn(*args)
-    _block(out)
+    jax.block_until_ready(out)
     return (time.perf_counter() - t0) / n
 
 
@@ -179,7 +158,7 @@ def throughput(splits, log):
     # measures what several host devices add).
     su = T.setup(_with(cfg, steps=1000), scene, train_split, mesh=T.data_mesh(jax.devices()[:1]))
     params = jax.tree_util.tree_map(jnp.copy, su.state.params)  # the step donates its state
-    rate, _ = _step_rate(su.step, su.state, su.data, 20)
+    rate, _ = step_rate(su.step, su.state, su.data, 20)
     m = cfg.train.batch_rays * su.renderer.samples_per_ray
     step_sps = rate * m
     flops = _mlp_flops_per_sample(cfg)
@@ -280,7 +259,7 @@ def _devices_child():
     su = T.setup(_with(cfg, steps=1000), scene, train_split)
     rates, state = [], su.state
     for _ in range(3):  # best of 3 (the step donates its state: carry it on)
-        rate, state = _step_rate(su.step, state, su.data, 30)
+        rate, state = step_rate(su.step, state, su.data, 30)
         rates.append(rate)
     rate = max(rates)
     sps = rate * cfg.train.batch_rays * su.renderer.samples_per_ray
