@@ -44,8 +44,10 @@ from nerfvol.numerics import (
     cumsum,
     depth_factor,
     depth_skew_factor,
+    fold_reduce,
     is_concrete,
     max_optical_depth,
+    weighted_sum,
 )
 
 __all__ = ["RULES", "DEPTH_WHEN_EMPTY", "Composited", "check_sorted", "composite"]
@@ -154,28 +156,69 @@ def _normalized_depth(depth_medium, opacity, t_far):
     return jnp.where(ok, (depth_medium * scale) / jnp.where(ok, opacity * scale, 1), t_far)
 
 
+def _replace_nonfinite(t):
+    """Each non-finite fencepost -> its ray's largest finite one (``-inf``: smallest; NaN
+    counts as ``+inf``).  A ray without finite fenceposts gets ``-+finfo.max``: reversed, so
+    all its intervals are empty."""
+    fmax = float(jnp.finfo(t.dtype).max)
+    finite = jnp.isfinite(t)
+    hi = fold_reduce(jnp.where(finite, t, -fmax), jnp.maximum)[..., None]
+    lo = fold_reduce(jnp.where(finite, t, fmax), jnp.minimum)[..., None]
+    return jnp.where(finite, t, jnp.where(t == -jnp.inf, lo, hi))
+
+
 def _prefix_method(n: int) -> str:
     """The cumulative-sum method for n samples: blocked matmul up to 256, tree above."""
     return "blocked" if n <= 256 else "xla"
 
 
+@jax.custom_jvp
 def _transmittance_sums(tau, alpha, color, q):
     """Transmittance-weighted sums along the ray.
 
     With ``T_i = exp(-sum_{j<i} tau_j)`` (i = 0..n) and ``w_i = T_i alpha_i`` returns
-    ``(sum_i w_i color_i [..., C], sum_i T_i q_i [...], w [..., n], T_0..T_{n-1} [..., n],
-    T_n [...])``.
+    ``(sum_i w_i color_i [..., C], sum_i T_i q_i [...], sum_i w_i [...], w [..., n],
+    T_0..T_{n-1} [..., n], T_n [...])``.
+
+    The sums over samples are folds (:func:`nerfvol.numerics.weighted_sum`,
+    :func:`~nerfvol.numerics.fold_reduce`): pairwise, and one vectorised loop each on the CPU.
+    A fold's transpose, though, is a chain of pads, so the derivative is given in closed form
+    (:func:`_transmittance_sums_jvp`) with plain reductions, whose transposes (the reverse
+    pass) are broadcasts.
     """
     method = _prefix_method(tau.shape[-1])
     trans = jnp.exp(-cumsum(tau, axis=-1, method=method, exclusive=True))
-    t_final = jnp.exp(-jnp.sum(tau, axis=-1))
+    t_final = jnp.exp(-fold_reduce(tau))
     weights = trans * alpha
-    # A contraction (dot_general), not sum(w[..., None] * c, -2): XLA on the CPU reduces over
-    # a non-minor axis with a minor axis of C = 3 at a small fraction of memory bandwidth,
-    # and the contraction's transpose (the backward pass) is again one contraction.
-    rgb = jnp.einsum("...n,...nc->...c", weights, color, precision=jax.lax.Precision.HIGHEST)
-    depth = jnp.sum(trans * q, axis=-1)
-    return rgb, depth, weights, trans, t_final
+    rgb = weighted_sum(weights, color)
+    depth = fold_reduce(trans * q)
+    return rgb, depth, fold_reduce(weights), weights, trans, t_final
+
+
+@_transmittance_sums.defjvp
+def _transmittance_sums_jvp(primals, tangents):
+    """Forward derivative of :func:`_transmittance_sums`, written so that reverse mode (its
+    transpose) is cheap on the CPU.
+
+    ``dT_i = -T_i sum_{j<i} dtau_j`` (one exclusive prefix sum; transposed: one suffix sum),
+    ``dw_i = dT_i alpha_i + T_i dalpha_i``, ``d rgb = sum_i dw_i c_i + w_i dc_i``, ``dD =
+    sum_i dT_i q_i + T_i dq_i``, ``dT_n = -T_n sum_i dtau_i``.  The colour term is written
+    per channel (``sum_i dw_i c_i[k]``), so its transpose ``sum_k g_k c_i[k]`` is a fused
+    multiply-add over strided channels instead of a reduction over a minor axis of 3.
+    """
+    tau, alpha, color, q = primals
+    d_tau, d_alpha, d_color, d_q = tangents
+    out = _transmittance_sums(tau, alpha, color, q)
+    _, _, _, weights, trans, t_final = out
+    method = _prefix_method(tau.shape[-1])
+    d_trans = -trans * cumsum(d_tau, axis=-1, method=method, exclusive=True)
+    d_weights = d_trans * alpha + trans * d_alpha
+    d_rgb = jnp.stack(
+        [jnp.sum(d_weights * color[..., k], -1) for k in range(color.shape[-1])], -1
+    ) + jnp.sum(weights[..., None] * d_color, -2)
+    d_depth = jnp.sum(d_trans * q + trans * d_q, -1)
+    d_t_final = -t_final * jnp.sum(d_tau, -1)
+    return out, (d_rgb, d_depth, jnp.sum(d_weights, -1), d_weights, d_trans, d_t_final)
 
 
 def composite(
@@ -331,13 +374,11 @@ Array(0.7213475, dtype=float32))
     # the ray's largest finite fencepost (-inf by its smallest; NaN counts as +inf): an
     # infinite far plane acts as a far plane at the last finite fencepost, the intervals
     # reaching it are empty, and every value and gradient stays finite (see the docstring).
-    fmax = float(jnp.finfo(dtype).max)
-    # (A ray without finite fenceposts gets -+finfo.max: reversed, so all its intervals are
-    # empty.)
-    finite = jnp.isfinite(t)
-    hi = jnp.max(jnp.where(finite, t, -fmax), -1, keepdims=True)
-    lo = jnp.min(jnp.where(finite, t, fmax), -1, keepdims=True)
-    t = jnp.where(finite, t, jnp.where(t == -jnp.inf, lo, hi))
+    # The replacement runs only when some fencepost is not finite (a cond, not a select:
+    # the common all-finite batch pays one reduction, not five passes over t).
+    # (t * 0 is 0 for every finite t and NaN for inf or NaN: a sum that cannot overflow.)
+    all_finite = jnp.sum(fold_reduce(t * 0)) == 0
+    t = jax.lax.cond(all_finite, lambda t: t, _replace_nonfinite, t)
     # Interval lengths; a negative delta (unsorted t, or float32 rounding) counts as 0.  The
     # `where` (not `maximum`) keeps the full derivative of the sorted side at delta = 0.
     delta = t[..., 1:] - t[..., :-1]
@@ -375,7 +416,7 @@ Array(0.7213475, dtype=float32))
     offset = delta * moment
     q = t_left * alpha + offset
 
-    rgb_medium, depth_medium, weights, trans, t_final = _transmittance_sums(
+    rgb_medium, depth_medium, opacity, weights, trans, t_final = _transmittance_sums(
         tau, alpha, c_interval, q
     )
     fence_trans = jnp.concatenate([trans, t_final[..., None]], axis=-1)
@@ -387,11 +428,10 @@ Array(0.7213475, dtype=float32))
         depth = depth_medium + t_final * t_far
         last = jnp.concatenate([jnp.zeros(batch + (n - 1,), dtype), t_final[..., None]], -1)
         weights = weights + last
-        opacity = jnp.sum(weights, axis=-1)
+        opacity = opacity + t_final
         transmittance = jnp.zeros_like(t_final)
     else:
         rgb = rgb_medium + t_final[..., None] * background
-        opacity = jnp.sum(weights, axis=-1)
         transmittance = t_final
         if depth_when_empty == "far":
             depth = depth_medium + t_final * t_far

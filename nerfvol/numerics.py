@@ -26,10 +26,12 @@ __all__ = [
     "depth_skew_factor",
     "density_activation",
     "exclusive_cumsum",
+    "fold_reduce",
     "max_optical_depth",
     "safe_div",
     "safe_exp",
     "safe_normalize",
+    "weighted_sum",
 ]
 
 
@@ -119,18 +121,61 @@ def _blocked_cumsum_last(x: jax.Array, reverse: bool, exclusive: bool) -> jax.Ar
         x = jnp.pad(x, widths)
     xb = x.reshape(batch + (n_blocks, b))
     ones = np.triu(np.ones((b, b), x.dtype), k=1 if exclusive else 0)  # [j, i]: j <= i (<)
-    tri = jnp.asarray(ones.T if reverse else ones)
+    tri = ones.T if reverse else ones
+    if n_blocks > 1:  # one more column of ones: the block totals come out of the same matmul
+        tri = np.concatenate([tri, np.ones((b, 1), x.dtype)], axis=1)
     within = jax.lax.dot_general(
-        xb, tri, (((xb.ndim - 1,), (0,)), ((), ())), precision=jax.lax.Precision.HIGHEST
+        xb, jnp.asarray(tri), (((xb.ndim - 1,), (0,)), ((), ())), precision=jax.lax.Precision.HIGHEST
     )
     if n_blocks > 1:
-        totals = jnp.sum(xb, axis=-1)
+        totals = within[..., b]
         carry = cumsum(totals, axis=-1, method="xla", reverse=reverse, exclusive=True)
-        within = within + carry[..., None]
+        within = within[..., :b] + carry[..., None]
     out = within.reshape(batch + (n_blocks * b,))
     if pad:
         out = out[..., pad:] if reverse else out[..., :n]
     return out
+
+
+def _fold(p: jax.Array, groups: int, op) -> jax.Array:
+    """Reduce ``p [..., groups * C]`` over its ``groups`` contiguous groups of C with ``op``,
+    by folding in halves (``op(p[:h], p[h:])`` on contiguous slices; an odd length carries its
+    last group to the next level): returns ``[..., C]``."""
+    c = p.shape[-1] // groups
+    m = groups
+    while m > 1:
+        h = m // 2
+        folded = op(p[..., : h * c], p[..., h * c : 2 * h * c])
+        p = jnp.concatenate([folded, p[..., 2 * h * c :]], axis=-1) if m % 2 else folded
+        m = h + m % 2
+    return p
+
+
+def fold_reduce(x: jax.Array, op=jnp.add) -> jax.Array:
+    """Reduce the last axis of ``x`` with the associative ``op`` (``jnp.add``, ``jnp.maximum``,
+    ``jnp.minimum``) by pairwise folding; ``[..., n] -> [...]``.
+
+    Exists for speed on XLA's CPU backend, where a reduction whose input is an elementwise
+    expression is lowered to a library reduction over a materialised copy (~3 ms per 2^22
+    float32 elements for ``max``); folding contiguous halves stays one vectorised loop
+    fusion with its producer.  For sums this is pairwise summation: rounding error
+    ~log2(n) eps, not n eps.
+    """
+    return _fold(x, x.shape[-1], op)[..., 0]
+
+
+def weighted_sum(w: jax.Array, values: jax.Array) -> jax.Array:
+    """``sum_i w[..., i] values[..., i, :]`` (``w [..., n]``, ``values [..., n, C]`` -> ``[..., C]``).
+
+    Exists for speed and accuracy on XLA's CPU backend.  Reducing ``w[..., None] * values``
+    over the sample axis (a non-minor axis with a minor axis of C = 3) runs at a small
+    fraction of memory bandwidth, and a contraction (``einsum``, a batched matrix-vector
+    product) pays a per-ray call (~3x slower than this at n = 64).  Here the products are
+    laid out flat, ``[..., n C]`` (a free reshape), and folded in halves (see
+    :func:`fold_reduce`): pairwise summation, rounding error ~log2(n) eps.
+    """
+    n, c = values.shape[-2], values.shape[-1]
+    return _fold((w[..., None] * values).reshape(values.shape[:-2] + (n * c,)), n, jnp.add)
 
 
 def _shift(inclusive: jax.Array, reverse: bool) -> jax.Array:
