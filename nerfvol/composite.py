@@ -172,13 +172,25 @@ def _prefix_method(n: int) -> str:
     return "blocked" if n <= 256 else "xla"
 
 
+def _sample_weights(weights, mix):
+    """Weights per colour sample: ``w`` itself (colour per interval, ``mix`` None), or, with
+    colour per fencepost and interval i's colour ``mix_i c_i + (1 - mix_i) c_{i+1}``,
+    ``u_j = w_j mix_j + w_{j-1} (1 - mix_{j-1})`` (``[..., n + 1]``), so that
+    ``sum_i w_i c_interval_i = sum_j u_j c_j`` without forming ``c_interval``."""
+    if mix is None:
+        return weights
+    pad = [(0, 0)] * (weights.ndim - 1)
+    return jnp.pad(weights * mix, pad + [(0, 1)]) + jnp.pad(weights * (1 - mix), pad + [(1, 0)])
+
+
 @jax.custom_jvp
-def _transmittance_sums(tau, alpha, color, q):
+def _transmittance_sums(tau, alpha, color, q, mix):
     """Transmittance-weighted sums along the ray.
 
     With ``T_i = exp(-sum_{j<i} tau_j)`` (i = 0..n) and ``w_i = T_i alpha_i`` returns
-    ``(sum_i w_i color_i [..., C], sum_i T_i q_i [...], sum_i w_i [...], w [..., n],
-    T_0..T_{n-1} [..., n], T_n [...])``.
+    ``(sum_i w_i c_i [..., C], sum_i T_i q_i [...], sum_i w_i [...], w [..., n],
+    T_0..T_{n-1} [..., n], T_n [...])``, where ``c_i`` is ``color[..., i, :]`` (``mix``
+    None) or the mix of the fencepost colours of interval i (see :func:`_sample_weights`).
 
     The sums over samples are folds (:func:`nerfvol.numerics.weighted_sum`,
     :func:`~nerfvol.numerics.fold_reduce`): pairwise, and one vectorised loop each on the CPU.
@@ -190,7 +202,7 @@ def _transmittance_sums(tau, alpha, color, q):
     trans = jnp.exp(-cumsum(tau, axis=-1, method=method, exclusive=True))
     t_final = jnp.exp(-fold_reduce(tau))
     weights = trans * alpha
-    rgb = weighted_sum(weights, color)
+    rgb = weighted_sum(_sample_weights(weights, mix), color)
     depth = fold_reduce(trans * q)
     return rgb, depth, fold_reduce(weights), weights, trans, t_final
 
@@ -201,21 +213,30 @@ def _transmittance_sums_jvp(primals, tangents):
     transpose) is cheap on the CPU.
 
     ``dT_i = -T_i sum_{j<i} dtau_j`` (one exclusive prefix sum; transposed: one suffix sum),
-    ``dw_i = dT_i alpha_i + T_i dalpha_i``, ``d rgb = sum_i dw_i c_i + w_i dc_i``, ``dD =
-    sum_i dT_i q_i + T_i dq_i``, ``dT_n = -T_n sum_i dtau_i``.  The colour term is written
-    per channel (``sum_i dw_i c_i[k]``), so its transpose ``sum_k g_k c_i[k]`` is a fused
-    multiply-add over strided channels instead of a reduction over a minor axis of 3.
+    ``dw_i = dT_i alpha_i + T_i dalpha_i``, ``d rgb = sum_j du_j c_j + u_j dc_j`` (u the
+    per-sample weights), ``dD = sum_i dT_i q_i + T_i dq_i``, ``dT_n = -T_n sum_i dtau_i``.
+    The colour term is written per channel (``sum_j du_j c_j[k]``), so its transpose
+    ``sum_k g_k c_j[k]`` is a fused multiply-add over strided channels instead of a reduction
+    over a minor axis of 3.
     """
-    tau, alpha, color, q = primals
-    d_tau, d_alpha, d_color, d_q = tangents
-    out = _transmittance_sums(tau, alpha, color, q)
+    tau, alpha, color, q, mix = primals
+    d_tau, d_alpha, d_color, d_q, d_mix = tangents
+    out = _transmittance_sums(tau, alpha, color, q, mix)
     _, _, _, weights, trans, t_final = out
     method = _prefix_method(tau.shape[-1])
     d_trans = -trans * cumsum(d_tau, axis=-1, method=method, exclusive=True)
     d_weights = d_trans * alpha + trans * d_alpha
+    u = _sample_weights(weights, mix)
+    if mix is None:
+        d_u = d_weights
+    else:  # the product rule on both terms of u
+        pad = [(0, 0)] * (weights.ndim - 1)
+        d_u = jnp.pad(d_weights * mix + weights * d_mix, pad + [(0, 1)]) + jnp.pad(
+            d_weights * (1 - mix) - weights * d_mix, pad + [(1, 0)]
+        )
     d_rgb = jnp.stack(
-        [jnp.sum(d_weights * color[..., k], -1) for k in range(color.shape[-1])], -1
-    ) + jnp.sum(weights[..., None] * d_color, -2)
+        [jnp.sum(d_u * color[..., k], -1) for k in range(color.shape[-1])], -1
+    ) + jnp.sum(u[..., None] * d_color, -2)
     d_depth = jnp.sum(d_trans * q + trans * d_q, -1)
     d_t_final = -t_final * jnp.sum(d_tau, -1)
     return out, (d_rgb, d_depth, jnp.sum(d_weights, -1), d_weights, d_trans, d_t_final)
@@ -386,7 +407,7 @@ Array(0.7213475, dtype=float32))
     t_left = t[..., :-1]
     if rule == "constant":
         tau_raw = sigma * delta
-        c_interval = color
+        mix = None
     else:
         # Average first so that sigma_i + sigma_{i+1} cannot overflow.
         mean_sigma = 0.5 * sigma[..., :-1] + 0.5 * sigma[..., 1:]
@@ -401,7 +422,7 @@ Array(0.7213475, dtype=float32))
         scale = jax.lax.stop_gradient(1 / jnp.where(ok, mean_sigma, 1))
         left = 0.5 * sigma[..., :-1] * scale
         a = jnp.where(ok, left / jnp.where(ok, mean_sigma * scale, 1), 0.5)
-        c_interval = a[..., None] * color[..., :-1, :] + (1 - a)[..., None] * color[..., 1:, :]
+        mix = a  # interval colour a c_i + (1 - a) c_{i+1}, folded into the weights
     # Saturate where exp(-tau) is exactly 0 already: same values, no inf downstream.
     tau = jnp.minimum(tau_raw, max_optical_depth(dtype))
     alpha = -jnp.expm1(-tau)
@@ -417,7 +438,7 @@ Array(0.7213475, dtype=float32))
     q = t_left * alpha + offset
 
     rgb_medium, depth_medium, opacity, weights, trans, t_final = _transmittance_sums(
-        tau, alpha, c_interval, q
+        tau, alpha, color, q, mix
     )
     fence_trans = jnp.concatenate([trans, t_final[..., None]], axis=-1)
     t_far = t[..., -1]

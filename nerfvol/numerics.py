@@ -125,7 +125,10 @@ def _blocked_cumsum_last(x: jax.Array, reverse: bool, exclusive: bool) -> jax.Ar
     if n_blocks > 1:  # one more column of ones: the block totals come out of the same matmul
         tri = np.concatenate([tri, np.ones((b, 1), x.dtype)], axis=1)
     within = jax.lax.dot_general(
-        xb, jnp.asarray(tri), (((xb.ndim - 1,), (0,)), ((), ())), precision=jax.lax.Precision.HIGHEST
+        xb,
+        jnp.asarray(tri),
+        (((xb.ndim - 1,), (0,)), ((), ())),
+        precision=jax.lax.Precision.HIGHEST,
     )
     if n_blocks > 1:
         totals = within[..., b]

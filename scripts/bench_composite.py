@@ -41,7 +41,7 @@ ROOT = Path(__file__).resolve().parents[1]
 sys.path.insert(0, str(ROOT))
 
 from nerfvol.composite import composite  # noqa: E402
-from nerfvol.numerics import cumsum, depth_factor  # noqa: E402
+from nerfvol.numerics import cumsum, depth_factor, fold_reduce, weighted_sum  # noqa: E402
 
 
 def classic_nerf(t, sigma, color):
@@ -67,11 +67,17 @@ def ours(t, sigma, color):
 
 
 def ours_linear(t, sigma, color):
-    """Rule "linear" on per-fencepost inputs (sigma, colour with the last sample repeated)."""
-    sigma = jnp.concatenate([sigma, sigma[..., -1:]], -1)
-    color = jnp.concatenate([color, color[..., -1:, :]], -2)
+    """Rule "linear" on per-fencepost inputs (``sigma [..., n + 1]``, ``color [..., n + 1, C]``,
+    built before timing by :func:`fencepost_inputs`)."""
     out = composite(t, sigma, color, rule="linear", depth_when_empty="zero", validate=False)
     return out.color, out.depth, out.opacity
+
+
+def fencepost_inputs(t, sigma, color):
+    """Per-fencepost inputs for rule "linear": the last sample repeated at the far fencepost."""
+    sigma = jnp.concatenate([sigma, sigma[..., -1:]], -1)
+    color = jnp.concatenate([color, color[..., -1:, :]], -2)
+    return t, sigma, color
 
 
 def ceiling_memory_read(t, sigma, color):
@@ -84,7 +90,7 @@ def _irreducible(method):
         del t, color
         trans = jnp.exp(-cumsum(sigma, axis=-1, method=method, exclusive=True))
         alpha = -jnp.expm1(-sigma)
-        return (jnp.sum(trans * alpha, -1),)
+        return (fold_reduce(trans * alpha),)
 
     fn.__name__ = f"irreducible_{method}"
     return fn
@@ -100,15 +106,15 @@ def stage_intervals(t, sigma, color):
     tau = sigma * delta
     alpha = -jnp.expm1(-jnp.minimum(tau, 104.0))
     q = t[..., :-1] * alpha + delta * depth_factor(tau, alpha)
-    return (jnp.sum(q + alpha, -1),)
+    return (fold_reduce(q + alpha),)
 
 
 def stage_prefix_xla(t, sigma, color):
-    return (jnp.sum(jnp.exp(-cumsum(sigma, method="xla", exclusive=True)), -1),)
+    return (fold_reduce(jnp.exp(-cumsum(sigma, method="xla", exclusive=True))),)
 
 
 def stage_prefix_blocked(t, sigma, color):
-    return (jnp.sum(jnp.exp(-cumsum(sigma, method="blocked", exclusive=True)), -1),)
+    return (fold_reduce(jnp.exp(-cumsum(sigma, method="blocked", exclusive=True))),)
 
 
 def stage_color_sum_axis(t, sigma, color):
@@ -117,9 +123,14 @@ def stage_color_sum_axis(t, sigma, color):
 
 
 def stage_color_sum_einsum(t, sigma, color):
-    """sum_i w_i c_i as one contraction (what the kernel does)."""
+    """sum_i w_i c_i as one contraction (a batched matrix-vector product)."""
     hi = jax.lax.Precision.HIGHEST
     return (jnp.einsum("...n,...nc->...c", sigma, color, precision=hi),)
+
+
+def stage_color_sum_fold(t, sigma, color):
+    """sum_i w_i c_i as a pairwise fold over the flat products (what the kernel does)."""
+    return (weighted_sum(sigma, color),)
 
 
 FORWARD = {
@@ -136,6 +147,7 @@ STAGES = {
     "prefix_sum_and_exp_blocked": stage_prefix_blocked,
     "color_sum_over_axis": stage_color_sum_axis,
     "color_sum_einsum": stage_color_sum_einsum,
+    "color_sum_fold": stage_color_sum_fold,
 }
 BACKWARD = ["ours", "ours_linear", "baseline_classic", "ceiling_compute_blocked_cumsum"]
 
@@ -175,12 +187,14 @@ def bench(rays, n, repeats):
     samples = rays * n
     names = list(FORWARD) + list(STAGES)
     fns = [jax.jit(f) for f in list(FORWARD.values()) + list(STAGES.values())]
-    fwd = dict(zip(names, timeit_interleaved(fns, [args] * len(fns), repeats), strict=True))
-    grad_args = (args[1], args[2], args[0])
+    linear_args = jax.block_until_ready(fencepost_inputs(*args))
+    fargs = [linear_args if k == "ours_linear" else args for k in names]
+    fwd = dict(zip(names, timeit_interleaved(fns, fargs, repeats), strict=True))
     bfns = [jax.jit(fwdbwd(FORWARD[k])) for k in BACKWARD]
-    bwd = dict(
-        zip(BACKWARD, timeit_interleaved(bfns, [grad_args] * len(bfns), repeats), strict=True)
-    )
+    bargs = [
+        (a[1], a[2], a[0]) for a in (linear_args if k == "ours_linear" else args for k in BACKWARD)
+    ]
+    bwd = dict(zip(BACKWARD, timeit_interleaved(bfns, bargs, repeats), strict=True))
     nbytes = sum(a.size * a.dtype.itemsize for a in args)
     compute_fwd = min(fwd["ceiling_compute_xla_cumsum"], fwd["ceiling_compute_blocked_cumsum"])
     base = fwd["baseline_classic"]
@@ -204,8 +218,47 @@ def bench(rays, n, repeats):
         "ours_GB_per_s_fwd": nbytes / fwd["ours"] / 1e9,
         "times_fwd_s": fwd,
         "times_fwdbwd_s": bwd,
+        "profile_fwd_ms": xla_profile(jax.jit(ours), args),
+        "profile_fwdbwd_ms": xla_profile(jax.jit(fwdbwd(ours)), (args[1], args[2], args[0])),
     }
     return row
+
+
+def xla_profile(fn, args, calls=3, top=8):
+    """Where a jitted function's time goes: ms per call of its costliest XLA operations
+    (fusions), from a profiler trace; each name is annotated with the operations it fuses.
+    Empty if the profiler is unavailable."""
+    import collections
+    import gzip
+    import re
+    import tempfile
+
+    try:
+        jax.block_until_ready(fn(*args))
+        with tempfile.TemporaryDirectory() as d:
+            with jax.profiler.trace(d, create_perfetto_trace=True):
+                for _ in range(calls):
+                    jax.block_until_ready(fn(*args))
+            trace = json.load(gzip.open(next(Path(d).rglob("*.json.gz"))))
+        hlo = fn.lower(*args).compile().as_text()
+    except Exception as e:  # the profile is a breakdown, not a result: never fail the run
+        return {"unavailable": repr(e)}
+    events = trace["traceEvents"] if isinstance(trace, dict) else trace
+    total = collections.Counter()
+    for e in events:
+        if e.get("ph") == "X" and not re.match(r"[$A-Z]", e["name"]) and "::" not in e["name"]:
+            total[e["name"]] += e["dur"] / 1e3 / calls
+    out = {}
+    for name, ms in total.most_common(top):
+        m = re.search(rf"%{re.escape(name)} = [^\n]*?calls=%([\w.\-]+)", hlo)
+        ops = ""
+        if m:
+            body = hlo[hlo.index(f"%{m.group(1)} ") :].split("\n}\n", 1)[0]
+            kinds = re.findall(r"= \S+ ([a-z][\w\-]*)\(", body)
+            skip = {"parameter", "constant", "broadcast", "bitcast"}
+            ops = " (" + ", ".join(sorted({k for k in kinds if k not in skip})) + ")"
+        out[name + ops] = round(ms, 2)
+    return out
 
 
 def write_png(per_n, path):
