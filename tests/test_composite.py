@@ -331,14 +331,19 @@ def test_validate_unsorted_and_negative_sigma():
 
 
 @pytest.mark.parametrize("rule", ["constant", "linear"])
-def test_check_grads(rule):
+@pytest.mark.parametrize("opaque_far", [False, True])
+def test_check_grads(rule, opaque_far):
+    """Numerical derivatives of every output, forward and reverse: this checks the kernel's
+    hand-written JVP (and, through its transpose, the reverse pass)."""
     with jax.enable_x64(True):
         t, sigma, color = random_inputs(jax.random.key(4), (2,), 5, rule=rule, dtype=jnp.float64)
         bg = jnp.array([0.2, 0.4, 0.6])
 
         def f(t, sigma, color, bg):
-            out = composite(t, sigma, color, rule=rule, background=bg, validate=False)
-            return out.color, out.depth, out.opacity, out.weights
+            out = composite(
+                t, sigma, color, rule=rule, background=bg, opaque_far=opaque_far, validate=False
+            )
+            return tuple(out)
 
         check_grads(f, (t, sigma, color, bg), order=1, modes=("rev", "fwd"))
 

@@ -10,6 +10,8 @@ import numpy as np
 import pytest
 
 from nerfvol.numerics import (
+    fold_reduce,
+    weighted_sum,
     cumsum,
     depth_factor,
     depth_skew_factor,
@@ -217,3 +219,36 @@ def test_depth_factor_is_the_conditional_mean():
         ref[0] = 0.5 - tt[0] / 12
         np.testing.assert_allclose(g, ref, rtol=1e-9)
         assert math.isclose(g[-1] * 1e8, 1.0, rel_tol=1e-12)
+
+
+@pytest.mark.parametrize("n", [1, 2, 5, 64, 65, 257])
+def test_folds_match_numpy(n):
+    """fold_reduce (sum, max, min) and weighted_sum against numpy, odd lengths included."""
+    rng = np.random.default_rng(n)
+    x = rng.normal(size=(3, 4, n))
+    w = rng.uniform(size=(3, n))
+    v = rng.normal(size=(3, n, 3))
+    with jax.enable_x64(True):
+        np.testing.assert_allclose(fold_reduce(jnp.asarray(x)), x.sum(-1), rtol=1e-13, atol=1e-13)
+        np.testing.assert_array_equal(fold_reduce(jnp.asarray(x), jnp.maximum), x.max(-1))
+        np.testing.assert_array_equal(fold_reduce(jnp.asarray(x), jnp.minimum), x.min(-1))
+        np.testing.assert_allclose(
+            weighted_sum(jnp.asarray(w), jnp.asarray(v)),
+            np.einsum("bn,bnc->bc", w, v),
+            rtol=1e-13,
+            atol=1e-13,
+        )
+
+
+def test_fold_sum_is_pairwise_accurate():
+    """float32 sums of 4096 positive terms: the fold's error stays at the tree's ~log2(n) eps
+    level, where a sequential running sum (numpy's cumsum) drifts ~100x further."""
+    rng = np.random.default_rng(0)
+    x = rng.uniform(0.5, 1.5, size=(256, 4096)).astype(np.float32)
+    exact = x.astype(np.float64).sum(-1)
+    fold = np.asarray(fold_reduce(jnp.asarray(x)), np.float64)
+    sequential = np.cumsum(x, -1, dtype=np.float32)[:, -1].astype(np.float64)
+    err_fold = np.max(np.abs(fold - exact) / exact)
+    err_seq = np.max(np.abs(sequential - exact) / exact)
+    assert err_fold < 12 * np.finfo(np.float32).eps  # log2(4096) = 12
+    assert err_seq > 10 * err_fold
