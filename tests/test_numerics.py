@@ -10,16 +10,16 @@ import numpy as np
 import pytest
 
 from nerfvol.numerics import (
-    fold_reduce,
-    weighted_sum,
     cumsum,
     depth_factor,
     depth_skew_factor,
     exclusive_cumsum,
+    fold_reduce,
     max_optical_depth,
     safe_div,
     safe_exp,
     safe_normalize,
+    weighted_sum,
 )
 
 
