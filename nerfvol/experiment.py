@@ -134,7 +134,7 @@ def write_view_images(
     return captioned(colour + depth, view_caption(index, psnr, f"{names} | {d_names}"))
 
 
-def write_orbit_gif(run_dir: Path, su: T.Setup, scene, params):
+def write_orbit_gif(run_dir: Path, su: T.Setup, scene, params, grid=None):
     """A turntable around the rig's target at its mean elevation, evenly spaced azimuths."""
     frames, chunk = su.cfg.eval.gif_frames, su.cfg.eval.chunk
     rig = scene.rig
@@ -154,7 +154,7 @@ def write_orbit_gif(run_dir: Path, su: T.Setup, scene, params):
                     su.test.camera,
                     look_at(eye, target),
                     chunk,
-                    su.eval_grid(params),
+                    grid if grid is not None else su.eval_grid(params),
                 ).color
             )
         )
@@ -172,6 +172,19 @@ def step_rate(step, state, data, n: int = 10, warmup: int = 1):
         state, m = step(state, data)
     jax.block_until_ready(m)
     return n / (time.perf_counter() - t0), state
+
+
+def step_memory(su: T.Setup) -> dict:
+    """Memory of a setup's training step in MB: the state (parameters, optimiser moments,
+    occupancy grid) and XLA's temporary buffers of the compiled step (activations, per
+    device), from ``memory_analysis`` of the compiled program; None where XLA gives none."""
+    state_mb = sum(x.nbytes for x in jax.tree_util.tree_leaves(su.state)) / 1e6
+    try:
+        ma = su.step.lower(su.state, su.data).compile().memory_analysis()
+        temp_mb = ma.temp_size_in_bytes / 1e6
+    except Exception:  # a backend without memory analysis: report the state alone
+        temp_mb = None
+    return {"state_MB": state_mb, "step_temp_MB": temp_mb}
 
 
 def psnr_at(curve, seconds):
@@ -311,8 +324,8 @@ def fit_run(su: T.Setup, run_dir: Path, *, resume: bool, progress: bool, writer:
     k = cfg.eval.periodic_views
     keys = ("test_psnr", "test_ssim", "depth_rmse", "opacity_rmse")
 
-    def eval_fn(params):
-        ev = su.evaluate(params, views=k)
+    def eval_fn(state):
+        ev = su.evaluate(state.params, views=k, grid=state.grid)
         return {key: ev[key] for key in keys}
 
     logger = T.Logger(cfg.train.log_every, sink)
@@ -340,7 +353,10 @@ def report(
 ) -> dict:
     """Final evaluation on the test views, images, and the ``metrics.json`` summary."""
     cfg = su.cfg
-    final = su.evaluate(result.state.params, views=cfg.eval.num_views, keep_images=write_images)
+    grid = result.state.grid
+    final = su.evaluate(
+        result.state.params, views=cfg.eval.num_views, keep_images=write_images, grid=grid
+    )
     images = final.pop("images", [])
     curve = [*evals, {"test_psnr": final["test_psnr"], "train_seconds": result.train_seconds}]
     summary = {
@@ -378,7 +394,9 @@ def report(
             "decided_by": scene.sources,
         }
     if write_images:
-        write_test_images(su, scene, images, run_dir, result.state.params, final["per_view_psnr"])
+        write_test_images(
+            su, scene, images, run_dir, result.state.params, final["per_view_psnr"], grid=grid
+        )
     return summary
 
 
@@ -445,6 +463,7 @@ def write_test_images(
     params,
     per_view_psnr: list | None = None,
     gif: bool = True,
+    grid=None,
 ) -> None:
     """Per-view PNGs and ``summary.png`` (first three views) of ``images`` (``render_image``
     outputs of the first test views) in ``run_dir``; ``orbit.gif`` too if ``gif`` and the
@@ -465,18 +484,20 @@ def write_test_images(
     ]
     iio.imwrite(run_dir / "summary.png", np.concatenate(rows[:3], axis=0))
     if gif and su.cfg.eval.gif_frames:
-        write_orbit_gif(run_dir, su, scene, params)
+        write_orbit_gif(run_dir, su, scene, params, grid)
 
 
 class LoadedRun(NamedTuple):
     """A trained run rebuilt from its folder: the ``Setup`` (renderer, field, test split), the
-    scene, the checkpoint's parameters, its step and path."""
+    scene, the checkpoint's parameters, its step and path, and the occupancy grid it was
+    trained through (None without skipping)."""
 
     setup: T.Setup
     scene: object
     params: dict
     step: int
     checkpoint: Path
+    grid: object = None
 
 
 def load_run(run_dir: str | Path, step: int | None = None) -> LoadedRun:
@@ -502,7 +523,7 @@ def load_run(run_dir: str | Path, step: int | None = None) -> LoadedRun:
     scene, train_split, test_split = load_data(cfg, progress=False)
     su = T.setup(cfg, scene, train_split, test_split)
     state, _ = ckpt.load(path, su.state)
-    return LoadedRun(su, scene, state.params, int(state.step), path)
+    return LoadedRun(su, scene, state.params, int(state.step), path, state.grid)
 
 
 def run(

@@ -68,12 +68,14 @@ def resolve(cfg: Config, scene) -> tuple[Renderer, FieldConfig]:
       ``"global"`` uses one near/far for every ray: each of ``sampling.near`` and
       ``sampling.far`` that is set (> 0) is used as given, the other is derived from the
       camera rig's distance to the box (radius -/+ half the box diagonal).
-    - ``sampling.skip = "auto"``: no empty-space skipping. Measured on the default scene
-      (``benchmarks/training.json``, ``benchmarks/skipping.json``): at equal training time a
-      learned grid reached 30 dB no sooner and ended lower than uniform sampling, for the PE
-      and the grid field alike, so it stays opt-in. ``"grid"`` turns it on where it applies
-      (box bounds, rule "constant", no fine pass; an error says why elsewhere), ``"none"``
-      marches ``num_samples`` uniform samples.
+    - ``sampling.skip = "auto"``: empty-space skipping for the grid-encoded field
+      (``field.encoding = "hashgrid"``) where it applies (box bounds, rule "constant", no fine
+      pass), none otherwise. Measured (``benchmarks/skipping.json``, ``training.json``): with
+      the grid field, ``num_samples`` evaluations chosen among ``4 num_samples`` candidates in
+      occupied cells end several dB higher than the same budget spread uniformly, at a lower
+      step rate; the PE field is the small-test configuration and keeps uniform sampling.
+      ``"grid"`` turns it on for any field (an error says why where it cannot apply),
+      ``"none"`` marches ``num_samples`` uniform samples.
     """
     s, f = cfg.sampling, cfg.field
     viewdirs = (not scene.requirements.isotropic) if f.viewdirs == "auto" else bool(f.viewdirs)
@@ -102,7 +104,7 @@ def resolve(cfg: Config, scene) -> tuple[Renderer, FieldConfig]:
             'sampling.skip = "grid" needs box bounds, rule = "constant" and num_fine = 0; got '
             f"bounds = {s.bounds!r}, rule = {s.rule!r}, num_fine = {s.num_fine}"
         )
-    skip = s.skip == "grid"  # "auto": off, by measurement (see the docstring)
+    skip = s.skip == "grid" or (s.skip == "auto" and can_skip and f.encoding == "hashgrid")
     candidates = (s.skip_candidates or 4 * s.num_samples) if skip else 0
     if skip and candidates < s.num_samples:
         raise ConfigError(
@@ -330,6 +332,7 @@ def make_step(
         # the jitted step's input types identical from the first step on (no recompile).
         return jitted(jax.device_put(state, replicated), data)
 
+    placed_step.lower = jitted.lower  # for memory and cost analysis of the compiled step
     return placed_step
 
 
@@ -505,8 +508,9 @@ class EvalSchedule:
     """Periodic held-out evaluation, every ``every_steps`` steps and/or every
     ``every_seconds`` of training time (whichever comes first; 0 turns a trigger off), never
     at the last step (the final evaluation is the caller's). Each result of
-    ``eval_fn(params) -> dict`` gets ``step`` and ``train_seconds`` added, is appended to
-    ``evals`` and passed to ``sink``."""
+    ``eval_fn(state) -> dict`` (the :class:`TrainState`: parameters, and the occupancy grid
+    a skipping renderer renders through) gets ``step`` and ``train_seconds`` added, is
+    appended to ``evals`` and passed to ``sink``."""
 
     def __init__(
         self,
@@ -530,7 +534,7 @@ class EvalSchedule:
         if self.every_seconds > 0:
             while self._next_time <= tick.train_seconds:
                 self._next_time += self.every_seconds
-        ev = dict(self.eval_fn(tick.state.params), step=tick.step, train_seconds=tick.train_seconds)
+        ev = dict(self.eval_fn(tick.state), step=tick.step, train_seconds=tick.train_seconds)
         self.evals.append(ev)
         if self.sink:
             self.sink({"eval": ev})
@@ -557,7 +561,11 @@ class Setup:
     ``step(state, data) -> (state, metrics)`` is the jitted data-parallel step;
     ``evaluate(params, views=0, keep_images=False, grid=None)`` renders the first ``views``
     test views (0: all) and compares them with the test split; a skipping renderer renders
-    through ``grid``, by default ``eval_grid(params)``: the occupancy of those parameters.
+    through ``grid``: pass the training state's (``state.grid``, the grid the field was
+    trained through, also in every checkpoint). Without one it falls back to
+    ``eval_grid(params)``, an occupancy re-derived from the parameters alone, which can miss
+    thin matter that the training grid's running maximum kept (measured several dB lower on
+    the default scene).
     """
 
     cfg: Config

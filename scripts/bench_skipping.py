@@ -52,20 +52,15 @@ SCENES = ("default", "fog", "shell", "mixed")
 BASELINE = "no skipping (32 uniform)"
 VARIANTS = {
     BASELINE: ["sampling.skip=none"],
-    "grid, 16 of 128": [
+    "grid, 32 of 128 (default)": ["sampling.skip=grid", "sampling.skip_candidates=128"],
+    "grid, 32 of 128, batch budget": [
         "sampling.skip=grid",
-        "sampling.num_samples=16",
-        "sampling.skip_candidates=128",
-    ],
-    "grid, 16 of 128, batch budget": [
-        "sampling.skip=grid",
-        "sampling.num_samples=16",
         "sampling.skip_candidates=128",
         "sampling.skip_packing=batch",
     ],
 }
 # Every variant on the default scene; the baseline and the recommended variant elsewhere.
-RECOMMENDED = "grid, 16 of 128"
+RECOMMENDED = "grid, 32 of 128 (default)"
 THRESHOLDS = (25.0, 30.0, 35.0)
 EVAL_SECONDS = 2.5
 PSNR_AT = (20.0, 60.0, 120.0)
@@ -130,12 +125,13 @@ def run_one(name, overrides, scene_file, budget, data, log) -> dict:
     su = T.setup(_with(cfg, steps=steps), scene, train_split, test_split)
     k = cfg.eval.periodic_views
     evals = T.EvalSchedule(
-        lambda p: {"test_psnr": su.evaluate(p, views=k)["test_psnr"]}, every_seconds=EVAL_SECONDS
+        lambda s: {"test_psnr": su.evaluate(s.params, views=k, grid=s.grid)["test_psnr"]},
+        every_seconds=EVAL_SECONDS,
     )
     res = T.fit(
         su.state, su.step, su.data, steps, callbacks=[evals], progress=False, max_seconds=budget
     )
-    final = su.evaluate(res.state.params)
+    final = su.evaluate(res.state.params, grid=res.state.grid)
     curve_evals = [
         *evals.evals,
         {"train_seconds": res.train_seconds, "test_psnr": final["test_psnr"]},

@@ -46,7 +46,7 @@ from nerfvol import field as field_lib
 from nerfvol import train as T
 from nerfvol.composite import composite
 from nerfvol.encoding import encode, encoded_size
-from nerfvol.experiment import load_data, psnr_at, step_rate, time_to_psnr
+from nerfvol.experiment import load_data, psnr_at, step_memory, step_rate, time_to_psnr
 
 
 def _preset(name: str) -> list[str]:
@@ -56,20 +56,26 @@ def _preset(name: str) -> list[str]:
 
 
 GRID = _preset("hashgrid.toml")
-SKIP_16 = ["sampling.num_samples=16", "sampling.skip_candidates=128"]
 PE = ["field.encoding=frequency", "field.width=64", "field.depth=4"]
+SKIP = ["sampling.skip=grid", "sampling.skip_candidates=128"]  # 32 of 128 candidates
 CONFIGS = {  # overrides of configs/default.toml; the first row is the baseline
-    "PE, no skipping (previous default)": [*PE, "sampling.skip=none"],
-    "PE + skipping, 32 of 128": [*PE, "sampling.skip=grid"],
-    "PE + skipping, 16 of 128": [*PE, "sampling.skip=grid", *SKIP_16],
+    "PE, no skipping (first-round default)": [*PE, "sampling.skip=none"],
+    "PE + skipping, 32 of 128": [*PE, *SKIP],
     "linear rule (jittered fenceposts)": [*PE, "sampling.rule=linear", "sampling.skip=none"],
     "view-direction branch": [*PE, "field.viewdirs=true", "sampling.skip=none"],
     "global near/far": [*PE, "sampling.bounds=global", "sampling.skip=none"],
     "hashgrid, no skipping": [*GRID, "sampling.skip=none"],
-    "hashgrid + skipping, 32 of 128": [*GRID, "sampling.skip=grid"],
-    "hashgrid + skipping, 16 of 128": [*GRID, "sampling.skip=grid", *SKIP_16],
+    "hashgrid + skipping, 32 of 128 (default)": [*GRID, *SKIP],
 }
-QUICK = ["PE, no skipping (previous default)", "hashgrid + skipping, 32 of 128"]
+# The field and skipping on the other scenes: the PE baseline, the grid field without and with
+# skipping (same budget, same machine, one run).
+SCENES = ("fog", "shell", "blobs")
+SCENE_CONFIGS = (
+    "PE, no skipping (first-round default)",
+    "hashgrid, no skipping",
+    "hashgrid + skipping, 32 of 128 (default)",
+)
+QUICK = ["PE, no skipping (first-round default)", "hashgrid + skipping, 32 of 128 (default)"]
 THRESHOLDS = (25.0, 30.0, 35.0)
 EVAL_SECONDS = 2.5  # periodic evaluation every this many seconds of training
 PSNR_AT = (30.0, 60.0, 120.0)
@@ -77,6 +83,11 @@ PSNR_AT = (30.0, 60.0, 120.0)
 
 def _with(cfg, **train):
     return C.apply_overrides(cfg, [f"train.{k}={v}" for k, v in train.items()])
+
+
+def scene_overrides(scene: str) -> list[str]:
+    """Overrides that put the default config on ``synthetic_scenes/<scene>.toml``."""
+    return [f"scene.file={json.dumps(str(ROOT / 'synthetic_scenes' / (scene + '.toml')))}"]
 
 
 def train_curve(name, overrides, budget, splits, log):
@@ -91,11 +102,11 @@ def train_curve(name, overrides, budget, splits, log):
     su = T.setup(_with(cfg, steps=steps), scene, train_split, test_split)
     k = cfg.eval.periodic_views
     evals = T.EvalSchedule(
-        lambda p: {"test_psnr": su.evaluate(p, views=k)["test_psnr"]},
+        lambda s: {"test_psnr": su.evaluate(s.params, views=k, grid=s.grid)["test_psnr"]},
         every_seconds=EVAL_SECONDS,
     )
     res = T.fit(su.state, su.step, su.data, steps, callbacks=[evals], progress=False)
-    final = su.evaluate(res.state.params)
+    final = su.evaluate(res.state.params, grid=res.state.grid)
     curve_evals = [
         *evals.evals,
         {"train_seconds": res.train_seconds, "test_psnr": final["test_psnr"]},
@@ -110,6 +121,7 @@ def train_curve(name, overrides, budget, splits, log):
         "samples_per_s": rate * cfg.train.batch_rays * r.samples_per_ray,
         "samples_per_ray": r.samples_per_ray,
         "num_params": field_lib.num_params(res.state.params),
+        "memory": step_memory(su),
         "train_seconds": res.train_seconds,
         "final_psnr": final["test_psnr"],
         "final_ssim": final["test_ssim"],
@@ -153,7 +165,7 @@ def throughput(splits, log):
     field's dense layers alone, jitted, forward + backward) and the machine's *ceiling* (its
     large-matmul FLOP rate, XLA's threaded matmul on all cores)."""
     scene, train_split, _ = splits
-    cfg = C.load(ROOT / "configs/default.toml", CONFIGS["PE, no skipping (previous default)"])
+    cfg = C.load(ROOT / "configs/default.toml", CONFIGS["PE, no skipping (first-round default)"])
     # One device, so that the step and its parts below are timed alike (the device table
     # measures what several host devices add).
     su = T.setup(_with(cfg, steps=1000), scene, train_split, mesh=T.data_mesh(jax.devices()[:1]))
@@ -368,7 +380,7 @@ def main():
     if args._devices:
         return _devices_child()
     wall0 = time.perf_counter()
-    budget = args.budget or (20.0 if args.quick else 60.0)
+    budget = args.budget or (20.0 if args.quick else 120.0)
     splits = load_data(C.load(ROOT / "configs/default.toml"))
     names = args.only or (QUICK if args.quick else list(CONFIGS))
     result = {
@@ -378,9 +390,17 @@ def main():
         "quick": args.quick,
         "budget_s": budget,
         "configs": {n: train_curve(n, CONFIGS[n], budget, splits, print) for n in names},
+        "scenes": {},
         "throughput": throughput(splits, print),
         "devices": device_scaling(),
     }
+    for scene in () if args.quick or args.only else SCENES:
+        extra = scene_overrides(scene)
+        splits = load_data(C.load(ROOT / "configs/default.toml", extra))
+        result["scenes"][scene] = {
+            n: train_curve(f"{scene}: {n}", [*extra, *CONFIGS[n]], budget, splits, print)
+            for n in SCENE_CONFIGS
+        }
     result["wall_seconds"] = time.perf_counter() - wall0
     write_outputs(result, Path(args.out))
     print(f"wrote {args.out}/training.{{json,md}} in {result['wall_seconds']:.0f} s")

@@ -48,7 +48,7 @@ def evaluate_run(loaded, views: int | None = None, images_dir: Path | None = Non
     views = su.cfg.eval.num_views if views is None else views
     if not 0 <= views <= n_test:
         raise ValueError(f"--views must be in 0..{n_test} (0: all test views), got {views}")
-    ev = su.evaluate(loaded.params, views=views, keep_images=True)
+    ev = su.evaluate(loaded.params, views=views, keep_images=True, grid=loaded.grid)
     images = ev.pop("images")
     ssims = [
         metrics.ssim(np.clip(out.color, 0, 1), np.clip(su.test.color[i], 0, 1))
@@ -69,7 +69,14 @@ def evaluate_run(loaded, views: int | None = None, images_dir: Path | None = Non
     if images_dir is not None:
         images_dir.mkdir(parents=True, exist_ok=True)
         write_test_images(
-            su, loaded.scene, images, images_dir, loaded.params, ev["per_view_psnr"], gif=False
+            su,
+            loaded.scene,
+            images,
+            images_dir,
+            loaded.params,
+            ev["per_view_psnr"],
+            gif=False,
+            grid=loaded.grid,
         )
     return result
 

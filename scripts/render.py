@@ -87,7 +87,9 @@ def render_path(loaded, args, progress: bool = True):
     outs, stats = [], []
     for pose in tqdm(poses, desc="render", unit="frame", disable=not progress, dynamic_ncols=True):
         if args.tol is None:
-            out = render_image(su.field_fn, loaded.params, su.renderer, camera, pose, args.chunk)
+            out = render_image(
+                su.field_fn, loaded.params, su.renderer, camera, pose, args.chunk, loaded.grid
+            )
         else:
             from nerfvol.adaptive import render_image_to_tolerance
 

@@ -79,41 +79,67 @@ def main_job() -> str:
     return "\n".join(_table(head, rows) + ["", _src("main_job.json")])
 
 
-def training() -> str:
-    t = _load("training.json")
-    rows = []
-    for name, r in t["configs"].items():
-        tt = r["time_to_psnr"]
-        at = r.get("psnr_at_s", {})
-        rows.append(
-            [
-                name,
-                r["samples_per_ray"],
-                f"{r['steps_per_s']:.1f}",
-                _s(tt.get("25")),
-                _s(tt.get("30")),
-                _s(tt.get("35")),
-                _s(at.get("60"), "{:.2f}"),
-                f"{r['final_psnr']:.2f}",
-            ]
-        )
-    head = [
-        "configuration",
+def _training_row(name, r) -> list:
+    tt, at, mem = r["time_to_psnr"], r.get("psnr_at_s", {}), r.get("memory", {})
+    temp = mem.get("step_temp_MB")
+    return [
+        name,
+        r["samples_per_ray"],
+        f"{r['steps_per_s']:.1f}",
+        _s(tt.get("25")),
+        _s(tt.get("30")),
+        _s(tt.get("35")),
+        *(_s(at.get(k), "{:.2f}") for k in ("30", "60", "120")),
+        f"{r['final_psnr']:.2f}",
+        f"{r['num_params']:,}",
+        "—"
+        if not mem
+        else f"{mem['state_MB']:.1f} + {temp:.0f}"
+        if temp
+        else f"{mem['state_MB']:.1f}",
+    ]
+
+
+def _training_head(budget) -> list:
+    return [
         "samples/ray",
         "steps/s",
         "to 25 dB",
         "to 30 dB",
         "to 35 dB",
-        "PSNR at 60 s",
-        f"final PSNR after {t['budget_s']:.0f} s",
+        "PSNR at 30 s",
+        "60 s",
+        "120 s",
+        f"final PSNR ({budget:.0f} s)",
+        "parameters",
+        "memory MB (state + step buffers)",
     ]
+
+
+def training() -> str:
+    t = _load("training.json")
+    rows = [_training_row(name, r) for name, r in t["configs"].items()]
+    head = ["configuration (default scene)", *_training_head(t["budget_s"])]
     note = (
         f"{t['cores']} cores, {t['host_devices']['host_devices']} host devices; "
         f"{t['budget_s']:.0f} s budget per configuration. Periodic evaluations (every few "
         "seconds of training) use 2 test views, the final one all 8; time to a PSNR is the "
-        "first evaluation at or above it."
+        "first evaluation at or above it. Memory: parameters, optimiser moments and occupancy "
+        "grid, plus XLA's temporary buffers of the compiled step."
     )
     return "\n".join(_table(head, rows) + ["", note + " " + _src("training.json")])
+
+
+def training_scenes() -> str:
+    t = _load("training.json")
+    rows = [
+        [scene, *_training_row(name, r)]
+        for scene, runs in t.get("scenes", {}).items()
+        for name, r in runs.items()
+    ]
+    head = ["scene", "configuration", *_training_head(t["budget_s"])]
+    note = f"Same run, machine and budget as the table above. {_src('training.json')}"
+    return "\n".join(_table(head, rows) + ["", note])
 
 
 def devices() -> str:
@@ -287,6 +313,7 @@ def skipping() -> str:
                     _s(tt.get("30")),
                     _s(tt.get("35")),
                     _s(at.get("60"), "{:.2f}"),
+                    _s(at.get("120"), "{:.2f}"),
                     f"{r['final_psnr']:.2f}",
                     "—" if not g else f"{g['false_negative_cells']} ({g['fn_colour_rmse']:.1e})",
                 ]
@@ -300,6 +327,7 @@ def skipping() -> str:
         "to 30 dB",
         "to 35 dB",
         "PSNR at 60 s",
+        "120 s",
         f"final PSNR after {k['budget_s']:.0f} s",
         "false-negative cells (their colour RMSE)",
     ]
@@ -361,6 +389,7 @@ def quadrature_picks() -> str:
 TABLES = {
     "main-job": main_job,
     "training": training,
+    "training-scenes": training_scenes,
     "devices": devices,
     "throughput": throughput,
     "quadrature-slopes": quadrature_slopes,

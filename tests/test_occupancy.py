@@ -518,8 +518,9 @@ def test_training_with_a_learned_grid_converges_and_never_starts_empty():
     ref = render_rays(field, None, dense, o, d, grid=exact)
     lrn = render_rays(field, None, dense, o, d, grid=state.grid)
     assert float(jnp.sqrt(jnp.mean(jnp.square(lrn.color - ref.color)))) < 0.02
-    # Evaluation renders through the grid of the parameters it evaluates.
-    assert su.evaluate(state.params)["test_psnr"] > 24.0
+    # Evaluation renders through the training grid it is given, and the run's own evaluation
+    # (experiment.report) gives it state.grid.
+    assert su.evaluate(state.params, grid=state.grid)["test_psnr"] > 24.0
 
 
 def test_tiny_initial_densities_still_converge_with_skipping():

@@ -46,6 +46,13 @@ def run_dir(tmp_path_factory):
             "train.checkpoint_every=20",
             "eval.num_views=3",
             "eval.gif_frames=0",
+            # Skipping on: every output below must render through the run's training grid.
+            "sampling.skip=grid",
+            "sampling.num_samples=16",
+            "sampling.skip_candidates=64",
+            "sampling.grid_resolution=16",
+            "sampling.grid_warmup=20",
+            "sampling.grid_update_every=10",
         ],
     )
     run(cfg, run_dir=tmp / "run", progress=False, log=lambda *_: None)
@@ -67,6 +74,8 @@ def test_eval_reproduces_the_training_runs_metrics(run_dir, tmp_path, capsys):
     for key in ("test_psnr", "test_ssim", "depth_rmse", "opacity_rmse", "per_view_psnr"):
         assert again[key] == trained[key], key  # same checkpoint, same renderer: same numbers
     assert again["step"] == trained["steps"] == 60
+    # The run skipped empty space: its checkpoint holds the training grid both rendered through.
+    assert load_run(run_dir).grid.occupied.shape == (16, 16, 16)
     assert len(again["per_view_psnr"]) == len(again["per_view_ssim"]) == 3
     assert np.mean(again["per_view_ssim"]) == pytest.approx(again["test_ssim"], rel=1e-12)
     names = {p.name for p in (tmp_path / "img").iterdir()}
@@ -94,7 +103,9 @@ def test_run_images_are_enlarged_blocks_under_a_caption(run_dir, loaded):
     blocks = body.reshape(16, f, 3 * 16, f, 3)
     assert np.all(blocks == blocks[:, :1, :, :1])  # constant within every block
     su = loaded.setup
-    out = render_image(su.field_fn, loaded.params, su.renderer, su.test.camera, su.test.poses[0])
+    out = render_image(
+        su.field_fn, loaded.params, su.renderer, su.test.camera, su.test.poses[0], grid=loaded.grid
+    )
     np.testing.assert_array_equal(blocks[:, 0, :16, 0], V.to_u8(out.color))
     summary = iio.imread(run_dir / "summary.png")
     assert summary.shape == (3 * (CAPTION_PX + 256), 5 * 256, 3)
@@ -113,7 +124,9 @@ def test_render_test_path_panels_are_the_renderers_output(run_dir, loaded, tmp_p
     assert f0.shape == (20, 3 * 24, 3)  # colour | depth | opacity at the asked resolution
     su = loaded.setup
     cam = Camera.from_fov(24, 20, su.test.camera.fov_x)
-    ref = render_image(su.field_fn, loaded.params, su.renderer, cam, su.test.poses[0])
+    ref = render_image(
+        su.field_fn, loaded.params, su.renderer, cam, su.test.poses[0], grid=loaded.grid
+    )
     np.testing.assert_array_equal(f0[:, :24], V.to_u8(ref.color))
     np.testing.assert_array_equal(f0[:, 48:, 0], V.to_u8(ref.opacity))
     empty = ref.opacity <= 0.05
@@ -134,7 +147,9 @@ def test_render_to_a_tolerance_matches_the_fields_converged_integral(loaded, cap
     assert "field evaluations per ray" in capsys.readouterr().out
     su = loaded.setup
     cam = Camera.from_fov(12, 12, su.test.camera.fov_x)
-    fine = dataclasses.replace(su.renderer, num_samples=4096, num_fine=0, placement="midpoint")
+    fine = dataclasses.replace(
+        su.renderer, num_samples=4096, num_fine=0, placement="midpoint", skip_candidates=0
+    )
     for frame, pose in zip(frames[:2], su.test.poses[:2]):
         ref = render_image(su.field_fn, loaded.params, fine, cam, pose).color
         err = np.abs(frame.astype(np.float64) / 255.0 - np.clip(ref, 0, 1))
