@@ -319,8 +319,12 @@ def composite(
 
     The cumulative sum is :func:`nerfvol.numerics.cumsum` ``method="blocked"`` for n <= 256
     (triangular-matmul blocks, as accurate as the tree and faster on the CPU) and the
-    tree above; the colour sum over samples is one contraction (``einsum``), which XLA on
-    the CPU runs several times faster than a reduction over the sample axis.
+    tree above; the sums over samples (colour, depth, opacity) are pairwise folds
+    (:func:`nerfvol.numerics.weighted_sum`, :func:`~nerfvol.numerics.fold_reduce`), one
+    vectorised loop each on the CPU, and the derivative is a closed-form JVP whose transpose
+    (the reverse pass) is one suffix sum and broadcasts (``benchmarks/composite.json`` says
+    where the time goes).  Rule ``"linear"`` never forms the interval colours: their mix is
+    folded into per-fencepost weights.
 
     Args:
       t: ``[..., n + 1]`` sorted fenceposts, n >= 1.

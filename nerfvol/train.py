@@ -34,6 +34,7 @@ from nerfvol.config import Config, ConfigError
 from nerfvol.field import FieldConfig
 from nerfvol.rays import camera_rays, intersect_box
 from nerfvol.render import Field, Renderer, render_image, render_rays
+from nerfvol.scenes.primitives import GaussianBlob
 
 
 class TrainingError(RuntimeError):
@@ -68,14 +69,17 @@ def resolve(cfg: Config, scene) -> tuple[Renderer, FieldConfig]:
       ``"global"`` uses one near/far for every ray: each of ``sampling.near`` and
       ``sampling.far`` that is set (> 0) is used as given, the other is derived from the
       camera rig's distance to the box (radius -/+ half the box diagonal).
-    - ``sampling.skip = "auto"``: empty-space skipping for the grid-encoded field
-      (``field.encoding = "hashgrid"``) where it applies (box bounds, rule "constant", no fine
-      pass), none otherwise. Measured (``benchmarks/skipping.json``, ``training.json``): with
-      the grid field, ``num_samples`` evaluations chosen among ``4 num_samples`` candidates in
-      occupied cells end several dB higher than the same budget spread uniformly, at a lower
-      step rate; the PE field is the small-test configuration and keeps uniform sampling.
-      ``"grid"`` turns it on for any field (an error says why where it cannot apply),
-      ``"none"`` marches ``num_samples`` uniform samples.
+    - ``sampling.skip = "auto"``: empty-space skipping where it applies (box bounds, rule
+      "constant", no fine pass) and the scene holds no faint matter that it would drop (see
+      :func:`_has_faint_matter`: the fog and blob scenes), none otherwise. Measured
+      (``benchmarks/skipping.json``, ``training.json``, same budget): ``num_samples``
+      evaluations chosen among ``4 num_samples`` candidates in occupied cells end higher than
+      the same budget spread uniformly (at a lower step rate): for the grid field on the
+      default, shell and mixed scenes, for the PE field on the default scene; and much lower
+      on the fog scene, whose 1e-2 fog is below the grid's density threshold (~0.4), and on
+      the blob scene, whose Gaussian tails are. ``"grid"`` turns it on for any scene (an
+      error says why where it cannot apply), ``"none"`` marches ``num_samples`` uniform
+      samples.
     """
     s, f = cfg.sampling, cfg.field
     viewdirs = (not scene.requirements.isotropic) if f.viewdirs == "auto" else bool(f.viewdirs)
@@ -104,8 +108,13 @@ def resolve(cfg: Config, scene) -> tuple[Renderer, FieldConfig]:
             'sampling.skip = "grid" needs box bounds, rule = "constant" and num_fine = 0; got '
             f"bounds = {s.bounds!r}, rule = {s.rule!r}, num_fine = {s.num_fine}"
         )
-    skip = s.skip == "grid" or (s.skip == "auto" and can_skip and f.encoding == "hashgrid")
-    candidates = (s.skip_candidates or 4 * s.num_samples) if skip else 0
+    auto_candidates = s.skip_candidates or 4 * s.num_samples
+    skip = s.skip == "grid" or (
+        s.skip == "auto"
+        and can_skip
+        and not _has_faint_matter(scene, box_min, box_max, auto_candidates, s.grid_threshold)
+    )
+    candidates = auto_candidates if skip else 0
     if skip and candidates < s.num_samples:
         raise ConfigError(
             f"sampling.skip_candidates ({candidates}) must be >= sampling.num_samples "
@@ -127,6 +136,34 @@ def resolve(cfg: Config, scene) -> tuple[Renderer, FieldConfig]:
     )
     field_cfg = dataclasses.replace(f, viewdirs=viewdirs)
     return renderer, field_cfg
+
+
+FAINT_MATTER_TOLERANCE = 1e-2  # colour change auto skipping accepts from skipped faint matter
+
+
+def _has_faint_matter(scene, box_min, box_max, candidates: int, threshold: float) -> bool:
+    """Whether skipping could drop visible matter of ``scene``: density below the threshold
+    ``sigma_th`` of the grid ``grid_rule`` would learn is skipped. A hard primitive whose
+    density is below it is skipped whole; a Gaussian blob's tails are below it wherever they
+    reach. Along a chord of length ``d_k`` through primitive k that removes an optical depth
+    of at most ``min(sigma_k, sigma_th) d_k`` (``d_k`` bounded by the primitive's box diagonal
+    and the scene's; the scene's for a blob), so a colour channel changes by at most ``1 - exp(-sum_k ...)``. True
+    when that bound exceeds ``FAINT_MATTER_TOLERANCE`` (a 40 dB PSNR ceiling): the fog
+    scene's 1e-2 box (bound ~0.05) and the blob scenes (measured: skipping cost them ~19 dB),
+    not the mixed scene's 1e-3 haze (~0.005). A dataset folder has no primitives: False."""
+    prims = getattr(scene, "primitives", ())
+    if not prims or threshold <= 0:
+        return False
+    diag = float(np.linalg.norm(np.subtract(box_max, box_min)))
+    sigma_th = occupancy.UpdateRule(step_size=diag / candidates, threshold=threshold)
+    tau = 0.0
+    for p in prims:
+        blob = isinstance(p, GaussianBlob)
+        if 0 < float(p.sigma) and (blob or float(p.sigma) < sigma_th.density_threshold):
+            # A blob's tails reach across the box; a hard primitive's chord is in its box.
+            chord = diag if blob else min(float(np.linalg.norm(np.subtract(*p.aabb()))), diag)
+            tau += min(float(p.sigma), sigma_th.density_threshold) * chord
+    return -np.expm1(-tau) > FAINT_MATTER_TOLERANCE
 
 
 def grid_rule(cfg: Config, renderer: Renderer) -> occupancy.UpdateRule | None:

@@ -133,13 +133,50 @@ def training() -> str:
 def training_scenes() -> str:
     t = _load("training.json")
     rows = [
-        [scene, *_training_row(name, r)]
+        [scene, *_training_row(name.replace(" (default)", ""), r)]
         for scene, runs in t.get("scenes", {}).items()
         for name, r in runs.items()
     ]
     head = ["scene", "configuration", *_training_head(t["budget_s"])]
-    note = f"Same run, machine and budget as the table above. {_src('training.json')}"
+    note = (
+        "Same run, machine and budget as the table above. The default config skips on the "
+        'shell scene; on fog and blobs "auto" keeps uniform sampling (faint matter). '
+        + _src("training.json")
+    )
     return "\n".join(_table(head, rows) + ["", note])
+
+
+def presets() -> str:
+    m = _load("main_job.json")
+    p = _load("presets.json")
+    runs = {"default (the main job, above)": m, **p["runs"]}
+    rows = []
+    for name, r in runs.items():
+        tt = r["time_to_psnr"]
+        rows.append(
+            [
+                name,
+                r["samples_per_ray"],
+                r["steps"],
+                f"{r['test_psnr']:.2f}",
+                f"{r['depth_rmse']:.3f}",
+                _s(r["train_seconds"]),
+                _s(tt.get("30")),
+                _s(tt.get("35")),
+            ]
+        )
+    head = [
+        "config",
+        "samples/ray",
+        "steps",
+        "test PSNR",
+        "depth RMSE",
+        "training time",
+        "time to 30 dB",
+        "to 35 dB",
+    ]
+    note = "Each a fresh `python scripts/train.py --config ...`, one after another."
+    return "\n".join(_table(head, rows) + ["", note + " " + _src("main_job.json", "presets.json")])
 
 
 def devices() -> str:
@@ -153,7 +190,7 @@ def devices() -> str:
         ]
         for k, v in t["devices"].items()
     ]
-    head = ["how it ran (PE 4x64, 32 samples)", "devices", "steps/s", "vs pinned to one core"]
+    head = ["how it ran (the default config)", "devices", "steps/s", "vs pinned to one core"]
     return "\n".join(_table(head, rows) + ["", f"{t['cores']} cores. " + _src("training.json")])
 
 
@@ -390,6 +427,7 @@ TABLES = {
     "main-job": main_job,
     "training": training,
     "training-scenes": training_scenes,
+    "presets": presets,
     "devices": devices,
     "throughput": throughput,
     "quadrature-slopes": quadrature_slopes,

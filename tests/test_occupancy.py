@@ -465,7 +465,8 @@ def _split(scene, which="train"):
 
 
 def test_skip_config_resolves_and_refuses_what_it_cannot_do():
-    assert not T.resolve(C.Config(), TRAIN_SCENE)[0].skip  # auto: off, by measurement
+    r, _ = T.resolve(C.Config(), TRAIN_SCENE)  # auto: skipping, by measurement
+    assert r.skip and r.skip_candidates == 4 * r.num_samples
     r, _ = T.resolve(C.apply_overrides(C.Config(), ["sampling.skip=grid"]), TRAIN_SCENE)
     assert r.skip and r.skip_candidates == 4 * r.num_samples
     assert not T.resolve(C.apply_overrides(C.Config(), ["sampling.skip=none"]), TRAIN_SCENE)[0].skip
@@ -484,6 +485,25 @@ def test_skip_config_resolves_and_refuses_what_it_cannot_do():
         )
     with pytest.raises(C.ConfigError, match="allowed"):
         C.apply_overrides(C.Config(), ["sampling.skip=maybe"])
+
+
+def test_auto_skipping_follows_the_scenes_faint_matter():
+    """auto: skipping, except on a scene whose faint matter (density below the grid's
+    threshold: a faint primitive, a Gaussian blob's tails) could change a colour by more than
+    the tolerance: the fog scene's 1e-2 box and the blob scenes, not the mixed scene's 1e-3
+    haze. skip = "grid" overrides."""
+    cfg = C.load(ROOT / "configs/default.toml")
+    assert cfg.sampling.skip == "auto"
+    skips = {
+        name: T.resolve(cfg, load_scene(ROOT / f"synthetic_scenes/{name}.toml"))[0].skip
+        for name in ("default", "fog", "mixed", "shell", "blobs", "solid")
+    }
+    expected = {"default": True, "fog": False, "mixed": True, "shell": True, "blobs": False}
+    assert skips == {**expected, "solid": True}
+    fog = load_scene(ROOT / "synthetic_scenes/fog.toml")
+    assert T.resolve(C.apply_overrides(cfg, ["sampling.skip=grid"]), fog)[0].skip
+    # A tighter grid threshold (lower sigma_th) keeps the fog: skipping is safe again.
+    assert T.resolve(C.apply_overrides(cfg, ["sampling.grid_threshold=1e-4"]), fog)[0].skip
 
 
 def _train(cfg, steps, test_split=None):
