@@ -402,8 +402,10 @@ Array(0.7213475, dtype=float32))
     # The replacement runs only when some fencepost is not finite (a cond, not a select:
     # the common all-finite batch pays one reduction, not five passes over t).
     # (t * 0 is 0 for every finite t and NaN for inf or NaN: a sum that cannot overflow.)
-    all_finite = jnp.sum(fold_reduce(t * 0)) == 0
-    t = jax.lax.cond(all_finite, lambda t: t, _replace_nonfinite, t)
+    # A concrete (eager) t is checked on the host, which spares compiling the cond.
+    if not (is_concrete(t) and np.all(np.isfinite(np.asarray(t)))):
+        all_finite = jnp.sum(fold_reduce(t * 0)) == 0
+        t = jax.lax.cond(all_finite, lambda t: t, _replace_nonfinite, t)
     # Interval lengths; a negative delta (unsorted t, or float32 rounding) counts as 0.  The
     # `where` (not `maximum`) keeps the full derivative of the sorted side at delta = 0.
     delta = t[..., 1:] - t[..., :-1]

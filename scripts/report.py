@@ -110,7 +110,7 @@ def _training_head(budget) -> list:
         "PSNR at 30 s",
         "60 s",
         "120 s",
-        f"final PSNR ({budget:.0f} s)",
+        f"final PSNR (steps fitted to {budget:.0f} s)",
         "parameters",
         "memory MB (state + step buffers)",
     ]

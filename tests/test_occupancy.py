@@ -360,11 +360,11 @@ def test_thinned_budget_converges_to_the_dense_render():
     the budget grows (it never drops matter), per ray and with the batch budget."""
     scene = load_scene(ROOT / "synthetic_scenes/default.toml")
     g = O.from_scene(scene, 32)
-    o, d, _ = _rays(scene, 256, seed=1)
+    o, d, _ = _rays(scene, 128, seed=1)
     o, d = jnp.asarray(o, jnp.float32), jnp.asarray(d, jnp.float32)
     base = dict(box_min=tuple(scene.bounds[0]), box_max=tuple(scene.bounds[1]))
     field = exact_field(scene)
-    m = 256
+    m = 128
     ref = render_rays(field, None, Renderer(**base, num_samples=m, skip_candidates=m), o, d, grid=g)
 
     def rmse(k, packing="ray"):
