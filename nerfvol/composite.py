@@ -229,10 +229,13 @@ def _transmittance_sums_jvp(primals, tangents):
     u = _sample_weights(weights, mix)
     if mix is None:
         d_u = d_weights
-    else:  # the product rule on both terms of u
+    else:  # the product rule: u is linear in w, and d_mix moves weight from c_{i+1} to c_i
         pad = [(0, 0)] * (weights.ndim - 1)
-        d_u = jnp.pad(d_weights * mix + weights * d_mix, pad + [(0, 1)]) + jnp.pad(
-            d_weights * (1 - mix) - weights * d_mix, pad + [(1, 0)]
+        moved = weights * d_mix
+        d_u = (
+            _sample_weights(d_weights, mix)
+            + jnp.pad(moved, pad + [(0, 1)])
+            - jnp.pad(moved, pad + [(1, 0)])
         )
     d_rgb = jnp.stack(
         [jnp.sum(d_u * color[..., k], -1) for k in range(color.shape[-1])], -1

@@ -79,24 +79,29 @@ def main_job() -> str:
     return "\n".join(_table(head, rows) + ["", _src("main_job.json")])
 
 
-def _training_row(name, r) -> list:
-    tt, at, mem = r["time_to_psnr"], r.get("psnr_at_s", {}), r.get("memory", {})
+def _ttp(tt) -> list:
+    """Time-to-PSNR cells: 25, 30 and 35 dB."""
+    return [_s(tt.get(k)) for k in ("25", "30", "35")]
+
+
+def _memory(mem) -> str:
+    if not mem:
+        return "—"
     temp = mem.get("step_temp_MB")
+    return f"{mem['state_MB']:.1f}" + (f" + {temp:.0f}" if temp else "")
+
+
+def _training_row(name, r) -> list:
+    at = r.get("psnr_at_s", {})
     return [
         name,
         r["samples_per_ray"],
         f"{r['steps_per_s']:.1f}",
-        _s(tt.get("25")),
-        _s(tt.get("30")),
-        _s(tt.get("35")),
+        *_ttp(r["time_to_psnr"]),
         *(_s(at.get(k), "{:.2f}") for k in ("30", "60", "120")),
         f"{r['final_psnr']:.2f}",
         f"{r['num_params']:,}",
-        "—"
-        if not mem
-        else f"{mem['state_MB']:.1f} + {temp:.0f}"
-        if temp
-        else f"{mem['state_MB']:.1f}",
+        _memory(r.get("memory", {})),
     ]
 
 
@@ -339,16 +344,14 @@ def skipping() -> str:
     rows = []
     for scene, runs in k["scenes"].items():
         for name, r in runs.items():
-            tt, at, g = r["time_to_psnr"], r["psnr_at_s"], r.get("grid")
+            at, g = r["psnr_at_s"], r.get("grid")
             rows.append(
                 [
                     scene,
                     name,
                     r["field_evals_per_ray"],
                     f"{r['steps_per_s']:.1f}",
-                    _s(tt.get("25")),
-                    _s(tt.get("30")),
-                    _s(tt.get("35")),
+                    *_ttp(r["time_to_psnr"]),
                     _s(at.get("60"), "{:.2f}"),
                     _s(at.get("120"), "{:.2f}"),
                     f"{r['final_psnr']:.2f}",
