@@ -159,12 +159,28 @@ def _normalized_depth(depth_medium, opacity, t_far):
 def _replace_nonfinite(t):
     """Each non-finite fencepost -> its ray's largest finite one (``-inf``: smallest; NaN
     counts as ``+inf``).  A ray without finite fenceposts gets ``-+finfo.max``: reversed, so
-    all its intervals are empty."""
+    all its intervals are empty.
+
+    The per-ray replacements are computed under a ``lax.cond`` that runs only when some
+    fencepost is not finite; the all-finite batch pays one reduction over ``t``, and the
+    select below fuses into the consumers of ``t`` (no copy of ``t`` is made)."""
     fmax = float(jnp.finfo(t.dtype).max)
     finite = jnp.isfinite(t)
-    hi = fold_reduce(jnp.where(finite, t, -fmax), jnp.maximum)[..., None]
-    lo = fold_reduce(jnp.where(finite, t, fmax), jnp.minimum)[..., None]
-    return jnp.where(finite, t, jnp.where(t == -jnp.inf, lo, hi))
+
+    def extremes(t):
+        return (
+            fold_reduce(jnp.where(finite, t, -fmax), jnp.maximum),
+            fold_reduce(jnp.where(finite, t, fmax), jnp.minimum),
+        )
+
+    def unused(t):
+        zero = jnp.zeros(t.shape[:-1], t.dtype)
+        return zero, zero
+
+    # (t * 0 is 0 for every finite t and NaN for inf or NaN: a sum that cannot overflow.)
+    all_finite = jnp.sum(fold_reduce(t * 0)) == 0
+    hi, lo = jax.lax.cond(all_finite, unused, extremes, t)
+    return jnp.where(finite, t, jnp.where(t == -jnp.inf, lo[..., None], hi[..., None]))
 
 
 def _prefix_method(n: int) -> str:
@@ -402,13 +418,9 @@ Array(0.7213475, dtype=float32))
     # the ray's largest finite fencepost (-inf by its smallest; NaN counts as +inf): an
     # infinite far plane acts as a far plane at the last finite fencepost, the intervals
     # reaching it are empty, and every value and gradient stays finite (see the docstring).
-    # The replacement runs only when some fencepost is not finite (a cond, not a select:
-    # the common all-finite batch pays one reduction, not five passes over t).
-    # (t * 0 is 0 for every finite t and NaN for inf or NaN: a sum that cannot overflow.)
     # A concrete (eager) t is checked on the host, which spares compiling the cond.
     if not (is_concrete(t) and np.all(np.isfinite(np.asarray(t)))):
-        all_finite = jnp.sum(fold_reduce(t * 0)) == 0
-        t = jax.lax.cond(all_finite, lambda t: t, _replace_nonfinite, t)
+        t = _replace_nonfinite(t)
     # Interval lengths; a negative delta (unsorted t, or float32 rounding) counts as 0.  The
     # `where` (not `maximum`) keeps the full derivative of the sorted side at delta = 0.
     delta = t[..., 1:] - t[..., :-1]
@@ -433,7 +445,10 @@ Array(0.7213475, dtype=float32))
         a = jnp.where(ok, left / jnp.where(ok, mean_sigma * scale, 1), 0.5)
         mix = a  # interval colour a c_i + (1 - a) c_{i+1}, folded into the weights
     # Saturate where exp(-tau) is exactly 0 already: same values, no inf downstream.
-    tau = jnp.minimum(tau_raw, max_optical_depth(dtype))
+    # (A select, not `minimum`: the same values, NaN included, and a derivative without the
+    # tie-splitting division of minimum's.)
+    cap = max_optical_depth(dtype)
+    tau = jnp.where(tau_raw > cap, cap, tau_raw)
     alpha = -jnp.expm1(-tau)
     # Depth moment of interval i: E[u 1{terminate in i}] / T_i = t_i alpha_i + delta_i h,
     # h from the unsaturated tau (a dense interval's offset is ~ delta / tau, not delta / cap).
