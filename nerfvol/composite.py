@@ -62,8 +62,9 @@ class Composited(NamedTuple):
     Attributes:
       color: ``[..., C]`` composited radiance, background included.
       depth: ``[...]`` expected termination distance, see ``depth_when_empty``.
-      opacity: ``[...]`` ``sum(weights)``, the probability that the ray terminates in
-        ``[near, far]`` (1 with ``opaque_far``).
+      opacity: ``[...]`` the probability that the ray terminates in ``[near, far]``, 1 with
+        ``opaque_far``: ``1 - T(near, far)``, taken as ``-expm1(-sum_i tau_i)`` (accurate for
+        a faint ray), which is ``sum(weights)`` up to rounding.
       weights: ``[..., n]`` per-interval termination probabilities ``w_i``.
       transmittance: ``[...]`` final transmittance ``T(near, far)`` that the background is
         seen through (0 with ``opaque_far``).
@@ -165,9 +166,9 @@ def _replace_nonfinite(t):
     fencepost is not finite; the all-finite batch pays one reduction over ``t``, and the
     select below fuses into the consumers of ``t`` (no copy of ``t`` is made)."""
     fmax = float(jnp.finfo(t.dtype).max)
-    finite = jnp.isfinite(t)
 
     def extremes(t):
+        finite = jnp.isfinite(t)
         return (
             fold_reduce(jnp.where(finite, t, -fmax), jnp.maximum),
             fold_reduce(jnp.where(finite, t, fmax), jnp.minimum),
@@ -177,10 +178,11 @@ def _replace_nonfinite(t):
         zero = jnp.zeros(t.shape[:-1], t.dtype)
         return zero, zero
 
-    # (t * 0 is 0 for every finite t and NaN for inf or NaN: a sum that cannot overflow.)
-    all_finite = jnp.sum(fold_reduce(t * 0)) == 0
+    # One library reduction over t itself.  A sum that overflows on finite t only sends the
+    # batch down the (correct, slower) repair path.
+    all_finite = jnp.isfinite(jnp.sum(t))
     hi, lo = jax.lax.cond(all_finite, unused, extremes, t)
-    return jnp.where(finite, t, jnp.where(t == -jnp.inf, lo[..., None], hi[..., None]))
+    return jnp.where(jnp.isfinite(t), t, jnp.where(t == -jnp.inf, lo[..., None], hi[..., None]))
 
 
 def _prefix_method(n: int) -> str:
@@ -204,23 +206,26 @@ def _transmittance_sums(tau, alpha, color, q, mix):
     """Transmittance-weighted sums along the ray.
 
     With ``T_i = exp(-sum_{j<i} tau_j)`` (i = 0..n) and ``w_i = T_i alpha_i`` returns
-    ``(sum_i w_i c_i [..., C], sum_i T_i q_i [...], sum_i w_i [...], w [..., n],
+    ``(sum_i w_i c_i [..., C], sum_i T_i q_i [...], 1 - T_n [...], w [..., n],
     T_0..T_{n-1} [..., n], T_n [...])``, where ``c_i`` is ``color[..., i, :]`` (``mix``
     None) or the mix of the fencepost colours of interval i (see :func:`_sample_weights`).
 
-    The sums over samples are folds (:func:`nerfvol.numerics.weighted_sum`,
-    :func:`~nerfvol.numerics.fold_reduce`): pairwise, and one vectorised loop each on the CPU.
+    ``T_n`` and ``1 - T_n = sum_i w_i`` (telescoping) come from the prefix sum's last entry
+    plus ``tau_{n-1}``: no pass over the samples of their own.  The sums over samples are
+    folds (:func:`nerfvol.numerics.weighted_sum`, :func:`~nerfvol.numerics.fold_reduce`):
+    pairwise, and one vectorised loop each on the CPU.
     A fold's transpose, though, is a chain of pads, so the derivative is given in closed form
     (:func:`_transmittance_sums_jvp`) with plain reductions, whose transposes (the reverse
     pass) are broadcasts.
     """
     method = _prefix_method(tau.shape[-1])
-    trans = jnp.exp(-cumsum(tau, axis=-1, method=method, exclusive=True))
-    t_final = jnp.exp(-fold_reduce(tau))
+    before = cumsum(tau, axis=-1, method=method, exclusive=True)
+    total = before[..., -1] + tau[..., -1]
+    trans = jnp.exp(-before)
     weights = trans * alpha
     rgb = weighted_sum(_sample_weights(weights, mix), color)
     depth = fold_reduce(trans * q)
-    return rgb, depth, fold_reduce(weights), weights, trans, t_final
+    return rgb, depth, -jnp.expm1(-total), weights, trans, jnp.exp(-total)
 
 
 @_transmittance_sums.defjvp
@@ -230,7 +235,8 @@ def _transmittance_sums_jvp(primals, tangents):
 
     ``dT_i = -T_i sum_{j<i} dtau_j`` (one exclusive prefix sum; transposed: one suffix sum),
     ``dw_i = dT_i alpha_i + T_i dalpha_i``, ``d rgb = sum_j du_j c_j + u_j dc_j`` (u the
-    per-sample weights), ``dD = sum_i dT_i q_i + T_i dq_i``, ``dT_n = -T_n sum_i dtau_i``.
+    per-sample weights), ``dD = sum_i dT_i q_i + T_i dq_i``, ``dT_n = -T_n sum_i dtau_i``
+    (and the opacity ``1 - T_n`` by ``-dT_n``).
     The colour term is written per channel (``sum_j du_j c_j[k]``), so its transpose
     ``sum_k g_k c_j[k]`` is a fused multiply-add over strided channels instead of a reduction
     over a minor axis of 3.
@@ -257,8 +263,8 @@ def _transmittance_sums_jvp(primals, tangents):
         [jnp.sum(d_u * color[..., k], -1) for k in range(color.shape[-1])], -1
     ) + jnp.sum(u[..., None] * d_color, -2)
     d_depth = jnp.sum(d_trans * q + trans * d_q, -1)
-    d_t_final = -t_final * jnp.sum(d_tau, -1)
-    return out, (d_rgb, d_depth, jnp.sum(d_weights, -1), d_weights, d_trans, d_t_final)
+    d_opacity = t_final * jnp.sum(d_tau, -1)
+    return out, (d_rgb, d_depth, d_opacity, d_weights, d_trans, -d_opacity)
 
 
 def composite(
@@ -338,9 +344,10 @@ def composite(
 
     The cumulative sum is :func:`nerfvol.numerics.cumsum` ``method="blocked"`` for n <= 256
     (triangular-matmul blocks, as accurate as the tree and faster on the CPU) and the
-    tree above; the sums over samples (colour, depth, opacity) are pairwise folds
-    (:func:`nerfvol.numerics.weighted_sum`, :func:`~nerfvol.numerics.fold_reduce`), one
-    vectorised loop each on the CPU, and the derivative is a closed-form JVP whose transpose
+    tree above; the final transmittance and the opacity come from its last entry; the sums
+    over samples (colour, depth) are pairwise folds (:func:`nerfvol.numerics.weighted_sum`,
+    :func:`~nerfvol.numerics.fold_reduce`), one vectorised loop each on the CPU, and the
+    derivative is a closed-form JVP whose transpose
     (the reverse pass) is one suffix sum and broadcasts (``benchmarks/composite.json`` says
     where the time goes).  Rule ``"linear"`` never forms the interval colours: their mix is
     folded into per-fencepost weights.
