@@ -160,29 +160,12 @@ def _normalized_depth(depth_medium, opacity, t_far):
 def _replace_nonfinite(t):
     """Each non-finite fencepost -> its ray's largest finite one (``-inf``: smallest; NaN
     counts as ``+inf``).  A ray without finite fenceposts gets ``-+finfo.max``: reversed, so
-    all its intervals are empty.
-
-    The per-ray replacements are computed under a ``lax.cond`` that runs only when some
-    fencepost is not finite; the all-finite batch pays one reduction over ``t``, and the
-    select below fuses into the consumers of ``t`` (no copy of ``t`` is made)."""
+    all its intervals are empty."""
     fmax = float(jnp.finfo(t.dtype).max)
-
-    def extremes(t):
-        finite = jnp.isfinite(t)
-        return (
-            fold_reduce(jnp.where(finite, t, -fmax), jnp.maximum),
-            fold_reduce(jnp.where(finite, t, fmax), jnp.minimum),
-        )
-
-    def unused(t):
-        zero = jnp.zeros(t.shape[:-1], t.dtype)
-        return zero, zero
-
-    # One library reduction over t itself.  A sum that overflows on finite t only sends the
-    # batch down the (correct, slower) repair path.
-    all_finite = jnp.isfinite(jnp.sum(t))
-    hi, lo = jax.lax.cond(all_finite, unused, extremes, t)
-    return jnp.where(jnp.isfinite(t), t, jnp.where(t == -jnp.inf, lo[..., None], hi[..., None]))
+    finite = jnp.isfinite(t)
+    hi = fold_reduce(jnp.where(finite, t, -fmax), jnp.maximum)[..., None]
+    lo = fold_reduce(jnp.where(finite, t, fmax), jnp.minimum)[..., None]
+    return jnp.where(finite, t, jnp.where(t == -jnp.inf, lo, hi))
 
 
 def _prefix_method(n: int) -> str:
@@ -347,9 +330,8 @@ def composite(
     tree above; the final transmittance and the opacity come from its last entry; the sums
     over samples (colour, depth) are pairwise folds (:func:`nerfvol.numerics.weighted_sum`,
     :func:`~nerfvol.numerics.fold_reduce`), one vectorised loop each on the CPU, and the
-    derivative is a closed-form JVP whose transpose
-    (the reverse pass) is one suffix sum and broadcasts (``benchmarks/composite.json`` says
-    where the time goes).  Rule ``"linear"`` never forms the interval colours: their mix is
+    derivative is a closed-form JVP whose transpose (the reverse pass) is one suffix sum and
+    broadcasts (``benchmarks/composite.json`` says where the time goes).  Rule ``"linear"`` never forms the interval colours: their mix is
     folded into per-fencepost weights.
 
     Args:
@@ -425,9 +407,12 @@ Array(0.7213475, dtype=float32))
     # the ray's largest finite fencepost (-inf by its smallest; NaN counts as +inf): an
     # infinite far plane acts as a far plane at the last finite fencepost, the intervals
     # reaching it are empty, and every value and gradient stays finite (see the docstring).
-    # A concrete (eager) t is checked on the host, which spares compiling the cond.
+    # The replacement runs only when some fencepost is not finite (a cond, not a select:
+    # the common all-finite batch pays one library reduction over t, not five passes over
+    # it); a sum that overflows on finite t only sends the batch down the (correct, slower)
+    # repair.  A concrete (eager) t is checked on the host, which spares compiling the cond.
     if not (is_concrete(t) and np.all(np.isfinite(np.asarray(t)))):
-        t = _replace_nonfinite(t)
+        t = jax.lax.cond(jnp.isfinite(jnp.sum(t)), lambda t: t, _replace_nonfinite, t)
     # Interval lengths; a negative delta (unsorted t, or float32 rounding) counts as 0.  The
     # `where` (not `maximum`) keeps the full derivative of the sorted side at delta = 0.
     delta = t[..., 1:] - t[..., :-1]
@@ -452,10 +437,7 @@ Array(0.7213475, dtype=float32))
         a = jnp.where(ok, left / jnp.where(ok, mean_sigma * scale, 1), 0.5)
         mix = a  # interval colour a c_i + (1 - a) c_{i+1}, folded into the weights
     # Saturate where exp(-tau) is exactly 0 already: same values, no inf downstream.
-    # (A select, not `minimum`: the same values, NaN included, and a derivative without the
-    # tie-splitting division of minimum's.)
-    cap = max_optical_depth(dtype)
-    tau = jnp.where(tau_raw > cap, cap, tau_raw)
+    tau = jnp.minimum(tau_raw, max_optical_depth(dtype))
     alpha = -jnp.expm1(-tau)
     # Depth moment of interval i: E[u 1{terminate in i}] / T_i = t_i alpha_i + delta_i h,
     # h from the unsaturated tau (a dense interval's offset is ~ delta / tau, not delta / cap).

@@ -337,3 +337,29 @@ def test_non_finite_far_plane(dtype, rule, far):
                 for a, b in zip(out, ref, strict=True):
                     np.testing.assert_array_equal(a, b)
         np.testing.assert_allclose(out.color, bg)  # the empty ray shows the background
+
+
+@pytest.mark.parametrize("rule", ["constant", "linear"])
+@pytest.mark.parametrize("dtype", DTYPES)
+def test_finite_fenceposts_whose_sum_overflows(dtype, rule):
+    """Under jit the all-finite check is one sum over t.  An empty ray with fenceposts near
+    finfo.max overflows that sum and sends the batch down the repair, which must leave
+    finite fenceposts unchanged: the jitted result equals the eager one (checked on the
+    host, no repair compiled), the far ray's depth is its own far plane."""
+    with precision(dtype) as dt:
+        big = float(jnp.finfo(dt).max) / 4
+        t = jnp.asarray([[0.0, 1.0, 2.0, 3.0], [big, 1.5 * big, 2 * big, 3 * big]], dt)
+        assert not np.isfinite(float(jnp.sum(t)))
+        m = 3 if rule == "constant" else 4
+        sigma = jnp.asarray([[0.5, 1.0, 2.0, 1.0][:m], [0.0] * m], dt)
+        color = jnp.broadcast_to(jnp.asarray([0.9, 0.5, 0.25], dt), (2, m, 3))
+        bg = jnp.asarray([0.0, 1.0, 0.0], dt)
+        out, grads = evaluate(t, sigma, color, bg, rule=rule)
+        # The near ray's gradients are finite; the far ray's d depth / d sigma ~ t delta ~
+        # big^2 genuinely overflows.
+        assert_all_finite(out, [g[0] for g in grads[:3]] + [grads[3]])
+        ref = composite(t, sigma, color, rule=rule, background=bg)
+        assert 0.5 < float(ref.opacity[0]) < 1.0 and float(ref.opacity[1]) == 0.0
+        assert float(ref.depth[1]) == float(t[1, -1])
+        for a, b in zip(out, ref, strict=True):
+            np.testing.assert_allclose(a, b, rtol=1e-6 if dtype == "float32" else 1e-12)
