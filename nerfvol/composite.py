@@ -331,8 +331,8 @@ def composite(
     over samples (colour, depth) are pairwise folds (:func:`nerfvol.numerics.weighted_sum`,
     :func:`~nerfvol.numerics.fold_reduce`), one vectorised loop each on the CPU, and the
     derivative is a closed-form JVP whose transpose (the reverse pass) is one suffix sum and
-    broadcasts (``benchmarks/composite.json`` says where the time goes).  Rule ``"linear"`` never forms the interval colours: their mix is
-    folded into per-fencepost weights.
+    broadcasts (``benchmarks/composite.json`` says where the time goes).  Rule ``"linear"``
+    never forms the interval colours: their mix is folded into per-fencepost weights.
 
     Args:
       t: ``[..., n + 1]`` sorted fenceposts, n >= 1.

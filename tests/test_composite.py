@@ -228,6 +228,35 @@ def test_against_float64_brute_force(batch):
     np.testing.assert_allclose(out.opacity, ref_w.sum(-1), rtol=1e-5, atol=1e-7)
 
 
+@pytest.mark.parametrize("rule", ["constant", "linear"])
+def test_opacity_and_transmittance_from_faint_to_opaque(rule):
+    """opacity = 1 - T_final from the prefix sum's total, against float64 on rays from
+    sigma = 1e-30 (opacity ~1e-30, where 1 - exp(-x) would round to 0) to 1e30 (opaque):
+    relative error ~eps on both, and opacity = sum(weights) up to rounding."""
+    n = 64
+    rng = np.random.default_rng(0)
+    scales = 10.0 ** np.arange(-30, 31, 5)
+    m = n if rule == "constant" else n + 1
+    t = np.concatenate([[0.0], np.cumsum(rng.uniform(0.5, 1.5, n) / n)])
+    sigma = scales[:, None] * rng.uniform(0.5, 2.0, (scales.size, m))
+    if rule == "constant":
+        tau = sigma * np.diff(t)
+    else:
+        tau = 0.5 * (sigma[:, :-1] + sigma[:, 1:]) * np.diff(t)
+    total = tau.sum(-1)
+    color = np.ones((scales.size, m, 3))
+    out = composite(
+        jnp.asarray(np.broadcast_to(t, (scales.size, n + 1)), jnp.float32),
+        jnp.asarray(sigma, jnp.float32),
+        jnp.asarray(color, jnp.float32),
+        rule=rule,
+    )
+    np.testing.assert_allclose(out.opacity, -np.expm1(-total), rtol=2e-6)
+    np.testing.assert_allclose(out.transmittance, np.exp(-total), rtol=2e-6, atol=1e-37)
+    np.testing.assert_allclose(out.opacity, np.sum(out.weights, -1), rtol=2e-6)
+    assert float(out.opacity[0]) > 0  # 1e-30 scale: not rounded away
+
+
 def test_depth_modes():
     t = jnp.array([1.0, 2.0, 3.0])
     sigma = jnp.array([0.0, 0.7])
