@@ -83,7 +83,9 @@ def test_blocked_cumsum_is_as_accurate_as_the_tree(n):
 def test_cumsum_accuracy_float32(method):
     x = jnp.asarray(10.0 ** np.random.default_rng(0).uniform(-6, 2, (8, 4096)), jnp.float32)
     ref = np.cumsum(np.asarray(x, np.float64), axis=-1)
-    np.testing.assert_allclose(cumsum(x, method=method), ref, rtol=1e-6)
+    # (jitted: eagerly, the pairwise tree's dozens of slices each dispatch on their own)
+    y = jax.jit(cumsum, static_argnames="method")(x, method=method)
+    np.testing.assert_allclose(y, ref, rtol=1e-6)
     with pytest.raises(ValueError, match="allowed"):
         cumsum(x, method="sequential")
 
