@@ -282,6 +282,10 @@ def render_rays(
     caller that knows each ray's segment); ``background [3]`` or ``[..., 3]`` overrides the
     renderer's background. Dtype follows ``origins``. ``grid`` (an ``occupancy.Grid``) is
     required by, and only accepted by, a renderer with ``skip_candidates > 0``.
+
+    A kernel, meant to run under ``jax.jit`` (``jax.jit(render_rays, static_argnums=(0, 2))``;
+    :func:`render_flat` and :func:`render_image` compile it for you): called eagerly, every
+    operation of the field and the sampler dispatches on its own, several times slower.
     """
     origins = jnp.asarray(origins)
     directions = jnp.asarray(directions, origins.dtype)
