@@ -410,8 +410,9 @@ Array(0.7213475, dtype=float32))
     # The replacement runs only when some fencepost is not finite (a cond, not a select:
     # the common all-finite batch pays one library reduction over t, not five passes over
     # it); a sum that overflows on finite t only sends the batch down the (correct, slower)
-    # repair.  A concrete (eager) t is checked on the host, which spares compiling the cond.
-    if not (is_concrete(t) and np.all(np.isfinite(np.asarray(t)))):
+    # repair.  A concrete (eager) t is checked on the host (by check_sorted when validating),
+    # which spares compiling the cond.
+    if not (is_concrete(t) and (validate or np.all(np.isfinite(np.asarray(t))))):
         t = jax.lax.cond(jnp.isfinite(jnp.sum(t)), lambda t: t, _replace_nonfinite, t)
     # Interval lengths; a negative delta (unsorted t, or float32 rounding) counts as 0.  The
     # `where` (not `maximum`) keeps the full derivative of the sorted side at delta = 0.

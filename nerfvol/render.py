@@ -283,9 +283,10 @@ def render_rays(
     renderer's background. Dtype follows ``origins``. ``grid`` (an ``occupancy.Grid``) is
     required by, and only accepted by, a renderer with ``skip_candidates > 0``.
 
-    A kernel, meant to run under ``jax.jit`` (``jax.jit(render_rays, static_argnums=(0, 2))``;
-    :func:`render_flat` and :func:`render_image` compile it for you): called eagerly, every
-    operation of the field and the sampler dispatches on its own, several times slower.
+    A kernel, meant to run under ``jax.jit``: :data:`render_rays_jit` is it compiled (field and
+    renderer static), and :func:`render_flat` and :func:`render_image` compile it for you.
+    Called eagerly, every operation of the field and the sampler dispatches on its own,
+    several times slower.
     """
     origins = jnp.asarray(origins)
     directions = jnp.asarray(directions, origins.dtype)
@@ -337,6 +338,11 @@ def render_rays(
     )
     fine = _pass(field_fn, params, renderer, origins, directions, t_f, s_f, bg)
     return RenderOutput(fine.color, fine.depth, fine.opacity, coarse.color, fine.weights, t_f)
+
+
+render_rays_jit = jax.jit(render_rays, static_argnums=(0, 2))
+"""``render_rays`` compiled, ``field_fn`` and ``renderer`` static (hashable): one compile per
+field function, renderer and input shapes."""
 
 
 @functools.partial(jax.jit, static_argnums=(0, 2))

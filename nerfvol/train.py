@@ -93,7 +93,7 @@ def resolve(cfg: Config, scene) -> tuple[Renderer, FieldConfig]:
             'its segment inside the scene box. Set bounds = "global" or remove near/far.'
         )
     if not use_box:
-        half_diag = 0.5 * float(np.linalg.norm(np.subtract(box_max, box_min)))
+        half_diag = 0.5 * _diagonal(box_min, box_max)
         if near <= 0:
             near = max(scene.rig.radius - half_diag, 0.0)
         if far <= 0:
@@ -147,23 +147,29 @@ def _has_faint_matter(scene, box_min, box_max, candidates: int, threshold: float
     density is below it is skipped whole; a Gaussian blob's tails are below it wherever they
     reach. Along a chord of length ``d_k`` through primitive k that removes an optical depth
     of at most ``min(sigma_k, sigma_th) d_k`` (``d_k`` bounded by the primitive's box diagonal
-    and the scene's; the scene's for a blob), so a colour channel changes by at most ``1 - exp(-sum_k ...)``. True
-    when that bound exceeds ``FAINT_MATTER_TOLERANCE`` (a 40 dB PSNR ceiling): the fog
+    and the scene's; the scene's for a blob), so a colour channel changes by at most
+    ``1 - exp(-sum_k ...)``; ``sigma_th`` is :func:`grid_rule`'s, for the same marching step
+    (box diagonal over the candidate count). True when that bound exceeds ``FAINT_MATTER_TOLERANCE`` (a 40 dB PSNR ceiling): the fog
     scene's 1e-2 box (bound ~0.05) and the blob scenes (measured: skipping cost them ~19 dB),
     not the mixed scene's 1e-3 haze (~0.005). A dataset folder has no primitives: False."""
     prims = getattr(scene, "primitives", ())
     if not prims or threshold <= 0:
         return False
-    diag = float(np.linalg.norm(np.subtract(box_max, box_min)))
-    sigma_th = occupancy.UpdateRule(step_size=diag / candidates, threshold=threshold)
+    diag = _diagonal(box_min, box_max)
+    rule = occupancy.UpdateRule(step_size=diag / candidates, threshold=threshold)
+    sigma_th = rule.density_threshold
     tau = 0.0
     for p in prims:
         blob = isinstance(p, GaussianBlob)
-        if 0 < float(p.sigma) and (blob or float(p.sigma) < sigma_th.density_threshold):
+        if 0 < float(p.sigma) and (blob or float(p.sigma) < sigma_th):
             # A blob's tails reach across the box; a hard primitive's chord is in its box.
-            chord = diag if blob else min(float(np.linalg.norm(np.subtract(*p.aabb()))), diag)
-            tau += min(float(p.sigma), sigma_th.density_threshold) * chord
+            chord = diag if blob else min(_diagonal(*p.aabb()), diag)
+            tau += min(float(p.sigma), sigma_th) * chord
     return -np.expm1(-tau) > FAINT_MATTER_TOLERANCE
+
+
+def _diagonal(lo, hi) -> float:
+    return float(np.linalg.norm(np.subtract(hi, lo)))
 
 
 def grid_rule(cfg: Config, renderer: Renderer) -> occupancy.UpdateRule | None:
@@ -173,9 +179,8 @@ def grid_rule(cfg: Config, renderer: Renderer) -> occupancy.UpdateRule | None:
     if not renderer.skip:
         return None
     s = cfg.sampling
-    diag = float(np.linalg.norm(np.subtract(renderer.box_max, renderer.box_min)))
     return occupancy.UpdateRule(
-        step_size=diag / renderer.skip_candidates,
+        step_size=_diagonal(renderer.box_min, renderer.box_max) / renderer.skip_candidates,
         threshold=s.grid_threshold,
         decay=s.grid_decay,
         warmup=s.grid_warmup,

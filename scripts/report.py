@@ -157,7 +157,6 @@ def presets() -> str:
     runs = {"default (the main job, above)": m, **p["runs"]}
     rows = []
     for name, r in runs.items():
-        tt = r["time_to_psnr"]
         rows.append(
             [
                 name,
@@ -166,8 +165,7 @@ def presets() -> str:
                 f"{r['test_psnr']:.2f}",
                 f"{r['depth_rmse']:.3f}",
                 _s(r["train_seconds"]),
-                _s(tt.get("30")),
-                _s(tt.get("35")),
+                *_ttp(r["time_to_psnr"])[1:],  # 30 and 35 dB
             ]
         )
     head = [

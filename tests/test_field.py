@@ -9,7 +9,7 @@ import pytest
 
 from nerfvol import field
 from nerfvol.encoding import encode, encoded_size
-from nerfvol.render import Renderer, render_flat, render_rays
+from nerfvol.render import Renderer, render_flat, render_rays, render_rays_jit
 
 
 def test_encoding_layout_and_size():
@@ -62,11 +62,6 @@ def _renderer(**kw):
 BOX_FIELD = field.NeuralField((-1.0, -1.0, -1.0), (1.0, 1.0, 1.0))
 
 
-# render_rays is a kernel meant to run under jit: called eagerly, every operation of the
-# field dispatches (and compiles) on its own, several times slower than one compiled render.
-_render = jax.jit(render_rays, static_argnums=(0, 2))
-
-
 def test_rays_missing_the_box_return_background_exactly():
     params = field.init(
         jax.random.PRNGKey(0), field.FieldConfig(width=16, depth=2, density_bias=5.0)
@@ -74,7 +69,7 @@ def test_rays_missing_the_box_return_background_exactly():
     o = jnp.array([[-3.0, 2.0, 0.0], [-3.0, 0.0, 0.0]])
     d = jnp.array([[1.0, 0.0, 0.0], [1.0, 0.0, 0.0]])
     for r in (_renderer(num_samples=8), _renderer(num_samples=8, num_fine=8, rule="linear")):
-        out = _render(BOX_FIELD, params, r, o, d, jax.random.PRNGKey(1))
+        out = render_rays_jit(BOX_FIELD, params, r, o, d, jax.random.PRNGKey(1))
         np.testing.assert_array_equal(out.color[0], np.float32([0.2, 0.4, 0.6]))
         assert float(out.opacity[0]) == 0.0
         assert float(out.opacity[1]) > 0.5  # the dense field is seen by the hitting ray
@@ -102,7 +97,7 @@ def test_render_flat_chunking_matches_direct():
     d = jnp.stack([jnp.linspace(-0.2, 0.2, 37), jnp.zeros(37), -jnp.ones(37)], -1)
     d = d / jnp.linalg.norm(d, axis=-1, keepdims=True)
     a = render_flat(BOX_FIELD, params, r, o, d, chunk=8)
-    b = _render(BOX_FIELD, params, r, o, d)
+    b = render_rays_jit(BOX_FIELD, params, r, o, d)
     np.testing.assert_allclose(a.color, b.color, atol=1e-6)
     assert a.color.shape == (37, 3)
 

@@ -19,7 +19,7 @@ from nerfvol import config as C
 from nerfvol import occupancy as O
 from nerfvol import train as T
 from nerfvol.rays import camera_rays
-from nerfvol.render import Renderer, render_rays
+from nerfvol.render import Renderer, render_rays, render_rays_jit
 from nerfvol.sampling import thin_occupied
 from nerfvol.scenes import (
     Box,
@@ -250,11 +250,6 @@ def test_exact_grid_of_every_shipped_scene_has_no_false_negatives(path):
         assert occ[ijk[:, 0], ijk[:, 1], ijk[:, 2]].all()
 
 
-# render_rays is a kernel meant to run under jit: called eagerly, every operation of the exact
-# field dispatches (and compiles) on its own, several times slower than one compiled render.
-_render = jax.jit(render_rays, static_argnums=(0, 2))
-
-
 def _rays(scene, n, seed=0):
     cam = scene.rig.camera()
     r = camera_rays(cam, scene.rig.poses("test")[seed % len(scene.rig.poses("test"))])
@@ -283,9 +278,9 @@ def test_exact_grid_renders_the_same_colour_with_fewer_evaluations(path):
             background=tuple(scene.background),
         )
         field = exact_field(scene)
-        full = _render(field, None, Renderer(**base, num_samples=m), o, d)
+        full = render_rays_jit(field, None, Renderer(**base, num_samples=m), o, d)
         skip = Renderer(**base, num_samples=m, skip_candidates=m)
-        out = _render(field, None, skip, o, d, grid=g)
+        out = render_rays_jit(field, None, skip, o, d, grid=g)
         t, _ = out.t, None
         s = 0.5 * (t[..., 1:] + t[..., :-1])
         occ = O.occupied(g, o[:, None, :] + s[..., None] * d[:, None, :])
@@ -301,7 +296,7 @@ def test_exact_grid_renders_the_same_colour_with_fewer_evaluations(path):
         # wherever the occupied candidates fit in it.
         if fraction < 0.5:
             packed = Renderer(**base, num_samples=m // 2, skip_candidates=m, skip_packing="batch")
-            out_p = _render(field, None, packed, o, d, grid=g)
+            out_p = render_rays_jit(field, None, packed, o, d, grid=g)
             assert float(jnp.max(jnp.abs(out_p.color - out.color))) <= 1e-12
     print(
         f"{scene.name}: {fraction:.3f} of the candidates evaluated, max colour error {err.max():.2e}"
@@ -323,9 +318,9 @@ def test_exact_grid_with_true_field_matches_the_exact_solver_on_grazing_rays():
         base = dict(box_min=(-1.0,) * 3, box_max=(1.0,) * 3)
         field = exact_field(scene)
         m = 1024
-        full = _render(field, None, Renderer(**base, num_samples=m), o, d)
+        full = render_rays_jit(field, None, Renderer(**base, num_samples=m), o, d)
         skip = Renderer(**base, num_samples=m, skip_candidates=m)
-        out = _render(field, None, skip, o, d, grid=g)
+        out = render_rays_jit(field, None, skip, o, d, grid=g)
         assert float(jnp.max(jnp.abs(out.color - full.color))) <= 1e-12
         exact = solve(scene, o, d)
         assert np.sum(exact.opacity > 1e-3) >= 10  # the rays do graze the tiny sphere
@@ -360,7 +355,7 @@ def test_thinning_covers_every_occupied_candidate_with_the_budget():
                     assert n.max() <= math.ceil(1.5 * c[i] / k) + 1
 
 
-def test_thinned_budget_converges_to_the_dense_render():
+def test_thinned_budget_converges_to_the_denserender_rays_jit():
     """More occupied candidates than the budget: the colour approaches the unthinned one as
     the budget grows (it never drops matter), per ray and with the batch budget."""
     scene = load_scene(ROOT / "synthetic_scenes/default.toml")
@@ -370,11 +365,13 @@ def test_thinned_budget_converges_to_the_dense_render():
     base = dict(box_min=tuple(scene.bounds[0]), box_max=tuple(scene.bounds[1]))
     field = exact_field(scene)
     m = 128
-    ref = _render(field, None, Renderer(**base, num_samples=m, skip_candidates=m), o, d, grid=g)
+    ref = render_rays_jit(
+        field, None, Renderer(**base, num_samples=m, skip_candidates=m), o, d, grid=g
+    )
 
     def rmse(k, packing="ray"):
         r = Renderer(**base, num_samples=k, skip_candidates=m, skip_packing=packing)
-        out = _render(field, None, r, o, d, grid=g)
+        out = render_rays_jit(field, None, r, o, d, grid=g)
         return float(jnp.sqrt(jnp.mean(jnp.square(out.color - ref.color))))
 
     errs = [rmse(k) for k in (4, 16, 64)]
@@ -540,8 +537,8 @@ def test_training_with_a_learned_grid_converges_and_never_starts_empty():
     o, d = jnp.asarray(o, jnp.float32), jnp.asarray(d, jnp.float32)
     field = exact_field(TRAIN_SCENE)
     dense = dataclasses.replace(su.renderer, num_samples=su.renderer.skip_candidates)
-    ref = _render(field, None, dense, o, d, grid=exact)
-    lrn = _render(field, None, dense, o, d, grid=state.grid)
+    ref = render_rays_jit(field, None, dense, o, d, grid=exact)
+    lrn = render_rays_jit(field, None, dense, o, d, grid=state.grid)
     assert float(jnp.sqrt(jnp.mean(jnp.square(lrn.color - ref.color)))) < 0.02
     # Evaluation renders through the training grid it is given, and the run's own evaluation
     # (experiment.report) gives it state.grid.

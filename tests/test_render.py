@@ -10,7 +10,7 @@ import pytest
 from nerfvol import field
 from nerfvol import quadrature as Q
 from nerfvol.rays import camera_rays
-from nerfvol.render import Renderer, render_rays
+from nerfvol.render import Renderer, render_rays, render_rays_jit
 from nerfvol.sampling import jitter_fenceposts
 from nerfvol.scenes import exact_field, load_scene, packed_field, solve
 
@@ -110,11 +110,6 @@ def test_jittered_fenceposts_are_sorted_and_unbiased():
     np.testing.assert_allclose(tj[:, 1:-1].std(axis=0), delta / np.sqrt(12), rtol=0.08)
 
 
-# render_rays is a kernel meant to run under jit: called eagerly, every operation of the
-# field dispatches (and compiles) on its own, several times slower than one compiled render.
-_render = jax.jit(render_rays, static_argnums=(0, 2))
-
-
 def test_exact_field_through_the_renderer_converges_to_solve(default_scene):
     """render_rays on the exact field approaches the exact solver as n grows (first order at
     the scene's jumps), in float64."""
@@ -131,7 +126,7 @@ def test_exact_field_through_the_renderer_converges_to_solve(default_scene):
                 num_samples=n,
                 placement="midpoint",
             )
-            out = _render(exact_field(s), None, r, jnp.asarray(o), jnp.asarray(d))
+            out = render_rays_jit(exact_field(s), None, r, jnp.asarray(o), jnp.asarray(d))
             errs.append(float(np.sqrt(np.mean((np.asarray(out.color) - gt.color) ** 2))))
     assert errs[0] > errs[1] > errs[2]
     assert errs[2] < 0.25 * errs[0], errs
