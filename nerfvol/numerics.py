@@ -84,8 +84,12 @@ def cumsum(
       sums are one matmul with a (strictly, if exclusive) triangular ones matrix (``b``
       fused multiply-adds per output, run by the CPU's matmul kernel), and each block is
       offset by the tree-summed exclusive prefix of the block totals (each total a
-      separate ``sum``).  As accurate as the tree for n <= 256 (tested against float64)
-      and ~3x faster at n = 64; meant for n <= 256 (the work grows like n b).  Inputs must
+      separate ``sum``).  Within a block the rounding is that of a ``b``-term dot product
+      in the order of the CPU's matmul kernel (at worst sequential, ``b`` eps), so for
+      n <= 256 it is within a factor 2 of the tree and below 4e-7 relative in float32
+      (tested against float64; the factor depends on the CPU's kernel: 1.0 on one machine,
+      1.5 at n = 16 on another), and ~3x faster at n = 64; meant for n <= 256 (the work
+      grows like n b).  Inputs must
       be finite: the matmul multiplies every entry by 0 or 1, and ``inf * 0`` is NaN.
       Its transpose (the backward pass) is again a blocked matmul.
     """
@@ -214,10 +218,12 @@ def _series_coeffs(kind: str, dtype) -> np.ndarray:
 
 
 def _horner_times_tau(coeffs: np.ndarray, ts: jax.Array) -> jax.Array:
-    """``sum_k coeffs[k] ts^(k + 1)`` by Horner's rule."""
-    acc = jnp.full_like(ts, coeffs[-1])
+    """``sum_k coeffs[k] ts^(k + 1)`` by Horner's rule, in the dtype of ``ts`` (the
+    coefficients are Python floats, weakly typed: a NumPy float64 would promote float32
+    under x64)."""
+    acc = jnp.full_like(ts, float(coeffs[-1]))
     for c in coeffs[-2::-1]:
-        acc = acc * ts + c
+        acc = acc * ts + float(c)
     return acc * ts
 
 
