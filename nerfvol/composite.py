@@ -34,12 +34,17 @@ Where sigma and c are *evaluated* inside an interval is a sampling choice (see
 
 from __future__ import annotations
 
+import functools
+import math
 from typing import NamedTuple
 
 import jax
 import jax.numpy as jnp
 import numpy as np
+from jax.extend.core import Primitive
+from jax.interpreters import ad, batching, mlir
 
+from nerfvol import native
 from nerfvol.numerics import (
     cumsum,
     depth_factor,
@@ -250,6 +255,258 @@ def _transmittance_sums_jvp(primals, tangents):
     return out, (d_rgb, d_depth, d_opacity, d_weights, d_trans, -d_opacity)
 
 
+def _medium_xla(t, sigma, color, rule, checked=False):
+    """The medium's part of :func:`composite` in pure JAX (every platform): from fenceposts,
+    densities and colours to ``(rgb, depth, opacity, weights, trans, T_n, t_far)`` of the
+    medium alone (no background, no opaque far plane, depth ``"zero"``; ``t_far`` the last
+    fencepost after the non-finite repair).  ``checked``: t is known to be finite."""
+    # Non-finite fenceposts (only reachable under jit, or with validate=False) are replaced by
+    # the ray's largest finite fencepost (-inf by its smallest; NaN counts as +inf): an
+    # infinite far plane acts as a far plane at the last finite fencepost, the intervals
+    # reaching it are empty, and every value and gradient stays finite (see the docstring).
+    # The replacement runs only when some fencepost is not finite (a cond, not a select:
+    # the common all-finite batch pays one library reduction over t, not five passes over
+    # it); a sum that overflows on finite t only sends the batch down the (correct, slower)
+    # repair.
+    if not checked:
+        t = jax.lax.cond(jnp.isfinite(jnp.sum(t)), lambda t: t, _replace_nonfinite, t)
+    # Interval lengths; a negative delta (unsorted t, or float32 rounding) counts as 0.  The
+    # `where` (not `maximum`) keeps the full derivative of the sorted side at delta = 0.
+    delta = t[..., 1:] - t[..., :-1]
+    delta = jnp.where(delta >= 0, delta, 0)
+    t_left = t[..., :-1]
+    if rule == "constant":
+        tau_raw = sigma * delta
+        mix = None
+    else:
+        # Average first so that sigma_i + sigma_{i+1} cannot overflow.
+        mean_sigma = 0.5 * sigma[..., :-1] + 0.5 * sigma[..., 1:]
+        tau_raw = mean_sigma * delta
+        # Density-weighted end colours (the trapezoid rule on sigma*c over the trapezoid rule on
+        # sigma): an interval entering an opaque surface takes the surface's colour, not half
+        # of it; empty intervals (both ends sigma = 0) fall back to the plain mean.
+        # The weight a = s0 / (s0 + s1) is taken on operands rescaled by 1 / mean (held
+        # constant), so its gradient ~ 1 / mean never squares a tiny or huge mean: finite
+        # for every mean above finfo.tiny (below, denormal: the plain mean).
+        ok = mean_sigma > float(jnp.finfo(t.dtype).tiny)
+        scale = jax.lax.stop_gradient(1 / jnp.where(ok, mean_sigma, 1))
+        left = 0.5 * sigma[..., :-1] * scale
+        a = jnp.where(ok, left / jnp.where(ok, mean_sigma * scale, 1), 0.5)
+        mix = a  # interval colour a c_i + (1 - a) c_{i+1}, folded into the weights
+    # Saturate where exp(-tau) is exactly 0 already: same values, no inf downstream.
+    tau = jnp.minimum(tau_raw, max_optical_depth(t.dtype))
+    alpha = -jnp.expm1(-tau)
+    # Depth moment of interval i: E[u 1{terminate in i}] / T_i = t_i alpha_i + delta_i h,
+    # h from the unsaturated tau (a dense interval's offset is ~ delta / tau, not delta / cap).
+    # Rule "linear" adds the first-order skew term r K(tau), r = (s1 - s0) / (s1 + s0) = 1 - 2a.
+    moment = depth_factor(tau_raw, alpha)
+    skew = None
+    if rule == "linear":
+        skew = 1 - 2 * a
+        moment = moment + skew * depth_skew_factor(tau_raw, alpha)
+    offset = delta * moment
+    q = t_left * alpha + offset
+
+    return (*_transmittance_sums(tau, alpha, color, q, mix), t[..., -1])
+
+
+# --- the fused CPU kernel (nerfvol/_native/composite.cc, built by nerfvol.native) -------
+#
+# Three FFI calls: the per-ray sums, the per-sample fields (weights and transmittances: a
+# call of its own so that XLA drops it when they are unused) and the reverse pass.  The
+# derivative is a primitive, ``_medium_tangents_p``, linear in the tangents: evaluated
+# (forward mode) it is the JVP of :func:`_medium_xla`; transposed (reverse mode: grad never
+# evaluates it) it is the kernel's closed-form reverse pass.  So both modes work, and
+# reverse mode runs fused.
+
+
+def _native_attrs(dtype):
+    fi = jnp.finfo(dtype)
+    return {"cap": np.float64(max_optical_depth(dtype)), "tiny": np.float64(fi.tiny),
+            "fmax": np.float64(fi.max)}  # fmt: skip
+
+
+def _ffi(name, rule, shapes, dtype, *args, **attrs):
+    """One kernel call: every operand and result has the same leading (ray) axes; they are
+    flattened to one for the kernel and restored on the results."""
+    batch = args[0].shape[:-1]
+    rays = math.prod(batch)
+    flat = [a.reshape((rays,) + a.shape[len(batch) :]) for a in args]
+    in_tails = tuple(a.shape[1:] for a in flat)
+    out_tails = tuple(tuple(s[len(batch) :]) for s in shapes)
+    key = (name, rule, jnp.dtype(dtype).name, tuple(sorted(attrs.items())), in_tails, out_tails)
+    outs = _kernel_call(*key)(*flat)
+    return tuple(o.reshape(batch + o.shape[1:]) for o in outs)
+
+
+@functools.cache
+def _kernel_call(name, rule, dtype, attrs, in_tails, out_tails):
+    """The FFI call on ``[rays, ...]`` operands, partitioned ray by ray when the rays are
+    sharded (``custom_partitioning`` with a Shardy rule: each device runs the kernel on its
+    own rays, no all-gather) and batched under vmap by folding the mapped axis into the
+    rays (``custom_vmap``)."""
+    from jax.experimental.custom_partitioning import custom_partitioning
+    from jax.sharding import NamedSharding
+    from jax.sharding import PartitionSpec as P
+
+    target = native.TARGETS[(rule, name)]
+    attrs = {**_native_attrs(dtype), **dict(attrs)}
+
+    def local(*flat):
+        rays = flat[0].shape[0]
+        types = [jax.ShapeDtypeStruct((rays,) + tail, dtype) for tail in out_tails]
+        return tuple(jax.ffi.ffi_call(target, types)(*flat, **attrs))
+
+    def shardings(mesh, arg_shapes, result_shape):
+        spec = getattr(arg_shapes[0].sharding, "spec", ())
+        axis = spec[0] if len(spec) else None
+        per_ray = lambda rank: NamedSharding(mesh, P(axis, *([None] * (rank - 1))))  # noqa: E731
+        return [per_ray(1 + len(t)) for t in in_tails], [per_ray(1 + len(t)) for t in out_tails]
+
+    def partition(mesh, arg_shapes, result_shape):
+        args, results = shardings(mesh, arg_shapes, result_shape)
+        return mesh, local, tuple(results), tuple(args)
+
+    letters = iter("abcdefghjklmnopqrstuvwxyz")
+    factors = lambda tails: ", ".join(  # noqa: E731
+        " ".join(["i"] + [next(letters) for _ in t]) for t in tails
+    )
+    rule_text = f"{factors(in_tails)} -> {factors(out_tails)}"
+    part = custom_partitioning(local)
+    part.def_partition(
+        partition=partition,
+        infer_sharding_from_operands=lambda *a: tuple(shardings(*a)[1]),
+        sharding_rule=rule_text,
+    )
+
+    @jax.custom_batching.custom_vmap
+    def call(*flat):
+        return part(*flat)
+
+    @call.def_vmap
+    def _(axis_size, in_batched, *flat):
+        merged = []
+        for a, b in zip(flat, in_batched, strict=True):
+            a = a if b else jnp.broadcast_to(a, (axis_size,) + a.shape)
+            merged.append(a.reshape((-1,) + a.shape[2:]))
+        outs = call(*merged)
+        outs = tuple(o.reshape((axis_size, -1) + o.shape[1:]) for o in outs)
+        return outs, (True,) * len(outs)
+
+    return call
+
+
+def _medium_shapes(t, color):
+    batch, n = t.shape[:-1], t.shape[-1] - 1
+    return batch + color.shape[-1:], batch, batch, batch + (n,), batch + (n,), batch, batch
+
+
+def _medium_native_eval(t, sigma, color, rule):
+    rgb_s, b, _, w_s, *_ = _medium_shapes(t, color)
+    sums = _ffi("sums", rule, (rgb_s, b, b, b, b), t.dtype, t, sigma, color)
+    rgb, depth, opacity, t_final, t_far = sums
+    weights, trans = _ffi("fields", rule, (w_s, w_s), t.dtype, t, sigma)
+    return rgb, depth, opacity, weights, trans, t_final, t_far
+
+
+@functools.partial(jax.custom_jvp, nondiff_argnums=(3,))
+def _medium_native(t, sigma, color, rule):
+    """:func:`_medium_xla` in the fused CPU kernel."""
+    return _medium_native_eval(t, sigma, color, rule)
+
+
+@_medium_native.defjvp
+def _medium_native_jvp(rule, primals, tangents):
+    out = _medium_native(*primals, rule)
+    return out, tuple(_medium_tangents_p.bind(*primals, *tangents, rule=rule))
+
+
+def _medium_tangents_eval(t, sigma, color, dt, dsigma, dcolor, *, rule):
+    fn = functools.partial(_medium_xla, rule=rule)
+    return list(jax.jvp(fn, (t, sigma, color), (dt, dsigma, dcolor))[1])
+
+
+def _medium_tangents_abstract(t, sigma, color, *tangents, rule):
+    return [jax.core.ShapedArray(s, t.dtype) for s in _medium_shapes(t, color)]
+
+
+def _medium_tangents_transpose(cts, t, sigma, color, dt, dsigma, dcolor, *, rule):
+    g_rgb, g_depth, g_opacity, g_weights, g_trans, g_final, g_far = cts
+    has_gw, has_gt = (not isinstance(g, ad.Zero) for g in (g_weights, g_trans))
+    dummy = jnp.zeros(t.shape[:-1] + (1,), t.dtype)  # an absent per-sample cotangent
+    g_weights = g_weights if has_gw else dummy
+    g_trans = g_trans if has_gt else dummy
+    per_ray = [ad.instantiate_zeros(g) for g in (g_rgb, g_depth, g_opacity, g_final, g_far)]
+    # Only the differentiated inputs' cotangents are written (an unneeded one is a dummy).
+    need = [ad.is_undefined_primal(x) for x in (dt, dsigma, dcolor)]
+    flags = dict(has_gw=has_gw, has_gt=has_gt, need_dt=need[0], need_ds=need[1],
+                 need_dc=need[2])  # fmt: skip
+    grads = _native_backward(rule, tuple(flags.items()), t, sigma, color, *per_ray, g_weights,
+                             g_trans)  # fmt: skip
+    return [None, None, None] + [g if k else None for g, k in zip(grads, need, strict=True)]
+
+
+@functools.partial(jax.custom_jvp, nondiff_argnums=(0, 1))
+def _native_backward(rule, flags, t, sigma, color, g_rgb, g_depth, g_opacity, g_final, g_far,
+                     g_weights, g_trans):  # fmt: skip
+    """The fused reverse pass: cotangents of the medium's outputs -> (d t, d sigma, d color),
+    an unneeded one a ``[..., 1]`` dummy (``flags``)."""
+    f = dict(flags)
+    shapes = [x.shape if f[k] else t.shape[:-1] + (1,)
+              for x, k in zip((t, sigma, color), ("need_dt", "need_ds", "need_dc"), strict=True)]  # fmt: skip
+    return _ffi("backward", rule, shapes, t.dtype, t, sigma, color, g_rgb, g_depth, g_opacity,
+                g_final, g_far, g_weights, g_trans, **f)  # fmt: skip
+
+
+@_native_backward.defjvp
+def _native_backward_jvp(rule, flags, primals, tangents):
+    """Second order (e.g. a Hessian): the derivative of the pure-JAX kernel's reverse pass."""
+    f = dict(flags)
+
+    def reference(t, sigma, color, g_rgb, g_depth, g_opacity, g_final, g_far, g_w, g_t):
+        n = t.shape[-1] - 1
+        full = lambda g, used: g if used else jnp.zeros(t.shape[:-1] + (n,), t.dtype)  # noqa: E731
+        cts = (g_rgb, g_depth, g_opacity, full(g_w, f["has_gw"]), full(g_t, f["has_gt"]),
+               g_final, g_far)  # fmt: skip
+        _, vjp = jax.vjp(functools.partial(_medium_xla, rule=rule), t, sigma, color)
+        grads = vjp(cts)
+        keys = ("need_dt", "need_ds", "need_dc")
+        return tuple(g if f[k] else jnp.zeros(t.shape[:-1] + (1,), t.dtype)
+                     for g, k in zip(grads, keys, strict=True))  # fmt: skip
+
+    out = _native_backward(rule, flags, *primals)
+    return out, jax.jvp(reference, primals, tangents)[1]
+
+
+def _medium_tangents_batch(args, dims, *, rule):
+    size = next(a.shape[d] for a, d in zip(args, dims, strict=True) if d is not None)
+    args = [batching.bdim_at_front(a, d, size) for a, d in zip(args, dims, strict=True)]
+    return _medium_tangents_p.bind(*args, rule=rule), [0] * 7
+
+
+_medium_tangents_p = Primitive("nerfvol_composite_tangents")
+_medium_tangents_p.multiple_results = True
+_medium_tangents_p.def_impl(_medium_tangents_eval)
+_medium_tangents_p.def_abstract_eval(_medium_tangents_abstract)
+mlir.register_lowering(
+    _medium_tangents_p, mlir.lower_fun(_medium_tangents_eval, multiple_results=True)
+)
+ad.primitive_transposes[_medium_tangents_p] = _medium_tangents_transpose
+batching.primitive_batchers[_medium_tangents_p] = _medium_tangents_batch
+
+
+def _medium(t, sigma, color, rule, checked):
+    """The fused kernel where it runs (CPU, float32 or float64, built), else pure JAX; the
+    platform is chosen when the program is lowered.  The fused kernel repairs non-finite
+    fenceposts itself, ray by ray."""
+    xla = functools.partial(_medium_xla, rule=rule, checked=checked)
+    if t.dtype not in (jnp.float32, jnp.float64) or not native.enabled():
+        return xla(t, sigma, color)
+    return jax.lax.platform_dependent(
+        t, sigma, color, cpu=functools.partial(_medium_native, rule=rule), default=xla
+    )
+
+
 def composite(
     t: jax.Array,
     sigma: jax.Array,
@@ -325,14 +582,24 @@ def composite(
     what is left), and every output and gradient is finite.  (Clamping to ``finfo.max``
     instead would make the true gradient w.r.t. sigma of that interval overflow.)
 
-    The cumulative sum is :func:`nerfvol.numerics.cumsum` ``method="blocked"`` for n <= 256
-    (triangular-matmul blocks, as accurate as the tree and faster on the CPU) and the
-    tree above; the final transmittance and the opacity come from its last entry; the sums
-    over samples (colour, depth) are pairwise folds (:func:`nerfvol.numerics.weighted_sum`,
-    :func:`~nerfvol.numerics.fold_reduce`), one vectorised loop each on the CPU, and the
-    derivative is a closed-form JVP whose transpose (the reverse pass) is one suffix sum and
-    broadcasts (``benchmarks/composite.json`` says where the time goes).  Rule ``"linear"``
-    never forms the interval colours: their mix is folded into per-fencepost weights.
+    Two kernels compute this, with the same results (tests/test_native.py holds them to
+    each other, values and gradients, at every scale the extremes matrix uses):
+
+    - on the CPU, a fused C++ kernel (``nerfvol/_native/composite.cc``, compiled on first
+      use, see :mod:`nerfvol.native`): one pass over each ray, everything in double, sums
+      over samples in double (float32) or compensated (float64), and a closed-form reverse
+      pass; forward mode is the pure-JAX kernel's JVP.  It repairs non-finite fenceposts
+      ray by ray as described above;
+    - elsewhere (or with ``NERFVOL_NATIVE=0``, or inside :func:`nerfvol.native.disabled`),
+      pure JAX: the cumulative sum is :func:`nerfvol.numerics.cumsum` ``method="blocked"``
+      for n <= 256 (triangular-matmul blocks) and the tree above; the final transmittance
+      and the opacity come from its last entry; the sums over samples (colour, depth) are
+      pairwise folds (:func:`nerfvol.numerics.weighted_sum`,
+      :func:`~nerfvol.numerics.fold_reduce`), and the derivative is a closed-form JVP whose
+      transpose (the reverse pass) is one suffix sum and broadcasts.  Rule ``"linear"``
+      never forms the interval colours: their mix is folded into per-fencepost weights.
+
+    ``benchmarks/composite.json`` says how fast each is and where the time goes.
 
     Args:
       t: ``[..., n + 1]`` sorted fenceposts, n >= 1.
@@ -403,59 +670,12 @@ Array(0.7213475, dtype=float32))
                 f"(min {np.nanmin(np.asarray(sigma))!r}); use density_activation"
             )
 
-    # Non-finite fenceposts (only reachable under jit, or with validate=False) are replaced by
-    # the ray's largest finite fencepost (-inf by its smallest; NaN counts as +inf): an
-    # infinite far plane acts as a far plane at the last finite fencepost, the intervals
-    # reaching it are empty, and every value and gradient stays finite (see the docstring).
-    # The replacement runs only when some fencepost is not finite (a cond, not a select:
-    # the common all-finite batch pays one library reduction over t, not five passes over
-    # it); a sum that overflows on finite t only sends the batch down the (correct, slower)
-    # repair.  A concrete (eager) t is checked on the host (by check_sorted when validating),
-    # which spares compiling the cond.
-    if not (is_concrete(t) and (validate or np.all(np.isfinite(np.asarray(t))))):
-        t = jax.lax.cond(jnp.isfinite(jnp.sum(t)), lambda t: t, _replace_nonfinite, t)
-    # Interval lengths; a negative delta (unsorted t, or float32 rounding) counts as 0.  The
-    # `where` (not `maximum`) keeps the full derivative of the sorted side at delta = 0.
-    delta = t[..., 1:] - t[..., :-1]
-    delta = jnp.where(delta >= 0, delta, 0)
-    t_left = t[..., :-1]
-    if rule == "constant":
-        tau_raw = sigma * delta
-        mix = None
-    else:
-        # Average first so that sigma_i + sigma_{i+1} cannot overflow.
-        mean_sigma = 0.5 * sigma[..., :-1] + 0.5 * sigma[..., 1:]
-        tau_raw = mean_sigma * delta
-        # Density-weighted end colours (the trapezoid rule on sigma*c over the trapezoid rule on
-        # sigma): an interval entering an opaque surface takes the surface's colour, not half
-        # of it; empty intervals (both ends sigma = 0) fall back to the plain mean.
-        # The weight a = s0 / (s0 + s1) is taken on operands rescaled by 1 / mean (held
-        # constant), so its gradient ~ 1 / mean never squares a tiny or huge mean: finite
-        # for every mean above finfo.tiny (below, denormal: the plain mean).
-        ok = mean_sigma > float(jnp.finfo(dtype).tiny)
-        scale = jax.lax.stop_gradient(1 / jnp.where(ok, mean_sigma, 1))
-        left = 0.5 * sigma[..., :-1] * scale
-        a = jnp.where(ok, left / jnp.where(ok, mean_sigma * scale, 1), 0.5)
-        mix = a  # interval colour a c_i + (1 - a) c_{i+1}, folded into the weights
-    # Saturate where exp(-tau) is exactly 0 already: same values, no inf downstream.
-    tau = jnp.minimum(tau_raw, max_optical_depth(dtype))
-    alpha = -jnp.expm1(-tau)
-    # Depth moment of interval i: E[u 1{terminate in i}] / T_i = t_i alpha_i + delta_i h,
-    # h from the unsaturated tau (a dense interval's offset is ~ delta / tau, not delta / cap).
-    # Rule "linear" adds the first-order skew term r K(tau), r = (s1 - s0) / (s1 + s0) = 1 - 2a.
-    moment = depth_factor(tau_raw, alpha)
-    skew = None
-    if rule == "linear":
-        skew = 1 - 2 * a
-        moment = moment + skew * depth_skew_factor(tau_raw, alpha)
-    offset = delta * moment
-    q = t_left * alpha + offset
-
-    rgb_medium, depth_medium, opacity, weights, trans, t_final = _transmittance_sums(
-        tau, alpha, color, q, mix
-    )
+    # A concrete (eager) t was checked on the host (by check_sorted when validating), which
+    # spares the non-finite repair its compiled check.
+    checked = is_concrete(t) and (validate or bool(np.all(np.isfinite(np.asarray(t)))))
+    medium = _medium(t, sigma, color, rule, checked)
+    rgb_medium, depth_medium, opacity, weights, trans, t_final, t_far = medium
     fence_trans = jnp.concatenate([trans, t_final[..., None]], axis=-1)
-    t_far = t[..., -1]
 
     if opaque_far:
         far_color = color[..., -1, :]
