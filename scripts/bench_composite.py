@@ -2,7 +2,8 @@
 
 Samples/s (rays * n / time) of the jitted kernel, forward and forward+backward (grad of
 sum(color) w.r.t. sigma and color), for n = 64 and 256 samples on 2^16 float32 rays, both
-rules, against, on the same inputs:
+rules (the fused CPU kernel, nerfvol.native) and the pure-JAX kernel (rule "constant"),
+against, on the same inputs:
 
 - **baseline**: jaxnerf's classic formulation (``alpha = 1 - exp(-sigma delta)`` with a 1e10
   last delta, ``T = exclusive cumprod(1 - alpha + 1e-10)``), what a user would otherwise run;
@@ -40,6 +41,7 @@ import numpy as np
 ROOT = Path(__file__).resolve().parents[1]
 sys.path.insert(0, str(ROOT))
 
+from nerfvol import native  # noqa: E402
 from nerfvol.composite import composite  # noqa: E402
 from nerfvol.numerics import cumsum, depth_factor, fold_reduce, weighted_sum  # noqa: E402
 
@@ -64,6 +66,13 @@ def ours(t, sigma, color):
     """What the renderer and training call."""
     out = composite(t, sigma, color, depth_when_empty="zero", validate=False)
     return out.color, out.depth, out.opacity
+
+
+def ours_pure_jax(t, sigma, color):
+    """The same call traced with the pure-JAX kernel (what non-CPU platforms run, and the
+    fallback where the fused kernel cannot be built)."""
+    with native.disabled():
+        return ours(t, sigma, color)
 
 
 def ours_linear(t, sigma, color):
@@ -136,6 +145,7 @@ def stage_color_sum_fold(t, sigma, color):
 FORWARD = {
     "ours": ours,
     "ours_linear": ours_linear,
+    "ours_pure_jax": ours_pure_jax,
     "baseline_classic": classic_nerf,
     "ceiling_memory_read": ceiling_memory_read,
     "ceiling_compute_xla_cumsum": _irreducible("xla"),
@@ -149,7 +159,13 @@ STAGES = {
     "color_sum_einsum": stage_color_sum_einsum,
     "color_sum_fold": stage_color_sum_fold,
 }
-BACKWARD = ["ours", "ours_linear", "baseline_classic", "ceiling_compute_blocked_cumsum"]
+BACKWARD = [
+    "ours",
+    "ours_linear",
+    "ours_pure_jax",
+    "baseline_classic",
+    "ceiling_compute_blocked_cumsum",
+]
 
 
 def fwdbwd(fn):
@@ -211,6 +227,9 @@ def bench(rays, n, repeats):
         "speedup_vs_baseline_classic_fwdbwd": bwd["baseline_classic"] / bwd["ours"],
         "linear_speedup_vs_baseline_classic_fwd": base / fwd["ours_linear"],
         "linear_speedup_vs_baseline_classic_fwdbwd": bwd["baseline_classic"] / bwd["ours_linear"],
+        "pure_jax_speedup_vs_baseline_classic_fwd": base / fwd["ours_pure_jax"],
+        "pure_jax_speedup_vs_baseline_classic_fwdbwd": bwd["baseline_classic"]
+        / bwd["ours_pure_jax"],
         "fraction_of_ceiling_compute_fwd": compute_fwd / fwd["ours"],
         "fraction_of_ceiling_compute_fwdbwd": bwd["ceiling_compute_blocked_cumsum"] / bwd["ours"],
         "fraction_of_ceiling_memory_read_fwd": fwd["ceiling_memory_read"] / fwd["ours"],
@@ -219,6 +238,7 @@ def bench(rays, n, repeats):
         "times_fwd_s": fwd,
         "times_fwdbwd_s": bwd,
         "profile_fwd_ms": xla_profile(jax.jit(ours), args),
+        "profile_fwd_pure_jax_ms": xla_profile(jax.jit(ours_pure_jax), args),
         "profile_fwdbwd_ms": xla_profile(jax.jit(fwdbwd(ours)), (args[1], args[2], args[0])),
     }
     return row
@@ -270,6 +290,7 @@ def write_png(per_n, path):
     keys = [
         ("ours", "ours (constant)"),
         ("ours_linear", "ours (linear)"),
+        ("ours_pure_jax", "ours, pure JAX (constant)"),
         ("baseline_classic", "baseline: classic"),
         ("ceiling_compute_blocked_cumsum", "ceiling: cumsum + exps"),
         ("ceiling_memory_read", "ceiling: memory read"),
@@ -319,6 +340,7 @@ def main():
         **{k: head[k] for k in keys},
         "headline_n": a.ns[0],
         "per_n": per_n,
+        "fused_kernel": {k: v for k, v in native.status().items() if k != "path"},
         "machine": {
             "device": str(jax.devices()[0]),
             "cpu_count": os.cpu_count(),
@@ -340,7 +362,11 @@ def main():
         "|---|---|---|---|---|---|---|---|---|---|---|---|",
     ]
     for r in per_n.values():
-        for rule, p in (("constant", ""), ("linear", "linear_")):
+        for rule, p in (
+            ("constant", ""),
+            ("linear", "linear_"),
+            ("constant, pure JAX", "pure_jax_"),
+        ):
             comp = (
                 f"{r['fraction_of_ceiling_compute_fwd']:.2f} "
                 f"| {r['fraction_of_ceiling_compute_fwdbwd']:.2f} "
@@ -348,19 +374,22 @@ def main():
                 if rule == "constant"
                 else "- | - | -"
             )
+            key = {"": "ours", "linear_": "ours_linear", "pure_jax_": "ours_pure_jax"}[p]
+            samples = r["n"] * r["rays"]
             rows.append(
-                f"| {r['n']} | {r['rays']} | {rule} | {r[p + 'samples_per_s_fwd'] / 1e6:.1f} "
-                f"| {r[p + 'samples_per_s_fwdbwd'] / 1e6:.1f} "
+                f"| {r['n']} | {r['rays']} | {rule} | {samples / r['times_fwd_s'][key] / 1e6:.1f} "
+                f"| {samples / r['times_fwdbwd_s'][key] / 1e6:.1f} "
                 f"| {r['baseline_classic_samples_per_s_fwd'] / 1e6:.1f} "
                 f"| {r['baseline_classic_samples_per_s_fwdbwd'] / 1e6:.1f} "
                 f"| {r[p + 'speedup_vs_baseline_classic_fwd']:.2f} "
                 f"| {r[p + 'speedup_vs_baseline_classic_fwdbwd']:.2f} | {comp} |"
             )
-    stage_rows = ["| n | " + " | ".join(STAGES) + " | ours fwd (whole) |"]
+    stage_rows = ["| n | " + " | ".join(STAGES) + " | pure-JAX kernel fwd (whole) |"]
     stage_rows.append("|---" * (len(STAGES) + 2) + "|")
     for r in per_n.values():
         cells = " | ".join(f"{r['times_fwd_s'][k] * 1e3:.1f}" for k in STAGES)
-        stage_rows.append(f"| {r['n']} | {cells} | {r['times_fwd_s']['ours'] * 1e3:.1f} |")
+        whole = r["times_fwd_s"]["ours_pure_jax"] * 1e3
+        stage_rows.append(f"| {r['n']} | {cells} | {whole:.1f} |")
     m = result["machine"]
     notes = [
         "# composite benchmark",
@@ -378,10 +407,14 @@ def main():
         "- *memory-read ceiling*: a plain reduction over the same input bytes "
         f"({head['ceiling_memory_read_GB_per_s']:.1f} GB/s at n = {head['n']}).",
         "- fwd+bwd: grad of sum(colour) w.r.t. sigma and colour.",
+        "- *constant*, *linear*: the fused CPU kernel (nerfvol/_native/composite.cc), in use: "
+        f"{result['fused_kernel']['in_use']}; *pure JAX*: the same call traced with "
+        "`nerfvol.native.disabled()` (what other platforms run). The stage breakdown below "
+        "is of the pure-JAX kernel's stages.",
         "",
         *rows,
         "",
-        "Where the forward time goes (ms, each stage alone on the same arrays):",
+        "Where the pure-JAX kernel's forward time goes (ms, each stage alone on the same arrays):",
         "",
         *stage_rows,
     ]

@@ -230,20 +230,31 @@ def quadrature_slopes() -> str:
 def composite_speed() -> str:
     c = _load("composite.json")
     rows = []
+    kernels = [
+        ("ours", "fused CPU kernel, constant"),
+        ("ours_linear", "fused CPU kernel, linear"),
+        ("ours_pure_jax", "pure JAX, constant"),
+    ]
     for n, r in c["per_n"].items():
-        rows.append(
-            [
-                n,
-                f"{r['samples_per_s_fwd'] / 1e6:.1f}",
-                f"{r['samples_per_s_fwdbwd'] / 1e6:.1f}",
-                f"{r['speedup_vs_baseline_classic_fwd']:.2f}",
-                f"{r['speedup_vs_baseline_classic_fwdbwd']:.2f}",
-                f"{r['fraction_of_ceiling_compute_fwd']:.2f}",
-                f"{r['fraction_of_ceiling_memory_read_fwd']:.3f}",
-            ]
-        )
+        fwd, bwd = r["times_fwd_s"], r["times_fwdbwd_s"]
+        samples = r["n"] * r["rays"]
+        ceiling = min(fwd["ceiling_compute_xla_cumsum"], fwd["ceiling_compute_blocked_cumsum"])
+        for key, label in kernels:
+            rows.append(
+                [
+                    n,
+                    label,
+                    f"{samples / fwd[key] / 1e6:.1f}",
+                    f"{samples / bwd[key] / 1e6:.1f}",
+                    f"{fwd['baseline_classic'] / fwd[key]:.2f}",
+                    f"{bwd['baseline_classic'] / bwd[key]:.2f}",
+                    f"{ceiling / fwd[key]:.2f}",
+                    f"{fwd['ceiling_memory_read'] / fwd[key]:.2f}",
+                ]
+            )
     head = [
         "n",
+        "kernel",
         "Msamples/s fwd",
         "fwd+bwd",
         "x classic fwd",
