@@ -39,7 +39,7 @@ import numpy as np
 from nerfvol import checkpoint as ckpt
 from nerfvol import config as config_lib
 from nerfvol import data as data_lib
-from nerfvol import devices
+from nerfvol import devices, native
 from nerfvol import field as field_lib
 from nerfvol import train as T
 from nerfvol.rays import look_at
@@ -381,6 +381,7 @@ def report(
         "num_params": field_lib.num_params(result.state.params),
         "derived": derived_choices(su),
         "devices": {**devices.describe(), "mesh_devices": int(su.mesh.devices.size)},
+        "composite_kernel": {k: v for k, v in native.status().items() if k != "path"},
         "scene": scene.name,
         "ground_truth": metric_sources(scene, su.test),
     }

@@ -8,6 +8,7 @@ from pathlib import Path
 import pytest
 
 from nerfvol import config as C
+from nerfvol import native
 from nerfvol.experiment import run
 
 ROOT = Path(__file__).resolve().parents[1]
@@ -42,6 +43,7 @@ def test_quick_config_converges_on_default_scene(tmp_path):
     for key in ("test_psnr", "test_ssim", "depth_rmse", "opacity_rmse", "train_seconds", "steps"):
         assert key in saved
     assert saved["derived"]["viewdirs"] is False and saved["derived"]["use_box_bounds"] is True
+    assert saved["composite_kernel"]["in_use"] is native.enabled()  # what was decided, recorded
     names = {p.name for p in (tmp_path / "run").iterdir()}
     assert {
         "config.toml",
