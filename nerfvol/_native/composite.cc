@@ -170,8 +170,7 @@ inline void moment(V x, V e, V alpha, V skew, V& m, V& dm, V& kval) {
     constexpr int nk = kF64 ? 20 : 13;
     const VI small_k = x < 1.0;
     const V ys = vmin(x, splat(1.0));
-    const V yl = vmin(vmax(x, splat(1.0)), splat(DBL_MAX));
-    const V iv = 1.0 / yl;
+    const V iv = small_k ? splat(1.0) : inv;  // 1 / x where the closed form is used (x >= 1)
     const bool any_k = any(small_k);
     const V kk = small_k ? (any_k ? poly<nk>(kK.c, ys) : V{})
                          : ((1.0 - 2.0 * iv) + (1.0 + 2.0 * iv) * e) * iv;
