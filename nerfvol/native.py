@@ -1,12 +1,14 @@
 """The fused CPU compositing kernel: build it, load it, say whether it is in use.
 
-:func:`nerfvol.composite.composite` on the CPU runs its transmittance sums (the prefix sum,
-the exponentials, the weights and every sum over samples, forward and reverse) in one C++
-kernel, ``nerfvol/_native/composite.cc``, called through XLA's FFI.  XLA's CPU backend
-cannot fuse across a cumulative sum, so the pure-JAX kernel writes and re-reads several
-``[rays, n]`` arrays that the fused kernel keeps in cache (``benchmarks/composite.json``).
-Both kernels compute the same function; tests/test_native.py holds them to each other and
-to float64 references, and the extremes matrix runs on both.
+:func:`nerfvol.composite.composite` on the CPU runs its medium (the interval terms, the
+depth moment, the transmittances, the weights and every sum over samples, forward and
+reverse) in one C++ kernel, ``nerfvol/_native/composite.cc``, called through XLA's FFI.
+XLA's CPU backend cannot fuse across a cumulative sum, so the pure-JAX kernel writes and
+re-reads several ``[rays, n]`` arrays that the fused kernel keeps in cache
+(``benchmarks/composite.json``).
+Both kernels compute the same function; tests/test_native.py holds them to each other,
+values and gradients, from ordinary to extreme scales (the rest of the suite, the extremes
+matrix and the float64 references included, runs on whichever kernel the machine uses).
 
 The kernel is compiled on first use with the machine's C++ compiler (``$CXX``, else
 ``c++``; about 10 s) against the XLA FFI headers that ship with jaxlib, and cached under
