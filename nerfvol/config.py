@@ -1,12 +1,12 @@
 """Training configuration: one small frozen dataclass per concern, read from TOML.
 
 A config file has one table per concern (``[scene]`` or ``[data]``, ``[sampling]``, ``[field]``, ``[optim]``,
-``[train]``, ``[eval]``); every key is optional and defaults to the dataclass field. Command-line
+``[loss]``, ``[train]``, ``[eval]``); every key is optional and defaults to the dataclass field. Command-line
 overrides use dotted keys: ``--set sampling.num_fine=64``. An unknown key fails with the key's
 name and the closest valid keys; an out-of-range value fails with the allowed range.
 
 Values spelled ``"auto"`` are derived from the scene file's declared requirements when the
-run starts (see ``nerfvol.train.resolve``): a scene that declares ``isotropic = true`` gets no
+run starts (see ``nerfvol.resolve``): a scene that declares ``isotropic = true`` gets no
 view-direction branch, a scene with bounds is sampled only inside them. ``[data] path = "DIR"``
 trains on a Blender-format folder instead of ``[scene] file`` (see ``DataConfig``).
 """
@@ -138,6 +138,15 @@ class OptimConfig:
 
 
 @dataclasses.dataclass(frozen=True)
+class LossConfig:
+    """``[loss]``: the weight of each training-loss term (``nerfvol.losses``); 0 = off."""
+
+    color: float = spec(
+        1.0, range=(0.0, 1e6), doc="squared colour error (both passes when hierarchical)"
+    )
+
+
+@dataclasses.dataclass(frozen=True)
 class TrainConfig:
     steps: int = spec(3000, range=(1, 10**8))
     max_seconds: float = spec(
@@ -177,6 +186,7 @@ class Config:
     sampling: SamplingConfig = SamplingConfig()
     field: FieldConfig = FieldConfig(viewdirs="auto")
     optim: OptimConfig = OptimConfig()
+    loss: LossConfig = LossConfig()
     train: TrainConfig = TrainConfig()
     eval: EvalConfig = EvalConfig()
 

@@ -257,8 +257,11 @@ def load_folder(cfg: config_lib.Config):
     )
 
 
-# Sections that must not change on --resume (the model, what it is trained on, how it renders).
-_FIXED_ON_RESUME = ("scene", "data", "sampling", "field")
+# What must not change on --resume: the model, what it is trained on, how it renders, what it
+# minimises and how (the optimiser and loss sections, the batch and the seed the batches are
+# drawn from). The loop's length and its logging, evaluation and checkpoint periods may.
+_FIXED_ON_RESUME = ("scene", "data", "sampling", "field", "optim", "loss")
+_FIXED_TRAIN_KEYS = ("batch_rays", "seed")
 
 
 def check_resumable(run_dir: Path, cfg: config_lib.Config) -> None:
@@ -269,12 +272,14 @@ def check_resumable(run_dir: Path, cfg: config_lib.Config) -> None:
         raise FileNotFoundError(f"--resume: no checkpoint in {run_dir / 'checkpoints'}")
     saved = ckpt.meta(latest)["config"]
     now = config_lib.to_dict(cfg)
-    changed = [
-        f"{sec}.{k}"
-        for sec in _FIXED_ON_RESUME
-        for k in now[sec]
-        if saved.get(sec, {}).get(k) != now[sec][k]
-    ]
+    fixed = [(sec, k) for sec in _FIXED_ON_RESUME for k in now[sec]]
+    fixed += [("train", k) for k in _FIXED_TRAIN_KEYS]
+    default = config_lib.to_dict(config_lib.Config())  # a key older checkpoints did not have
+
+    def was(sec, k):
+        return saved.get(sec, {}).get(k, default[sec][k])
+
+    changed = [f"{sec}.{k}" for sec, k in fixed if was(sec, k) != now[sec][k]]
     if changed:
         raise config_lib.ConfigError(
             f"--resume: {latest} was trained with different {', '.join(changed)}; start a new run (--out) instead"

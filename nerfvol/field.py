@@ -66,7 +66,7 @@ class FieldConfig:
     """Shape of the field, and the ``[field]`` section of a training config.
 
     ``viewdirs = "auto"`` (the training config's default) is decided from the scene by
-    ``nerfvol.train.resolve`` (no view branch for an isotropic scene); ``init`` needs a bool.
+    ``nerfvol.resolve`` (no view branch for an isotropic scene); ``init`` needs a bool.
     """
 
     width: int = spec(64, range=(1, 4096), doc="hidden width of the MLP")
@@ -119,7 +119,7 @@ def init(key, cfg: FieldConfig, dtype=jnp.float32) -> dict:
     if not isinstance(cfg.viewdirs, bool):
         raise ValueError(
             f"field.init: viewdirs must be True or False, got {cfg.viewdirs!r} "
-            '("auto" is decided from the scene by nerfvol.train.resolve)'
+            '("auto" is decided from the scene by nerfvol.resolve)'
         )
     if cfg.encoding not in ("frequency", "hashgrid"):
         raise ValueError(

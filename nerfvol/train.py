@@ -2,8 +2,10 @@
 
 The pieces are small and pure where they can be:
 
-- ``resolve(cfg, scene)`` turns a config plus the scene's declared requirements into the static
-  ``Renderer`` and ``FieldConfig`` (the "auto" values are decided here, and only here);
+- ``nerfvol.resolve`` turns a config plus the scene's declared requirements into the static
+  ``Renderer`` and ``FieldConfig`` (the "auto" values are decided there, and only there);
+- the loss is a value (``nerfvol.losses.Loss``, from the ``[loss]`` section) passed to
+  ``make_step``;
 - ``init_state`` / ``make_step`` are an init/update pair over a ``TrainState`` NamedTuple; the
   step draws its ray batch and sample jitter from ``fold_in(key, step)``, so a resumed run
   replays exactly the batches an uninterrupted run would have drawn (bit-for-bit equal
@@ -29,12 +31,12 @@ import optax
 from jax.sharding import Mesh, NamedSharding, PartitionSpec
 
 from nerfvol import field as field_lib
-from nerfvol import metrics, occupancy
-from nerfvol.config import Config, ConfigError
+from nerfvol import losses, metrics, occupancy
+from nerfvol.config import Config, ConfigError, LossConfig
 from nerfvol.field import FieldConfig
 from nerfvol.rays import camera_rays, intersect_box
 from nerfvol.render import Field, Renderer, render_image, render_rays
-from nerfvol.scenes.primitives import GaussianBlob
+from nerfvol.resolve import grid_rule, resolve
 
 
 class TrainingError(RuntimeError):
@@ -55,137 +57,6 @@ class RayData(NamedTuple):
     origins: jax.Array
     directions: jax.Array
     colors: jax.Array
-
-
-# ----------------------------------------------------------------------------- resolution
-
-
-def resolve(cfg: Config, scene) -> tuple[Renderer, FieldConfig]:
-    """Static renderer and field shape for ``cfg`` on ``scene`` ("auto" values decided here).
-
-    - ``field.viewdirs = "auto"``: a view-direction branch only if the scene is not isotropic.
-    - ``sampling.bounds = "auto"`` or ``"box"``: sample per ray inside the scene's bounds box;
-      ``sampling.near/far`` must then be left at 0 (they would be ignored: an error says so).
-      ``"global"`` uses one near/far for every ray: each of ``sampling.near`` and
-      ``sampling.far`` that is set (> 0) is used as given, the other is derived from the
-      camera rig's distance to the box (radius -/+ half the box diagonal).
-    - ``sampling.skip = "auto"``: empty-space skipping where it applies (box bounds, rule
-      "constant", no fine pass) and the scene holds no faint matter that it would drop (see
-      :func:`_has_faint_matter`: the fog and blob scenes), none otherwise. Measured
-      (``benchmarks/skipping.json``, ``training.json``, same budget): ``num_samples``
-      evaluations chosen among ``4 num_samples`` candidates in occupied cells end higher than
-      the same budget spread uniformly (at a lower step rate): for the grid field on the
-      default, shell and mixed scenes, for the PE field on the default scene; and much lower
-      on the fog scene, whose 1e-2 fog is below the grid's density threshold (~0.4), and on
-      the blob scene, whose Gaussian tails are. ``"grid"`` turns it on for any scene (an
-      error says why where it cannot apply), ``"none"`` marches ``num_samples`` uniform
-      samples.
-    """
-    s, f = cfg.sampling, cfg.field
-    viewdirs = (not scene.requirements.isotropic) if f.viewdirs == "auto" else bool(f.viewdirs)
-    box_min, box_max = (tuple(float(v) for v in b) for b in scene.bounds)
-    use_box = s.bounds in ("auto", "box")
-    near, far = s.near, s.far
-    if use_box and (near > 0 or far > 0):
-        raise ConfigError(
-            f"sampling.near = {near} / sampling.far = {far} are only used with "
-            f'sampling.bounds = "global"; with bounds = "{s.bounds}" every ray is sampled on '
-            'its segment inside the scene box. Set bounds = "global" or remove near/far.'
-        )
-    if not use_box:
-        half_diag = 0.5 * _diagonal(box_min, box_max)
-        if near <= 0:
-            near = max(scene.rig.radius - half_diag, 0.0)
-        if far <= 0:
-            far = scene.rig.radius + half_diag
-        if not near < far:
-            raise ConfigError(
-                f"sampling.near ({near}) must be < sampling.far ({far}) for global bounds"
-            )
-    can_skip = use_box and s.rule == "constant" and s.num_fine == 0
-    if s.skip == "grid" and not can_skip:
-        raise ConfigError(
-            'sampling.skip = "grid" needs box bounds, rule = "constant" and num_fine = 0; got '
-            f"bounds = {s.bounds!r}, rule = {s.rule!r}, num_fine = {s.num_fine}"
-        )
-    auto_candidates = s.skip_candidates or 4 * s.num_samples
-    skip = s.skip == "grid" or (
-        s.skip == "auto"
-        and can_skip
-        and not _has_faint_matter(scene, box_min, box_max, auto_candidates, s.grid_threshold)
-    )
-    candidates = auto_candidates if skip else 0
-    if skip and candidates < s.num_samples:
-        raise ConfigError(
-            f"sampling.skip_candidates ({candidates}) must be >= sampling.num_samples "
-            f"({s.num_samples}): the evaluated samples are chosen among the candidates"
-        )
-    renderer = Renderer(
-        box_min=box_min,
-        box_max=box_max,
-        background=tuple(float(v) for v in scene.background),
-        num_samples=s.num_samples,
-        num_fine=s.num_fine,
-        rule=s.rule,
-        placement=s.placement,
-        use_box_bounds=use_box,
-        near=float(near),
-        far=float(far),
-        skip_candidates=candidates,
-        skip_packing=s.skip_packing,
-    )
-    field_cfg = dataclasses.replace(f, viewdirs=viewdirs)
-    return renderer, field_cfg
-
-
-FAINT_MATTER_TOLERANCE = 1e-2  # colour change auto skipping accepts from skipped faint matter
-
-
-def _has_faint_matter(scene, box_min, box_max, candidates: int, threshold: float) -> bool:
-    """Whether skipping could drop visible matter of ``scene``: density below the threshold
-    ``sigma_th`` of the grid ``grid_rule`` would learn is skipped. A hard primitive whose
-    density is below it is skipped whole; a Gaussian blob's tails are below it wherever they
-    reach. Along a chord of length ``d_k`` through primitive k that removes an optical depth
-    of at most ``min(sigma_k, sigma_th) d_k`` (``d_k`` bounded by the primitive's box diagonal
-    and the scene's; the scene's for a blob), so a colour channel changes by at most
-    ``1 - exp(-sum_k ...)``; ``sigma_th`` is :func:`grid_rule`'s, for the same marching step
-    (box diagonal over the candidate count). True when that bound exceeds ``FAINT_MATTER_TOLERANCE`` (a 40 dB PSNR ceiling): the fog
-    scene's 1e-2 box (bound ~0.05) and the blob scenes (measured: skipping cost them ~19 dB),
-    not the mixed scene's 1e-3 haze (~0.005). A dataset folder has no primitives: False."""
-    prims = getattr(scene, "primitives", ())
-    if not prims or threshold <= 0:
-        return False
-    diag = _diagonal(box_min, box_max)
-    rule = occupancy.UpdateRule(step_size=diag / candidates, threshold=threshold)
-    sigma_th = rule.density_threshold
-    tau = 0.0
-    for p in prims:
-        blob = isinstance(p, GaussianBlob)
-        if 0 < float(p.sigma) and (blob or float(p.sigma) < sigma_th):
-            # A blob's tails reach across the box; a hard primitive's chord is in its box.
-            chord = diag if blob else min(_diagonal(*p.aabb()), diag)
-            tau += min(float(p.sigma), sigma_th) * chord
-    return -np.expm1(-tau) > FAINT_MATTER_TOLERANCE
-
-
-def _diagonal(lo, hi) -> float:
-    return float(np.linalg.norm(np.subtract(hi, lo)))
-
-
-def grid_rule(cfg: Config, renderer: Renderer) -> occupancy.UpdateRule | None:
-    """How the training step learns the occupancy grid (None without skipping). The marching
-    step the opacity threshold refers to is the box diagonal over the candidate count: the
-    longest candidate interval any ray can have (so the density threshold is the lowest)."""
-    if not renderer.skip:
-        return None
-    s = cfg.sampling
-    return occupancy.UpdateRule(
-        step_size=_diagonal(renderer.box_min, renderer.box_max) / renderer.skip_candidates,
-        threshold=s.grid_threshold,
-        decay=s.grid_decay,
-        warmup=s.grid_warmup,
-        every=s.grid_update_every,
-    )
 
 
 # ----------------------------------------------------------------------------- data
@@ -286,16 +157,6 @@ def init_state(seed: int, field_cfg: FieldConfig, optimizer) -> TrainState:
     return TrainState(params, optimizer.init(params), jnp.asarray(0, jnp.int32), k_train)
 
 
-def loss_fn(
-    field_fn: Field, params, renderer: Renderer, origins, directions, colors, key, grid=None
-):
-    """Mean squared colour error (fine + coarse when hierarchical). Returns (loss, fine mse)."""
-    out = render_rays(field_fn, params, renderer, origins, directions, key, grid=grid)
-    fine = jnp.mean((out.color - colors) ** 2)
-    loss = fine + jnp.mean((out.coarse_color - colors) ** 2) if renderer.num_fine else fine
-    return loss, fine
-
-
 def data_mesh(devices=None) -> Mesh:
     """A 1-D mesh (axis ``"data"``) over ``devices`` (default: every visible device)."""
     return Mesh(np.asarray(devices if devices is not None else jax.devices()), ("data",))
@@ -310,8 +171,13 @@ def make_step(
     *,
     sharded_data: bool = False,
     grid_rule: occupancy.UpdateRule | None = None,
+    loss: losses.Loss | None = None,
 ) -> Callable:
-    """A jitted ``step(state, data) -> (state, {"loss", "mse"})``, data-parallel over ``mesh``.
+    """A jitted ``step(state, data) -> (state, metrics)``, data-parallel over ``mesh``.
+
+    ``loss`` (a :class:`nerfvol.losses.Loss`; default: colour MSE, plus the coarse pass's for
+    a hierarchical renderer) is what the step minimises; ``metrics`` holds ``"loss"`` (its
+    total), ``"grad_norm"`` and every active term by name (``"mse"`` always).
 
     The batch (uniform over all training rays, with replacement) and the sample jitter come
     from ``fold_in(state.key, state.step)``: the step is a pure function of its inputs, and the
@@ -329,6 +195,8 @@ def make_step(
     """
     if renderer.skip and grid_rule is None:
         raise ValueError("make_step: a skipping renderer needs grid_rule (occupancy.UpdateRule)")
+    if loss is None:
+        loss = losses.from_config(LossConfig(), hierarchical=renderer.num_fine > 0)
     mesh = mesh if mesh is not None else data_mesh()
     n_dev = mesh.devices.size
     if batch_rays % n_dev:
@@ -352,13 +220,17 @@ def make_step(
                 return occupancy.update(g, k_grid, field_fn, state.params, state.step, grid_rule)
 
             grid = jax.lax.cond(state.step % grid_rule.every == 0, refresh, lambda g: g, grid)
-        grad_fn = jax.value_and_grad(loss_fn, argnums=1, has_aux=True)
-        (loss, mse), grads = grad_fn(field_fn, state.params, renderer, o, d, c, k_render, grid)
+
+        def objective(params):
+            out = render_rays(field_fn, params, renderer, o, d, k_render, grid=grid)
+            return loss(out, losses.Target(c))
+
+        (total, terms), grads = jax.value_and_grad(objective, has_aux=True)(state.params)
         updates, opt_state = optimizer.update(grads, state.opt_state, state.params)
         params = optax.apply_updates(state.params, updates)
         # A finite loss with non-finite gradients would poison the parameters (and the next
         # checkpoint) one step before the loss shows it: report both.
-        metrics = {"loss": loss, "mse": mse, "grad_norm": optax.tree.norm(grads)}
+        metrics = {**terms, "loss": total, "grad_norm": optax.tree.norm(grads)}
         return TrainState(params, opt_state, state.step + 1, state.key, grid), metrics
 
     data_sharding = split if sharded_data else replicated
@@ -696,6 +568,7 @@ def setup(cfg: Config, scene, train_split, test_split=None, *, mesh: Mesh | None
         mesh,
         sharded_data=n_proc > 1,
         grid_rule=rule,
+        loss=losses.from_config(cfg.loss, hierarchical=renderer.num_fine > 0),
     )
     return Setup(
         cfg, renderer, field_cfg, field_fn, optimizer, state, step, data, mesh, test_split, rule

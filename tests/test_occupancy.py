@@ -20,6 +20,7 @@ from nerfvol import occupancy as O
 from nerfvol import train as T
 from nerfvol.rays import camera_rays
 from nerfvol.render import Renderer, render_rays, render_rays_jit
+from nerfvol.resolve import resolve
 from nerfvol.sampling import thin_occupied
 from nerfvol.scenes import (
     Box,
@@ -467,21 +468,19 @@ def _split(scene, which="train"):
 
 
 def test_skip_config_resolves_and_refuses_what_it_cannot_do():
-    r, _ = T.resolve(C.Config(), TRAIN_SCENE)  # auto: skipping, by measurement
+    r, _ = resolve(C.Config(), TRAIN_SCENE)  # auto: skipping, by measurement
     assert r.skip and r.skip_candidates == 4 * r.num_samples
-    r, _ = T.resolve(C.apply_overrides(C.Config(), ["sampling.skip=grid"]), TRAIN_SCENE)
+    r, _ = resolve(C.apply_overrides(C.Config(), ["sampling.skip=grid"]), TRAIN_SCENE)
     assert r.skip and r.skip_candidates == 4 * r.num_samples
-    assert not T.resolve(C.apply_overrides(C.Config(), ["sampling.skip=none"]), TRAIN_SCENE)[0].skip
-    assert not T.resolve(C.apply_overrides(C.Config(), ["sampling.rule=linear"]), TRAIN_SCENE)[
-        0
-    ].skip
+    assert not resolve(C.apply_overrides(C.Config(), ["sampling.skip=none"]), TRAIN_SCENE)[0].skip
+    assert not resolve(C.apply_overrides(C.Config(), ["sampling.rule=linear"]), TRAIN_SCENE)[0].skip
     with pytest.raises(C.ConfigError, match="skip"):
-        T.resolve(
+        resolve(
             C.apply_overrides(C.Config(), ["sampling.skip=grid", "sampling.num_fine=8"]),
             TRAIN_SCENE,
         )
     with pytest.raises(C.ConfigError, match="skip_candidates"):
-        T.resolve(
+        resolve(
             C.apply_overrides(C.Config(), ["sampling.skip=grid", "sampling.skip_candidates=8"]),
             TRAIN_SCENE,
         )
@@ -497,15 +496,15 @@ def test_auto_skipping_follows_the_scenes_faint_matter():
     cfg = C.load(ROOT / "configs/default.toml")
     assert cfg.sampling.skip == "auto"
     skips = {
-        name: T.resolve(cfg, load_scene(ROOT / f"synthetic_scenes/{name}.toml"))[0].skip
+        name: resolve(cfg, load_scene(ROOT / f"synthetic_scenes/{name}.toml"))[0].skip
         for name in ("default", "fog", "mixed", "shell", "blobs", "solid")
     }
     expected = {"default": True, "fog": False, "mixed": True, "shell": True, "blobs": False}
     assert skips == {**expected, "solid": True}
     fog = load_scene(ROOT / "synthetic_scenes/fog.toml")
-    assert T.resolve(C.apply_overrides(cfg, ["sampling.skip=grid"]), fog)[0].skip
+    assert resolve(C.apply_overrides(cfg, ["sampling.skip=grid"]), fog)[0].skip
     # A tighter grid threshold (lower sigma_th) keeps the fog: skipping is safe again.
-    assert T.resolve(C.apply_overrides(cfg, ["sampling.grid_threshold=1e-4"]), fog)[0].skip
+    assert resolve(C.apply_overrides(cfg, ["sampling.grid_threshold=1e-4"]), fog)[0].skip
 
 
 def _train(cfg, steps, test_split=None):

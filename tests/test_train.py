@@ -12,6 +12,7 @@ from nerfvol import checkpoint as ckpt
 from nerfvol import config as C
 from nerfvol import train as T
 from nerfvol.rays import camera_rays
+from nerfvol.resolve import resolve
 from nerfvol.scenes import Requirements, Rig, Scene, Sphere, solve
 
 SCENE = Scene(
@@ -74,25 +75,25 @@ def _leaves_equal(a, b):
 
 
 def test_derived_defaults_follow_the_scene():
-    renderer, fcfg = T.resolve(C.Config(), SCENE)
+    renderer, fcfg = resolve(C.Config(), SCENE)
     assert fcfg.viewdirs is False  # isotropic scene: no view branch
     assert renderer.use_box_bounds and renderer.box_min == (-1.0, -1.0, -1.0)
     assert renderer.background == (0.1, 0.1, 0.1)
     aniso = dataclasses.replace(SCENE, requirements=Requirements(isotropic=False))
-    assert T.resolve(C.Config(), aniso)[1].viewdirs is True
+    assert resolve(C.Config(), aniso)[1].viewdirs is True
     forced = C.apply_overrides(C.Config(), ["field.viewdirs=true", "sampling.bounds=global"])
-    r2, f2 = T.resolve(forced, SCENE)
+    r2, f2 = resolve(forced, SCENE)
     assert f2.viewdirs is True and not r2.use_box_bounds
     half_diag = np.sqrt(3.0)
     assert r2.near == pytest.approx(3.0 - half_diag) and r2.far == pytest.approx(3.0 + half_diag)
 
 
 def test_missed_rays_are_dropped_from_training_data():
-    renderer, _ = T.resolve(C.Config(), SCENE)
+    renderer, _ = resolve(C.Config(), SCENE)
     all_rays = _data()
     kept = _data(renderer=renderer)
     assert kept.origins.shape[0] < all_rays.origins.shape[0]
-    global_r, _ = T.resolve(C.apply_overrides(C.Config(), ["sampling.bounds=global"]), SCENE)
+    global_r, _ = resolve(C.apply_overrides(C.Config(), ["sampling.bounds=global"]), SCENE)
     assert _data(renderer=global_r).origins.shape[0] == all_rays.origins.shape[0]
 
 
