@@ -144,6 +144,17 @@ class LossConfig:
     color: float = spec(
         1.0, range=(0.0, 1e6), doc="squared colour error (both passes when hierarchical)"
     )
+    random_background: float = spec(
+        0.0,
+        range=(0.0, 1e6),
+        doc="squared colour error on a random background per ray (needs the pixels' alpha)",
+    )
+    opacity: float = spec(
+        0.0, range=(0.0, 1e6), doc="squared error of the opacity against the pixels' alpha"
+    )
+    distortion: float = spec(
+        0.0, range=(0.0, 1e6), doc="mip-NeRF 360 distortion of each ray's weights (per length)"
+    )
 
 
 @dataclasses.dataclass(frozen=True)

@@ -8,7 +8,9 @@ config or the cameras (``nerfvol.data.open_folder``).
 
 - ``config.toml``: the resolved config (every key, "auto" values decided),
 - ``metrics.jsonl``: one line per log step and per periodic evaluation,
-- ``metrics.json``: final ``test_psnr``, ``test_ssim``, ``depth_rmse``, ``opacity_rmse``,
+- ``metrics.json``: final ``test_psnr``, ``test_ssim``, ``depth_rmse`` (and its split at
+  exact opacity 0.5, ``depth_rmse_opaque`` / ``_clear``), ``opacity_rmse``, for a scene file
+  ``floater_opacity`` (mean, p99, max) and ``empty_space_mass`` (``nerfvol.geometry``),
   ``train_seconds``, ``steps`` (+ the derived model choices and time-to-PSNR);
   ``ground_truth`` says what each metric is measured against (``exact``: true / false /
   null = not measured) and, for a folder, ``data`` records its path, views, bounds and how
@@ -39,7 +41,7 @@ import numpy as np
 from nerfvol import checkpoint as ckpt
 from nerfvol import config as config_lib
 from nerfvol import data as data_lib
-from nerfvol import devices, native
+from nerfvol import devices, geometry, native
 from nerfvol import field as field_lib
 from nerfvol import train as T
 from nerfvol.rays import look_at
@@ -369,6 +371,7 @@ def report(
         "test_ssim": final["test_ssim"],
         "depth_rmse": final["depth_rmse"],
         "opacity_rmse": final["opacity_rmse"],
+        **geometry_metrics(su, scene, result.state.params, final, grid),
         "train_seconds": result.train_seconds,
         "steps": int(result.state.step),
         "per_view_psnr": final["per_view_psnr"],
@@ -404,6 +407,20 @@ def report(
             su, scene, images, run_dir, result.state.params, final["per_view_psnr"], grid=grid
         )
     return summary
+
+
+def geometry_metrics(su: T.Setup, scene, params, final: dict, grid=None) -> dict:
+    """The depth RMSE split at exact opacity 0.5 (from ``final``, an evaluation) and, for a
+    scene file, the floater metrics of ``nerfvol.geometry`` on the evaluated test views
+    (``{}`` for a folder: no exact empty space to measure against)."""
+    out = {k: final.get(k) for k in ("depth_rmse_opaque", "depth_rmse_clear")}
+    if isinstance(scene, data_lib.FolderScene):
+        return out
+    n = len(final["per_view_psnr"])
+    fl = geometry.run_metrics(
+        scene, su.field_fn, params, su.renderer, su.test.camera, su.test.poses[:n], grid=grid
+    )
+    return {**out, **fl, "geometry": geometry.GEOMETRY_DOC}
 
 
 def metric_sources(scene, test) -> dict:

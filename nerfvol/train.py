@@ -31,7 +31,7 @@ import optax
 from jax.sharding import Mesh, NamedSharding, PartitionSpec
 
 from nerfvol import field as field_lib
-from nerfvol import losses, metrics, occupancy
+from nerfvol import geometry, losses, metrics, occupancy
 from nerfvol.config import Config, ConfigError, LossConfig
 from nerfvol.field import FieldConfig
 from nerfvol.rays import camera_rays, intersect_box
@@ -52,19 +52,24 @@ class TrainState(NamedTuple):
 
 
 class RayData(NamedTuple):
-    """Training rays, flattened across all training views: ``[N, 3]`` each."""
+    """Training rays, flattened across all training views: ``[N, 3]`` each, and the pixels'
+    exact opacity ``alphas [N]`` where the data has it and the loss reads it (else None)."""
 
     origins: jax.Array
     directions: jax.Array
     colors: jax.Array
+    alphas: jax.Array | None = None
 
 
 # ----------------------------------------------------------------------------- data
 
 
-def rays_from_views(camera, poses, images, renderer: Renderer | None = None) -> RayData:
-    """Flatten views into training rays. With box bounds, rays that miss the box are dropped:
-    they render the background exactly whatever the parameters, so they carry no gradient."""
+def rays_from_views(
+    camera, poses, images, renderer: Renderer | None = None, alphas=None
+) -> RayData:
+    """Flatten views into training rays (``alphas [N, H, W]``: the pixels' opacity, optional).
+    With box bounds, rays that miss the box are dropped: they render the background exactly
+    whatever the parameters, so they carry no gradient."""
     bad = ~np.all(np.isfinite(np.asarray(poses)), axis=(-2, -1))
     if np.any(bad):
         raise TrainingError(f"camera pose(s) {np.flatnonzero(bad).tolist()} contain NaN or inf")
@@ -72,15 +77,17 @@ def rays_from_views(camera, poses, images, renderer: Renderer | None = None) -> 
     o = rays.origins.reshape(-1, 3)
     d = rays.directions.reshape(-1, 3)
     c = jnp.asarray(images, jnp.float32).reshape(-1, 3)
+    a = None if alphas is None else jnp.asarray(alphas, jnp.float32).reshape(-1)
     if renderer is not None and renderer.use_box_bounds:
         _, _, hit = intersect_box(o, d, renderer.box_min, renderer.box_max)
         keep = np.asarray(hit)
         o, d, c = o[keep], d[keep], c[keep]
+        a = None if a is None else a[keep]
     if o.shape[0] == 0:
         raise TrainingError(
             "no training ray hits the scene bounds: check the scene's rig and bounds"
         )
-    return RayData(o, d, c)
+    return RayData(o, d, c, a)
 
 
 # ----------------------------------------------------------------------------- optimisation
@@ -211,7 +218,8 @@ def make_step(
         key = jax.random.fold_in(state.key, state.step)
         k_batch, k_render = jax.random.split(key)
         idx = jax.random.randint(k_batch, (batch_rays,), 0, data.origins.shape[0])
-        o, d, c = (jax.lax.with_sharding_constraint(x[idx], split) for x in data)
+        o, d, c = (jax.lax.with_sharding_constraint(x[idx], split) for x in data[:3])
+        target = _target(loss, renderer, data, idx, key, split, c)
         grid = state.grid
         if renderer.skip:
             k_grid = jax.random.fold_in(key, 0x6F63)  # leaves the batch/render keys unchanged
@@ -223,7 +231,7 @@ def make_step(
 
         def objective(params):
             out = render_rays(field_fn, params, renderer, o, d, k_render, grid=grid)
-            return loss(out, losses.Target(c))
+            return loss(out, target)
 
         (total, terms), grads = jax.value_and_grad(objective, has_aux=True)(state.params)
         updates, opt_state = optimizer.update(grads, state.opt_state, state.params)
@@ -250,6 +258,22 @@ def make_step(
     return placed_step
 
 
+def _target(loss: losses.Loss, renderer: Renderer, data: RayData, idx, key, split, c):
+    """The batch's ``losses.Target``: colours, plus the alphas and a random background per
+    ray only where an active term reads them (``loss.needs``: nothing else is drawn)."""
+    alpha = bg = None
+    if "alpha" in loss.needs:
+        if data.alphas is None:
+            raise ValueError(
+                f"the loss {sorted(loss.needs)} needs RayData.alphas; the data has none"
+            )
+        alpha = jax.lax.with_sharding_constraint(data.alphas[idx], split)
+    if "random_background" in loss.needs:
+        k_bg = jax.random.fold_in(key, 0x6267)  # leaves the batch/render keys unchanged
+        bg = jax.lax.with_sharding_constraint(jax.random.uniform(k_bg, c.shape, c.dtype), split)
+    return losses.Target(c, alpha, bg, jnp.asarray(renderer.background, c.dtype))
+
+
 def shard_training_rays(local: RayData, mesh: Mesh) -> RayData:
     """Global training rays from each host's share (multi-host data parallelism).
 
@@ -268,7 +292,12 @@ def shard_training_rays(local: RayData, mesh: Mesh) -> RayData:
         x = np.asarray(x)
         return np.concatenate([x, np.repeat(x[-1:], per_host - x.shape[0], axis=0)])
 
-    return RayData(*(jax.make_array_from_process_local_data(split, pad(x)) for x in local))
+    return RayData(
+        *(
+            None if x is None else jax.make_array_from_process_local_data(split, pad(x))
+            for x in local
+        )
+    )
 
 
 # ----------------------------------------------------------------------------- evaluation
@@ -292,7 +321,7 @@ def evaluate(
     ``depth [N, H, W]`` (unnormalised expected termination distance) and ``opacity``.
     Returns mean PSNR (of per-view PSNRs), SSIM, depth and opacity RMSE over all pixels.
     """
-    psnrs, ssims, d_err, a_err, images = [], [], [], [], []
+    psnrs, ssims, d_err, a_err, images, depths = [], [], [], [], [], []
     for i, pose in enumerate(poses):
         out = render_image(field_fn, params, renderer, camera, pose, chunk, grid)
         gt = np.asarray(truth["color"][i])
@@ -300,6 +329,7 @@ def evaluate(
         ssims.append(metrics.ssim(np.clip(out.color, 0, 1), np.clip(gt, 0, 1)))
         if truth.get("depth") is not None:
             d_err.append(metrics.mse(out.depth, truth["depth"][i]))
+            depths.append(out.depth)
         if truth.get("opacity") is not None:
             a_err.append(metrics.mse(out.opacity, truth["opacity"][i]))
         if keep_images:
@@ -311,6 +341,9 @@ def evaluate(
     }
     result["depth_rmse"] = float(np.sqrt(np.mean(d_err))) if d_err else None
     result["opacity_rmse"] = float(np.sqrt(np.mean(a_err))) if a_err else None
+    if depths and truth.get("opacity") is not None:  # depth RMSE split at exact opacity 0.5
+        n = len(depths)
+        result.update(geometry.depth_split(depths, truth["depth"][:n], truth["opacity"][:n]))
     if keep_images:
         result["images"] = images
     return result
@@ -530,6 +563,22 @@ class Setup:
         )
 
 
+def _training_loss(cfg: Config, renderer: Renderer, train_split) -> losses.Loss:
+    """``losses.from_config(cfg.loss)``; on data without alpha the terms that need it are
+    left out with a warning (such data keeps its fixed background)."""
+    loss_cfg = cfg.loss
+    if getattr(train_split, "opacity", None) is None:
+        off = {k: 0.0 for k in ("random_background", "opacity") if getattr(loss_cfg, k)}
+        if off:
+            warnings.warn(
+                f"[loss] {', '.join(off)}: the training data has no alpha (exact opacity); "
+                "these terms are off and the fixed background is kept",
+                stacklevel=3,
+            )
+            loss_cfg = dataclasses.replace(loss_cfg, **off)
+    return losses.from_config(loss_cfg, hierarchical=renderer.num_fine > 0)
+
+
 def setup(cfg: Config, scene, train_split, test_split=None, *, mesh: Mesh | None = None) -> Setup:
     """Resolve ``cfg`` on ``scene`` and build the renderer, field, optimiser, initial state,
     step and training rays from ``train_split`` (``camera``, ``poses``, ``color``).
@@ -539,6 +588,8 @@ def setup(cfg: Config, scene, train_split, test_split=None, *, mesh: Mesh | None
     """
     renderer, field_cfg = resolve(cfg, scene)
     field_fn = field_lib.NeuralField(renderer.box_min, renderer.box_max)
+    loss = _training_loss(cfg, renderer, train_split)
+    alphas = train_split.opacity if "alpha" in loss.needs else None
     n_proc, proc = jax.process_count(), jax.process_index()
     if mesh is None:
         # One process: as many of the host's devices as divide the batch (the step's result
@@ -548,11 +599,17 @@ def setup(cfg: Config, scene, train_split, test_split=None, *, mesh: Mesh | None
     if n_proc > 1:
         share = slice(proc, None, n_proc)
         local = rays_from_views(
-            train_split.camera, train_split.poses[share], train_split.color[share], renderer
+            train_split.camera,
+            train_split.poses[share],
+            train_split.color[share],
+            renderer,
+            None if alphas is None else alphas[share],
         )
         data = shard_training_rays(local, mesh)
     else:
-        data = rays_from_views(train_split.camera, train_split.poses, train_split.color, renderer)
+        data = rays_from_views(
+            train_split.camera, train_split.poses, train_split.color, renderer, alphas
+        )
     optimizer = make_optimizer(cfg.optim, cfg.train.steps, field_cfg)
     state = init_state(cfg.train.seed, field_cfg, optimizer)
     rule = grid_rule(cfg, renderer)
@@ -568,7 +625,7 @@ def setup(cfg: Config, scene, train_split, test_split=None, *, mesh: Mesh | None
         mesh,
         sharded_data=n_proc > 1,
         grid_rule=rule,
-        loss=losses.from_config(cfg.loss, hierarchical=renderer.num_fine > 0),
+        loss=loss,
     )
     return Setup(
         cfg, renderer, field_cfg, field_fn, optimizer, state, step, data, mesh, test_split, rule

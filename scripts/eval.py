@@ -4,7 +4,9 @@
     python scripts/eval.py runs/default --step 1000     # a named one
 
 Writes ``RUN_DIR/eval.json`` with the keys of the run's ``metrics.json`` (``test_psnr``,
-``test_ssim``, ``depth_rmse``, ``opacity_rmse``, ``per_view_psnr``) plus ``per_view_ssim``,
+``test_ssim``, ``depth_rmse`` and its split at exact opacity 0.5, ``opacity_rmse``, for a scene
+file ``floater_opacity`` and ``empty_space_mass`` (``nerfvol.geometry``), ``per_view_psnr``)
+plus ``per_view_ssim``,
 ``step``, ``checkpoint`` and ``num_views``, and the comparison images (``test_XXX.png``,
 ``depth_XXX.png``, ``summary.png``) in ``RUN_DIR/eval/`` (``--images-dir``). For the
 checkpoint the training run ended on, the numbers equal those of ``metrics.json``. Bad input is
@@ -41,7 +43,7 @@ def evaluate_run(loaded, views: int | None = None, images_dir: Path | None = Non
     import numpy as np
 
     from nerfvol import metrics
-    from nerfvol.experiment import write_test_images
+    from nerfvol.experiment import geometry_metrics, write_test_images
 
     su = loaded.setup
     n_test = len(su.test.poses)
@@ -59,6 +61,7 @@ def evaluate_run(loaded, views: int | None = None, images_dir: Path | None = Non
         "test_ssim": ev["test_ssim"],
         "depth_rmse": ev["depth_rmse"],
         "opacity_rmse": ev["opacity_rmse"],
+        **geometry_metrics(su, loaded.scene, loaded.params, ev, loaded.grid),
         "per_view_psnr": ev["per_view_psnr"],
         "per_view_ssim": ssims,
         "step": loaded.step,

@@ -1,0 +1,241 @@
+"""Geometry of a trained field against the scene's exact empty space: floaters, depth splits.
+
+An analytic scene knows where its density is exactly zero: outside every hard primitive
+(spheres, ellipsoids, boxes, shells; ``nerfvol.scenes.primitives.hard_intervals_soa`` gives
+each ray's exact ``[enter, exit]`` interval of each one). Density a trained field puts there
+is a *floater*. Two measures, both 0 for the exact field and both defined only for scenes
+without Gaussian blobs (a blob is positive everywhere, so such a scene has no exact empty
+space: the functions return ``None``):
+
+- ``floater_opacity`` (per ray): ``1 - exp(-tau_empty)``, ``tau_empty = int sigma_hat dt``
+  over the parts of ``[near, far]`` farther than ``margin`` from every primitive interval of
+  the ray (``margin`` = one sample spacing, so that a soft edge is not a floater). It is the
+  opacity of the floaters alone (what they would hide if nothing stood in front of them),
+  integrated by the midpoint rule on ``samples`` uniform intervals of ``[near, far]``, a
+  sample counted where it lies outside every interval widened by ``margin``.
+- ``empty_space_mass`` (per field): the share of ``sum sigma_hat`` over the centres of a
+  ``resolution^3`` grid over the bounds that falls in cells the exact occupancy
+  (``occupancy.from_scene``, threshold 0, dilated by one cell) calls empty.
+
+With a skipping renderer's occupancy ``grid`` both measure the field the renderer draws:
+``sigma_hat`` is 0 in cells the grid skips.
+
+``depth_split`` splits the depth RMSE into pixels whose exact opacity is above and at most
+0.5 (surfaces vs. the clear and faint parts of the image, where floaters show).
+"""
+
+from __future__ import annotations
+
+import functools
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+
+from nerfvol import occupancy
+from nerfvol.scenes import primitives as P
+
+__all__ = [
+    "depth_split",
+    "empty_space_mass",
+    "empty_samples",
+    "floater_opacity",
+    "floater_summary",
+    "has_exact_empty_space",
+]
+
+
+def has_exact_empty_space(scene) -> bool:
+    """Whether ``scene`` has exactly empty space to measure floaters in (no Gaussian blob)."""
+    return getattr(scene, "packed", None) is not None and not scene.has_blobs
+
+
+def empty_samples(scene, origins, directions, s, margin: float) -> jax.Array:
+    """``bool [R, N]``: which distances ``s [R, N]`` along rays ``origins, directions [R, 3]``
+    lie farther than ``margin`` from every hard primitive interval (of positive density) of
+    their ray, i.e. in the scene's exact empty space widened away from each surface."""
+    p = P.cast(scene.packed, s.dtype)
+    o = [origins[:, i] for i in range(3)]
+    d = [directions[:, i] for i in range(3)]
+    empty = jnp.ones(s.shape, bool)
+    for enter, exit_, hit, sigma, _ in P.hard_intervals_soa(p, o, d):
+        inside = (s > (enter - margin)[:, None]) & (s < (exit_ + margin)[:, None])
+        empty &= ~(inside & (hit & (sigma > 0))[:, None])
+    return empty
+
+
+@functools.partial(jax.jit, static_argnums=(0, 1, 7))
+def _floater_depth(scene, field_fn, params, grid, origins, directions, margin, samples):
+    """Optical depth ``[R]`` of ``field_fn`` over the rays' exact empty space."""
+    near, far, _ = scene.ray_bounds(origins, directions)
+    h = (far - near) / samples
+    s = near[:, None] + h[:, None] * (jnp.arange(samples, dtype=origins.dtype) + 0.5)[None, :]
+    x = origins[:, None, :] + s[..., None] * directions[:, None, :]
+    d = jnp.broadcast_to(directions[:, None, :], x.shape)
+    sigma, _ = field_fn(params, x, d)
+    if grid is not None:
+        sigma = jnp.where(occupancy.occupied(grid, x), sigma, 0.0)
+    empty = empty_samples(scene, origins, directions, s, margin)
+    return jnp.sum(jnp.where(empty, sigma, 0.0), axis=-1) * h
+
+
+def floater_opacity(
+    scene,
+    field_fn,
+    params,
+    origins,
+    directions,
+    *,
+    margin: float,
+    samples: int = 256,
+    grid: occupancy.Grid | None = None,
+    chunk: int = 2048,
+) -> np.ndarray | None:
+    """Per-ray floater opacity ``1 - exp(-tau_empty)`` ``[R]`` (float64 numpy) of a field
+    along rays ``origins, directions [R, 3]`` (unit directions); ``None`` for a scene with
+    Gaussian blobs. See the module docstring; ``margin >= 0`` in world units, ``samples``
+    midpoint intervals per ray, ``grid`` a skipping renderer's occupancy grid."""
+    if not has_exact_empty_space(scene):
+        return None
+    if not (margin >= 0 and np.isfinite(margin)):
+        raise ValueError(f"floater_opacity: margin must be a finite length >= 0, got {margin}")
+    if not (isinstance(samples, int) and samples >= 1):
+        raise ValueError(f"floater_opacity: samples must be an int >= 1, got {samples!r}")
+    o = np.asarray(origins, np.float32).reshape(-1, 3)
+    d = np.asarray(directions, np.float32).reshape(-1, 3)
+    n = o.shape[0]
+    chunk = max(1, min(chunk, n))
+    pad = (-n) % chunk
+    o, d = (np.concatenate([a, np.repeat(a[:1], pad, 0)]) for a in (o, d))
+    taus = [
+        np.asarray(
+            _floater_depth(
+                scene,
+                field_fn,
+                params,
+                grid,
+                o[i : i + chunk],
+                d[i : i + chunk],
+                float(margin),
+                samples,
+            )
+        )  # fmt: skip
+        for i in range(0, n + pad, chunk)
+    ]
+    tau = np.concatenate(taus)[:n].astype(np.float64)
+    return -np.expm1(-np.maximum(tau, 0.0))
+
+
+def _dilate(occ: np.ndarray) -> np.ndarray:
+    """Boolean ``occ [R, R, R]`` dilated by one cell (26-neighbourhood)."""
+    out = occ.copy()
+    padded = np.pad(occ, 1)
+    r = occ.shape
+    for dx in range(3):
+        for dy in range(3):
+            for dz in range(3):
+                out |= padded[dx : dx + r[0], dy : dy + r[1], dz : dz + r[2]]
+    return out
+
+
+@functools.partial(jax.jit, static_argnums=(0,))
+def _grid_density(field_fn, params, x, grid):
+    d = jnp.broadcast_to(jnp.asarray([0.0, 0.0, 1.0], x.dtype), x.shape)
+    sigma, _ = field_fn(params, x, d)
+    if grid is not None:
+        sigma = jnp.where(occupancy.occupied(grid, x), sigma, 0.0)
+    return sigma
+
+
+def empty_space_mass(
+    scene,
+    field_fn,
+    params,
+    *,
+    resolution: int = 128,
+    grid: occupancy.Grid | None = None,
+) -> float | None:
+    """Share in ``[0, 1]`` of the field's density, summed over the centres of a
+    ``resolution^3`` grid over ``scene.bounds``, in cells that the exact occupancy
+    (``occupancy.from_scene`` at threshold 0, dilated by one cell) calls empty; 0 for a field
+    with no density at all, ``None`` for a scene with Gaussian blobs."""
+    if not has_exact_empty_space(scene):
+        return None
+    exact = np.asarray(occupancy.from_scene(scene, resolution, 0.0).occupied)
+    empty = ~_dilate(exact)
+    lo, hi = (np.asarray(b, np.float64) for b in scene.bounds)
+    axes = [lo[i] + (np.arange(resolution) + 0.5) * (hi[i] - lo[i]) / resolution for i in range(3)]
+    xs, ys = np.meshgrid(axes[0], axes[1], indexing="ij")
+    total = inside = 0.0
+    for k, z in enumerate(axes[2]):  # one z-slice per call: memory R^2 points
+        x = np.stack([xs, ys, np.full_like(xs, z)], axis=-1).reshape(-1, 3).astype(np.float32)
+        sigma = np.asarray(_grid_density(field_fn, params, jnp.asarray(x), grid), np.float64)
+        sigma = np.maximum(sigma.reshape(resolution, resolution), 0.0)
+        total += float(np.sum(sigma))
+        inside += float(np.sum(sigma[empty[:, :, k]]))
+    return inside / total if total > 0 else 0.0
+
+
+def depth_split(depth, true_depth, true_opacity, split: float = 0.5) -> dict:
+    """Depth RMSE over pixels whose exact opacity is ``> split`` (``"depth_rmse_opaque"``) and
+    ``<= split`` (``"depth_rmse_clear"``); ``None`` where a part has no pixel. Any shape."""
+    err = (np.asarray(depth, np.float64) - np.asarray(true_depth, np.float64)) ** 2
+    opaque = np.asarray(true_opacity) > split
+    if err.shape != opaque.shape:
+        raise ValueError(
+            f"depth_split: depth {err.shape} and true_opacity {opaque.shape} differ in shape"
+        )
+
+    def rmse(m):
+        return float(np.sqrt(np.mean(err[m]))) if np.any(m) else None
+
+    return {"depth_rmse_opaque": rmse(opaque), "depth_rmse_clear": rmse(~opaque)}
+
+
+def floater_summary(values: np.ndarray | None) -> dict | None:
+    """``{"mean", "p99", "max"}`` of per-pixel floater opacities (``None`` passes through)."""
+    if values is None:
+        return None
+    v = np.asarray(values, np.float64)
+    return {"mean": float(np.mean(v)), "p99": float(np.quantile(v, 0.99)), "max": float(v.max())}
+
+
+def sample_spacing(renderer) -> float:
+    """One sample spacing of ``renderer`` (a ``nerfvol.render.Renderer``) on its longest ray:
+    the box diagonal over the intervals of its first pass (``skip_candidates`` or
+    ``num_samples``): the margin ``floater_opacity`` leaves around each surface."""
+    diag = float(np.linalg.norm(np.subtract(renderer.box_max, renderer.box_min)))
+    return diag / (renderer.skip_candidates or renderer.num_samples)
+
+
+def run_metrics(
+    scene, field_fn, params, renderer, camera, poses, *, grid=None, resolution: int = 128
+) -> dict:
+    """The floater metrics of a trained field on the test views ``poses [N, 4, 4]``:
+    ``{"floater_opacity": {"mean", "p99", "max"}, "empty_space_mass", "floater_margin"}``
+    (``None`` values for a scene without exact empty space); ``grid``: a skipping
+    renderer's occupancy grid, so that the field measured is the one the renderer draws."""
+    from nerfvol.rays import camera_rays
+
+    margin = sample_spacing(renderer)
+    rays = [camera_rays(camera, jnp.asarray(p, jnp.float32)) for p in np.asarray(poses)]
+    o = np.concatenate([np.asarray(r.origins).reshape(-1, 3) for r in rays])
+    d = np.concatenate([np.asarray(r.directions).reshape(-1, 3) for r in rays])
+    per_pixel = floater_opacity(scene, field_fn, params, o, d, margin=margin, grid=grid)
+    return {
+        "floater_opacity": floater_summary(per_pixel),
+        "empty_space_mass": empty_space_mass(
+            scene, field_fn, params, resolution=resolution, grid=grid
+        ),
+        "floater_margin": margin,
+    }
+
+
+GEOMETRY_DOC = {
+    "floater_opacity": "per test pixel, 1 - exp(-int sigma dt) of the trained field over the "
+    "parts of the ray farther than floater_margin (one sample spacing) from every exact "
+    "primitive interval; mean, p99, max over the pixels (nerfvol.geometry)",
+    "empty_space_mass": "share of the trained field's density, summed at the centres of a "
+    "128^3 grid, in cells the exact occupancy (threshold 0, dilated by one cell) calls empty",
+    "depth_rmse_opaque": "depth RMSE over pixels of exact opacity > 0.5 (_clear: <= 0.5)",
+}

@@ -1,0 +1,110 @@
+"""Floater metrics against the exact empty space: 0 for the exact field, a planted floater's
+closed-form opacity and mass share, finite for a field that is all floaters."""
+
+import math
+
+import jax.numpy as jnp
+import numpy as np
+import pytest
+
+from nerfvol import geometry
+from nerfvol.rays import camera_rays
+from nerfvol.scenes import Box, GaussianBlob, Scene, Sphere, exact_field, load_scene
+
+BOUNDS = ((-1.0, -1.0, -1.0), (1.0, 1.0, 1.0))
+SPHERE = Sphere((0.0, 0.0, 0.0), 0.5, 5.0, (0.9, 0.3, 0.2))
+SCENE = Scene(primitives=[SPHERE], bounds=BOUNDS)
+
+
+def _axis_rays(offsets):
+    """Rays along +z from z = -3 at transverse offsets ``(x, y)``."""
+    xy = np.asarray(offsets, np.float32)
+    o = np.concatenate([xy, np.full((len(xy), 1), -3.0, np.float32)], axis=1)
+    d = np.tile(np.array([[0.0, 0.0, 1.0]], np.float32), (len(xy), 1))
+    return o, d
+
+
+def test_exact_field_scores_zero():
+    scene = load_scene("synthetic_scenes/default.toml")
+    cam = scene.rig.camera()
+    rays = camera_rays(cam, jnp.asarray(scene.rig.poses("test")[0]))
+    o, d = (np.asarray(a).reshape(-1, 3) for a in rays)
+    f = geometry.floater_opacity(scene, exact_field(scene), None, o, d, margin=1e-3)
+    assert f.shape == (o.shape[0],) and np.all(f == 0.0)
+    assert geometry.empty_space_mass(scene, exact_field(scene), None, resolution=48) == 0.0
+
+
+def test_planted_floater_scores_its_closed_form_opacity():
+    """A Gaussian floater (peak s0, std s) far from the sphere: a ray at transverse distance r
+    from its centre sees tau = s0 s sqrt(2 pi) exp(-r^2 / (2 s^2)); the sphere's own density
+    is not counted (it is matter), rays through the sphere included."""
+    s0, std, centre = 16.0, 0.04, (0.0, 0.0, -0.76)  # 6 std from the box and the sphere
+    floater = GaussianBlob(centre, (std, std, std), s0, (0.04, 0.04, 0.07))
+    field = exact_field(Scene(primitives=[SPHERE, floater], bounds=BOUNDS))
+    offsets = [(0.0, 0.0), (0.03, 0.0), (0.0, -0.05), (0.035, 0.035), (0.9, 0.9), (2.0, 0.0)]
+    o, d = _axis_rays(offsets)
+    got = geometry.floater_opacity(SCENE, field, None, o, d, margin=0.02, samples=512)
+    r2 = np.sum(np.square(offsets), axis=1)
+    tau = s0 * std * math.sqrt(2 * math.pi) * np.exp(-r2 / (2 * std**2))
+    np.testing.assert_allclose(got, -np.expm1(-tau), rtol=2e-4, atol=1e-7)
+    assert got[-1] == 0.0  # misses the box
+
+
+def test_floater_inside_the_margin_is_not_counted():
+    """Density in a thin skin around the surface (a larger sphere of radius 0.5 + margin / 2)
+    is a soft edge, not a floater; beyond the margin it counts."""
+    skin = Sphere((0.0, 0.0, 0.0), 0.51, 3.0, (0.9, 0.3, 0.2))
+    field = exact_field(Scene(primitives=[SPHERE, skin], bounds=BOUNDS))
+    o, d = _axis_rays([(0.0, 0.0), (0.2, 0.1)])
+    inside = geometry.floater_opacity(SCENE, field, None, o, d, margin=0.02, samples=1024)
+    assert np.all(inside == 0.0)
+    outside = geometry.floater_opacity(SCENE, field, None, o, d, margin=0.002, samples=4096)
+    assert np.all(outside > 1 - np.exp(-3.0 * 2 * 0.007))
+
+
+def test_planted_floater_scores_its_mass_share():
+    """Boxes on cell boundaries (resolution 16 over [-1, 1]: cells of 0.125), so the sum over
+    cell centres is exact: the floater's share is s_f V_f / (s_f V_f + s V)."""
+    matter = Box((-0.5, -0.5, -0.5), (0.5, 0.5, 0.5), 2.0, (0.5, 0.5, 0.5))  # 4^3 cells
+    floater = Box((0.375, 0.375, 0.375), (0.25, 0.25, 0.25), 3.0, (0.5, 0.5, 0.5))  # 2^3
+    truth = Scene(primitives=[matter], bounds=BOUNDS)
+    field = exact_field(Scene(primitives=[matter, floater], bounds=BOUNDS))
+    share = geometry.empty_space_mass(truth, field, None, resolution=16)
+    assert share == pytest.approx(3.0 * 8 / (3.0 * 8 + 2.0 * 64), rel=1e-6)
+    # The dilated occupancy: a floater one cell from the matter's occupied cells is not empty.
+    near = Box((-0.0625, -0.5, -0.5), (0.125, 0.5, 0.5), 3.0, (0.5, 0.5, 0.5))
+    field = exact_field(Scene(primitives=[matter, near], bounds=BOUNDS))
+    assert geometry.empty_space_mass(truth, field, None, resolution=16) == 0.0
+
+
+def test_all_floaters_field_is_finite():
+    """A field dense everywhere (sigma 1e3 over the whole box, and 1e30): floater opacity 1 on
+    rays that cross empty space, finite; the mass share is the empty cells' share."""
+    for sigma in (1e3, 1e30):
+        fog = Box((0.0, 0.0, 0.0), (2.0, 2.0, 2.0), sigma, (0.5, 0.5, 0.5))
+        field = exact_field(Scene(primitives=[fog], bounds=BOUNDS))
+        o, d = _axis_rays([(0.0, 0.0), (0.3, 0.0), (0.9, 0.9)])
+        f = geometry.floater_opacity(SCENE, field, None, o, d, margin=0.02)
+        assert np.all(np.isfinite(f)) and np.all(f == 1.0)
+        share = geometry.empty_space_mass(SCENE, field, None, resolution=16)
+        assert np.isfinite(share) and 0.5 < share < 1.0
+
+
+def test_scenes_with_blobs_have_no_exact_empty_space():
+    blob = GaussianBlob((0.0, 0.0, 0.0), (0.3, 0.3, 0.3), 1.0, (0.5, 0.5, 0.5))
+    scene = Scene(primitives=[blob], bounds=BOUNDS)
+    o, d = _axis_rays([(0.0, 0.0)])
+    assert geometry.floater_opacity(scene, exact_field(scene), None, o, d, margin=0.01) is None
+    assert geometry.empty_space_mass(scene, exact_field(scene), None) is None
+
+
+def test_depth_split():
+    depth = np.array([[1.0, 2.0], [3.0, 0.5]])
+    true = np.array([[1.5, 2.0], [0.0, 0.0]])
+    opacity = np.array([[0.9, 0.6], [0.1, 0.5]])
+    out = geometry.depth_split(depth, true, opacity)
+    assert out["depth_rmse_opaque"] == pytest.approx(math.sqrt(0.25 / 2))
+    assert out["depth_rmse_clear"] == pytest.approx(math.sqrt((9 + 0.25) / 2))
+    assert geometry.depth_split(depth, true, np.zeros((2, 2)))["depth_rmse_opaque"] is None
+    with pytest.raises(ValueError, match="shape"):
+        geometry.depth_split(depth, true, np.zeros(3))
