@@ -221,18 +221,38 @@ def field_mesh(
     opacity: float = 0.1,
     colors: bool = True,
     spacing: float | None = None,
+    cull=None,
 ) -> tuple[Mesh, dict]:
-    """Grid -> marching cubes -> colours; returns the mesh and ``{level, spacing, resolution}``.
-    ``level=None``: ``surface_level(..., opacity, spacing)`` (``spacing``: the field's own
-    sample spacing, e.g. ``sample_spacing(renderer)`` for a trained model; None: the grid's)."""
+    """Grid -> marching cubes -> colours; returns the mesh and ``{level, spacing, resolution,
+    culled}``. ``level=None``: ``surface_level(..., opacity, spacing)`` (``spacing``: the
+    field's own sample spacing, e.g. ``sample_spacing(renderer)`` for a trained model; None: the
+    grid's). ``cull``: an occupancy grid (``nerfvol.occupancy.Grid``, e.g. the one a skipping
+    run was trained and is rendered through): density in its empty cells is set to 0 first
+    (``cull_density``), so the mesh holds only what the renderer draws."""
     if level is None:
         level = surface_level(box_min, box_max, resolution, opacity, spacing)
     sigma, h = density_grid(field_fn, params, box_min, box_max, resolution)
+    culled = 0
+    if cull is not None:
+        sigma, culled = cull_density(sigma, cull, box_min, box_max)
     mesh = extract_mesh(sigma, level, box_min, h)
     if colors:
         mesh = mesh._replace(colors=vertex_colors(field_fn, params, mesh, h))
     info = {"level": float(level), "spacing": float(np.max(h)), "resolution": int(resolution)}
+    info["culled_points"] = int(culled)
     return mesh, info
+
+
+def cull_density(sigma: np.ndarray, grid, box_min, box_max) -> tuple[np.ndarray, int]:
+    """``sigma [R, R, R]`` at ``grid_points(box_min, box_max, R)`` with 0 wherever the
+    occupancy ``grid`` says the point's cell is empty (points outside its box too), and the
+    number of points that had density > 0 there."""
+    from nerfvol import occupancy
+
+    pts, _ = grid_points(box_min, box_max, sigma.shape[0])
+    occ = np.asarray(occupancy.occupied(grid, jnp.asarray(pts, jnp.float32)))
+    dropped = int(np.sum((sigma > 0) & ~occ))
+    return np.where(occ, sigma, 0.0).astype(sigma.dtype), dropped
 
 
 # ----------------------------------------------------------------------------- writers

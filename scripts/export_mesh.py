@@ -10,7 +10,9 @@ the light crossing it, ``-log(0.9) / l`` (``--surface-opacity`` changes the tent
 grid spacing or, for a trained run, the spacing of its training samples where that is coarser
 (box edge / samples per ray): the scale at which the model's surfaces are defined (see
 ``nerfvol.export``). Matter more transparent than that needs an explicit ``--level``. Vertex colours are what a short ray along the inward normal sees through each
-vertex. ``--accuracy`` also prints the distances from the mesh to the scene's true surfaces.
+vertex. A run trained with empty-space skipping is meshed through its occupancy grid
+(density in the cells it skips, which no render shows, is culled; ``--no-cull`` keeps it).
+``--accuracy`` also prints the distances from the mesh to the scene's true surfaces.
 Bad input is one line on stderr and exit status 2.
 """
 
@@ -42,6 +44,12 @@ def build_parser() -> argparse.ArgumentParser:
     )
     p.add_argument("--no-colors", action="store_true", help="skip the vertex colours")
     p.add_argument(
+        "--no-cull",
+        action="store_true",
+        help="keep density in cells the run's occupancy grid skips (a skipping run's renderer "
+        "never draws it; by default it is culled, so the mesh is what the renders show)",
+    )
+    p.add_argument(
         "--accuracy",
         action="store_true",
         help="print mean / 95th percentile distances to the scene's true surface (hard "
@@ -64,7 +72,7 @@ def export(args) -> dict:
 
         scene = load_scene(args.exact)
         field_fn, params, (lo, hi), source = exact_field(scene), None, scene.bounds, "exact"
-        spacing = None
+        spacing = cull = None
     else:
         from nerfvol.experiment import load_run
 
@@ -74,6 +82,7 @@ def export(args) -> dict:
         lo, hi = su.renderer.box_min, su.renderer.box_max
         source = f"{loaded.checkpoint}"
         spacing = E.sample_spacing(su.renderer)
+        cull = None if args.no_cull else loaded.grid
     mesh, info = E.field_mesh(
         field_fn,
         params,
@@ -84,6 +93,7 @@ def export(args) -> dict:
         opacity=args.surface_opacity,
         colors=not args.no_colors,
         spacing=spacing,
+        cull=cull,
     )
     E.write_mesh(args.out, mesh)
     info.update(

@@ -332,6 +332,41 @@ def mesh() -> str:
     return "\n".join(_table(head, rows) + ["", note + " " + _src("mesh.json")])
 
 
+def floaters() -> str:
+    m = _load("floaters.json")
+
+    def f(x, fmt="{:.3f}"):
+        return "—" if x is None else fmt.format(x)
+
+    rows = []
+    for r in m["rows"]:
+        fl = r["floater_opacity"] or {}
+        v = r["mesh"].get("vertex_to_surface")
+        rows.append(
+            [
+                f"{r['scene']} / {r['variant']}",
+                f"{r['test_psnr']:.2f} dB",
+                f"{f(r['depth_rmse'])} ({f(r['depth_rmse_opaque'])} / {f(r['depth_rmse_clear'])})",
+                f"{f(fl.get('p99'), '{:.1e}')} / {f(fl.get('mean'), '{:.1e}')}",
+                f(r["empty_space_mass"]),
+                f"{v['mean']:.2f} / {v['p95']:.2f}" if v else "no surface",
+                f"{r['steps_per_s']:.1f}",
+            ]
+        )
+    head = [
+        "scene / variant",
+        "test PSNR",
+        "depth RMSE (opaque / clear)",
+        "floater opacity p99 / mean",
+        "empty-space mass",
+        "mesh vertex → surface mean / p95 (cells)",
+        "steps/s",
+    ]
+    lo, hi = m["load_average_before"][0], m["load_average_after"][0]
+    note = f"Load average {lo:.1f} before, {hi:.1f} after."
+    return "\n".join(_table(head, rows) + ["", note + " " + _src("floaters.json")])
+
+
 def depth() -> str:
     q = _load("quadrature.json")
     rows = []
@@ -451,6 +486,7 @@ TABLES = {
     "solver": solver_speed,
     "adaptive": adaptive,
     "mesh": mesh,
+    "floaters": floaters,
 }
 
 

@@ -108,3 +108,21 @@ def test_depth_split():
     assert geometry.depth_split(depth, true, np.zeros((2, 2)))["depth_rmse_opaque"] is None
     with pytest.raises(ValueError, match="shape"):
         geometry.depth_split(depth, true, np.zeros(3))
+
+
+def test_mesh_culling_by_an_occupancy_grid_removes_a_floater():
+    """A sphere plus a floater box: culled by the scene's exact occupancy grid (the floater's
+    cells are empty there) only the sphere is meshed, each vertex within a cell of it; without
+    culling the floater's vertices are there too."""
+    from nerfvol import export as E
+    from nerfvol import occupancy
+
+    floater = Box((0.7, 0.7, 0.7), (0.2, 0.2, 0.2), 1e4, (0.5, 0.5, 0.5))
+    field = exact_field(Scene(primitives=[SPHERE, floater], bounds=BOUNDS))
+    grid = occupancy.from_scene(SCENE, 16)
+    plain, _ = E.field_mesh(field, None, *BOUNDS, resolution=41, colors=False)
+    culled, info = E.field_mesh(field, None, *BOUNDS, resolution=41, colors=False, cull=grid)
+    h = info["spacing"]
+    rad = np.linalg.norm(culled.vertices, axis=-1)
+    assert np.all(np.abs(rad - 0.5) <= h) and info["culled_points"] > 0
+    assert np.max(np.linalg.norm(plain.vertices, axis=-1)) > 0.9  # the floater's corner

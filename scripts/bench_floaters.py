@@ -1,0 +1,239 @@
+"""Floater remedies, measured against the exact empty space of the analytic scenes.
+
+    python scripts/bench_floaters.py                      # every remedy, four scenes
+    python scripts/bench_floaters.py --scenes default --variants baseline combined
+    python scripts/bench_floaters.py --quick              # seconds: a smoke run (tests)
+
+Each variant is ``configs/default.toml`` with ``[loss]`` overrides, trained with the same
+budget (``--steps``; default the config's) through the main job (``nerfvol.experiment.run``),
+so every row reports what a user's run would: test PSNR, depth RMSE and its split at exact
+opacity 0.5, ``floater_opacity`` (mean / p99 over the test pixels) and ``empty_space_mass``
+(``nerfvol.geometry``), steps/s, and the mesh at ``scripts/export_mesh.py``'s default level
+(128^3; 32^3 with ``--quick``): vertex -> true surface and true surface -> mesh distances in
+grid cells (``nerfvol.surface.mesh_accuracy``). Writes ``benchmarks/floaters.json``, ``.md``
+and ``floaters.png`` (the trained default scene's mesh for the baseline and the chosen
+variant). Run it alone (``flock /work/bench.lock``): the json records the load average.
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import os
+import platform
+import sys
+import time
+from pathlib import Path
+
+sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
+ROOT = Path(__file__).resolve().parents[1]
+
+from nerfvol import devices  # before jax starts
+
+devices.configure()
+
+VARIANTS = {
+    "baseline": [],
+    "distortion": ["loss.distortion=0.01"],
+    "random_background": ["loss.color=0", "loss.random_background=1"],
+    "opacity": ["loss.opacity=0.1"],
+    "combined": ["loss.color=0", "loss.random_background=1", "loss.distortion=0.01"],
+}
+SCENES = ("default", "solid", "shell", "mixed")
+QUICK = [
+    "scene.resolution=16",
+    "train.steps=20",
+    "train.log_every=10",
+    "train.eval_every=0",
+    "train.eval_every_seconds=0",
+    "train.checkpoint_every=0",
+    "sampling.num_samples=8",
+    "sampling.skip=none",
+    "field.grid_max_res=16",
+    "field.grid_log2_size=10",
+]
+
+
+def mesh_row(loaded, resolution: int) -> dict:
+    """Distances of the mesh at export_mesh.py's default level (through the run's grid)."""
+    from nerfvol import export as E
+    from nerfvol.surface import mesh_accuracy
+
+    su = loaded.setup
+    r = su.renderer
+    try:
+        mesh, info = E.field_mesh(
+            su.field_fn, loaded.params, r.box_min, r.box_max, resolution, colors=False,
+            spacing=E.sample_spacing(r), cull=loaded.grid,
+        )  # fmt: skip
+    except ValueError as e:
+        return {"error": str(e)}
+    acc = mesh_accuracy(loaded.scene, mesh.vertices, mesh.faces, num_samples=20_000)
+    h = info["spacing"]
+    out = {"level": info["level"], "num_vertices": len(mesh.vertices), "mesh": mesh}
+    for key in ("vertex_to_surface", "surface_to_mesh"):
+        out[key] = {k: acc[key][k] / h for k in ("mean", "p95")}
+    return out
+
+
+def run_variant(scene: str, variant: str, args, log) -> tuple[dict, object]:
+    from nerfvol import config as C
+    from nerfvol.experiment import load_run, run
+
+    over = [
+        f"scene.file={json.dumps(str(ROOT / 'synthetic_scenes' / (scene + '.toml')))}",
+        "eval.gif_frames=0",
+        "train.eval_every_seconds=0",  # no time-to-PSNR curve: evaluation only at the end
+        "train.eval_every=0",
+        *VARIANTS[variant],
+        *(QUICK if args.quick else []),
+        *([f"train.steps={args.steps}"] if args.steps else []),
+        *([f"scene.cache_dir={json.dumps(args.cache_dir)}"] if args.cache_dir else []),
+    ]
+    cfg = C.load(ROOT / "configs/default.toml", over)
+    run_dir = Path(args.runs) / f"{scene}_{variant}"
+    t0 = time.perf_counter()
+    m = run(cfg, run_dir=run_dir, progress=False, write_images=False, log=lambda *_: None)
+    loaded = load_run(run_dir)  # the final checkpoint
+    mesh = mesh_row(loaded, 32 if args.quick else 128)
+    row = {
+        "scene": scene,
+        "variant": variant,
+        "overrides": VARIANTS[variant],
+        "steps": m["steps"],
+        "train_seconds": m["train_seconds"],
+        "steps_per_s": m["steps"] / m["train_seconds"],
+        "wall_seconds": time.perf_counter() - t0,
+        **{
+            k: m.get(k)
+            for k in (
+                "test_psnr",
+                "test_ssim",
+                "depth_rmse",
+                "depth_rmse_opaque",
+                "depth_rmse_clear",
+                "opacity_rmse",
+                "floater_opacity",
+                "empty_space_mass",
+                "floater_margin",
+            )
+        },
+        "mesh": {k: v for k, v in mesh.items() if k != "mesh"},
+    }
+    fl = row["floater_opacity"] or {}
+    log(
+        f"{scene:8s} {variant:18s} {row['test_psnr']:.2f} dB depth {row['depth_rmse']:.4f} "
+        f"floater p99 {fl.get('p99')} mass {row['empty_space_mass']} "
+        f"{row['steps_per_s']:.2f} it/s"
+    )
+    return row, mesh.get("mesh")
+
+
+def plot(meshes: list, path: Path) -> None:
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+    from mpl_toolkits.mplot3d.art3d import Poly3DCollection
+
+    fig = plt.figure(figsize=(4.5 * len(meshes), 4.8))
+    for i, (title, mesh) in enumerate(meshes):
+        ax = fig.add_subplot(1, len(meshes), i + 1, projection="3d")
+        if mesh is not None and len(mesh.faces):
+            import numpy as np
+
+            fv = mesh.vertices[mesh.faces]
+            n = np.cross(fv[:, 1] - fv[:, 0], fv[:, 2] - fv[:, 0])
+            n /= np.maximum(np.linalg.norm(n, axis=-1, keepdims=True), 1e-12)
+            lam = np.clip(n @ np.array([0.4, -0.5, 0.75]) / 1.0247, 0, 1)
+            c = np.clip((0.35 + 0.65 * lam)[:, None] * np.array([0.85, 0.55, 0.4]), 0, 1)
+            ax.add_collection3d(Poly3DCollection(fv, facecolors=c, linewidths=0))
+        for set_lim in (ax.set_xlim, ax.set_ylim, ax.set_zlim):
+            set_lim(-1.5, 1.5)
+        ax.set_box_aspect((1, 1, 1))
+        ax.view_init(elev=28, azim=-60)
+        ax.set_axis_off()
+        ax.set_title(title, fontsize=10)
+    fig.subplots_adjust(left=0, right=1, bottom=0, top=0.92, wspace=0)
+    fig.savefig(path, dpi=100)
+    plt.close(fig)
+
+
+def write_md(result: dict, path: Path) -> None:
+    def f(x, fmt="{:.4f}"):
+        return "—" if x is None else fmt.format(x)
+
+    lines = [
+        "# Floater remedies against the exact empty space",
+        "",
+        f"`{result['command']}`; load average {result['load_average_before'][0]:.1f} before, "
+        f"{result['load_average_after'][0]:.1f} after.",
+        "",
+        "| scene | variant | PSNR | depth RMSE | opaque / clear | floater p99 | mean | "
+        "empty mass | vertex → surface mean / p95 | steps/s |",
+        "|---|---|---|---|---|---|---|---|---|---|",
+    ]
+    for r in result["rows"]:
+        fl = r["floater_opacity"] or {}
+        v = r["mesh"].get("vertex_to_surface")
+        lines.append(
+            f"| {r['scene']} | {r['variant']} | {r['test_psnr']:.2f} | {f(r['depth_rmse'])} | "
+            f"{f(r['depth_rmse_opaque'])} / {f(r['depth_rmse_clear'])} | "
+            f"{f(fl.get('p99'), '{:.2e}')} | {f(fl.get('mean'), '{:.2e}')} | "
+            f"{f(r['empty_space_mass'], '{:.3f}')} | "
+            + (f"{v['mean']:.2f} / {v['p95']:.2f}" if v else "no surface")
+            + f" | {r['steps_per_s']:.1f} |"
+        )
+    path.write_text("\n".join(lines) + "\n")
+
+
+def write_outputs(args, argv, rows, variants, before, out: Path) -> None:
+    result = {
+        "command": "python scripts/bench_floaters.py "
+        + " ".join(sys.argv[1:] if argv is None else argv),
+        "quick": args.quick,
+        "rows": rows,
+        "variants": {v: VARIANTS[v] for v in variants},
+        "load_average_before": list(before),
+        "load_average_after": list(os.getloadavg()),
+        "machine": {"cpus": os.cpu_count(), "platform": platform.platform()},
+        "mesh": "export_mesh.py's default level, culled by the run's occupancy grid; distances "
+        "in grid cells of the mesh grid (nerfvol.surface.mesh_accuracy, 20 000 surface samples)",
+    }
+    (out / "floaters.json").write_text(json.dumps(result, indent=2))
+    write_md(result, out / "floaters.md")
+
+
+def main(argv=None) -> int:
+    p = argparse.ArgumentParser(
+        description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter
+    )
+    p.add_argument("--quick", action="store_true", help="16 px, 20 steps, 32^3 meshes")
+    p.add_argument("--scenes", nargs="*", choices=SCENES, help="default: all (quick: default)")
+    p.add_argument("--variants", nargs="*", choices=list(VARIANTS), help="default: all")
+    p.add_argument("--steps", type=int, help="training steps (default: the config's)")
+    p.add_argument("--out", default=str(ROOT / "benchmarks"))
+    p.add_argument("--runs", default=str(ROOT / "runs" / "floaters_bench"))
+    p.add_argument("--cache-dir", help="dataset cache (default: the config's)")
+    args = p.parse_args(argv)
+    scenes = args.scenes or (["default"] if args.quick else list(SCENES))
+    variants = args.variants or (["baseline", "combined"] if args.quick else list(VARIANTS))
+    before = os.getloadavg()
+    out = Path(args.out)
+    out.mkdir(parents=True, exist_ok=True)
+    rows, pictures = [], []
+    for scene in scenes:
+        for variant in variants:
+            row, mesh = run_variant(scene, variant, args, print)
+            rows.append(row)
+            if scene == "default" and variant in ("baseline", variants[-1]):
+                pictures.append((f"default scene, {variant}", mesh))
+            write_outputs(args, argv, rows, variants, before, out)  # after every row
+    if pictures:
+        plot(pictures, out / "floaters.png")
+    print((out / "floaters.md").read_text())
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())

@@ -1,0 +1,31 @@
+"""scripts/bench_floaters.py --quick: the whole path (train, metrics, mesh, json, md, png)."""
+
+import json
+import subprocess
+import sys
+from pathlib import Path
+
+ROOT = Path(__file__).resolve().parents[1]
+
+
+def test_bench_floaters_quick_writes_every_metric(tmp_path):
+    out = tmp_path / "bench"
+    cmd = [
+        sys.executable,
+        str(ROOT / "scripts/bench_floaters.py"),
+        "--quick",
+        "--out", str(out),
+        "--runs", str(tmp_path / "runs"),
+        "--cache-dir", str(tmp_path / "cache"),
+    ]  # fmt: skip
+    subprocess.run(cmd, check=True, capture_output=True, cwd=ROOT, timeout=1800)
+    result = json.loads((out / "floaters.json").read_text())
+    rows = {r["variant"]: r for r in result["rows"]}
+    assert set(rows) == {"baseline", "combined"}
+    for r in rows.values():
+        assert r["steps"] == 20
+        fl = r["floater_opacity"]
+        assert 0.0 <= fl["mean"] <= fl["p99"] <= fl["max"] <= 1.0
+        assert 0.0 <= r["empty_space_mass"] <= 1.0
+        assert r["depth_rmse_opaque"] is not None and r["depth_rmse_clear"] is not None
+    assert (out / "floaters.md").is_file() and (out / "floaters.png").is_file()
