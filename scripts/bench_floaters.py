@@ -187,7 +187,7 @@ def write_md(result: dict, path: Path) -> None:
     path.write_text("\n".join(lines) + "\n")
 
 
-def write_outputs(args, argv, rows, variants, before, out: Path) -> None:
+def write_outputs(args, argv, rows, variants, before, out: Path, earlier=()) -> None:
     result = {
         "command": "python scripts/bench_floaters.py "
         + " ".join(sys.argv[1:] if argv is None else argv),
@@ -197,6 +197,7 @@ def write_outputs(args, argv, rows, variants, before, out: Path) -> None:
         "load_average_before": list(before),
         "load_average_after": list(os.getloadavg()),
         "machine": {"cpus": os.cpu_count(), "platform": platform.platform()},
+        "earlier": list(earlier),
         "mesh": "export_mesh.py's default level, culled by the run's occupancy grid; distances "
         "in grid cells of the mesh grid (nerfvol.surface.mesh_accuracy, 20 000 surface samples)",
     }
@@ -215,20 +216,34 @@ def main(argv=None) -> int:
     p.add_argument("--out", default=str(ROOT / "benchmarks"))
     p.add_argument("--runs", default=str(ROOT / "runs" / "floaters_bench"))
     p.add_argument("--cache-dir", help="dataset cache (default: the config's)")
+    p.add_argument(
+        "--append",
+        action="store_true",
+        help="add the rows to OUT/floaters.json's (a later run of more variants; its command "
+        "and load averages are kept beside)",
+    )
     args = p.parse_args(argv)
     scenes = args.scenes or (["default"] if args.quick else list(SCENES))
     variants = args.variants or (["baseline", "combined"] if args.quick else list(VARIANTS))
     before = os.getloadavg()
     out = Path(args.out)
     out.mkdir(parents=True, exist_ok=True)
-    rows, pictures = [], []
+    rows, pictures, earlier = [], [], []
+    if args.append and (out / "floaters.json").is_file():
+        prev = json.loads((out / "floaters.json").read_text())
+        rows = prev["rows"]
+        earlier = [
+            *prev.get("earlier", []),
+            {k: prev[k] for k in ("command", "load_average_before", "load_average_after")},
+        ]
+        variants = [*prev["variants"], *(v for v in variants if v not in prev["variants"])]
     for scene in scenes:
         for variant in variants:
             row, mesh = run_variant(scene, variant, args, print)
             rows.append(row)
             if scene == "default" and variant in ("baseline", variants[-1]):
                 pictures.append((f"default scene, {variant}", mesh))
-            write_outputs(args, argv, rows, variants, before, out)  # after every row
+            write_outputs(args, argv, rows, variants, before, out, earlier)  # after every row
     if pictures:
         plot(pictures, out / "floaters.png")
     print((out / "floaters.md").read_text())

@@ -14,6 +14,7 @@ def test_bench_floaters_quick_writes_every_metric(tmp_path):
         sys.executable,
         str(ROOT / "scripts/bench_floaters.py"),
         "--quick",
+        "--variants", "baseline", "combined",
         "--out", str(out),
         "--runs", str(tmp_path / "runs"),
         "--cache-dir", str(tmp_path / "cache"),

@@ -72,7 +72,11 @@ def test_eval_reproduces_the_training_runs_metrics(run_dir, tmp_path, capsys):
     trained = json.loads((run_dir / "metrics.json").read_text())
     again = json.loads((run_dir / "eval.json").read_text())
     for key in ("test_psnr", "test_ssim", "depth_rmse", "opacity_rmse", "per_view_psnr"):
-        assert again[key] == trained[key], key  # same checkpoint, same renderer: same numbers
+        assert again[key] == trained[key], key
+    for key in ("depth_rmse_opaque", "depth_rmse_clear", "floater_opacity", "empty_space_mass"):
+        assert again[key] == trained[key] and trained[key] is not None, (
+            key
+        )  # same checkpoint, same renderer: same numbers
     assert again["step"] == trained["steps"] == 60
     # The run skipped empty space: its checkpoint holds the training grid both rendered through.
     assert load_run(run_dir).grid.occupied.shape == (16, 16, 16)
