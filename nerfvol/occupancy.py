@@ -227,59 +227,18 @@ def _cells(lo, hi, r, margin):
     return lo + (i - margin) * size, lo + (i + 1 + margin) * size
 
 
-def _dist_to_cells(c, c_lo, c_hi):
-    """Smallest and largest distance from point ``c [3]`` to each cell."""
-    near = np.clip(c, c_lo, c_hi) - c
-    far = np.maximum(np.abs(c_lo - c), np.abs(c_hi - c))
-    return np.linalg.norm(near, axis=-1), np.linalg.norm(far, axis=-1)
-
-
-def _whitened_min_norm(W, c, c_lo, c_hi):
-    """Lower bound of ``min |W (y - c)|`` over each cell: the distance of the cell centre's
-    image minus the image's largest reach (the cell's image lies in that ball)."""
-    center, half = 0.5 * (c_lo + c_hi), 0.5 * (c_hi - c_lo)
-    img = (center - c) @ W.T
-    reach = half @ np.abs(W).T
-    return np.maximum(np.linalg.norm(img, axis=-1) - np.linalg.norm(reach, axis=-1), 0.0)
-
-
-def _aabb_overlap(a_lo, a_hi, c_lo, c_hi):
-    return np.all((a_lo < c_hi) & (a_hi > c_lo), axis=-1)
-
-
 def cell_density_bound(scene, resolution: int, margin: float = 1e-3) -> np.ndarray:
     """Upper bound ``[R, R, R]`` (float64) of the largest density in each cell of the scene's
-    bounds box: the summed density of every hard primitive that overlaps the cell (spheres,
-    boxes and shells exactly, ellipsoids by their box and a whitened bounding ball) plus, for
-    each Gaussian blob, its peak times ``exp(-q/2)`` at a lower bound ``q`` of the cell's
-    squared Mahalanobis distance."""
+    bounds box: the sum over primitives of each one's own bound (``PackedScene.cell_terms``,
+    one ``Family.cell_terms`` per kind of layout): a hard primitive's density where it
+    overlaps the cell (spheres, boxes and shells exactly, ellipsoids by their box and a
+    whitened bounding ball), a Gaussian blob's peak times ``exp(-q/2)`` at a lower bound ``q``
+    of the cell's squared Mahalanobis distance."""
     r = _check_resolution(resolution)
-    p = scene.packed
     c_lo, c_hi = _cells(*scene.bounds, r, margin)
     bound = np.zeros((r, r, r))
-    for c, W, s in zip(p.ell_center, p.ell_W, p.ell_sigma, strict=True):
-        if s <= 0:
-            continue
-        if np.allclose(W, W[0, 0] * np.eye(3)):  # a sphere: exact distance test
-            hit = _dist_to_cells(c, c_lo, c_hi)[0] < 1.0 / W[0, 0]
-        else:
-            h = np.linalg.norm(np.linalg.inv(W), axis=1)  # half-extents of the ellipsoid's box
-            hit = _aabb_overlap(c - h, c + h, c_lo, c_hi)
-            hit &= _whitened_min_norm(W, c, c_lo, c_hi) < 1.0
-        bound += np.where(hit, s, 0.0)
-    for b_lo, b_hi, s in zip(p.box_lo, p.box_hi, p.box_sigma, strict=True):
-        if s > 0:
-            bound += np.where(_aabb_overlap(b_lo, b_hi, c_lo, c_hi), s, 0.0)
-    for c, r_in, r_out, s in zip(
-        p.shell_center, p.shell_r_in, p.shell_r_out, p.shell_sigma, strict=True
-    ):
-        if s > 0:
-            d_min, d_max = _dist_to_cells(c, c_lo, c_hi)
-            bound += np.where((d_min < r_out) & (d_max > r_in), s, 0.0)
-    for c, W, s in zip(p.gauss_center, p.gauss_W, p.gauss_sigma, strict=True):
-        if s > 0:
-            q = _whitened_min_norm(W, c, c_lo, c_hi) ** 2
-            bound += s * np.exp(-0.5 * q)
+    for term in scene.packed.cell_terms(c_lo, c_hi):  # each kind bounds its own primitives
+        bound += term
     return bound
 
 

@@ -5,10 +5,11 @@ union ``U`` of their open sets; its surface is the boundary ``dU``: the parts of
 primitive's boundary that lie inside no other primitive. That is the surface a density level
 below the smallest primitive density sees, for every level (the density is a step function).
 
-- ``primitive_closest(prim, x)``: closest point on one primitive's boundary (closed forms for
-  the sphere, the box and the shell; for the ellipsoid the one-dimensional root of
-  ``sum_i (r_i y_i / (t + r_i^2))^2 = 1`` in local coordinates, found by bisection to float64
-  precision: Eberly, "Distance from a point to an ellipse, an ellipsoid, or a hyperellipsoid");
+- ``primitive_closest(prim, x)``: closest point on one primitive's boundary, which each hard
+  kind computes itself (``prim.closest``: closed forms for the sphere, the box and the shell;
+  for the ellipsoid the one-dimensional root of ``sum_i (r_i y_i / (t + r_i^2))^2 = 1`` in
+  local coordinates, found by bisection to float64 precision: Eberly, "Distance from a point
+  to an ellipse, an ellipsoid, or a hyperellipsoid");
 - ``surface_distance(scene, x)``: distance from points ``x [N, 3]`` to ``dU``;
 - ``sample_surface(scene, n, rng)``: points distributed uniformly by area on ``dU``;
 - ``mesh_distance(mesh_vertices, faces, x)``: exact distance from points to a triangle mesh
@@ -20,16 +21,16 @@ from __future__ import annotations
 
 import numpy as np
 
-from nerfvol.scenes.primitives import Box, Ellipsoid, Shell, Sphere
-
 
 def hard_primitives(scene) -> list:
+    """The scene's primitives of positive density; a ``ValueError`` if any is soft (no
+    surface) or none is left."""
     prims = [p for p in scene.primitives if p.sigma > 0]
-    soft = [type(p).__name__ for p in prims if not isinstance(p, Sphere | Box | Ellipsoid | Shell)]
+    soft = [type(p).__name__ for p in prims if not p.hard]
     if soft:
         raise ValueError(
             f"scene {scene.name!r} has primitives without a hard surface ({', '.join(soft)}); "
-            "surface distances need spheres, boxes, ellipsoids or shells"
+            "surface distances need hard primitives (spheres, boxes, ellipsoids, shells)"
         )
     if not prims:
         raise ValueError(f"scene {scene.name!r} has no primitive with density > 0")
@@ -37,148 +38,31 @@ def hard_primitives(scene) -> list:
 
 
 # ----------------------------------------------------------------------------- one primitive
+#
+# Each hard kind carries its own surface (``nerfvol.scenes.primitives``: ``inside``,
+# ``closest``, ``area``, ``sample``); these are the same calls as functions.
 
 
 def inside(prim, x: np.ndarray, margin: float = 0.0) -> np.ndarray:
     """Whether points ``x [N, 3]`` are inside ``prim`` by more than ``margin`` (approximately,
     for the ellipsoid: in its normalised coordinates) ``[N]``."""
-    x = np.asarray(x, np.float64)
-    if isinstance(prim, Sphere):
-        return np.linalg.norm(x - prim.center, axis=-1) < prim.radius - margin
-    if isinstance(prim, Box):
-        lo, hi = prim.aabb()
-        return np.all((x > lo + margin) & (x < hi - margin), axis=-1)
-    if isinstance(prim, Ellipsoid):
-        y = (x - prim.center) @ np.asarray(prim.rotation)
-        q = np.linalg.norm(y / np.asarray(prim.radii), axis=-1)
-        return q < 1.0 - margin / min(prim.radii)
-    if isinstance(prim, Shell):
-        r = np.linalg.norm(x - prim.center, axis=-1)
-        return (r > prim.inner_radius + margin) & (r < prim.outer_radius - margin)
-    raise TypeError(f"no surface for {prim!r}")
-
-
-def _sphere_closest(center, radius, x):
-    v = x - np.asarray(center)
-    n = np.linalg.norm(v, axis=-1, keepdims=True)
-    u = np.where(n > 0, v / np.where(n > 0, n, 1.0), np.array([1.0, 0.0, 0.0]))
-    return np.asarray(center) + radius * u
-
-
-def _box_closest(prim: Box, x):
-    lo, hi = prim.aabb()
-    q = np.clip(x, lo, hi)
-    inner = np.all((x > lo) & (x < hi), axis=-1)
-    if np.any(inner):  # inside: project onto the nearest face
-        xi = x[inner]
-        d = np.concatenate([xi - lo, hi - xi], axis=-1)  # [M, 6]
-        k = np.argmin(d, axis=-1)
-        qi = xi.copy()
-        rows = np.arange(len(xi))
-        axis = k % 3
-        qi[rows, axis] = np.where(k < 3, lo[axis], hi[axis])
-        q[inner] = qi
-    return q
-
-
-def _ellipsoid_closest(prim: Ellipsoid, x, iters: int = 200):
-    R = np.asarray(prim.rotation)
-    r = np.asarray(prim.radii, np.float64)
-    y = (x - np.asarray(prim.center)) @ R  # local coordinates
-    s = np.sign(y)
-    s[s == 0] = 1.0
-    a = np.abs(y)
-    r2 = r * r
-
-    def g(t):
-        return np.sum(np.square(r * a / (t[:, None] + r2)), axis=-1) - 1.0
-
-    # g is decreasing on t > -min(r^2); its root is the Lagrange parameter of the closest point.
-    lo = np.full(len(a), -r2.min())
-    hi = np.maximum(np.linalg.norm(a, axis=-1) * r.max(), 0.0) + r2.max()
-    for _ in range(iters):
-        mid = 0.5 * (lo + hi)
-        pos = g(mid) > 0
-        lo, hi = np.where(pos, mid, lo), np.where(pos, hi, mid)
-        if np.all(hi - lo <= 4 * np.finfo(np.float64).eps * np.maximum(np.abs(hi), 1.0)):
-            break
-    t = 0.5 * (lo + hi)
-    q = s * r2 * a / (t[:, None] + r2)
-    return q @ R.T + np.asarray(prim.center)
+    return prim.inside(np.asarray(x, np.float64), margin)
 
 
 def primitive_closest(prim, x: np.ndarray) -> np.ndarray:
     """Closest points ``[N, 3]`` on the boundary of ``prim`` to ``x [N, 3]``."""
-    x = np.asarray(x, np.float64)
-    if isinstance(prim, Sphere):
-        return _sphere_closest(prim.center, prim.radius, x)
-    if isinstance(prim, Box):
-        return _box_closest(prim, x)
-    if isinstance(prim, Ellipsoid):
-        return _ellipsoid_closest(prim, x)
-    if isinstance(prim, Shell):
-        qa = _sphere_closest(prim.center, prim.inner_radius, x)
-        qb = _sphere_closest(prim.center, prim.outer_radius, x)
-        da, db = (np.linalg.norm(q - x, axis=-1) for q in (qa, qb))
-        return np.where((da < db)[:, None], qa, qb)
-    raise TypeError(f"no surface for {prim!r}")
+    return prim.closest(np.asarray(x, np.float64))
 
 
 def area(prim) -> float:
     """Surface area (the ellipsoid's by Thomsen's formula, within ~1 %; used only to split
     samples between primitives)."""
-    if isinstance(prim, Sphere):
-        return 4 * np.pi * prim.radius**2
-    if isinstance(prim, Box):
-        a, b, c = prim.size
-        return 2 * (a * b + b * c + a * c)
-    if isinstance(prim, Ellipsoid):
-        p = 1.6075
-        a, b, c = prim.radii
-        return 4 * np.pi * (((a * b) ** p + (a * c) ** p + (b * c) ** p) / 3) ** (1 / p)
-    if isinstance(prim, Shell):
-        return 4 * np.pi * (prim.inner_radius**2 + prim.outer_radius**2)
-    raise TypeError(f"no surface for {prim!r}")
-
-
-def _unit_vectors(rng, n):
-    v = rng.normal(size=(n, 3))
-    return v / np.linalg.norm(v, axis=-1, keepdims=True)
+    return prim.area()
 
 
 def sample_primitive(prim, n: int, rng) -> np.ndarray:
     """``n`` points uniform by area on the boundary of ``prim``."""
-    if isinstance(prim, Sphere):
-        return np.asarray(prim.center) + prim.radius * _unit_vectors(rng, n)
-    if isinstance(prim, Shell):
-        a_in, a_out = prim.inner_radius**2, prim.outer_radius**2
-        rad = np.where(rng.random(n) < a_in / (a_in + a_out), prim.inner_radius, prim.outer_radius)
-        return np.asarray(prim.center) + rad[:, None] * _unit_vectors(rng, n)
-    if isinstance(prim, Box):
-        lo, hi = prim.aabb()
-        size = hi - lo
-        face_area = np.array([size[1] * size[2], size[0] * size[2], size[0] * size[1]])
-        axis = rng.choice(3, size=n, p=face_area / face_area.sum())
-        p = lo + rng.random((n, 3)) * size
-        side = rng.random(n) < 0.5
-        rows = np.arange(n)
-        p[rows, axis] = np.where(side, lo[axis], hi[axis])
-        return p
-    if isinstance(prim, Ellipsoid):
-        # Map the unit sphere by diag(radii); the area element scales by
-        # r1 r2 r3 |u / radii|, so accept each point with probability |u / r| / max |u / r|.
-        r = np.asarray(prim.radii, np.float64)
-        out = []
-        got = 0
-        while got < n:
-            u = _unit_vectors(rng, 2 * n)
-            w = np.linalg.norm(u / r, axis=-1) * r.min()
-            u = u[rng.random(len(u)) < w]
-            out.append(u)
-            got += len(u)
-        u = np.concatenate(out)[:n]
-        return (u * r) @ np.asarray(prim.rotation).T + np.asarray(prim.center)
-    raise TypeError(f"no surface for {prim!r}")
+    return prim.sample(n, rng)
 
 
 # ----------------------------------------------------------------------------- the scene

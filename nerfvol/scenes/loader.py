@@ -36,7 +36,8 @@ and the 8-bit images store ``clip(color, 0, 1)``)::
 Per kind: ``sphere`` (center, radius), ``box`` (center, size), ``ellipsoid`` (center, radii,
 rotation_deg), ``shell`` (center, inner_radius, outer_radius), ``gaussian`` (center, std or
 covariance, rotation_deg; ``sigma`` is the peak density). All take sigma, color and an
-optional label ``name``. ``rotation_deg = [rx, ry, rz]`` means ``Rz @ Ry @ Rx``.
+optional label ``name``. ``rotation_deg = [rx, ry, rz]`` means ``Rz @ Ry @ Rx``. The keys of
+each kind, and how they are read, belong to the kind (``primitives.KINDS``, ``from_toml``).
 """
 
 from __future__ import annotations
@@ -57,14 +58,7 @@ class SceneError(ValueError):
 
 _TOP = ("name", "description", "background", "bounds", "requirements", "rig", "primitive")
 _COMMON = ("kind", "name", "sigma", "color")
-_KINDS = {
-    "sphere": ("center", "radius"),
-    "box": ("center", "size"),
-    "ellipsoid": ("center", "radii", "rotation_deg"),
-    "shell": ("center", "inner_radius", "outer_radius"),
-    "gaussian": ("center", "std", "covariance", "rotation_deg"),
-}
-_OPTIONAL = {"name", "rotation_deg", "std", "covariance"}
+_OPTIONAL = {"name"}  # each kind's own keys, and which it may omit, come from the kind
 _RIG_INT = ("train", "val", "test", "width", "height")
 _RIG_FLOAT = ("fov_x_deg", "radius")
 _RIG_MAX = {"train": 10_000, "val": 10_000, "test": 10_000, "width": 8192, "height": 8192}
@@ -134,13 +128,14 @@ def _primitive(ctx: _Ctx, i: int, t) -> P.Primitive:
     if not isinstance(t, dict):
         ctx.fail(where, "must be a table ([[primitive]])")
     kind = t.get("kind")
-    if not isinstance(kind, str) or kind not in _KINDS:
-        hint = difflib.get_close_matches(str(kind), list(_KINDS), n=1)
+    if not isinstance(kind, str) or kind not in P.KINDS:
+        hint = difflib.get_close_matches(str(kind), list(P.KINDS), n=1)
         extra = f" (did you mean '{hint[0]}'?)" if hint else ""
-        ctx.fail(where, f"'kind' must be one of {', '.join(_KINDS)}; got {kind!r}{extra}")
+        ctx.fail(where, f"'kind' must be one of {', '.join(P.KINDS)}; got {kind!r}{extra}")
     where = f"primitive[{i}] ({kind})"
-    allowed = (*_COMMON[:1], *_KINDS[kind], *_COMMON[1:])
-    required = [k for k in allowed if k not in _OPTIONAL]
+    cls = P.KINDS[kind]
+    allowed = (*_COMMON[:1], *cls.toml_keys, *_COMMON[1:])
+    required = [k for k in allowed if k not in _OPTIONAL and k not in cls.toml_optional]
     ctx.keys(where, t, allowed, required)
     sigma = ctx.number(where, "sigma", t["sigma"], positive=True)
     color = ctx.vec(where, "color", t["color"], unit=True)
@@ -148,39 +143,7 @@ def _primitive(ctx: _Ctx, i: int, t) -> P.Primitive:
     rot = P._IDENTITY
     if "rotation_deg" in t:
         rot = P.as_matrix3(P.euler_xyz(ctx.vec(where, "rotation_deg", t["rotation_deg"])))
-    if kind == "sphere":
-        return P.Sphere(
-            center, ctx.number(where, "radius", t["radius"], positive=True), sigma, color
-        )
-    if kind == "box":
-        return P.Box(
-            center, ctx.vec(where, "size", t["size"], positive=True, scalar=True), sigma, color
-        )
-    if kind == "ellipsoid":
-        radii = ctx.vec(where, "radii", t["radii"], positive=True, scalar=True)
-        return P.Ellipsoid(center, radii, sigma, color, rot)
-    if kind == "shell":
-        r_in = ctx.number(where, "inner_radius", t["inner_radius"], positive=True)
-        r_out = ctx.number(where, "outer_radius", t["outer_radius"], positive=True)
-        if not r_in < r_out:
-            ctx.fail(where, f"'inner_radius' ({r_in}) must be < 'outer_radius' ({r_out})")
-        return P.Shell(center, r_in, r_out, sigma, color)
-    # gaussian
-    if ("std" in t) == ("covariance" in t):
-        ctx.fail(where, "give exactly one of 'std' or 'covariance'")
-    if "std" in t:
-        std = ctx.vec(where, "std", t["std"], positive=True, scalar=True)
-        return P.GaussianBlob(center, std, sigma, color, rot)
-    if "rotation_deg" in t:
-        ctx.fail(where, "'rotation_deg' goes with 'std', not with 'covariance'")
-    cov = t["covariance"]
-    if not isinstance(cov, list) or len(cov) != 3:
-        ctx.fail(where, f"'covariance' must be a 3x3 list of lists, got {cov!r}")
-    rows = [ctx.vec(where, "covariance", r) for r in cov]
-    try:
-        return P.GaussianBlob.from_covariance(center, rows, sigma, color)
-    except ValueError as e:
-        ctx.fail(where, f"'covariance': {e}")
+    return cls.from_toml(ctx, where, t, center, sigma, color, rot)
 
 
 def parse_scene(data: dict, path: str = "<scene>", content_hash: str | None = None) -> Scene:

@@ -120,7 +120,8 @@ class Scene:
     # ------------------------------------------------------------------ properties
     @property
     def has_blobs(self) -> bool:
-        return self.packed.n_gauss > 0
+        """Whether any primitive is soft (a Gaussian blob): the solver's numerical path."""
+        return self.packed.n_soft > 0
 
     @property
     def single_color(self) -> bool:

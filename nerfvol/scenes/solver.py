@@ -694,7 +694,7 @@ def solve(
             emit = [pr.color for pr in scene.primitives if pr.sigma > 0]
             c_single = np.asarray(emit[0] if emit else (0.0, 0.0, 0.0))
             bg_np = np.asarray(bg)
-            gcolor = np.asarray(packed.gauss_color)
+            gcolor = np.asarray(packed.gauss.color)
             c_max = max(1.0, float(np.max(np.abs(gcolor))))
 
             def work(sl):
