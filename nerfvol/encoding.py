@@ -5,19 +5,24 @@ Positional encoding (NeRF, Mildenhall et al. 2020, eq. 4).
 ``encode(x, num_freqs)`` maps ``x [..., D]`` to ``[..., D * (1 + 2 * num_freqs)]``:
 ``[x, sin(2^0 pi x), cos(2^0 pi x), ..., sin(2^(L-1) pi x), cos(2^(L-1) pi x)]``
 (the identity first, then the sines and cosines grouped by frequency). Inputs are expected in
-roughly [-1, 1] (the renderer maps the scene box there), so the lowest frequency has one
-period across the box.
+roughly [-1, 1] (the field maps the scene box there: ``field.NeuralField``), so the lowest
+frequency has one period across the box.
 
 >>> encode(jnp.zeros(3), 2).shape
 (15,)
 
 Grid encoding (instant-ngp, Mueller et al. 2022): ``init_hashgrid(key, spec) -> GridTables``
 and ``hashgrid_encode(grid, x) -> [..., L * F]``; the notation is at the grid section below.
+
+``ENCODINGS`` (at the end) registers both, once: name -> ``Encoding`` (its config keys, init,
+apply, where its parameters live and whether they need their own optimiser settings).
 """
 
 from __future__ import annotations
 
 import dataclasses
+from collections.abc import Callable, Hashable
+from typing import NamedTuple
 
 import jax
 import jax.numpy as jnp
@@ -245,3 +250,92 @@ def hashgrid_encode(grid: GridTables, x: jax.Array) -> jax.Array:
     # ``sum(feats * w[..., None], -2)``, whose reduction over a middle axis of 8 is slow.
     out = jnp.einsum("...lcf,...lc->...lf", feats, w.astype(table.dtype))  # [..., L, F]
     return out.reshape(x.shape[:-1] + (spec.output_size,))
+
+
+# ----------------------------------------------------------------------------- the registry
+#
+# An encoding is registered once, here; ``nerfvol.field`` builds and applies whichever the
+# field config names, and ``nerfvol.train.make_optimizer`` gives its tables their own Adam.
+# Adding one: its functions and an ``Encoding`` entry in this file, its config keys in
+# ``field.FieldConfig`` (two files, plus its test and README line).
+
+
+class Encoding(NamedTuple):
+    """One position encoding, as the field uses it.
+
+    - ``keys``: the ``FieldConfig`` keys only this encoding reads (under another encoding they
+      have no effect, and ``FieldConfig.unused_keys`` reports them); ``depth_key``: the key
+      giving the hidden layers of the MLP after it.
+    - ``init(key, cfg, dtype) -> (static, state, size)``: ``static`` (hashable: it rides in
+      the parameter pytree's structure, see ``EncodingTag``), the trainable ``state`` (a
+      pytree, None without parameters) and the output width.
+    - ``apply(static, state, x) -> [..., size]`` for positions ``x [..., 3]`` in [-1, 1]^3.
+    - ``state_key``: the field parameters' key holding ``state`` (None: no parameters);
+      ``table_optim``: the ``FieldConfig`` keys ``(lr_scale, eps)`` of the state's own Adam
+      (None: trained with the MLP's).
+    """
+
+    keys: tuple[str, ...]
+    depth_key: str
+    init: Callable
+    apply: Callable
+    state_key: str | None = None
+    table_optim: tuple[str, str] | None = None
+
+
+def _frequency_init(key, cfg, dtype):
+    return cfg.num_freqs, None, encoded_size(3, cfg.num_freqs)
+
+
+def _frequency_apply(num_freqs, state, x):
+    return encode(x, num_freqs)
+
+
+def _hashgrid_init(key, cfg, dtype):
+    spec = grid_spec(
+        cfg.grid_levels, cfg.grid_min_res, cfg.grid_max_res, cfg.grid_log2_size, cfg.grid_features
+    )
+    return None, init_hashgrid(key, spec, cfg.grid_init_scale, dtype), spec.output_size
+
+
+def _hashgrid_apply(static, grid, x):
+    return hashgrid_encode(grid, x)
+
+
+ENCODINGS: dict[str, Encoding] = {
+    # NeRF's positional encoding and a trunk of ``depth`` layers: no parameters of its own.
+    "frequency": Encoding(("num_freqs", "depth"), "depth", _frequency_init, _frequency_apply),
+    # The multiresolution grid and a tiny decoder of ``grid_depth`` layers.
+    "hashgrid": Encoding(
+        (
+            "grid_levels",
+            "grid_features",
+            "grid_min_res",
+            "grid_max_res",
+            "grid_log2_size",
+            "grid_depth",
+            "grid_init_scale",
+            "grid_lr_scale",
+            "grid_eps",
+        ),
+        "grid_depth",
+        _hashgrid_init,
+        _hashgrid_apply,
+        state_key="grid",
+        table_optim=("grid_lr_scale", "grid_eps"),
+    ),
+}
+
+
+@dataclasses.dataclass(frozen=True)
+class EncodingTag:
+    """Which encoding a field's parameters were made with, and its static part (``Encoding``'s
+    ``static``: the PE's frequency count; None for the grid, whose ``GridTables`` carry their
+    layout). A pytree node with no leaves: jit, optax and checkpoints (which store leaves) see
+    nothing, and ``field.apply`` needs no config."""
+
+    name: str
+    static: Hashable = None
+
+
+jax.tree_util.register_dataclass(EncodingTag, data_fields=[], meta_fields=["name", "static"])

@@ -1,9 +1,9 @@
 """A small MLP radiance field: ``init(key, cfg) -> params`` and ``apply(params, x, d=None)``.
 
-``x [..., 3]`` are positions in the *normalised* scene box (the renderer maps the scene's
-bounding box to [-1, 1]^3), ``d [..., 3]`` unit view directions. ``apply`` returns
-``(sigma [...], rgb [..., 3])``: density in 1/world-length (``>= 0``) and linear radiance in
-[0, 1].
+``x [..., 3]`` are positions in the *normalised* scene box, [-1, 1]^3 (``NeuralField`` is the
+same field in world units: it maps the scene's bounding box there), ``d [..., 3]`` unit view
+directions. ``apply`` returns ``(sigma [...], rgb [..., 3])``: density in 1/world-length
+(``>= 0``) and linear radiance in [0, 1].
 
 Architecture: an encoding of x -> a trunk of dense layers of ``width`` (ReLU) -> a linear
 density head and either
@@ -12,19 +12,24 @@ density head and either
   ``cfg.viewdirs`` is on, a bottleneck concatenated with the encoded direction and one more
   hidden layer of ``width // 2`` (NeRF's view-dependent branch).
 
-The encoding is ``cfg.encoding``:
+The encoding is ``cfg.encoding``, one of ``nerfvol.encoding.ENCODINGS`` (registered there,
+once; this module only asks the registry):
 
-- ``"frequency"`` (default): positional encoding with ``num_freqs`` frequencies and a trunk of
-  ``depth`` layers (the NeRF MLP);
-- ``"hashgrid"``: the multiresolution grid of ``nerfvol.encoding`` (``grid_levels`` levels of
-  ``grid_features`` features from ``grid_min_res`` to ``grid_max_res`` cells per axis, hashed
-  levels of ``2^grid_log2_size`` rows) decoded by a tiny trunk of ``grid_depth`` layers.
-  Most of the scene lives in the tables; the decoder only maps features to density/colour.
+- ``"frequency"``: positional encoding with ``num_freqs`` frequencies and a trunk of ``depth``
+  layers (the NeRF MLP);
+- ``"hashgrid"`` (the main job's): the multiresolution grid of ``nerfvol.encoding``
+  (``grid_levels`` levels of ``grid_features`` features from ``grid_min_res`` to
+  ``grid_max_res`` cells per axis, hashed levels of ``2^grid_log2_size`` rows) decoded by a
+  tiny trunk of ``grid_depth`` layers. Most of the scene lives in the tables; the decoder only
+  maps features to density/colour.
 
-Everything the ``apply`` function needs is in the parameter pytree (the number of frequencies
-follows from the first layer's fan-in; a grid's level layout is the static part of its
-``GridTables`` node; the view branch exists iff its weights do), so ``apply`` takes no config
-and cannot disagree with ``init``.
+Everything the ``apply`` function needs is in the parameter pytree: ``params["encoding"]`` is
+an ``EncodingTag`` (a leafless node: the encoding's name and static part), an encoding's own
+parameters sit under its ``state_key`` (the grid's ``GridTables`` under ``"grid"``, its level
+layout static), and the view branch exists iff its weights do. So ``apply`` takes no config
+and cannot disagree with ``init``. (The tag lives in the pytree rather than in ``NeuralField``
+so that ``apply(params, x, d)`` works for every caller; having no leaves, it changes no
+checkpoint, which stores leaves.)
 
 Density activation: ``numerics.density_activation`` (a shifted softplus: never flat, so no
 "dead density" collapse where ReLU outputs 0 everywhere and gradients vanish); the density
@@ -40,13 +45,7 @@ import dataclasses
 import jax
 import jax.numpy as jnp
 
-from nerfvol.encoding import (
-    encode,
-    encoded_size,
-    grid_spec,
-    hashgrid_encode,
-    init_hashgrid,
-)
+from nerfvol.encoding import ENCODINGS, Encoding, EncodingTag, encode, encoded_size
 from nerfvol.numerics import color_activation, density_activation
 
 
@@ -85,7 +84,7 @@ class FieldConfig:
     )
     encoding: str = spec(
         "frequency",
-        choices=("frequency", "hashgrid"),
+        choices=tuple(ENCODINGS),
         doc="position encoding: frequency (NeRF PE + depth-layer MLP) or hashgrid (tables + tiny MLP)",
     )
     grid_levels: int = spec(4, range=(1, 32), doc="hashgrid: resolution levels")
@@ -106,6 +105,40 @@ class FieldConfig:
         1e-15, range=(0.0, 1.0), doc="hashgrid: Adam epsilon of the tables (sparse gradients)"
     )
 
+    def unused_keys(self) -> list[str]:
+        """One line for each key set away from its default that has no effect on this field:
+        another encoding's keys (``Encoding.keys``), ``num_dir_freqs`` without a view branch."""
+        if self.encoding not in ENCODINGS:
+            return []
+        defaults = {f.name: f.default for f in dataclasses.fields(FieldConfig)}
+        mine = set(ENCODINGS[self.encoding].keys)
+        readers = {}  # key -> the encodings that read it
+        for name, enc in ENCODINGS.items():
+            for k in enc.keys:
+                readers.setdefault(k, []).append(repr(name))
+        out = [
+            f"field.{k} = {getattr(self, k)!r} has no effect with field.encoding = "
+            f"{self.encoding!r} (only {' and '.join(readers[k])} reads it); remove it"
+            for k in defaults  # in the dataclass's order
+            if k in readers and k not in mine and getattr(self, k) != defaults[k]
+        ]
+        if self.viewdirs is False and self.num_dir_freqs != defaults["num_dir_freqs"]:
+            out.append(
+                f"field.num_dir_freqs = {self.num_dir_freqs} has no effect: the field has no "
+                "view-direction branch (viewdirs = false, or auto on an isotropic scene); "
+                "remove it"
+            )
+        return out
+
+
+def encoding_of(cfg: FieldConfig) -> Encoding:
+    """The registered encoding ``cfg.encoding`` names (a ``ValueError`` listing them if none)."""
+    if cfg.encoding not in ENCODINGS:
+        raise ValueError(
+            f"field.init: unknown encoding {cfg.encoding!r}; allowed: {', '.join(ENCODINGS)}"
+        )
+    return ENCODINGS[cfg.encoding]
+
 
 def _dense_init(key, fan_in: int, fan_out: int, dtype) -> dict:
     # He-uniform for ReLU layers; biases 0.
@@ -115,35 +148,21 @@ def _dense_init(key, fan_in: int, fan_out: int, dtype) -> dict:
 
 
 def init(key, cfg: FieldConfig, dtype=jnp.float32) -> dict:
-    """Parameters of a fresh field (a pytree of arrays)."""
+    """Parameters of a fresh field (a pytree of arrays, plus the leafless ``EncodingTag``)."""
     if not isinstance(cfg.viewdirs, bool):
         raise ValueError(
             f"field.init: viewdirs must be True or False, got {cfg.viewdirs!r} "
             '("auto" is decided from the scene by nerfvol.resolve)'
         )
-    if cfg.encoding not in ("frequency", "hashgrid"):
-        raise ValueError(
-            f"field.init: unknown encoding {cfg.encoding!r}; allowed: frequency, hashgrid"
-        )
-    grid = cfg.encoding == "hashgrid"
-    depth = cfg.grid_depth if grid else cfg.depth
+    enc = encoding_of(cfg)
+    depth = getattr(cfg, enc.depth_key)
     if cfg.width < 1 or depth < 1:
         raise ValueError(f"field width and depth must be >= 1, got {cfg.width} x {depth}")
-    keys = jax.random.split(key, depth + 4)  # the PE field's keys, unchanged by the grid option
-    params = {}
-    if grid:
-        spec_ = grid_spec(
-            cfg.grid_levels,
-            cfg.grid_min_res,
-            cfg.grid_max_res,
-            cfg.grid_log2_size,
-            cfg.grid_features,
-        )
-        k_grid = jax.random.fold_in(key, depth + 4)
-        params["grid"] = init_hashgrid(k_grid, spec_, cfg.grid_init_scale, dtype)
-        fan_in = spec_.output_size
-    else:
-        fan_in = encoded_size(3, cfg.num_freqs)
+    keys = jax.random.split(key, depth + 4)  # the MLP's keys, the same for every encoding
+    static, state, fan_in = enc.init(jax.random.fold_in(key, depth + 4), cfg, dtype)
+    params = {"encoding": EncodingTag(cfg.encoding, static)}
+    if enc.state_key is not None:
+        params[enc.state_key] = state
     trunk = []
     for i in range(depth):
         trunk.append(_dense_init(keys[i], fan_in, cfg.width, dtype))
@@ -182,12 +201,15 @@ def apply(params: dict, x: jax.Array, d: jax.Array | None = None) -> tuple[jax.A
         raise ValueError("field.apply: this field has a view-direction branch; pass d [..., 3]")
     if has_view and d.shape != x.shape:
         raise ValueError(f"field.apply: d must have the shape of x {x.shape}, got {d.shape}")
-    trunk = params["trunk"]
-    if "grid" in params:
-        h = hashgrid_encode(params["grid"], x)
-    else:
-        h = encode(x, _freqs_from_fan_in(trunk[0]["w"].shape[0]))
-    for layer in trunk:
+    tag = params.get("encoding")
+    if not isinstance(tag, EncodingTag) or tag.name not in ENCODINGS:
+        raise ValueError(
+            f"field.apply: params['encoding'] must name a registered encoding "
+            f"({', '.join(ENCODINGS)}), got {tag!r}; make the parameters with field.init"
+        )
+    enc = ENCODINGS[tag.name]
+    h = enc.apply(tag.static, None if enc.state_key is None else params[enc.state_key], x)
+    for layer in params["trunk"]:
         h = jax.nn.relu(_dense(layer, h))
     sigma = density_activation(_dense(params["sigma"], h)[..., 0], bias=0.0)  # shift: head bias
     if has_view:
@@ -199,8 +221,17 @@ def apply(params: dict, x: jax.Array, d: jax.Array | None = None) -> tuple[jax.A
 
 
 def is_grid_table(path) -> bool:
-    """Whether a leaf's key path (``jax.tree_util`` path) is a grid encoding's table."""
-    return any(getattr(k, "key", None) == "grid" for k in path)
+    """Whether a leaf's key path (``jax.tree_util`` path) is in an encoding's tables: the
+    parameters an ``Encoding`` with ``table_optim`` trains with their own Adam."""
+    tables = {e.state_key for e in ENCODINGS.values() if e.table_optim}
+    return any(getattr(k, "key", None) in tables for k in path)
+
+
+def table_optim(cfg: FieldConfig) -> tuple[float, float] | None:
+    """``(lr_scale, eps)`` of the tables' own Adam for this field, or None when its encoding
+    trains no tables separately (``Encoding.table_optim``)."""
+    keys = encoding_of(cfg).table_optim
+    return None if keys is None else (getattr(cfg, keys[0]), getattr(cfg, keys[1]))
 
 
 def num_params(params) -> int:

@@ -91,10 +91,10 @@ def make_optimizer(
 ) -> optax.GradientTransformation:
     """Adam with linear warm-up then log-linear (exponential) decay to ``lr_final``.
 
-    With a grid field (``field.encoding == "hashgrid"``) the tables get their own Adam
-    (``optax.multi_transform``): learning rate ``lr * field.grid_lr_scale`` on the same
-    schedule and epsilon ``field.grid_eps``. A table row receives gradient only from the
-    points in the 8 cells around it, so its gradients are small and sparse and Adam's
+    When the field's encoding has tables (``Encoding.table_optim``: the grid's) they get
+    their own Adam (``optax.multi_transform``): learning rate ``lr * field.grid_lr_scale`` on
+    the same schedule and epsilon ``field.grid_eps``. A table row receives gradient only from
+    the points in the 8 cells around it, so its gradients are small and sparse and Adam's
     ``sqrt(v)`` for it is tiny (~1e-6..1e-9 here); optax's default ``eps = 1e-8`` would then
     dominate the denominator and shrink the table's steps by orders of magnitude, so tables
     use ``eps ~ 1e-15`` (instant-ngp's choice). Global-norm clipping stays over everything.
@@ -115,10 +115,10 @@ def make_optimizer(
 
     parts = [optax.clip_by_global_norm(cfg.grad_clip)] if cfg.grad_clip > 0 else []
     adam = optax.adam(schedule_for(cfg.lr), b1=cfg.b1, b2=cfg.b2)
-    if field is not None and field.encoding == "hashgrid":
-        tables = optax.adam(
-            schedule_for(cfg.lr * field.grid_lr_scale), b1=cfg.b1, b2=cfg.b2, eps=field.grid_eps
-        )
+    tables_optim = None if field is None else field_lib.table_optim(field)
+    if tables_optim is not None:
+        lr_scale, eps = tables_optim
+        tables = optax.adam(schedule_for(cfg.lr * lr_scale), b1=cfg.b1, b2=cfg.b2, eps=eps)
 
         def labels(params):
             return jax.tree_util.tree_map_with_path(

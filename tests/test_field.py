@@ -183,3 +183,100 @@ def test_hashgrid_config_keys_and_checkpoint_round_trip(tmp_path):
     restored, _ = checkpoint.load(path, template)
     np.testing.assert_array_equal(restored["grid"].table, params["grid"].table)
     assert restored["grid"].spec == params["grid"].spec
+
+
+# ----------------------------------------------------------------------------- encoding registry
+
+SHARED_KEYS = {"width", "viewdirs", "num_dir_freqs", "density_bias", "encoding"}
+
+
+def test_every_config_key_is_shared_or_read_by_a_registered_encoding():
+    from nerfvol.encoding import ENCODINGS
+
+    keys = {f.name for f in dataclasses.fields(field.FieldConfig)}
+    read = {k for enc in ENCODINGS.values() for k in enc.keys}
+    assert keys == SHARED_KEYS | read and not SHARED_KEYS & read
+    choices = field.FieldConfig.__dataclass_fields__["encoding"].metadata["choices"]
+    assert choices == tuple(ENCODINGS)
+
+
+@pytest.mark.parametrize("name", ["frequency", "hashgrid"])
+def test_apply_dispatches_on_the_encoding_tag(name):
+    from nerfvol.encoding import EncodingTag
+
+    cfg = field.FieldConfig(width=8, encoding=name, **({} if name == "frequency" else GRID_SMALL))
+    params = field.init(jax.random.PRNGKey(0), cfg)
+    assert isinstance(params["encoding"], EncodingTag) and params["encoding"].name == name
+    # The tag is static structure: no leaf, so jit, optax and checkpoints never see it.
+    untagged = {k: v for k, v in params.items() if k != "encoding"}
+    assert jax.tree_util.tree_leaves(params) == jax.tree_util.tree_leaves(untagged)
+    x = jax.random.uniform(jax.random.PRNGKey(1), (6, 3), minval=-1, maxval=1)
+    sigma, rgb = jax.jit(field.apply)(params, x)
+    assert sigma.shape == (6,) and rgb.shape == (6, 3)
+    with pytest.raises(ValueError, match="params\\['encoding'\\]"):
+        field.apply(untagged, x)
+
+
+GRID_SMALL = dict(grid_levels=2, grid_min_res=2, grid_max_res=4, grid_log2_size=6)
+
+
+@pytest.mark.parametrize("name", ["frequency", "hashgrid"])
+def test_checkpoint_from_before_the_tag_loads_and_gives_the_same_field(tmp_path, name):
+    from nerfvol import checkpoint
+
+    cfg = field.FieldConfig(width=8, encoding=name, **({} if name == "frequency" else GRID_SMALL))
+    params = field.init(jax.random.PRNGKey(0), cfg)
+    old = {k: v for k, v in params.items() if k != "encoding"}  # the parameters of before
+    path = checkpoint.save(tmp_path / "c.npz", old, {})
+    restored, _ = checkpoint.load(path, field.init(jax.random.PRNGKey(1), cfg))
+    x = jax.random.uniform(jax.random.PRNGKey(2), (9, 3), minval=-1, maxval=1)
+    for a, b in zip(field.apply(restored, x), field.apply(params, x), strict=True):
+        np.testing.assert_array_equal(a, b)
+
+
+def test_a_new_encoding_is_one_registry_entry(monkeypatch):
+    # An encoding registered only in nerfvol.encoding.ENCODINGS (here: x squared, with a
+    # trainable per-axis scale that asks for the tables' own Adam) is built, applied and
+    # optimised without any other change.
+    from nerfvol.config import OptimConfig
+    from nerfvol.encoding import ENCODINGS, Encoding
+    from nerfvol.train import make_optimizer
+
+    def init(key, cfg, dtype):
+        return 2, jnp.ones((3,), dtype), 3
+
+    def apply(power, scale, x):
+        return jnp.broadcast_to(scale, x.shape) * x**power
+
+    enc = Encoding((), "depth", init, apply, "scale", ("grid_lr_scale", "grid_eps"))
+    monkeypatch.setitem(ENCODINGS, "square", enc)
+    cfg = field.FieldConfig(width=8, depth=2, encoding="square", grid_lr_scale=3.0)
+    params = field.init(jax.random.PRNGKey(0), cfg)
+    assert params["trunk"][0]["w"].shape == (3, 8) and params["scale"].shape == (3,)
+    x = jnp.array([[0.5, -0.25, 1.0]])
+    from nerfvol.numerics import density_activation
+
+    h = jax.nn.relu(field._dense(params["trunk"][0], x**2))
+    h = jax.nn.relu(field._dense(params["trunk"][1], h))
+    want = density_activation(field._dense(params["sigma"], h)[..., 0], bias=0.0)
+    sigma, _ = field.apply(params, x)
+    np.testing.assert_allclose(sigma, want, rtol=1e-6)
+    grads = jax.tree_util.tree_map(jnp.ones_like, params)
+    opt = make_optimizer(OptimConfig(lr=1e-2, warmup_steps=0, grad_clip=0.0), 10, cfg)
+    upd, _ = opt.update(grads, opt.init(params), params)
+    # First Adam step moves every entry by the learning rate: 3x for the "table".
+    np.testing.assert_allclose(jnp.abs(upd["scale"]), 3e-2, rtol=1e-4)
+    np.testing.assert_allclose(jnp.abs(upd["sigma"]["b"]), 1e-2, rtol=1e-4)
+
+
+def test_unused_field_keys_name_the_encoding_that_reads_them():
+    cfg = field.FieldConfig(encoding="hashgrid", depth=6, grid_levels=3)
+    (line,) = cfg.unused_keys()
+    assert line.startswith("field.depth = 6 has no effect") and "'frequency'" in line
+    assert (
+        field.FieldConfig(encoding="frequency", grid_eps=1e-8)
+        .unused_keys()[0]
+        .startswith("field.grid_eps = 1e-08")
+    )
+    assert field.FieldConfig(viewdirs=True, num_dir_freqs=2).unused_keys() == []
+    assert field.FieldConfig().unused_keys() == []
