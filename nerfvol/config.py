@@ -1,9 +1,17 @@
 """Training configuration: one small frozen dataclass per concern, read from TOML.
 
-A config file has one table per concern (``[scene]`` or ``[data]``, ``[sampling]``, ``[field]``, ``[optim]``,
-``[loss]``, ``[train]``, ``[eval]``); every key is optional and defaults to the dataclass field. Command-line
-overrides use dotted keys: ``--set sampling.num_fine=64``. An unknown key fails with the key's
-name and the closest valid keys; an out-of-range value fails with the allowed range.
+``Config()`` *is* the main job's configuration (``python scripts/train.py``: the grid-encoded
+field, 32 samples per ray with "auto" empty-space skipping, 2500 steps); ``configs/default.toml``
+states nothing else, and every preset in ``configs/`` says only how it differs.
+
+A config file has one table per concern (``[scene]`` or ``[data]``, ``[sampling]``,
+``[field]``, ``[optim]``, ``[loss]``, ``[train]``, ``[eval]``); every key is optional and
+defaults to the dataclass field. Command-line overrides use dotted keys: ``--set
+sampling.num_fine=64``. An unknown key fails with the key's name and the closest valid keys;
+an out-of-range value fails with the allowed range; a key set away from its default that has
+no effect under the chosen field or sampler (``unused_keys``: another encoding's keys, the
+skipping keys without skipping, ``num_dir_freqs`` without a view branch) fails when the run
+is resolved (``nerfvol.resolve``), saying why.
 
 Values spelled ``"auto"`` are derived from the scene file's declared requirements when the
 run starts (see ``nerfvol.resolve``): a scene that declares ``isotropic = true`` gets no
@@ -83,7 +91,7 @@ class DataConfig:
 
 @dataclasses.dataclass(frozen=True)
 class SamplingConfig:
-    num_samples: int = spec(64, range=(1, 4096), doc="samples per ray (coarse pass)")
+    num_samples: int = spec(32, range=(1, 4096), doc="samples per ray (coarse pass)")
     num_fine: int = spec(0, range=(0, 4096), doc="hierarchical fine samples; 0 = single pass")
     rule: str = spec("constant", choices=RULES, doc="quadrature rule")
     placement: str = spec(
@@ -102,7 +110,8 @@ class SamplingConfig:
         "auto",
         choices=("auto", "grid", "none"),
         doc="empty-space skipping with a learned occupancy grid (box bounds, constant rule, "
-        "single pass); auto = off: measured not to pay on the default scene",
+        "single pass); auto = on where it applies and the scene has no faint matter it would "
+        "drop (on for the default scene; off for fog and blobs): see nerfvol.resolve",
     )
     skip_candidates: int = spec(
         0,
@@ -126,6 +135,35 @@ class SamplingConfig:
     )
     grid_decay: float = spec(0.95, range=(0.0, 1.0), doc="running-max decay per grid update")
 
+    # The keys that only act when the run skips empty space.
+    SKIP_KEYS = (
+        "skip_candidates",
+        "skip_packing",
+        "grid_resolution",
+        "grid_threshold",
+        "grid_update_every",
+        "grid_warmup",
+        "grid_decay",
+    )
+
+    def unused_keys(self, skipping_possible: bool) -> list[str]:
+        """One line for each skipping key set away from its default when the run cannot skip
+        (``skip = "none"``, or a sampler skipping does not apply to: ``skipping_possible``)."""
+        if skipping_possible:
+            return []
+        why = (
+            'sampling.skip = "none"'
+            if self.skip == "none"
+            else 'skipping needs box bounds, rule = "constant" and num_fine = 0'
+        )
+        defaults = {f.name: f.default for f in dataclasses.fields(SamplingConfig)}
+        return [
+            f"sampling.{k} = {getattr(self, k)!r} has no effect: no empty-space skipping "
+            f"({why}); remove it"
+            for k in self.SKIP_KEYS
+            if getattr(self, k) != defaults[k]
+        ]
+
 
 @dataclasses.dataclass(frozen=True)
 class OptimConfig:
@@ -148,7 +186,7 @@ class LossConfig:
 
 @dataclasses.dataclass(frozen=True)
 class TrainConfig:
-    steps: int = spec(3000, range=(1, 10**8))
+    steps: int = spec(2500, range=(1, 10**8))
     max_seconds: float = spec(
         0.0, range=(0.0, 1e9), doc="stop after this much training time; 0 = no limit"
     )
@@ -156,14 +194,14 @@ class TrainConfig:
     seed: int = spec(0, range=(0, 2**31 - 1))
     log_every: int = spec(50, range=(1, 10**8))
     eval_every: int = spec(
-        1000, range=(0, 10**8), doc="held-out evaluation period; 0 = only at the end"
+        500, range=(0, 10**8), doc="held-out evaluation period; 0 = only at the end"
     )
     eval_every_seconds: float = spec(
-        0.0,
+        2.5,
         range=(0.0, 1e9),
         doc="also evaluate every this many seconds of training (time-to-PSNR); 0 = off",
     )
-    checkpoint_every: int = spec(1000, range=(0, 10**8), doc="0 = only at the end")
+    checkpoint_every: int = spec(500, range=(0, 10**8), doc="0 = only at the end")
     out_dir: str = spec("runs")
     name: str = spec(
         "",
@@ -181,14 +219,27 @@ class EvalConfig:
 
 @dataclasses.dataclass(frozen=True)
 class Config:
+    """The main job (see the module docstring). ``field`` is the grid-encoded field with
+    ``viewdirs = "auto"``; ``FieldConfig()`` alone is the NeRF MLP (positional encoding), the
+    field a caller building one directly most often means."""
+
     scene: SceneConfig = SceneConfig()
     data: DataConfig = DataConfig()
     sampling: SamplingConfig = SamplingConfig()
-    field: FieldConfig = FieldConfig(viewdirs="auto")
+    field: FieldConfig = FieldConfig(viewdirs="auto", encoding="hashgrid")
     optim: OptimConfig = OptimConfig()
     loss: LossConfig = LossConfig()
     train: TrainConfig = TrainConfig()
     eval: EvalConfig = EvalConfig()
+
+
+def unused_keys(cfg: Config, skipping_possible: bool) -> list[str]:
+    """Every key of ``cfg`` set away from its default that has no effect on this run, one line
+    each saying why (``FieldConfig.unused_keys``, ``SamplingConfig.unused_keys``). A value
+    equal to its default is never reported, so a config read back from a run folder (every
+    key written out) passes. ``nerfvol.resolve`` raises a ``ConfigError`` on any (with the
+    field's resolved ``viewdirs``). No key acts only with ``num_fine > 0`` today."""
+    return cfg.field.unused_keys() + cfg.sampling.unused_keys(skipping_possible)
 
 
 _SECTION_TYPES = {f.name: type(getattr(Config(), f.name)) for f in dataclasses.fields(Config)}

@@ -12,7 +12,7 @@ import dataclasses
 import numpy as np
 
 from nerfvol import occupancy
-from nerfvol.config import Config, ConfigError
+from nerfvol.config import Config, ConfigError, unused_keys
 from nerfvol.field import FieldConfig
 from nerfvol.render import Renderer
 
@@ -37,6 +37,9 @@ def resolve(cfg: Config, scene) -> tuple[Renderer, FieldConfig]:
       the blob scene, whose Gaussian tails are. ``"grid"`` turns it on for any scene (an
       error says why where it cannot apply), ``"none"`` marches ``num_samples`` uniform
       samples.
+    - A key set away from its default that has no effect on this run (another encoding's,
+      the skipping keys where skipping cannot apply, ``num_dir_freqs`` without a view branch:
+      ``config.unused_keys``) is a ``ConfigError`` saying why.
     """
     s, f = cfg.sampling, cfg.field
     viewdirs = (not scene.requirements.isotropic) if f.viewdirs == "auto" else bool(f.viewdirs)
@@ -92,6 +95,9 @@ def resolve(cfg: Config, scene) -> tuple[Renderer, FieldConfig]:
         skip_packing=s.skip_packing,
     )
     field_cfg = dataclasses.replace(f, viewdirs=viewdirs)
+    unused = unused_keys(dataclasses.replace(cfg, field=field_cfg), s.skip != "none" and can_skip)
+    if unused:
+        raise ConfigError("; ".join(unused))
     return renderer, field_cfg
 
 

@@ -288,12 +288,14 @@ def test_data_section_validates_and_round_trips(tmp_path):
 
 TINY = [
     "train.steps=300",
+    "field.encoding=frequency",
     "field.width=16",
     "field.depth=2",
     "field.num_freqs=4",
     "sampling.num_samples=16",
     "train.batch_rays=256",
     "train.eval_every=0",
+    "train.eval_every_seconds=0",
     "train.checkpoint_every=0",
     "eval.gif_frames=0",
     "optim.warmup_steps=20",

@@ -1,5 +1,6 @@
 """Config: TOML onto frozen dataclasses, overrides, and errors that say what is allowed."""
 
+import dataclasses
 from pathlib import Path
 
 import pytest
@@ -60,3 +61,85 @@ def test_roundtrip_through_toml(tmp_path):
     p = tmp_path / "c.toml"
     p.write_text(C.to_toml(cfg))
     assert C.load(p) == cfg
+
+
+# ----------------------------------------------------------------------------- one source of defaults
+
+
+def test_config_is_the_main_job():
+    # configs/default.toml sets no key: Config() is the main job, nothing else is.
+    assert C.load(ROOT / "configs/default.toml") == C.Config()
+    cfg = C.Config()
+    assert cfg.field.encoding == "hashgrid" and cfg.sampling.num_samples == 32
+    assert cfg.sampling.skip == "auto" and cfg.train.steps == 2500
+    assert cfg.train.eval_every_seconds == 2.5 and cfg.field.viewdirs == "auto"
+
+
+def _default_scene():
+    from nerfvol.scenes import load_scene
+
+    return load_scene(ROOT / "synthetic_scenes/default.toml")
+
+
+def test_every_shipped_config_resolves_without_unused_keys():
+    from nerfvol.resolve import resolve
+
+    scene = _default_scene()
+    for p in sorted((ROOT / "configs").glob("*.toml")):
+        resolve(C.load(p), scene)  # no ConfigError: every key in them takes effect
+
+
+@pytest.mark.parametrize(
+    "overrides, match",
+    [
+        (["field.depth=6"], r"field.depth = 6 has no effect with field.encoding = 'hashgrid'"),
+        (["field.num_freqs=8"], r"field.num_freqs = 8 has no effect .*only 'frequency'"),
+        (
+            ["field.encoding=frequency", "field.grid_levels=8"],
+            r"field.grid_levels = 8 has no effect with field.encoding = 'frequency'",
+        ),
+        (["sampling.skip=none", "sampling.grid_resolution=64"], r'grid_resolution .*"none"'),
+        (
+            ["sampling.rule=linear", "sampling.skip_candidates=256"],
+            r"skip_candidates = 256 has no effect: .*needs box bounds",
+        ),
+        (["sampling.num_fine=8", "sampling.grid_warmup=0"], r"grid_warmup = 0 has no effect"),
+        (["field.num_dir_freqs=6"], r"num_dir_freqs = 6 has no effect: .*no view-direction"),
+        (["field.viewdirs=false", "field.num_dir_freqs=2"], r"num_dir_freqs = 2 has no effect"),
+    ],
+)
+def test_a_key_without_effect_is_an_error_that_says_why(overrides, match):
+    from nerfvol.resolve import resolve
+
+    with pytest.raises(C.ConfigError, match=match):
+        resolve(C.apply_overrides(C.Config(), overrides), _default_scene())
+
+
+def test_keys_that_take_effect_pass_and_defaults_never_count():
+    from nerfvol.resolve import resolve
+
+    scene = _default_scene()
+    ok = [
+        ["field.grid_levels=3", "sampling.grid_resolution=16"],  # the grid field, skipping
+        ["field.encoding=frequency", "field.depth=3", "field.num_freqs=4"],
+        ["field.viewdirs=true", "field.num_dir_freqs=2"],
+        ["sampling.skip=none", "field.depth=4", "sampling.grid_resolution=32"],  # = defaults
+    ]
+    for overrides in ok:
+        resolve(C.apply_overrides(C.Config(), overrides), scene)
+    # Two problems: both are named, in one line.
+    with pytest.raises(C.ConfigError, match=r"field.depth = 2 .*; field.num_freqs = 2"):
+        resolve(C.apply_overrides(C.Config(), ["field.depth=2", "field.num_freqs=2"]), scene)
+
+
+def test_a_run_folders_config_with_every_key_written_resolves(tmp_path):
+    # to_toml writes every key (unused ones at their defaults): reading it back must pass.
+    from nerfvol.resolve import resolve
+
+    scene = _default_scene()
+    for name in ("default.toml", "quick.toml", "accurate.toml"):
+        cfg = C.load(ROOT / "configs" / name)
+        _, fcfg = resolve(cfg, scene)
+        path = tmp_path / name
+        path.write_text(C.to_toml(dataclasses.replace(cfg, field=fcfg)))
+        resolve(C.load(path), scene)

@@ -317,6 +317,7 @@ cache_dir = "{cache}"
 [sampling]
 num_samples = 8
 [field]
+encoding = "frequency"
 width = 16
 depth = 2
 num_freqs = 2
@@ -326,6 +327,7 @@ warmup_steps = 5
 steps = 200
 batch_rays = 64
 eval_every = 0
+eval_every_seconds = 0.0
 checkpoint_every = 20
 log_every = 1
 [eval]

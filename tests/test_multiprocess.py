@@ -65,6 +65,7 @@ cache_dir = "{cache}"
 num_samples = 8
 bounds = "global"
 [field]
+encoding = "frequency"
 width = 16
 depth = 2
 num_freqs = 2
@@ -74,6 +75,7 @@ warmup_steps = 2
 steps = 12
 batch_rays = 64
 eval_every = 0
+eval_every_seconds = 0.0
 checkpoint_every = 0
 log_every = 1
 [eval]

@@ -439,6 +439,7 @@ TRAIN_SCENE = Scene(
 TINY = C.apply_overrides(
     C.Config(),
     [
+        "field.encoding=frequency",
         "field.width=32",
         "field.depth=2",
         "field.num_freqs=3",

@@ -24,6 +24,7 @@ SCENE = Scene(
 TINY = C.apply_overrides(
     C.Config(),
     [
+        "field.encoding=frequency",
         "field.width=16",
         "field.depth=2",
         "field.num_freqs=2",
