@@ -3,9 +3,9 @@
 A **field** is a function ``field_fn(params, x, d) -> (sigma, rgb)``: positions ``x [..., 3]``
 in world units, unit view directions ``d [..., 3]`` (the renderer always passes them; a field
 without a view branch ignores them), density ``sigma [...]`` in 1/world-length (``>= 0``) and
-linear radiance ``rgb [..., 3]``. The MLP (``nerfvol.field.MLPField``), the exact field of an
-analytic scene (``nerfvol.scenes.exact_field``) and grid fields are all fields; the renderer
-never knows which one it marches. Normalising positions to a box is the field's business.
+linear radiance ``rgb [..., 3]``. The trained field (``nerfvol.field.NeuralField``: the MLP or
+the grid-encoded field) and the exact field of an analytic scene (``nerfvol.scenes.exact_field``)
+are both fields; the renderer never knows which one it marches. Normalising positions to a box is the field's business.
 ``field_fn`` is a jit static argument: use a module-level function or a frozen dataclass
 (hashable by value), not a fresh lambda per call, or every call recompiles.
 

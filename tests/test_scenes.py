@@ -153,3 +153,86 @@ def test_the_format_example_in_the_loader_docstring_is_a_valid_scene(tmp_path):
     path.write_text(text)
     scene = L.load_scene(path)
     assert scene.name == "default" and scene.rig.train == 24 and len(scene.primitives) == 1
+
+
+# ----------------------------------------------------------------------------- kinds registry
+
+
+def test_every_kind_is_registered_with_its_family_and_toml_keys():
+    from nerfvol.scenes import primitives as P
+
+    assert list(P.KINDS) == ["sphere", "box", "ellipsoid", "shell", "gaussian"]
+    for name, cls in P.KINDS.items():
+        assert cls.kind == name and cls.family in P.FAMILIES and "center" in cls.toml_keys
+        assert cls.toml_optional <= set(cls.toml_keys)
+        assert cls.hard == P.FAMILIES[cls.family].hard
+    packed = P.pack([])
+    assert list(packed.groups) == list(P.FAMILIES) and packed.n_hard_intervals == 0
+
+
+def test_a_new_kind_is_one_registered_class(tmp_path, monkeypatch):
+    # A kind defined and registered in one place (here: a cube of side `side`, packed as a box)
+    # is read from TOML, solved, bounded in occupancy cells and given a surface by the same
+    # code as the shipped kinds: the same results as the equivalent Box, bit for bit.
+    from dataclasses import dataclass
+
+    from nerfvol import occupancy, surface
+    from nerfvol.scenes import Box, Scene, solve
+    from nerfvol.scenes import primitives as P
+
+    @dataclass(frozen=True)
+    class Cube(P.Primitive):
+        center: tuple
+        side: float
+        sigma: float
+        color: tuple
+
+        kind = "cube"
+        family = "box"
+        hard = True
+        toml_keys = ("center", "side")
+
+        def as_box(self):
+            return Box(self.center, (self.side,) * 3, self.sigma, self.color)
+
+        def aabb(self):
+            return self.as_box().aabb()
+
+        def pack_row(self):
+            return self.as_box().pack_row()
+
+        @classmethod
+        def from_toml(cls, ctx, where, t, center, sigma, color, rotation):
+            return cls(center, ctx.number(where, "side", t["side"], positive=True), sigma, color)
+
+        def inside(self, x, margin=0.0):
+            return self.as_box().inside(x, margin)
+
+        def closest(self, x):
+            return self.as_box().closest(x)
+
+        def area(self):
+            return 6 * self.side**2
+
+        def sample(self, n, rng):
+            return self.as_box().sample(n, rng)
+
+    monkeypatch.setitem(P.KINDS, "cube", Cube)
+    text = MINIMAL + '\n[[primitive]]\nkind = "cube"\ncenter = [0.2, 0, 0]\nside = 0.6\n'
+    text += "sigma = 2.0\ncolor = [0, 1, 0]\n"
+    scene = load_scene(write(tmp_path, text))
+    cube = scene.primitives[1]
+    assert isinstance(cube, Cube) and cube.side == 0.6
+    twin = Scene((scene.primitives[0], cube.as_box()), bounds=scene.bounds)
+    rng = np.random.default_rng(0)
+    o = np.tile([0.0, 0.0, 3.0], (50, 1)) + rng.normal(0, 0.2, (50, 3))
+    d = np.tile([0.0, 0.0, -1.0], (50, 1))
+    for a, b in zip(solve(scene, o, d), solve(twin, o, d), strict=True):
+        np.testing.assert_array_equal(a, b)
+    np.testing.assert_array_equal(
+        occupancy.cell_density_bound(scene, 8), occupancy.cell_density_bound(twin, 8)
+    )
+    x = rng.uniform(-1, 1, (20, 3))
+    np.testing.assert_array_equal(surface.primitive_closest(cube, x), cube.as_box().closest(x))
+    with pytest.raises(SceneError, match="missing key 'side'"):
+        load_scene(write(tmp_path, text.replace("side = 0.6\n", "")))

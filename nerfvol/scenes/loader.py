@@ -146,20 +146,7 @@ def _primitive(ctx: _Ctx, i: int, t) -> P.Primitive:
     return cls.from_toml(ctx, where, t, center, sigma, color, rot)
 
 
-def parse_scene(data: dict, path: str = "<scene>", content_hash: str | None = None) -> Scene:
-    """Build a ``Scene`` from parsed TOML ``data``; ``path`` is used in error messages."""
-    ctx = _Ctx(path)
-    ctx.keys("", data, _TOP, ("bounds", "primitive"))
-    name = data.get("name", Path(path).stem)
-    if not isinstance(name, str) or not name:
-        ctx.fail("name", f"must be a non-empty string, got {name!r}")
-    description = data.get("description", "")
-    if not isinstance(description, str):
-        ctx.fail("description", "must be a string")
-    background = ctx.vec(
-        "background", "background", data.get("background", [0.0, 0.0, 0.0]), unit=True
-    )
-
+def _bounds(ctx: _Ctx, data: dict):
     b = data["bounds"]
     if not isinstance(b, dict):
         ctx.fail("bounds", "must be a table with 'min' and 'max'")
@@ -167,7 +154,10 @@ def parse_scene(data: dict, path: str = "<scene>", content_hash: str | None = No
     lo, hi = ctx.vec("bounds", "min", b["min"]), ctx.vec("bounds", "max", b["max"])
     if not all(x < y for x, y in zip(lo, hi, strict=True)):
         ctx.fail("bounds", f"'min' {lo} must be < 'max' {hi} in every coordinate")
+    return lo, hi
 
+
+def _requirements(ctx: _Ctx, data: dict) -> Requirements:
     r = data.get("requirements", {})
     if not isinstance(r, dict):
         ctx.fail("requirements", "must be a table")
@@ -175,7 +165,10 @@ def parse_scene(data: dict, path: str = "<scene>", content_hash: str | None = No
     iso = r.get("isotropic", True)
     if not isinstance(iso, bool):
         ctx.fail("requirements", f"'isotropic' must be true or false, got {iso!r}")
+    return Requirements(isotropic=iso)
 
+
+def _rig(ctx: _Ctx, data: dict) -> Rig:
     rig_t = data.get("rig", {})
     if not isinstance(rig_t, dict):
         ctx.fail("rig", "must be a table")
@@ -206,12 +199,11 @@ def parse_scene(data: dict, path: str = "<scene>", content_hash: str | None = No
         kw["elevation_deg"] = el
     if "target" in rig_t:
         kw["target"] = ctx.vec("rig", "target", rig_t["target"])
-    rig = Rig(**kw)
+    return Rig(**kw)
 
-    prims_t = data["primitive"]
-    if not isinstance(prims_t, list) or not prims_t:
-        ctx.fail("primitive", "must be a non-empty array of tables ([[primitive]])")
-    prims = [_primitive(ctx, i, t) for i, t in enumerate(prims_t)]
+
+def _check_inside(ctx: _Ctx, prims, lo, hi) -> None:
+    """All density inside the bounds: a hard primitive's box, a soft one's centre."""
     for i, p in enumerate(prims):
         if p.hard:
             a, z = p.aabb()
@@ -223,7 +215,30 @@ def parse_scene(data: dict, path: str = "<scene>", content_hash: str | None = No
                     "all density must lie inside the bounds",
                 )
         elif not all(lo[k] <= p.center[k] <= hi[k] for k in range(3)):
-            ctx.fail(f"primitive[{i}]", f"gaussian center {p.center} is outside the bounds")
+            ctx.fail(f"primitive[{i}]", f"{p.kind} center {p.center} is outside the bounds")
+
+
+def parse_scene(data: dict, path: str = "<scene>", content_hash: str | None = None) -> Scene:
+    """Build a ``Scene`` from parsed TOML ``data``; ``path`` is used in error messages."""
+    ctx = _Ctx(path)
+    ctx.keys("", data, _TOP, ("bounds", "primitive"))
+    name = data.get("name", Path(path).stem)
+    if not isinstance(name, str) or not name:
+        ctx.fail("name", f"must be a non-empty string, got {name!r}")
+    description = data.get("description", "")
+    if not isinstance(description, str):
+        ctx.fail("description", "must be a string")
+    background = ctx.vec(
+        "background", "background", data.get("background", [0.0, 0.0, 0.0]), unit=True
+    )
+    lo, hi = _bounds(ctx, data)
+    requirements = _requirements(ctx, data)
+    rig = _rig(ctx, data)
+    prims_t = data["primitive"]
+    if not isinstance(prims_t, list) or not prims_t:
+        ctx.fail("primitive", "must be a non-empty array of tables ([[primitive]])")
+    prims = [_primitive(ctx, i, t) for i, t in enumerate(prims_t)]
+    _check_inside(ctx, prims, lo, hi)
     # The cameras must see the bounds from outside.
     corners = [abs(c - t) for c, t in zip(hi, rig.target, strict=True)]
     corners = [max(x, abs(m - t)) for x, m, t in zip(corners, lo, rig.target, strict=True)]
@@ -233,7 +248,7 @@ def parse_scene(data: dict, path: str = "<scene>", content_hash: str | None = No
         tuple(prims),
         background=background,
         bounds=(lo, hi),
-        requirements=Requirements(isotropic=iso),
+        requirements=requirements,
         rig=rig,
         name=name,
         description=description,

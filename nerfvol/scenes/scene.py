@@ -75,7 +75,7 @@ class Rig:
 
 class GroundTruthKind(NamedTuple):
     """How a scene's ground truth is computed: ``"exact"`` (closed form, float64 rounding) or
-    ``"numerical"`` (adaptive Gauss-Legendre, absolute error below ``bound`` per ray)."""
+    ``"numerical"`` (adaptive Gauss-Kronrod panels, absolute error below ``bound`` per ray)."""
 
     color: str
     depth: str

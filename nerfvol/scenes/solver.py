@@ -606,6 +606,90 @@ def _validate(o, d, near, far):
     return d / norm[:, None]
 
 
+def _rays(scene, origins, directions, near, far):
+    """Flat float64 rays ``o, d [N, 3]`` (unit ``d``), ``near, far [N]`` and the rays' shape,
+    under ``solve``'s input contract (defaults: the scene's ``ray_bounds``)."""
+    o = np.asarray(origins, dtype=np.float64)
+    d = np.asarray(directions, dtype=np.float64)
+    if o.shape != d.shape or o.shape[-1:] != (3,):
+        raise ValueError(f"origins {o.shape} and directions {d.shape} must both be [..., 3]")
+    shape = o.shape[:-1]
+    o, d = o.reshape(-1, 3), d.reshape(-1, 3)
+    for name, v in (("near", near), ("far", far)):
+        if v is not None and np.shape(v) != () and np.shape(v) != shape:
+            try:
+                np.broadcast_to(np.asarray(v), shape)
+            except ValueError:
+                raise ValueError(
+                    f"solve: {name} {np.shape(v)} does not broadcast to the rays' shape {shape}"
+                ) from None
+
+    def flat(v):
+        return np.broadcast_to(np.asarray(v, np.float64), shape).reshape(-1)
+
+    zeros = np.zeros(o.shape[0])
+    _validate(o, d, zeros if near is None else flat(near), zeros if far is None else flat(far))
+    d = d / np.linalg.norm(d, axis=-1, keepdims=True)
+    if near is None or far is None:
+        n0, f0, _ = scene.ray_bounds(o, d)
+        near = np.asarray(n0).reshape(shape) if near is None else near
+        far = np.asarray(f0).reshape(shape) if far is None else far
+    near, far = flat(near), flat(far)
+    if np.any(far < near):
+        i = int(np.flatnonzero(far < near)[0])
+        raise ValueError(f"solve: far < near for some rays (ray {i}: near {near[i]}, far {far[i]})")
+    return o, d, near, far, shape
+
+
+def _hard_work(packed, bg, padded, out):
+    """``work(sl)`` for scenes of hard primitives only: closed forms (``_solve_hard``)."""
+    color, opacity, depth, _ = out
+
+    def work(sl):
+        with jax.enable_x64(True):
+            m, oo, dd, nn, ff = padded(sl)
+            res = _solve_hard(packed, list(oo.T), list(dd.T), nn, ff, bg)
+            res = [np.asarray(v)[:m] for v in res]
+        color[sl] = np.stack(res[:3], axis=-1)
+        opacity[sl], depth[sl] = res[3], res[4]
+
+    return work
+
+
+def _blob_work(scene, packed, bg, padded, near, far, tol, out):
+    """``work(sl)`` for scenes with blobs: exact ``T``, panels for the integrals."""
+    color, opacity, depth, bound = out
+    single = scene.single_color
+    emit = [pr.color for pr in scene.primitives if pr.sigma > 0]
+    c_single = np.asarray(emit[0] if emit else (0.0, 0.0, 0.0))
+    bg_np = np.asarray(bg)
+    gcolor = np.asarray(packed.gauss.color)
+    c_max = max(1.0, float(np.max(np.abs(gcolor))))
+
+    def work(sl):
+        with jax.enable_x64(True):
+            m, oo, dd, nn, ff = padded(sl)
+            res = _blob_panels(packed, oo, dd, nn, ff)
+            lo, hi, T_lo, s, sc, total, g, tail = (
+                jax.tree_util.tree_map(lambda v, m=m: v[:m], x) for x in res
+            )
+            val, err, _ = _integrate_panels(g, gcolor, lo, hi, T_lo, s, sc, near[sl], tol, single)
+        op = -np.expm1(-total)
+        T_end = np.exp(-total)
+        opacity[sl] = op
+        depth[sl] = near[sl] * op + val[:, 3]
+        if single:
+            color[sl] = c_single * op[:, None] + T_end[:, None] * bg_np
+        else:
+            color[sl] = val[:, :3] + T_end[:, None] * bg_np
+        # Blob tails outside the windows, left out of the integrand (module docstring):
+        # each adds at most its optical depth times the largest colour or distance.
+        scale = np.maximum(c_max, far[sl] - near[sl])
+        bound[sl] = err + np.sum(tail, axis=-1) * scale
+
+    return work
+
+
 def solve(
     scene,
     origins,
@@ -629,48 +713,11 @@ def solve(
     a non-distance), as is ``far < near``.
     """
     with jax.enable_x64(True):
-        o = np.asarray(origins, dtype=np.float64)
-        d = np.asarray(directions, dtype=np.float64)
-        if o.shape != d.shape or o.shape[-1:] != (3,):
-            raise ValueError(f"origins {o.shape} and directions {d.shape} must both be [..., 3]")
-        shape = o.shape[:-1]
-        o, d = o.reshape(-1, 3), d.reshape(-1, 3)
-        for name, v in (("near", near), ("far", far)):
-            if v is not None and np.shape(v) != () and np.shape(v) != shape:
-                try:
-                    np.broadcast_to(np.asarray(v), shape)
-                except ValueError:
-                    raise ValueError(
-                        f"solve: {name} {np.shape(v)} does not broadcast to the rays' shape {shape}"
-                    ) from None
-        zeros = np.zeros(o.shape[0])
-        _validate(
-            o,
-            d,
-            zeros
-            if near is None
-            else np.broadcast_to(np.asarray(near, np.float64), shape).reshape(-1),
-            zeros
-            if far is None
-            else np.broadcast_to(np.asarray(far, np.float64), shape).reshape(-1),
-        )
-        d = d / np.linalg.norm(d, axis=-1, keepdims=True)
-        if near is None or far is None:
-            n0, f0, _ = scene.ray_bounds(o, d)
-            near = np.asarray(n0).reshape(shape) if near is None else near
-            far = np.asarray(f0).reshape(shape) if far is None else far
-        near = np.broadcast_to(np.asarray(near, np.float64), shape).reshape(-1)
-        far = np.broadcast_to(np.asarray(far, np.float64), shape).reshape(-1)
-        if np.any(far < near):
-            i = int(np.flatnonzero(far < near)[0])
-            raise ValueError(
-                f"solve: far < near for some rays (ray {i}: near {near[i]}, far {far[i]})"
-            )
+        o, d, near, far, shape = _rays(scene, origins, directions, near, far)
         packed = P.cast(scene.packed, jnp.float64)
         bg = jnp.asarray(scene.background, jnp.float64)
         n = o.shape[0]
-        color, opacity, depth = np.zeros((n, 3)), np.zeros(n), np.zeros(n)
-        bound = np.zeros(n)
+        out = np.zeros((n, 3)), np.zeros(n), np.zeros(n), np.zeros(n)
 
         def padded(sl):
             m = sl.stop - sl.start
@@ -679,48 +726,12 @@ def solve(
             dd = np.pad(d[sl], ((0, pad), (0, 0)), constant_values=1.0 / np.sqrt(3.0))
             return m, oo, dd, np.pad(near[sl], (0, pad)), np.pad(far[sl], (0, pad))
 
-        if not scene.has_blobs:
-
-            def work(sl):
-                with jax.enable_x64(True):
-                    m, oo, dd, nn, ff = padded(sl)
-                    out = _solve_hard(packed, list(oo.T), list(dd.T), nn, ff, bg)
-                    out = [np.asarray(v)[:m] for v in out]
-                color[sl] = np.stack(out[:3], axis=-1)
-                opacity[sl], depth[sl] = out[3], out[4]
-
+        if scene.has_blobs:
+            work = _blob_work(scene, packed, bg, padded, near, far, tol, out)
         else:
-            single = scene.single_color
-            emit = [pr.color for pr in scene.primitives if pr.sigma > 0]
-            c_single = np.asarray(emit[0] if emit else (0.0, 0.0, 0.0))
-            bg_np = np.asarray(bg)
-            gcolor = np.asarray(packed.gauss.color)
-            c_max = max(1.0, float(np.max(np.abs(gcolor))))
-
-            def work(sl):
-                with jax.enable_x64(True):
-                    m, oo, dd, nn, ff = padded(sl)
-                    out = _blob_panels(packed, oo, dd, nn, ff)
-                    lo, hi, T_lo, s, sc, total, g, tail = (
-                        jax.tree_util.tree_map(lambda v, m=m: v[:m], x) for x in out
-                    )
-                    val, err, _ = _integrate_panels(
-                        g, gcolor, lo, hi, T_lo, s, sc, near[sl], tol, single
-                    )
-                op = -np.expm1(-total)
-                T_end = np.exp(-total)
-                opacity[sl] = op
-                depth[sl] = near[sl] * op + val[:, 3]
-                if single:
-                    color[sl] = c_single * op[:, None] + T_end[:, None] * bg_np
-                else:
-                    color[sl] = val[:, :3] + T_end[:, None] * bg_np
-                # Blob tails outside the windows, left out of the integrand (module docstring):
-                # each adds at most its optical depth times the largest colour or distance.
-                scale = np.maximum(c_max, far[sl] - near[sl])
-                bound[sl] = err + np.sum(tail, axis=-1) * scale
-
+            work = _hard_work(packed, bg, padded, out)
         _run_parallel(work, list(_chunks(n)))
+        color, opacity, depth, bound = out
         ok = opacity > 0
         depth_n = np.where(ok, depth / np.where(ok, opacity, 1.0), 0.0)
         return GroundTruth(
