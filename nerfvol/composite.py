@@ -35,14 +35,11 @@ Where sigma and c are *evaluated* inside an interval is a sampling choice (see
 from __future__ import annotations
 
 import functools
-import math
 from typing import NamedTuple
 
 import jax
 import jax.numpy as jnp
 import numpy as np
-from jax.extend.core import Primitive
-from jax.interpreters import ad, batching, mlir
 
 from nerfvol import native
 from nerfvol.numerics import (
@@ -145,6 +142,32 @@ def _check_shapes(rule, t, sigma, color):
             "intervals"
         )
     return batch, n, color.shape[-1]
+
+
+def _check_background(rule, background, dtype, shape):
+    """``background`` (a scalar, ``[C]`` or ``[..., C]``) broadcast to ``shape = [..., C]``;
+    ValueError naming the shapes otherwise."""
+    background = jnp.asarray(background, dtype)
+    try:
+        np.broadcast_shapes(background.shape, shape)
+        if background.ndim > len(shape):
+            raise ValueError
+    except ValueError:
+        raise ValueError(
+            f"composite(rule={rule!r}): background has shape {background.shape}; expected "
+            f"a scalar, [C] = ({shape[-1]},) or [..., C] = {shape}"
+        ) from None
+    return jnp.broadcast_to(background, shape)
+
+
+def _check_values(rule, t, sigma) -> None:
+    """Eager calls: ``t`` finite and sorted (:func:`check_sorted`), ``sigma >= 0``."""
+    check_sorted(t)
+    if is_concrete(sigma) and not np.all(np.asarray(sigma) >= 0):
+        raise ValueError(
+            f"composite(rule={rule!r}): sigma must be non-negative and not NaN "
+            f"(min {np.nanmin(np.asarray(sigma))!r}); use density_activation"
+        )
 
 
 def _normalized_depth(depth_medium, opacity, t_far):
@@ -310,191 +333,6 @@ def _medium_xla(t, sigma, color, rule, checked=False):
     return (*_transmittance_sums(tau, alpha, color, q, mix), t[..., -1])
 
 
-# --- the fused CPU kernel (nerfvol/_native/composite.cc, built by nerfvol.native) -------
-#
-# Three FFI calls: the per-ray sums, the per-sample fields (weights and transmittances: a
-# call of its own so that XLA drops it when they are unused) and the reverse pass.  The
-# derivative is a primitive, ``_medium_tangents_p``, linear in the tangents: evaluated
-# (forward mode) it is the JVP of :func:`_medium_xla`; transposed (reverse mode: grad never
-# evaluates it) it is the kernel's closed-form reverse pass.  So both modes work, and
-# reverse mode runs fused.
-
-
-def _native_attrs(dtype):
-    fi = jnp.finfo(dtype)
-    return {"cap": np.float64(max_optical_depth(dtype)), "tiny": np.float64(fi.tiny),
-            "fmax": np.float64(fi.max)}  # fmt: skip
-
-
-def _ffi(name, rule, shapes, dtype, *args, **attrs):
-    """One kernel call: every operand and result has the same leading (ray) axes; they are
-    flattened to one for the kernel and restored on the results."""
-    batch = args[0].shape[:-1]
-    rays = math.prod(batch)
-    flat = [a.reshape((rays,) + a.shape[len(batch) :]) for a in args]
-    in_tails = tuple(a.shape[1:] for a in flat)
-    out_tails = tuple(tuple(s[len(batch) :]) for s in shapes)
-    key = (name, rule, jnp.dtype(dtype).name, tuple(sorted(attrs.items())), in_tails, out_tails)
-    outs = _kernel_call(*key)(*flat)
-    return tuple(o.reshape(batch + o.shape[1:]) for o in outs)
-
-
-@functools.cache
-def _kernel_call(name, rule, dtype, attrs, in_tails, out_tails):
-    """The FFI call on ``[rays, ...]`` operands, partitioned ray by ray when the rays are
-    sharded (``custom_partitioning`` with a Shardy rule: each device runs the kernel on its
-    own rays, no all-gather) and batched under vmap by folding the mapped axis into the
-    rays (``custom_vmap``)."""
-    from jax.experimental.custom_partitioning import custom_partitioning
-    from jax.sharding import NamedSharding
-    from jax.sharding import PartitionSpec as P
-
-    target = native.TARGETS[(rule, name)]
-    attrs = {**_native_attrs(dtype), **dict(attrs)}
-
-    def local(*flat):
-        rays = flat[0].shape[0]
-        types = [jax.ShapeDtypeStruct((rays,) + tail, dtype) for tail in out_tails]
-        return tuple(jax.ffi.ffi_call(target, types)(*flat, **attrs))
-
-    def shardings(mesh, arg_shapes, result_shape):
-        spec = getattr(arg_shapes[0].sharding, "spec", ())
-        axis = spec[0] if len(spec) else None
-        per_ray = lambda rank: NamedSharding(mesh, P(axis, *([None] * (rank - 1))))  # noqa: E731
-        return [per_ray(1 + len(t)) for t in in_tails], [per_ray(1 + len(t)) for t in out_tails]
-
-    def partition(mesh, arg_shapes, result_shape):
-        args, results = shardings(mesh, arg_shapes, result_shape)
-        return mesh, local, tuple(results), tuple(args)
-
-    letters = iter("abcdefghjklmnopqrstuvwxyz")
-    factors = lambda tails: ", ".join(  # noqa: E731
-        " ".join(["i"] + [next(letters) for _ in t]) for t in tails
-    )
-    rule_text = f"{factors(in_tails)} -> {factors(out_tails)}"
-    part = custom_partitioning(local)
-    part.def_partition(
-        partition=partition,
-        infer_sharding_from_operands=lambda *a: tuple(shardings(*a)[1]),
-        sharding_rule=rule_text,
-    )
-
-    @jax.custom_batching.custom_vmap
-    def call(*flat):
-        return part(*flat)
-
-    @call.def_vmap
-    def _(axis_size, in_batched, *flat):
-        merged = []
-        for a, b in zip(flat, in_batched, strict=True):
-            a = a if b else jnp.broadcast_to(a, (axis_size,) + a.shape)
-            merged.append(a.reshape((-1,) + a.shape[2:]))
-        outs = call(*merged)
-        outs = tuple(o.reshape((axis_size, -1) + o.shape[1:]) for o in outs)
-        return outs, (True,) * len(outs)
-
-    return call
-
-
-def _medium_shapes(t, color):
-    batch, n = t.shape[:-1], t.shape[-1] - 1
-    return batch + color.shape[-1:], batch, batch, batch + (n,), batch + (n,), batch, batch
-
-
-def _medium_native_eval(t, sigma, color, rule):
-    rgb_s, b, _, w_s, *_ = _medium_shapes(t, color)
-    sums = _ffi("sums", rule, (rgb_s, b, b, b, b), t.dtype, t, sigma, color)
-    rgb, depth, opacity, t_final, t_far = sums
-    weights, trans = _ffi("fields", rule, (w_s, w_s), t.dtype, t, sigma)
-    return rgb, depth, opacity, weights, trans, t_final, t_far
-
-
-@functools.partial(jax.custom_jvp, nondiff_argnums=(3,))
-def _medium_native(t, sigma, color, rule):
-    """:func:`_medium_xla` in the fused CPU kernel."""
-    return _medium_native_eval(t, sigma, color, rule)
-
-
-@_medium_native.defjvp
-def _medium_native_jvp(rule, primals, tangents):
-    out = _medium_native(*primals, rule)
-    return out, tuple(_medium_tangents_p.bind(*primals, *tangents, rule=rule))
-
-
-def _medium_tangents_eval(t, sigma, color, dt, dsigma, dcolor, *, rule):
-    fn = functools.partial(_medium_xla, rule=rule)
-    return list(jax.jvp(fn, (t, sigma, color), (dt, dsigma, dcolor))[1])
-
-
-def _medium_tangents_abstract(t, sigma, color, *tangents, rule):
-    return [jax.core.ShapedArray(s, t.dtype) for s in _medium_shapes(t, color)]
-
-
-def _medium_tangents_transpose(cts, t, sigma, color, dt, dsigma, dcolor, *, rule):
-    g_rgb, g_depth, g_opacity, g_weights, g_trans, g_final, g_far = cts
-    has_gw, has_gt = (not isinstance(g, ad.Zero) for g in (g_weights, g_trans))
-    dummy = jnp.zeros(t.shape[:-1] + (1,), t.dtype)  # an absent per-sample cotangent
-    g_weights = g_weights if has_gw else dummy
-    g_trans = g_trans if has_gt else dummy
-    per_ray = [ad.instantiate_zeros(g) for g in (g_rgb, g_depth, g_opacity, g_final, g_far)]
-    # Only the differentiated inputs' cotangents are written (an unneeded one is a dummy).
-    need = [ad.is_undefined_primal(x) for x in (dt, dsigma, dcolor)]
-    flags = dict(has_gw=has_gw, has_gt=has_gt, need_dt=need[0], need_ds=need[1],
-                 need_dc=need[2])  # fmt: skip
-    grads = _native_backward(rule, tuple(flags.items()), t, sigma, color, *per_ray, g_weights,
-                             g_trans)  # fmt: skip
-    return [None, None, None] + [g if k else None for g, k in zip(grads, need, strict=True)]
-
-
-@functools.partial(jax.custom_jvp, nondiff_argnums=(0, 1))
-def _native_backward(rule, flags, t, sigma, color, g_rgb, g_depth, g_opacity, g_final, g_far,
-                     g_weights, g_trans):  # fmt: skip
-    """The fused reverse pass: cotangents of the medium's outputs -> (d t, d sigma, d color),
-    an unneeded one a ``[..., 1]`` dummy (``flags``)."""
-    f = dict(flags)
-    shapes = [x.shape if f[k] else t.shape[:-1] + (1,)
-              for x, k in zip((t, sigma, color), ("need_dt", "need_ds", "need_dc"), strict=True)]  # fmt: skip
-    return _ffi("backward", rule, shapes, t.dtype, t, sigma, color, g_rgb, g_depth, g_opacity,
-                g_final, g_far, g_weights, g_trans, **f)  # fmt: skip
-
-
-@_native_backward.defjvp
-def _native_backward_jvp(rule, flags, primals, tangents):
-    """Second order (e.g. a Hessian): the derivative of the pure-JAX kernel's reverse pass."""
-    f = dict(flags)
-
-    def reference(t, sigma, color, g_rgb, g_depth, g_opacity, g_final, g_far, g_w, g_t):
-        n = t.shape[-1] - 1
-        full = lambda g, used: g if used else jnp.zeros(t.shape[:-1] + (n,), t.dtype)  # noqa: E731
-        cts = (g_rgb, g_depth, g_opacity, full(g_w, f["has_gw"]), full(g_t, f["has_gt"]),
-               g_final, g_far)  # fmt: skip
-        _, vjp = jax.vjp(functools.partial(_medium_xla, rule=rule), t, sigma, color)
-        grads = vjp(cts)
-        keys = ("need_dt", "need_ds", "need_dc")
-        return tuple(g if f[k] else jnp.zeros(t.shape[:-1] + (1,), t.dtype)
-                     for g, k in zip(grads, keys, strict=True))  # fmt: skip
-
-    out = _native_backward(rule, flags, *primals)
-    return out, jax.jvp(reference, primals, tangents)[1]
-
-
-def _medium_tangents_batch(args, dims, *, rule):
-    size = next(a.shape[d] for a, d in zip(args, dims, strict=True) if d is not None)
-    args = [batching.bdim_at_front(a, d, size) for a, d in zip(args, dims, strict=True)]
-    return _medium_tangents_p.bind(*args, rule=rule), [0] * 7
-
-
-_medium_tangents_p = Primitive("nerfvol_composite_tangents")
-_medium_tangents_p.multiple_results = True
-_medium_tangents_p.def_impl(_medium_tangents_eval)
-_medium_tangents_p.def_abstract_eval(_medium_tangents_abstract)
-mlir.register_lowering(
-    _medium_tangents_p, mlir.lower_fun(_medium_tangents_eval, multiple_results=True)
-)
-ad.primitive_transposes[_medium_tangents_p] = _medium_tangents_transpose
-batching.primitive_batchers[_medium_tangents_p] = _medium_tangents_batch
-
-
 def _medium(t, sigma, color, rule, checked):
     """The fused kernel where it runs (CPU, float32 or float64, built), else pure JAX; the
     platform is chosen when the program is lowered.  The fused kernel repairs non-finite
@@ -502,9 +340,8 @@ def _medium(t, sigma, color, rule, checked):
     xla = functools.partial(_medium_xla, rule=rule, checked=checked)
     if t.dtype not in (jnp.float32, jnp.float64) or not native.enabled():
         return xla(t, sigma, color)
-    return jax.lax.platform_dependent(
-        t, sigma, color, cpu=functools.partial(_medium_native, rule=rule), default=xla
-    )
+    fused = functools.partial(native.fused_medium, rule=rule, reference=_medium_xla)
+    return jax.lax.platform_dependent(t, sigma, color, cpu=fused, default=xla)
 
 
 def composite(
@@ -651,24 +488,9 @@ Array(0.7213475, dtype=float32))
     dtype = jnp.result_type(t, sigma, color, 0.0)
     t, sigma, color = (jnp.asarray(a, dtype) for a in (t, sigma, color))
     batch, n, n_channels = _check_shapes(rule, t, sigma, color)
-    background = jnp.asarray(background, dtype)
-    try:
-        np.broadcast_shapes(background.shape, batch + (n_channels,))
-        if background.ndim > len(batch) + 1:
-            raise ValueError
-    except ValueError:
-        raise ValueError(
-            f"composite(rule={rule!r}): background has shape {background.shape}; expected "
-            f"a scalar, [C] = ({n_channels},) or [..., C] = {batch + (n_channels,)}"
-        ) from None
-    background = jnp.broadcast_to(background, batch + (n_channels,))
+    background = _check_background(rule, background, dtype, batch + (n_channels,))
     if validate:
-        check_sorted(t)
-        if is_concrete(sigma) and not np.all(np.asarray(sigma) >= 0):
-            raise ValueError(
-                f"composite(rule={rule!r}): sigma must be non-negative and not NaN "
-                f"(min {np.nanmin(np.asarray(sigma))!r}); use density_activation"
-            )
+        _check_values(rule, t, sigma)
 
     # A concrete (eager) t was checked on the host (by check_sorted when validating), which
     # spares the non-finite repair its compiled check.

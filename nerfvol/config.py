@@ -156,6 +156,11 @@ class TrainConfig:
     )
     checkpoint_every: int = spec(1000, range=(0, 10**8), doc="0 = only at the end")
     out_dir: str = spec("runs")
+    compile_cache: bool = spec(
+        True,
+        doc="keep compiled programs on disk for the next run (nerfvol.compile_cache; "
+        "NERFVOL_COMPILE_CACHE=0 also turns it off)",
+    )
     name: str = spec(
         "",
         doc="run folder name under out_dir; empty = the config file's name (scripts/train.py), else the scene's name",

@@ -37,9 +37,9 @@ import jax
 import numpy as np
 
 from nerfvol import checkpoint as ckpt
+from nerfvol import compile_cache, devices, native
 from nerfvol import config as config_lib
 from nerfvol import data as data_lib
-from nerfvol import devices, native
 from nerfvol import field as field_lib
 from nerfvol import train as T
 from nerfvol.rays import look_at
@@ -349,9 +349,16 @@ def fit_run(su: T.Setup, run_dir: Path, *, resume: bool, progress: bool, writer:
 
 
 def report(
-    su: T.Setup, scene, result: T.FitResult, evals: list, run_dir: Path, write_images: bool
+    su: T.Setup,
+    scene,
+    result: T.FitResult,
+    evals: list,
+    run_dir: Path,
+    write_images: bool,
+    eval_seconds=(),
 ) -> dict:
-    """Final evaluation on the test views, images, and the ``metrics.json`` summary."""
+    """Final evaluation on the test views, images, and the ``metrics.json`` summary
+    (``eval_seconds``: the periodic evaluations' wall times, for ``compile_seconds``)."""
     cfg = su.cfg
     grid = result.state.grid
     final = su.evaluate(
@@ -368,12 +375,14 @@ def report(
         "steps": int(result.state.step),
         "per_view_psnr": final["per_view_psnr"],
         "time_to_psnr": time_to_psnr(curve),
+        **fixed_costs(su, result, curve, eval_seconds),
         "timing": {
             "train_seconds": "wall time of the training steps only (evaluation, logging and "
-            "checkpoints excluded)",
+            "checkpoints excluded; the first step's compile included, the kernel build not)",
             "time_to_psnr": "train_seconds at the first periodic evaluation (on "
             f"{cfg.eval.periodic_views} test views, every {cfg.train.eval_every} steps and "
             f"every {cfg.train.eval_every_seconds} s of training) at or above each PSNR",
+            **FIXED_COST_DOCS,
         },
         "depth": "expected termination distance of the medium, int t sigma T dt, with the "
         "exact in-interval termination point (composite's closed form)",
@@ -399,6 +408,37 @@ def report(
             su, scene, images, run_dir, result.state.params, final["per_view_psnr"], grid=grid
         )
     return summary
+
+
+FIXED_COST_DOCS = {
+    "build_seconds": "building the fused compositing kernel (once per machine; at set-up, "
+    "before training starts; 0 when a build was loaded)",
+    "compile_seconds": "per compiled program, its first call's wall time minus a later "
+    "call's (step: the first training step minus the median of the next ten; evaluation: "
+    "the first periodic evaluation minus the fastest later one): compiling it, or loading "
+    "it from the persistent compilation cache",
+    "time_to_psnr_compiled": "time_to_psnr counted from the end of the first training step",
+    "compile_cache": "the persistent compilation cache (nerfvol.compile_cache): its folder, "
+    "and over the whole process the programs that asked it, its hits and misses, and the "
+    "seconds spent tracing, lowering and compiling (or loading) every program",
+}
+
+
+def fixed_costs(su: T.Setup, result: T.FitResult, curve: list, eval_seconds) -> dict:
+    """What a run pays once, beside ``train_seconds`` (see ``FIXED_COST_DOCS``)."""
+    first = result.first_step_seconds or 0.0
+    ev = list(eval_seconds)
+    compiled = [{**e, "train_seconds": e["train_seconds"] - first} for e in curve]
+    return {
+        "build_seconds": su.build_seconds,
+        "first_step_seconds": result.first_step_seconds,
+        "compile_seconds": {
+            "step": result.compile_seconds,
+            "evaluation": max(ev[0] - min(ev[1:]), 0.0) if len(ev) > 1 else None,
+        },
+        "time_to_psnr_compiled": time_to_psnr(compiled),
+        "compile_cache": compile_cache.describe(),
+    }
 
 
 def metric_sources(scene, test) -> dict:
@@ -521,6 +561,7 @@ def load_run(run_dir: str | Path, step: int | None = None) -> LoadedRun:
                 f"{', '.join(map(str, have)) or 'none'}"
             )
     cfg = config_lib.load(run_dir / "config.toml")
+    compile_cache.enable(cfg.train.compile_cache)  # before loading the data compiles
     scene, train_split, test_split = load_data(cfg, progress=False)
     su = T.setup(cfg, scene, train_split, test_split)
     state, _ = ckpt.load(path, su.state)
@@ -542,6 +583,7 @@ def run(
     name with the config file's name), else ``train.out_dir / <scene name>``.
     """
     wall0 = time.perf_counter()
+    compile_cache.enable(cfg.train.compile_cache)  # before loading the data compiles
     scene, train_split, test_split = load_data(cfg, progress)
     run_dir = (
         Path(run_dir)
@@ -566,7 +608,7 @@ def run(
     )
     if not writer:
         return {"steps": int(result.state.step), "train_seconds": result.train_seconds}
-    summary = report(su, scene, result, evals.evals, run_dir, write_images)
+    summary = report(su, scene, result, evals.evals, run_dir, write_images, evals.seconds)
     summary["wall_seconds"] = time.perf_counter() - wall0
     (run_dir / "metrics.json").write_text(json.dumps(summary, indent=2))
     log(

@@ -10,10 +10,18 @@ Both kernels compute the same function; tests/test_native.py holds them to each 
 values and gradients, from ordinary to extreme scales (the rest of the suite, the extremes
 matrix and the float64 references included, runs on whichever kernel the machine uses).
 
-The kernel is compiled on first use with the machine's C++ compiler (``$CXX``, else
-``c++``; about 10 s) against the XLA FFI headers that ship with jaxlib, and cached under
-``$NERFVOL_CACHE`` (default ``~/.cache/nerfvol``), keyed by the source, the compiler
-command, jaxlib's version and the CPU; an existing build is loaded in milliseconds.
+The kernel is compiled once per machine with its C++ compiler (``$CXX``, else ``c++``;
+about 10 s, with a one-line message) against the XLA FFI headers that ship with jaxlib, and
+cached under ``$NERFVOL_CACHE`` (default ``~/.cache/nerfvol``), keyed by the source, the
+compiler command, jaxlib's version and the CPU; an existing build is loaded in
+milliseconds. ``nerfvol.train.setup`` builds it (:func:`prepare`) before training starts,
+so the build is never training time (``metrics.json`` reports it as ``build_seconds``);
+``python -m nerfvol.native`` builds it ahead; otherwise the first traced ``composite``
+does.
+
+The second half of this module is the FFI plumbing that makes the kernel a JAX function
+with every transform ``composite`` offers: the reverse pass, forward mode and higher
+orders, vmap, and partitioning over sharded rays (:func:`fused_medium`, :func:`shard_rays`).
 
 ``NERFVOL_NATIVE`` chooses:
 
@@ -32,7 +40,9 @@ from __future__ import annotations
 import contextlib
 import contextvars
 import ctypes
+import functools
 import hashlib
+import math
 import os
 import platform
 import shlex
@@ -40,10 +50,36 @@ import subprocess
 import sys
 import tempfile
 import threading
+import time
 import warnings
 from pathlib import Path
 
-__all__ = ["ENV", "SOURCE", "TARGETS", "disabled", "enabled", "library_path", "status"]
+import jax
+import jax.ffi
+import jax.numpy as jnp
+import numpy as np
+from jax.experimental.custom_partitioning import custom_partitioning
+from jax.extend.core import Primitive
+from jax.interpreters import ad, batching, mlir
+from jax.sharding import NamedSharding
+from jax.sharding import PartitionSpec as P
+
+from nerfvol.numerics import max_optical_depth
+
+__all__ = [
+    "ENV",
+    "SOURCE",
+    "TARGETS",
+    "cache_root",
+    "cpu_id",
+    "disabled",
+    "enabled",
+    "fused_medium",
+    "library_path",
+    "prepare",
+    "shard_rays",
+    "status",
+]
 
 ENV = "NERFVOL_NATIVE"
 SOURCE = Path(__file__).resolve().parent / "_native" / "composite.cc"
@@ -95,7 +131,7 @@ def _compiler() -> list[str]:
     return shlex.split(os.environ.get("CXX", "c++"))
 
 
-def _cpu_id() -> str:
+def cpu_id() -> str:
     """What -march=native depends on: the CPU model and its feature flags."""
     try:
         text = Path("/proc/cpuinfo").read_text()
@@ -111,16 +147,18 @@ def library_path() -> Path:
 
     key = hashlib.sha256()
     for part in (SOURCE.read_bytes(), " ".join(_compiler() + list(FLAGS)).encode(),
-                 jaxlib.__version__.encode(), platform.machine().encode(), _cpu_id().encode()):  # fmt: skip
+                 jaxlib.__version__.encode(), platform.machine().encode(), cpu_id().encode()):  # fmt: skip
         key.update(part)
         key.update(b"\0")
-    root = Path(os.environ.get("NERFVOL_CACHE") or Path.home() / ".cache" / "nerfvol")
-    return root / f"composite-{key.hexdigest()[:16]}.so"
+    return cache_root() / f"composite-{key.hexdigest()[:16]}.so"
+
+
+def cache_root() -> Path:
+    """nerfvol's cache folder: ``$NERFVOL_CACHE``, default ``~/.cache/nerfvol``."""
+    return Path(os.environ.get("NERFVOL_CACHE") or Path.home() / ".cache" / "nerfvol")
 
 
 def _build(path: Path) -> None:
-    import jax.ffi
-
     path.parent.mkdir(parents=True, exist_ok=True)
     # Compile next to the target and rename: concurrent builders (pytest workers) never
     # load a half-written library.
@@ -141,11 +179,17 @@ def _build(path: Path) -> None:
 
 
 def _load() -> None:
-    import jax.ffi
-
     path = library_path()
     if not path.exists():
+        t0 = time.perf_counter()
+        print(
+            f"nerfvol: building the fused compositing kernel, once (about 10 s; cached in "
+            f"{path.parent}; `python -m nerfvol.native` builds it ahead)",
+            file=sys.stderr,
+            flush=True,
+        )
         _build(path)
+        _state["build_seconds"] = time.perf_counter() - t0
     lib = ctypes.cdll.LoadLibrary(str(path))
     for name in TARGETS.values():
         jax.ffi.register_ffi_target(name, jax.ffi.pycapsule(getattr(lib, name)), platform="cpu")
@@ -178,10 +222,253 @@ def enabled() -> bool:
         return _state["ok"]
 
 
+def prepare() -> float:
+    """Build (once per machine, with a one-line message) and load the kernel now if it is
+    used, instead of inside the first traced program; returns the seconds this process
+    spent building it (0.0: loaded an existing build, or not used)."""
+    enabled()
+    return float(_state.get("build_seconds", 0.0))
+
+
 def status() -> dict:
     """What was decided, for metrics.json and benchmarks: mode, in use, library or error."""
     used = enabled()
     return {"mode": _mode(), "in_use": used, **{k: v for k, v in _state.items() if k != "ok"}}
+
+
+# ----------------------------------------------------------------------------- FFI plumbing
+#
+# The kernel as a JAX function of (t, sigma, color) with every transform composite offers.
+# Three FFI calls: the per-ray sums, the per-sample fields (weights and transmittances: a
+# call of its own so that XLA drops it when they are unused) and the reverse pass.  The
+# derivative is a primitive, ``_medium_tangents_p``, linear in the tangents: evaluated
+# (forward mode) it is the JVP of the pure-JAX ``reference``; transposed (reverse mode: grad
+# never evaluates it) it is the kernel's closed-form reverse pass.  So both modes work, and
+# reverse mode runs fused.  ``reference(t, sigma, color, rule=rule)`` is composite's
+# pure-JAX medium (passed in, so that this module never imports the compositing math).
+
+
+def fused_medium(t, sigma, color, rule: str, reference):
+    """``reference(t, sigma, color, rule=rule)`` -- the medium's ``(rgb, depth, opacity,
+    weights, trans, T_n, t_far)`` -- computed by the fused kernel (CPU only; float32 or
+    float64; call :func:`enabled` first).  Differentiable in both modes (reverse fused,
+    forward and higher orders through ``reference``), batchable under vmap (the mapped axis
+    joins the rays), and partitioned ray by ray when the rays are sharded (see
+    :func:`shard_rays`)."""
+    return _medium_native(t, sigma, color, rule, reference)
+
+
+_ray_mesh = contextvars.ContextVar("nerfvol_native_ray_mesh", default=None)
+
+
+@contextlib.contextmanager
+def shard_rays(mesh, axis: str = "data"):
+    """Functions traced inside this block run the kernel on each device's own rays, the ray
+    axis split over ``axis`` of ``mesh`` (``shard_map``); where the ray count does not divide
+    by the axis size they fall back to ``custom_partitioning`` (what runs without this
+    block: the same split, chosen by XLA's sharding propagation).
+
+    The training step traces under it because ``custom_partitioning`` puts a per-process
+    callback id into the program, so a program holding it gets a different persistent
+    compilation cache key in every process and is compiled again on every run; a
+    ``shard_map`` program's key is the same.  Same kernel on the same rays: same results,
+    bit for bit."""
+    token = _ray_mesh.set((mesh, axis))
+    try:
+        yield
+    finally:
+        _ray_mesh.reset(token)
+
+
+def _attrs(dtype):
+    fi = jnp.finfo(dtype)
+    return {"cap": np.float64(max_optical_depth(dtype)), "tiny": np.float64(fi.tiny),
+            "fmax": np.float64(fi.max)}  # fmt: skip
+
+
+def _ffi(name, rule, shapes, dtype, *args, **attrs):
+    """One kernel call: every operand and result has the same leading (ray) axes; they are
+    flattened to one for the kernel and restored on the results."""
+    batch = args[0].shape[:-1]
+    rays = math.prod(batch)
+    flat = [a.reshape((rays,) + a.shape[len(batch) :]) for a in args]
+    in_tails = tuple(a.shape[1:] for a in flat)
+    out_tails = tuple(tuple(s[len(batch) :]) for s in shapes)
+    key = (name, rule, jnp.dtype(dtype).name, tuple(sorted(attrs.items())), in_tails, out_tails)
+    outs = _kernel_call(*key)(*flat)
+    return tuple(o.reshape(batch + o.shape[1:]) for o in outs)
+
+
+@functools.cache
+def _kernel_call(name, rule, dtype, attrs, in_tails, out_tails):
+    """The FFI call on ``[rays, ...]`` operands: on each device's own rays when they are
+    sharded (:func:`_sharded`), batched under vmap by folding the mapped axis into the rays
+    (``custom_vmap``)."""
+    target = TARGETS[(rule, name)]
+    attrs = {**_attrs(dtype), **dict(attrs)}
+
+    def local(*flat):
+        rays = flat[0].shape[0]
+        types = [jax.ShapeDtypeStruct((rays,) + tail, dtype) for tail in out_tails]
+        return tuple(jax.ffi.ffi_call(target, types)(*flat, **attrs))
+
+    sharded = _sharded(local, in_tails, out_tails)
+
+    @jax.custom_batching.custom_vmap
+    def call(*flat):
+        return sharded(*flat)
+
+    @call.def_vmap
+    def _(axis_size, in_batched, *flat):
+        merged = []
+        for a, b in zip(flat, in_batched, strict=True):
+            a = a if b else jnp.broadcast_to(a, (axis_size,) + a.shape)
+            merged.append(a.reshape((-1,) + a.shape[2:]))
+        outs = call(*merged)
+        outs = tuple(o.reshape((axis_size, -1) + o.shape[1:]) for o in outs)
+        return outs, (True,) * len(outs)
+
+    return call
+
+
+def _sharded(local, in_tails, out_tails):
+    """``local`` on ``[rays, ...]`` operands, run on each device's own rays: with
+    ``shard_map`` under :func:`shard_rays`, else through ``custom_partitioning`` with a
+    Shardy rule (every operand and result split along the ray axis, no all-gather)."""
+
+    def shardings(mesh, arg_shapes, result_shape):
+        spec = getattr(arg_shapes[0].sharding, "spec", ())
+        axis = spec[0] if len(spec) else None
+        per_ray = lambda rank: NamedSharding(mesh, P(axis, *([None] * (rank - 1))))  # noqa: E731
+        return [per_ray(1 + len(t)) for t in in_tails], [per_ray(1 + len(t)) for t in out_tails]
+
+    def partition(mesh, arg_shapes, result_shape):
+        args, results = shardings(mesh, arg_shapes, result_shape)
+        return mesh, local, tuple(results), tuple(args)
+
+    letters = iter("abcdefghjklmnopqrstuvwxyz")
+    factors = lambda tails: ", ".join(  # noqa: E731
+        " ".join(["i"] + [next(letters) for _ in t]) for t in tails
+    )
+    part = custom_partitioning(local)
+    part.def_partition(
+        partition=partition,
+        infer_sharding_from_operands=lambda *a: tuple(shardings(*a)[1]),
+        sharding_rule=f"{factors(in_tails)} -> {factors(out_tails)}",
+    )
+
+    def run(*flat):
+        hint = _ray_mesh.get()
+        if hint is not None:
+            mesh, axis = hint
+            size = mesh.shape[axis]
+            if size > 1 and flat[0].shape[0] % size == 0:
+                ins, outs = (P(axis),) * len(in_tails), (P(axis),) * len(out_tails)
+                mapped = jax.shard_map(local, mesh=mesh, in_specs=ins, out_specs=outs,
+                                       check_vma=False)  # fmt: skip
+                return mapped(*flat)
+        return part(*flat)
+
+    return run
+
+
+def _medium_shapes(t, color):
+    batch, n = t.shape[:-1], t.shape[-1] - 1
+    return batch + color.shape[-1:], batch, batch, batch + (n,), batch + (n,), batch, batch
+
+
+def _medium_native_eval(t, sigma, color, rule):
+    rgb_s, b, _, w_s, *_ = _medium_shapes(t, color)
+    sums = _ffi("sums", rule, (rgb_s, b, b, b, b), t.dtype, t, sigma, color)
+    rgb, depth, opacity, t_final, t_far = sums
+    weights, trans = _ffi("fields", rule, (w_s, w_s), t.dtype, t, sigma)
+    return rgb, depth, opacity, weights, trans, t_final, t_far
+
+
+def _medium_tangents_eval(t, sigma, color, dt, dsigma, dcolor, *, rule, reference):
+    fn = functools.partial(reference, rule=rule)
+    return list(jax.jvp(fn, (t, sigma, color), (dt, dsigma, dcolor))[1])
+
+
+def _medium_tangents_abstract(t, sigma, color, *tangents, rule, reference):
+    return [jax.core.ShapedArray(s, t.dtype) for s in _medium_shapes(t, color)]
+
+
+def _medium_tangents_transpose(cts, t, sigma, color, dt, dsigma, dcolor, *, rule, reference):
+    g_rgb, g_depth, g_opacity, g_weights, g_trans, g_final, g_far = cts
+    has_gw, has_gt = (not isinstance(g, ad.Zero) for g in (g_weights, g_trans))
+    dummy = jnp.zeros(t.shape[:-1] + (1,), t.dtype)  # an absent per-sample cotangent
+    g_weights = g_weights if has_gw else dummy
+    g_trans = g_trans if has_gt else dummy
+    per_ray = [ad.instantiate_zeros(g) for g in (g_rgb, g_depth, g_opacity, g_final, g_far)]
+    # Only the differentiated inputs' cotangents are written (an unneeded one is a dummy).
+    need = [ad.is_undefined_primal(x) for x in (dt, dsigma, dcolor)]
+    flags = dict(has_gw=has_gw, has_gt=has_gt, need_dt=need[0], need_ds=need[1],
+                 need_dc=need[2])  # fmt: skip
+    grads = _native_backward(rule, tuple(flags.items()), reference, t, sigma, color, *per_ray,
+                             g_weights, g_trans)  # fmt: skip
+    return [None, None, None] + [g if k else None for g, k in zip(grads, need, strict=True)]
+
+
+@functools.partial(jax.custom_jvp, nondiff_argnums=(0, 1, 2))
+def _native_backward(rule, flags, reference, t, sigma, color, g_rgb, g_depth, g_opacity,
+                     g_final, g_far, g_weights, g_trans):  # fmt: skip
+    """The fused reverse pass: cotangents of the medium's outputs -> (d t, d sigma, d color),
+    an unneeded one a ``[..., 1]`` dummy (``flags``)."""
+    f = dict(flags)
+    shapes = [x.shape if f[k] else t.shape[:-1] + (1,)
+              for x, k in zip((t, sigma, color), ("need_dt", "need_ds", "need_dc"), strict=True)]  # fmt: skip
+    return _ffi("backward", rule, shapes, t.dtype, t, sigma, color, g_rgb, g_depth, g_opacity,
+                g_final, g_far, g_weights, g_trans, **f)  # fmt: skip
+
+
+@_native_backward.defjvp
+def _native_backward_jvp(rule, flags, reference, primals, tangents):
+    """Second order (e.g. a Hessian): the derivative of the pure-JAX kernel's reverse pass."""
+    f = dict(flags)
+
+    def ref(t, sigma, color, g_rgb, g_depth, g_opacity, g_final, g_far, g_w, g_t):
+        n = t.shape[-1] - 1
+        full = lambda g, used: g if used else jnp.zeros(t.shape[:-1] + (n,), t.dtype)  # noqa: E731
+        cts = (g_rgb, g_depth, g_opacity, full(g_w, f["has_gw"]), full(g_t, f["has_gt"]),
+               g_final, g_far)  # fmt: skip
+        _, vjp = jax.vjp(functools.partial(reference, rule=rule), t, sigma, color)
+        grads = vjp(cts)
+        keys = ("need_dt", "need_ds", "need_dc")
+        return tuple(g if f[k] else jnp.zeros(t.shape[:-1] + (1,), t.dtype)
+                     for g, k in zip(grads, keys, strict=True))  # fmt: skip
+
+    out = _native_backward(rule, flags, reference, *primals)
+    return out, jax.jvp(ref, primals, tangents)[1]
+
+
+@functools.partial(jax.custom_jvp, nondiff_argnums=(3, 4))
+def _medium_native(t, sigma, color, rule, reference):
+    """The medium in the fused kernel (see :func:`fused_medium`)."""
+    return _medium_native_eval(t, sigma, color, rule)
+
+
+@_medium_native.defjvp
+def _medium_native_jvp(rule, reference, primals, tangents):
+    out = _medium_native(*primals, rule, reference)
+    return out, tuple(_medium_tangents_p.bind(*primals, *tangents, rule=rule, reference=reference))
+
+
+def _medium_tangents_batch(args, dims, *, rule, reference):
+    size = next(a.shape[d] for a, d in zip(args, dims, strict=True) if d is not None)
+    args = [batching.bdim_at_front(a, d, size) for a, d in zip(args, dims, strict=True)]
+    return _medium_tangents_p.bind(*args, rule=rule, reference=reference), [0] * 7
+
+
+_medium_tangents_p = Primitive("nerfvol_composite_tangents")
+_medium_tangents_p.multiple_results = True
+_medium_tangents_p.def_impl(_medium_tangents_eval)
+_medium_tangents_p.def_abstract_eval(_medium_tangents_abstract)
+mlir.register_lowering(
+    _medium_tangents_p, mlir.lower_fun(_medium_tangents_eval, multiple_results=True)
+)
+ad.primitive_transposes[_medium_tangents_p] = _medium_tangents_transpose
+batching.primitive_batchers[_medium_tangents_p] = _medium_tangents_batch
 
 
 if __name__ == "__main__":  # python -m nerfvol.native: build now and report

@@ -15,6 +15,7 @@ The pieces are small and pure where they can be:
 from __future__ import annotations
 
 import dataclasses
+import functools
 import math
 import time
 import warnings
@@ -28,8 +29,8 @@ import numpy as np
 import optax
 from jax.sharding import Mesh, NamedSharding, PartitionSpec
 
+from nerfvol import compile_cache, metrics, native, occupancy
 from nerfvol import field as field_lib
-from nerfvol import metrics, occupancy
 from nerfvol.config import Config, ConfigError
 from nerfvol.field import FieldConfig
 from nerfvol.rays import camera_rays, intersect_box
@@ -361,9 +362,16 @@ def make_step(
         metrics = {"loss": loss, "mse": mse, "grad_norm": optax.tree.norm(grads)}
         return TrainState(params, opt_state, state.step + 1, state.key, grid), metrics
 
+    @functools.wraps(step)
+    def step_on_mesh(state: TrainState, data: RayData):
+        # The fused kernel on each device's rays by shard_map, not custom_partitioning: the
+        # program's persistent compilation cache key is then the same in every process.
+        with native.shard_rays(mesh, "data"):
+            return step(state, data)
+
     data_sharding = split if sharded_data else replicated
     jitted = jax.jit(
-        step,
+        step_on_mesh,
         in_shardings=(replicated, data_sharding),
         out_shardings=(replicated, replicated),
         donate_argnums=(0,),
@@ -460,8 +468,21 @@ class Tick(NamedTuple):
 
 @dataclasses.dataclass
 class FitResult:
+    """The final state and the training time; ``first_step_seconds`` is the first step's
+    wall time (it compiles the step, or loads it from the persistent cache) and
+    ``step_seconds`` the median of the next (up to 10) steps' (None: no such step), so
+    ``compile_seconds`` is their difference."""
+
     state: TrainState
     train_seconds: float
+    first_step_seconds: float | None = None
+    step_seconds: float | None = None
+
+    @property
+    def compile_seconds(self) -> float | None:
+        if self.first_step_seconds is None or self.step_seconds is None:
+            return None
+        return max(self.first_step_seconds - self.step_seconds, 0.0)
 
 
 def fit(
@@ -486,6 +507,7 @@ def fit(
 
     start = int(state.step)
     train_time = 0.0
+    times = []  # the first steps' wall times (compile_seconds)
     bar = tqdm(total=steps, initial=start, disable=not progress, dynamic_ncols=True, desc="train")
     while int(state.step) < steps and not (max_seconds > 0 and train_time >= max_seconds):
         t0 = time.perf_counter()
@@ -493,7 +515,10 @@ def fit(
         loss = float(m["loss"])  # one sync per step: cheap next to the step, and exact
         if "grad_norm" in m and not np.isfinite(float(m["grad_norm"])):
             loss = float("nan")  # the update just applied is not finite: stop before saving it
-        train_time += time.perf_counter() - t0
+        dt = time.perf_counter() - t0
+        train_time += dt
+        if len(times) < 11:
+            times.append(dt)
         step = int(state.step)
         if not np.isfinite(loss):
             bar.close()
@@ -516,7 +541,8 @@ def fit(
                     loss=f"{loss:.2e}", psnr=f"{rec['psnr']:.2f}", it_s=f"{rec['steps_per_s']:.1f}"
                 )
     bar.close()
-    return FitResult(state, train_time)
+    later = float(np.median(times[1:])) if len(times) > 1 else None
+    return FitResult(state, train_time, times[0] if times else None, later)
 
 
 class Logger:
@@ -563,6 +589,7 @@ class EvalSchedule:
     ):
         self.eval_fn, self.every_steps, self.every_seconds = eval_fn, every_steps, every_seconds
         self.sink, self.evals = sink, []
+        self.seconds = []  # wall time of each evaluation (the first one compiles)
         self._next_time = every_seconds
 
     def __call__(self, tick: Tick) -> None:
@@ -576,7 +603,9 @@ class EvalSchedule:
         if self.every_seconds > 0:
             while self._next_time <= tick.train_seconds:
                 self._next_time += self.every_seconds
+        t0 = time.perf_counter()
         ev = dict(self.eval_fn(tick.state), step=tick.step, train_seconds=tick.train_seconds)
+        self.seconds.append(time.perf_counter() - t0)
         self.evals.append(ev)
         if self.sink:
             self.sink({"eval": ev})
@@ -621,6 +650,7 @@ class Setup:
     mesh: Mesh
     test: object | None = None
     grid_rule: occupancy.UpdateRule | None = None
+    build_seconds: float = 0.0  # building the fused kernel (first use on this machine)
 
     def eval_grid(self, params) -> occupancy.Grid | None:
         """The occupancy grid of ``params`` now (4 jittered points per cell, max; None without
@@ -662,9 +692,16 @@ def setup(cfg: Config, scene, train_split, test_split=None, *, mesh: Mesh | None
     """Resolve ``cfg`` on ``scene`` and build the renderer, field, optimiser, initial state,
     step and training rays from ``train_split`` (``camera``, ``poses``, ``color``).
 
+    Before anything is traced it turns the persistent compilation cache on
+    (``cfg.train.compile_cache``, see ``nerfvol.compile_cache``) and builds the fused
+    compositing kernel if this machine has no build yet (``build_seconds``), so neither is
+    counted as training time.
+
     With several processes (``jax.process_count() > 1``) each keeps only its share of the
     training views and the rays become one global array (see ``shard_training_rays``).
     """
+    compile_cache.enable(cfg.train.compile_cache)
+    build_seconds = native.prepare()
     renderer, field_cfg = resolve(cfg, scene)
     field_fn = field_lib.NeuralField(renderer.box_min, renderer.box_max)
     n_proc, proc = jax.process_count(), jax.process_index()
@@ -698,5 +735,6 @@ def setup(cfg: Config, scene, train_split, test_split=None, *, mesh: Mesh | None
         grid_rule=rule,
     )
     return Setup(
-        cfg, renderer, field_cfg, field_fn, optimizer, state, step, data, mesh, test_split, rule
-    )
+        cfg, renderer, field_cfg, field_fn, optimizer, state, step, data, mesh, test_split, rule,
+        build_seconds,
+    )  # fmt: skip

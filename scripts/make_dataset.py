@@ -59,6 +59,9 @@ def main(argv=None) -> int:
     args = ap.parse_args(argv)
     if args.resolution is not None and not 1 <= args.resolution <= 8192:
         ap.error(f"--resolution must be in 1..8192, got {args.resolution}")
+    from nerfvol import compile_cache
+
+    compile_cache.enable()  # the renders' programs, for the next dataset
     try:
         path = write_dataset(
             args.scene,
