@@ -12,9 +12,10 @@ This module does only that, and must run **before jax is imported** (the device 
 fixed when XLA starts):
 
 - :func:`configure` sets ``--xla_force_host_platform_device_count`` in ``XLA_FLAGS`` to
-  :func:`choose` ``(cores)`` unless the user has set that flag already (their choice wins)
+  :func:`choose` ``(cores)`` unless the user has set that flag already (their choice is used)
   or turned it off with ``NERFVOL_HOST_DEVICES=1`` (any integer N forces N devices; ``auto``
-  or unset chooses);
+  or unset chooses). A bad value is an error even when ``XLA_FLAGS`` decides, and so is an
+  explicit count that contradicts ``XLA_FLAGS`` (one of the two would be ignored silently);
 - :func:`describe` reports what was decided (devices, cores, flags, who chose), for
   ``metrics.json``.
 
@@ -51,44 +52,70 @@ def choose(cores: int) -> int:
 
 
 def _flag_value(flags: str) -> int | None:
-    m = re.search(rf"{FLAG}=(\d+)", flags)
-    return int(m.group(1)) if m else None
+    """The device count ``XLA_FLAGS`` sets (its last ``FLAG=``), None if it sets none;
+    ``ValueError`` for a value XLA would abort on (not a positive integer)."""
+    found = re.findall(rf"{FLAG}=(\S*)", flags)
+    if not found:
+        return None
+    if not found[-1].isdigit() or int(found[-1]) < 1:
+        raise ValueError(
+            f"XLA_FLAGS sets {FLAG}={found[-1]}: the device count must be a positive integer"
+        )
+    return int(found[-1])
 
 
-def configure(requested: str | int | None = None) -> dict:
+def _parse(requested, what: str) -> int | None:
+    """An explicit device count, or None for ``auto``; ``ValueError`` naming ``what``."""
+    text = str(requested).strip().lower()
+    if text == "auto":
+        return None
+    try:
+        n = int(text)
+    except ValueError:
+        n = 0
+    if n < 1:
+        raise ValueError(f"{what} must be 'auto' or a positive integer, got {requested!r}")
+    return n
+
+
+def configure(requested: str | int | None = None, *, what: str | None = None) -> dict:
     """Choose the number of host devices and put it into ``XLA_FLAGS`` (before jax starts).
 
-    ``requested``: an int, ``"auto"``, or None (read ``NERFVOL_HOST_DEVICES``; default auto).
-    Returns :func:`describe`'s record. If jax is already running its device count is kept
-    (an explicit integer request that differs from it raises RuntimeError).
+    ``requested``: an int, ``"auto"``, or None (read ``NERFVOL_HOST_DEVICES``; default auto);
+    ``what`` names it in errors (default ``NERFVOL_HOST_DEVICES``; ``scripts/train.py`` passes
+    ``--host-devices``). A value that is neither ``auto`` nor a positive integer is a
+    ``ValueError`` whatever ``XLA_FLAGS`` says; a device count already in ``XLA_FLAGS`` is
+    used, and an explicit request for another count is a ``ValueError`` naming both (one of
+    them would be silently ignored). Returns :func:`describe`'s record. If jax is already
+    running its device count is kept (an explicit request that differs: ``RuntimeError``).
     """
-    requested = os.environ.get(ENV, "auto") if requested is None else requested
+    if requested is None:
+        requested, what = os.environ.get(ENV, "auto"), what or ENV
+    what = what or "the host device count"
+    asked = _parse(requested, what)
     flags = os.environ.get("XLA_FLAGS", "")
     cores = usable_cores()
     user = _flag_value(flags)
     if user is not None:
+        if asked is not None and asked != user:
+            raise ValueError(
+                f"{what}={asked} contradicts XLA_FLAGS, which sets {FLAG}={user}: give one of "
+                f"them (or the same count in both)"
+            )
         n, source = user, f"XLA_FLAGS ({FLAG}={user}) set by the user"
-    elif str(requested).strip().lower() == "auto":
+    elif asked is None:
         n, source = choose(cores), f"auto: {DEVICES_PER_CORE} per usable core"
     else:
-        try:
-            n = int(requested)
-        except ValueError:
-            raise ValueError(
-                f"{ENV} must be 'auto' or a positive integer, got {requested!r}"
-            ) from None
-        if n < 1:
-            raise ValueError(f"{ENV} must be 'auto' or a positive integer, got {n}")
-        source = f"{ENV}={n}"
+        n, source = asked, f"{what}={asked}"
     if "jax" in sys.modules:
         # Too late to change XLA's device count: keep the running one. Only an explicit
         # request that it cannot honour is an error.
         import jax
 
         have = len(jax.devices())
-        if user is None and str(requested).strip().lower() != "auto" and n != have:
+        if asked is not None and n != have:
             raise RuntimeError(
-                f"{ENV}={n} cannot take effect: jax is already running with {have} device(s) "
+                f"{what}={n} cannot take effect: jax is already running with {have} device(s) "
                 "(nerfvol.devices.configure must run before jax is imported)"
             )
         n, source = have, f"jax already running: its {have} device(s) kept"

@@ -26,6 +26,7 @@ parameters) for ``scripts/render.py``, ``eval.py`` and ``export_mesh.py``.
 
 from __future__ import annotations
 
+import contextlib
 import json
 import shutil
 import time
@@ -39,7 +40,7 @@ import numpy as np
 from nerfvol import checkpoint as ckpt
 from nerfvol import config as config_lib
 from nerfvol import data as data_lib
-from nerfvol import devices, native
+from nerfvol import devices, native, runlock
 from nerfvol import field as field_lib
 from nerfvol import train as T
 from nerfvol.rays import look_at
@@ -53,6 +54,7 @@ INPUT_ERRORS = (
     SceneError,
     data_lib.DatasetError,
     ckpt.CheckpointError,
+    runlock.RunFolderBusy,  # a second writer on one run folder
     OSError,  # a missing file, a folder that cannot be created, a full disk
 )
 
@@ -549,6 +551,27 @@ def run(
         else Path(cfg.train.out_dir) / (cfg.train.name or scene.name)
     )
     writer = jax.process_index() == 0  # one process writes the run folder
+    # ... and one writer at a time (nerfvol.runlock): a second is refused before any change.
+    with runlock.hold(run_dir) if writer else contextlib.nullcontext():
+        return _run_in(
+            cfg,
+            scene,
+            train_split,
+            test_split,
+            run_dir,
+            resume,
+            progress,
+            write_images,
+            log,
+            writer,
+            wall0,
+        )
+
+
+def _run_in(
+    cfg, scene, train_split, test_split, run_dir, resume, progress, write_images, log, writer, wall0
+) -> dict:
+    """``run``'s work in ``run_dir`` (owned by this process if ``writer``)."""
     if writer or resume:
         prepare_run_dir(cfg, run_dir, resume) if writer else check_resumable(run_dir, cfg)
     su = T.setup(cfg, scene, train_split, test_split)

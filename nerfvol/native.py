@@ -43,7 +43,7 @@ import threading
 import warnings
 from pathlib import Path
 
-__all__ = ["ENV", "SOURCE", "TARGETS", "disabled", "enabled", "library_path", "status"]
+__all__ = ["ENV", "SOURCE", "TARGETS", "disabled", "enabled", "library_path", "mode", "status"]
 
 ENV = "NERFVOL_NATIVE"
 SOURCE = Path(__file__).resolve().parent / "_native" / "composite.cc"
@@ -82,13 +82,19 @@ def disabled():
         _off.reset(token)
 
 
-def _mode() -> str:
+def mode() -> str:
+    """``NERFVOL_NATIVE`` read: ``"auto"``, ``"off"`` or ``"require"``; any other value is a
+    one-line ``ValueError`` naming the allowed values. Entry points call this before any
+    tracing (raised inside a traced function, the error reaches the user as a traceback)."""
     raw = os.environ.get(ENV, "auto").strip().lower()
     modes = {"auto": "auto", "": "auto", "0": "off", "off": "off", "1": "require",
              "require": "require"}  # fmt: skip
     if raw not in modes:
         raise ValueError(f"{ENV}={raw!r}: allowed values are auto, 0 (off), 1 (require)")
     return modes[raw]
+
+
+_mode = mode
 
 
 def _compiler() -> list[str]:

@@ -22,9 +22,9 @@ sys.path.insert(0, str(Path(__file__).resolve().parents[1]))  # run from a clone
 
 
 def build_parser() -> argparse.ArgumentParser:
-    p = argparse.ArgumentParser(
-        description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter
-    )
+    from nerfvol.cli import ArgumentParser
+
+    p = ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     p.add_argument("run_dir", help="run folder (config.toml, checkpoints/)")
     p.add_argument("--step", type=int, help="checkpoint step (default: the newest)")
     p.add_argument(
@@ -83,20 +83,25 @@ def evaluate_run(loaded, views: int | None = None, images_dir: Path | None = Non
 
 def main(argv=None) -> int:
     args = build_parser().parse_args(argv)
-    from nerfvol import devices  # before jax starts
+    from nerfvol import cli
 
-    devices.configure()
+    try:
+        cli.prepare()  # before jax starts
+        cli.start_jax()
+    except cli.StartError as e:
+        return cli.fail(e)
     from nerfvol.experiment import INPUT_ERRORS, load_run
 
     run_dir = Path(args.run_dir)
     images_dir = None if args.no_images else Path(args.images_dir or run_dir / "eval")
     try:
+        if images_dir is not None and images_dir.exists() and not images_dir.is_dir():
+            raise ValueError(f"--images-dir {images_dir}: exists and is not a folder")
         loaded = load_run(run_dir, args.step)
         result = evaluate_run(loaded, args.views, images_dir)
+        (run_dir / "eval.json").write_text(json.dumps(result, indent=2))
     except (ValueError, *INPUT_ERRORS) as e:
-        print(f"error: {e}", file=sys.stderr)
-        return 2
-    (run_dir / "eval.json").write_text(json.dumps(result, indent=2))
+        return cli.fail(e)
     print(
         f"step {result['step']}: test PSNR {result['test_psnr']:.2f} dB, SSIM "
         f"{result['test_ssim']:.4f}, depth RMSE {result['depth_rmse']}, opacity RMSE "

@@ -18,6 +18,7 @@ from __future__ import annotations
 
 import argparse
 import json
+import math
 import sys
 from pathlib import Path
 
@@ -25,9 +26,9 @@ sys.path.insert(0, str(Path(__file__).resolve().parents[1]))  # run from a clone
 
 
 def build_parser() -> argparse.ArgumentParser:
-    p = argparse.ArgumentParser(
-        description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter
-    )
+    from nerfvol.cli import ArgumentParser
+
+    p = ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     p.add_argument("run_dir", nargs="?", help="run folder (config.toml, checkpoints/)")
     p.add_argument("--exact", metavar="SCENE.toml", help="mesh the scene's exact field instead")
     p.add_argument("--step", type=int, help="checkpoint step (default: the newest)")
@@ -59,6 +60,10 @@ def export(args) -> dict:
         raise ValueError(f"--resolution must be in 2..1024, got {args.resolution}")
     if Path(args.out).suffix.lower() not in (".ply", ".obj"):
         raise ValueError(f"--out must end in .ply or .obj, got {args.out!r}")
+    if args.level is not None and not (math.isfinite(args.level) and args.level > 0):
+        raise ValueError(f"--level must be a finite density > 0, got {args.level}")
+    if not 0.0 < args.surface_opacity < 1.0:
+        raise ValueError(f"--surface-opacity must be in (0, 1), got {args.surface_opacity}")
     if args.exact:
         from nerfvol.scenes import exact_field, load_scene
 
@@ -102,16 +107,19 @@ def export(args) -> dict:
 
 def main(argv=None) -> int:
     args = build_parser().parse_args(argv)
-    from nerfvol import devices  # before jax starts
+    from nerfvol import cli
 
-    devices.configure()
+    try:
+        cli.prepare()  # before jax starts
+        cli.start_jax()
+    except cli.StartError as e:
+        return cli.fail(e)
     from nerfvol.experiment import INPUT_ERRORS
 
     try:
         info = export(args)
     except (ValueError, *INPUT_ERRORS) as e:
-        print(f"error: {e}", file=sys.stderr)
-        return 2
+        return cli.fail(e)
     print(
         f"{info['num_vertices']} vertices, {info['num_faces']} faces at density level "
         f"{info['level']:.4g} (grid {info['resolution']}^3, spacing {info['spacing']:.4g}) "

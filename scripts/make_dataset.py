@@ -14,7 +14,6 @@ or an output folder that cannot be used.
 
 from __future__ import annotations
 
-import argparse
 import os
 import shutil
 import sys
@@ -22,12 +21,12 @@ from pathlib import Path
 
 sys.path.insert(0, str(Path(__file__).resolve().parents[1]))  # run from a clone without install
 
-from nerfvol.data import DatasetError, render_dataset  # noqa: E402
-from nerfvol.scenes.loader import SceneError, load_scene  # noqa: E402
-
 
 def write_dataset(scene_file, out, *, resolution=None, force=False, progress=True) -> Path:
     """Render ``scene_file`` into the folder ``out`` (see the module docstring)."""
+    from nerfvol.data import DatasetError, render_dataset
+    from nerfvol.scenes.loader import load_scene
+
     scene = load_scene(scene_file)
     out = Path(out)
     if out.exists() and not out.is_dir():
@@ -50,7 +49,9 @@ def write_dataset(scene_file, out, *, resolution=None, force=False, progress=Tru
 
 
 def main(argv=None) -> int:
-    ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    from nerfvol import cli
+
+    ap = cli.ArgumentParser(description=__doc__.splitlines()[0])
     ap.add_argument("scene", help="scene TOML file")
     ap.add_argument("--out", required=True, help="folder to write the dataset into")
     ap.add_argument("--resolution", type=int, default=None, help="override width = height")
@@ -60,6 +61,13 @@ def main(argv=None) -> int:
     if args.resolution is not None and not 1 <= args.resolution <= 8192:
         ap.error(f"--resolution must be in 1..8192, got {args.resolution}")
     try:
+        cli.start_jax()  # a bad JAX_* setting: one line
+    except cli.StartError as e:
+        return cli.fail(e)
+    from nerfvol.data import DatasetError
+    from nerfvol.scenes.loader import SceneError
+
+    try:
         path = write_dataset(
             args.scene,
             args.out,
@@ -68,8 +76,7 @@ def main(argv=None) -> int:
             progress=not args.quiet,
         )
     except (SceneError, DatasetError) as e:
-        print(f"error: {e}", file=sys.stderr)
-        return 2
+        return cli.fail(e)
     print(path)
     return 0
 

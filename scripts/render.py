@@ -34,9 +34,9 @@ def parse_resolution(text: str) -> tuple[int, int]:
 
 
 def build_parser() -> argparse.ArgumentParser:
-    p = argparse.ArgumentParser(
-        description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter
-    )
+    from nerfvol.cli import ArgumentParser
+
+    p = ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     p.add_argument("run_dir", help="run folder (config.toml, checkpoints/)")
     p.add_argument("--step", type=int, help="checkpoint step (default: the newest)")
     p.add_argument("--path", default="orbit", choices=("orbit", "spiral", "test"))
@@ -64,6 +64,24 @@ def build_parser() -> argparse.ArgumentParser:
     return p
 
 
+def check_arguments(args) -> None:
+    """``ValueError`` (one line) for a number no rendering can use; before any work."""
+    import math
+
+    if args.frames < 1:
+        raise ValueError(f"--frames must be >= 1, got {args.frames}")
+    if args.chunk < 1:
+        raise ValueError(f"--chunk must be >= 1 rays, got {args.chunk}")
+    if not (math.isfinite(args.fps) and args.fps > 0):
+        raise ValueError(f"--fps must be a finite number > 0, got {args.fps}")
+    if args.tol is not None and not (math.isfinite(args.tol) and args.tol > 0):
+        raise ValueError(f"--tol must be a finite number > 0, got {args.tol}")
+    for name in ("fov", "elevation", "radius"):
+        value = getattr(args, name)
+        if value is not None and not math.isfinite(value):
+            raise ValueError(f"--{name} must be a finite number, got {value}")
+
+
 def render_path(loaded, args, progress: bool = True):
     """Frames (uint8 ``[n, H, W', 3]``) of ``loaded`` along ``args.path``."""
     import numpy as np
@@ -83,6 +101,12 @@ def render_path(loaded, args, progress: bool = True):
     poses = camera_path(
         args.path, scene.rig, args.frames, args.elevation, args.radius, su.test.poses
     )
+    need = 2 * su.renderer.num_samples + 1
+    if args.tol is not None and args.max_samples < need:
+        raise ValueError(
+            f"--max-samples must be >= {need} (2 x the run's {su.renderer.num_samples} samples "
+            f"per ray + 1: the first partition's evaluations), got {args.max_samples}"
+        )
     layers = ("color",) + ("depth",) * args.depth + ("opacity",) * args.opacity
     outs, stats = [], []
     for pose in tqdm(poses, desc="render", unit="frame", disable=not progress, dynamic_ncols=True):
@@ -121,23 +145,25 @@ def render_path(loaded, args, progress: bool = True):
 
 def main(argv=None) -> int:
     args = build_parser().parse_args(argv)
-    from nerfvol import devices  # before jax starts
+    from nerfvol import cli
 
-    devices.configure()
+    try:
+        cli.prepare()  # before jax starts
+        cli.start_jax()
+    except cli.StartError as e:
+        return cli.fail(e)
     from nerfvol.experiment import INPUT_ERRORS, load_run
     from nerfvol.video import VideoError, check_writable, write_frames
 
     out = args.out or str(Path(args.run_dir) / f"{args.path}_render.gif")
     try:
-        if args.frames < 1:
-            raise ValueError(f"--frames must be >= 1, got {args.frames}")
+        check_arguments(args)
         check_writable(out)  # before any rendering: a missing plugin is found in a second
         loaded = load_run(args.run_dir, args.step)
         frames = render_path(loaded, args, progress=not args.no_progress)
         path = write_frames(out, frames, args.fps)
     except (ValueError, VideoError, *INPUT_ERRORS) as e:
-        print(f"error: {e}", file=sys.stderr)
-        return 2
+        return cli.fail(e)
     print(
         f"{len(frames)} frames {frames.shape[2]}x{frames.shape[1]} of step {loaded.step} "
         f"({args.path}) -> {path}"

@@ -5,8 +5,14 @@
     python scripts/train.py --config configs/quick.toml --set sampling.num_fine=32
     python scripts/train.py --resume runs/default            # continue from the last checkpoint
 
-Bad input (a config key, a value out of range, a missing scene file) is one line on stderr and
-exit status 2; a non-finite loss stops with status 3 and keeps the last checkpoint.
+Bad input (a config key, a value out of range, a missing scene file, a bad NERFVOL_NATIVE or
+--host-devices, a run folder another process is writing) is one line on stderr and exit
+status 2; a non-finite loss stops with status 3 and keeps the last checkpoint. A run folder
+has one writer at a time (its ``.lock``; a killed run leaves no lock behind). ``--resume``
+whose newest checkpoint is damaged warns, names it, moves it to ``checkpoints/damaged/`` and
+resumes from the newest intact one (nothing is deleted; the result is the same, bit for bit).
+With ``--data`` (or ``--set data.path=DIR``) the config file's ``scene.resolution`` (a scene
+file's render size, e.g. configs/quick.toml's 32) is not used: ``data.downscale`` sizes a folder.
 """
 
 from __future__ import annotations
@@ -20,8 +26,10 @@ from pathlib import Path
 sys.path.insert(0, str(Path(__file__).resolve().parents[1]))  # run from a clone without install
 
 
-def main(argv=None) -> int:
-    parser = argparse.ArgumentParser(
+def build_parser():
+    from nerfvol.cli import ArgumentParser
+
+    parser = ArgumentParser(
         description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter
     )
     parser.add_argument("--config", default="configs/default.toml", help="TOML config file")
@@ -52,7 +60,8 @@ def main(argv=None) -> int:
         default=None,
         metavar="N|auto",
         help="XLA host devices to split the CPU into (default: $NERFVOL_HOST_DEVICES or auto, "
-        "2 per usable core; 1 turns it off; an explicit XLA_FLAGS device count wins)",
+        "2 per usable core; 1 turns it off); a device count in XLA_FLAGS is used, and a "
+        "different explicit N is an error",
     )
     dist = parser.add_argument_group(
         "multi-host (all three, or the JAX_COORDINATOR_ADDRESS, JAX_NUM_PROCESSES, JAX_PROCESS_ID environment variables)"
@@ -62,16 +71,46 @@ def main(argv=None) -> int:
     )
     dist.add_argument("--num-processes", type=int, default=os.environ.get("JAX_NUM_PROCESSES"))
     dist.add_argument("--process-id", type=int, default=os.environ.get("JAX_PROCESS_ID"))
-    args = parser.parse_args(argv)
+    return parser
 
-    from nerfvol import devices  # before jax starts: it fixes the device count
 
-    try:
-        devices.configure(args.host_devices)
-    except (ValueError, RuntimeError) as e:
-        print(f"error: {e}", file=sys.stderr)
-        return 2
+def load_config(args):
+    """The config of this run: the run folder's on ``--resume``, else ``--config`` with the
+    overrides, ``--data`` and a default name."""
+    from nerfvol import config as config_lib
 
+    if args.resume:
+        cfg = config_lib.load(Path(args.resume) / "config.toml", args.set)
+        if args.data:  # must name the folder the run was trained on (checked on resume)
+            cfg = dataclasses.replace(cfg, data=dataclasses.replace(cfg.data, path=str(args.data)))
+        return cfg
+    cfg = config_lib.load(args.config, args.set)
+    if args.data:
+        cfg = dataclasses.replace(cfg, data=dataclasses.replace(cfg.data, path=str(args.data)))
+    keys = {s.split("=", 1)[0].strip() for s in args.set}
+    if (
+        (args.data or "data.path" in keys)
+        and cfg.scene.resolution
+        and "scene.resolution" not in keys
+    ):
+        # The config file's render size of a scene file; a folder is sized by data.downscale.
+        print(
+            f"note: {args.config}'s scene.resolution = {cfg.scene.resolution} is for scene files; not used with a data folder"
+        )
+        cfg = dataclasses.replace(cfg, scene=dataclasses.replace(cfg.scene, resolution=0))
+    if not cfg.train.name:  # named after the data folder or config file: runs/quick
+        name = Path(cfg.data.path).resolve().name if cfg.data.path else None
+        cfg = dataclasses.replace(
+            cfg, train=dataclasses.replace(cfg.train, name=name or Path(args.config).stem)
+        )
+    return cfg
+
+
+def start(parser, args) -> None:
+    """Devices, the kernel switch, multi-host and jax, in that order (``StartError``)."""
+    from nerfvol import cli
+
+    cli.prepare(args.host_devices, what="--host-devices")  # before jax starts
     if args.coordinator or args.num_processes or args.process_id is not None:
         if not (args.coordinator and args.num_processes and args.process_id is not None):
             parser.error(
@@ -79,35 +118,35 @@ def main(argv=None) -> int:
             )
         import jax
 
-        jax.distributed.initialize(args.coordinator, int(args.num_processes), int(args.process_id))
+        try:
+            jax.distributed.initialize(
+                args.coordinator, int(args.num_processes), int(args.process_id)
+            )
+        except (ValueError, RuntimeError) as e:
+            raise cli.StartError(f"jax.distributed.initialize: {str(e).splitlines()[0]}") from None
+    cli.start_jax()
 
-    from nerfvol import config as config_lib
+
+def main(argv=None) -> int:
+    parser = build_parser()
+    args = parser.parse_args(argv)
+    from nerfvol import cli
+
+    try:
+        start(parser, args)
+    except cli.StartError as e:
+        return cli.fail(e)
     from nerfvol.experiment import INPUT_ERRORS, run
     from nerfvol.train import TrainingError
 
     try:
+        cfg = load_config(args)
         if args.resume:
-            cfg = config_lib.load(Path(args.resume) / "config.toml", args.set)
-            if args.data:  # must name the folder the run was trained on (checked on resume)
-                cfg = dataclasses.replace(
-                    cfg, data=dataclasses.replace(cfg.data, path=str(args.data))
-                )
             run(cfg, run_dir=args.resume, resume=True, progress=not args.no_progress)
         else:
-            cfg = config_lib.load(args.config, args.set)
-            if args.data:
-                cfg = dataclasses.replace(
-                    cfg, data=dataclasses.replace(cfg.data, path=str(args.data))
-                )
-            if not cfg.train.name:  # named after the data folder or config file: runs/quick
-                name = Path(cfg.data.path).resolve().name if cfg.data.path else None
-                cfg = dataclasses.replace(
-                    cfg, train=dataclasses.replace(cfg.train, name=name or Path(args.config).stem)
-                )
             run(cfg, run_dir=args.out, progress=not args.no_progress)
     except INPUT_ERRORS as e:
-        print(f"error: {e}", file=sys.stderr)
-        return 2
+        return cli.fail(e)
     except TrainingError as e:
         print(f"training stopped: {e}", file=sys.stderr)
         return 3

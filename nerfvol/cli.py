@@ -1,0 +1,121 @@
+"""What the command-line scripts share: every failure one line on stderr and exit status 2.
+
+- :class:`ArgumentParser`: argparse with a one-line error (``error: ... (see PROG --help)``)
+  instead of the usage block plus the error;
+- :func:`prepare` (before jax is imported): warnings printed as one line each, the host
+  device split (``nerfvol.devices.configure``) and ``NERFVOL_NATIVE`` checked;
+- :func:`start_jax` (after ``jax.distributed.initialize``, if any): jax imported and its
+  backend started, and with ``NERFVOL_NATIVE=1`` the fused kernel built or loaded, so that
+  a bad ``JAX_*`` setting or a kernel that cannot load is a clear error here instead of a
+  traceback from inside the first traced function; a damaged build in the kernel cache (a
+  truncated copy, on which ``dlopen`` dies with SIGBUS) is removed, with a warning, and
+  rebuilt.
+
+Both raise ``StartError`` with the line to print; :func:`fail` prints it and returns 2.
+Nothing here imports jax at module level (``prepare`` must run before jax starts).
+"""
+
+from __future__ import annotations
+
+import argparse
+import struct
+import sys
+import warnings
+from pathlib import Path
+
+from nerfvol import devices, native
+
+
+class StartError(ValueError):
+    """The environment or the command line cannot start a run; the message says why."""
+
+
+class ArgumentParser(argparse.ArgumentParser):
+    """``argparse.ArgumentParser`` whose errors are one line and exit status 2."""
+
+    def error(self, message):
+        self.exit(2, f"error: {message} (see {self.prog} --help)\n")
+
+
+def _one_line(message, category, filename, lineno, line=None) -> str:
+    return f"warning: {message}\n"
+
+
+def prepare(host_devices=None, what: str | None = None) -> dict:
+    """Before jax starts: one-line warnings, the host devices (``devices.configure``;
+    ``host_devices`` None reads ``NERFVOL_HOST_DEVICES``), ``NERFVOL_NATIVE`` checked."""
+    warnings.formatwarning = _one_line
+    try:
+        decided = devices.configure(host_devices, what=what)
+        native.mode()
+    except (ValueError, RuntimeError) as e:
+        raise StartError(str(e)) from None
+    return decided
+
+
+def start_jax() -> None:
+    """Import jax and start its backend; with ``NERFVOL_NATIVE=1`` load the fused kernel."""
+    try:
+        import jax
+
+        jax.devices()
+    except (ValueError, RuntimeError) as e:  # JAX_PLATFORMS, JAX_ENABLE_X64, ... values
+        raise StartError(f"jax cannot start: {str(e).splitlines()[0]}") from None
+    try:
+        mode = native.mode()
+    except ValueError as e:
+        raise StartError(str(e)) from None
+    if mode != "off":
+        drop_damaged_kernel()
+    if mode == "require":
+        try:
+            native.enabled()
+        except RuntimeError as e:
+            lines = str(e).splitlines()
+            more = f" (then {len(lines) - 1} lines of compiler output)" if len(lines) > 1 else ""
+            detail = "\n".join(lines[1:])
+            raise StartError(
+                f"{lines[0]}{more}; NERFVOL_NATIVE=auto falls back to the pure-JAX kernel"
+                + (f"\n{detail}" if detail else "")
+            ) from None
+
+
+def elf_damage(path: Path) -> str | None:
+    """Why the shared library ``path`` cannot be a complete ELF file (None: it can be): not
+    ELF, or shorter than its own section or segment tables say (a truncated copy, which
+    ``dlopen`` maps and then dies on with SIGBUS instead of raising)."""
+    data = path.read_bytes()
+    if data[:4] != b"\x7fELF" or data[4] != 2 or len(data) < 64:
+        return "not a 64-bit ELF file"
+    end = "<" if data[5] == 1 else ">"
+    phoff, shoff = struct.unpack_from(end + "QQ", data, 0x20)
+    phsize, phnum, shsize, shnum = struct.unpack_from(end + "HHHH", data, 0x36)
+    need = shoff + shsize * shnum
+    for i in range(phnum):
+        off = phoff + i * phsize
+        if off + 40 > len(data):
+            return f"truncated: {len(data)} bytes, the program headers need more"
+        p_offset, _, _, p_filesz = struct.unpack_from(end + "QQQQ", data, off + 8)
+        need = max(need, p_offset + p_filesz)
+    return f"truncated: {len(data)} bytes of {need}" if need > len(data) else None
+
+
+def drop_damaged_kernel() -> None:
+    """Remove a damaged build of the fused kernel from the cache (with a warning) so that
+    ``native.enabled`` rebuilds it instead of crashing the process or never using it."""
+    try:
+        path = native.library_path()
+        why = elf_damage(path) if path.is_file() else None
+        if why:
+            path.unlink(missing_ok=True)
+            warnings.warn(
+                f"the cached fused kernel {path} is damaged ({why}); rebuilding it", stacklevel=2
+            )
+    except OSError as e:
+        raise StartError(f"cannot check the fused kernel's cache: {e}") from None
+
+
+def fail(error: BaseException) -> int:
+    """Print ``error`` as ``error: ...`` on stderr; the exit status of bad input, 2."""
+    print(f"error: {error}", file=sys.stderr)
+    return 2
