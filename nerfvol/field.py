@@ -226,3 +226,13 @@ class NeuralField:
         center, half = 0.5 * (lo + hi), 0.5 * (hi - lo)
         xn = (x - jnp.broadcast_to(center, x.shape)) / jnp.broadcast_to(half, x.shape)
         return apply(params, xn, d if "view" in params else None)
+
+    def finest_scale(self, params: dict) -> float:
+        """The length (world units) of the field's finest feature, read from ``params``'
+        static structure: the finest grid level's cell (hashgrid: box extent / max resolution)
+        or half the period of the highest positional-encoding frequency (box extent /
+        2^num_freqs; the box extent without encoding), on the box's shortest axis."""
+        extent = min(hi - lo for lo, hi in zip(self.box_min, self.box_max, strict=True))
+        if "grid" in params:
+            return float(extent / max(params["grid"].spec.resolutions))
+        return float(extent / 2 ** _freqs_from_fan_in(params["trunk"][0]["w"].shape[0]))

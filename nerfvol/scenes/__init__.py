@@ -9,6 +9,7 @@ from nerfvol.scenes.scene import (
     Rig,
     Scene,
     exact_field,
+    packed_breakpoints,
     packed_field,
 )
 from nerfvol.scenes.solver import GroundTruth, solve
@@ -29,6 +30,7 @@ __all__ = [
     "euler_xyz",
     "exact_field",
     "load_scene",
+    "packed_breakpoints",
     "packed_field",
     "parse_scene",
     "scene_files",

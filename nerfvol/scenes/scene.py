@@ -155,6 +155,46 @@ def packed_field(params: P.PackedScene, x: Array, d: Array | None = None):
     return P.density_and_emission(params, jnp.asarray(x))
 
 
+BLOB_BREAKS = (-4.0, -2.0, 0.0, 2.0, 4.0)  # a blob's breakpoints: tc + u s (s: along-ray std)
+
+
+def packed_breakpoints(params: P.PackedScene, origins: Array, directions: Array):
+    """Where along each ray the exact field ``packed_field(params, ...)`` has a feature.
+
+    For rays ``origins, directions [..., 3]`` (unit directions) returns ``(t, jump)``, both
+    ``[..., B]``: ``t`` the distances of every hard primitive's entry and exit (the solver's
+    exact ray intervals, ``primitives.hard_intervals_soa``: density and colour jump there and
+    are constant between consecutive ones) and of each Gaussian blob's closest approach ``tc``
+    and ``tc + u s`` for ``u`` in ``BLOB_BREAKS`` (``s`` its along-ray standard deviation: the
+    blob is smooth on that scale); ``jump`` is True for the former. Missed primitives,
+    primitives of density 0 (padding) and non-finite values give ``t = inf``. Unsorted;
+    ``B = 2 * n_hard_intervals + len(BLOB_BREAKS) * n_gauss``. Dtype follows ``origins``.
+
+    >>> t, jump = packed_breakpoints(scene.packed, o, d)       # doctest: +SKIP
+    """
+    o = jnp.asarray(origins)
+    d = jnp.asarray(directions, o.dtype)
+    p = P.cast(params, o.dtype)
+    shape = o.shape[:-1]
+    of, df = o.reshape(-1, 3), d.reshape(-1, 3)
+    ts, jumps = [], []
+    for enter, exit_, hit, sigma, _ in P.hard_intervals_soa(p, list(of.T), list(df.T)):
+        ok = hit & (sigma > 0)
+        ts += [jnp.where(ok, enter, jnp.inf), jnp.where(ok, exit_, jnp.inf)]
+        jumps += [True, True]
+    if p.n_gauss:
+        g = P.gauss_on_ray(p, of, df)  # [R, G]
+        s, live = 1.0 / (np.sqrt(2.0) * g.k), g.peak > 0
+        for u in BLOB_BREAKS:
+            ts += list(jnp.where(live, g.tc + u * s, jnp.inf).T)
+            jumps += [False] * p.n_gauss
+    if not ts:
+        return jnp.zeros(shape + (0,), o.dtype), jnp.zeros(shape + (0,), bool)
+    t = jnp.stack(ts, axis=-1)
+    t = jnp.where(jnp.isfinite(t), t, jnp.inf).reshape(shape + (len(ts),))
+    return t, jnp.broadcast_to(jnp.asarray(jumps), t.shape)
+
+
 @dataclass(frozen=True)
 class ExactField:
     """The exact field of ``scene`` as a renderer field (``params`` is unused: pass None).
@@ -167,6 +207,10 @@ class ExactField:
 
     def __call__(self, params, x: Array, d: Array | None = None):
         return packed_field(self.scene.packed, x, d)
+
+    def breakpoints(self, params, origins: Array, directions: Array):
+        """``packed_breakpoints`` of this scene (``params`` unused, as for the field)."""
+        return packed_breakpoints(self.scene.packed, origins, directions)
 
 
 def exact_field(scene: Scene) -> ExactField:
