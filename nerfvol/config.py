@@ -176,6 +176,15 @@ class EvalConfig:
     chunk: int = spec(4096, range=(1, 2**22), doc="rays per rendering chunk")
     num_views: int = spec(0, range=(0, 10**6), doc="test views to evaluate; 0 = all")
     periodic_views: int = spec(2, range=(1, 10**6), doc="test views used by periodic evaluation")
+    periodic_pixels: int = spec(
+        0,
+        range=(0, 2**26),
+        doc="periodic evaluation on this many fixed random pixels of all test views instead "
+        "of periodic_views whole views (pooled PSNR, no SSIM); 0 = whole views",
+    )
+    keep_views: int = spec(
+        8, range=(0, 10**6), doc="test views whose renders are written as images at the end"
+    )
     gif_frames: int = spec(24, range=(0, 720), doc="frames of the orbit GIF; 0 = none")
 
 

@@ -326,12 +326,13 @@ def fit_run(su: T.Setup, run_dir: Path, *, resume: bool, progress: bool, writer:
             fh.write(json.dumps(rec) + "\n")
 
     sink = sink if writer else None
-    k = cfg.eval.periodic_views
+    k, px = cfg.eval.periodic_views, cfg.eval.periodic_pixels
     keys = ("test_psnr", "test_ssim", "depth_rmse", "opacity_rmse")
 
     def eval_fn(state):
-        ev = su.evaluate(state.params, views=k, grid=state.grid)
-        return {key: ev[key] for key in keys}
+        t0 = time.perf_counter()
+        ev = su.evaluate(state.params, views=k, grid=state.grid, pixels=px)
+        return {**{key: ev[key] for key in keys}, "eval_seconds": time.perf_counter() - t0}
 
     logger = T.Logger(cfg.train.log_every, sink)
     evals = T.EvalSchedule(eval_fn, cfg.train.eval_every, cfg.train.eval_every_seconds, sink)
@@ -359,9 +360,10 @@ def report(
     """Final evaluation on the test views, images, and the ``metrics.json`` summary."""
     cfg = su.cfg
     grid = result.state.grid
-    final = su.evaluate(
-        result.state.params, views=cfg.eval.num_views, keep_images=write_images, grid=grid
-    )
+    t0 = time.perf_counter()
+    keep = cfg.eval.keep_views if write_images else 0
+    final = su.evaluate(result.state.params, views=cfg.eval.num_views, keep_images=keep, grid=grid)
+    final_seconds = time.perf_counter() - t0
     images = final.pop("images", [])
     curve = [*evals, {"test_psnr": final["test_psnr"], "train_seconds": result.train_seconds}]
     summary = {
@@ -377,8 +379,15 @@ def report(
             "train_seconds": "wall time of the training steps only (evaluation, logging and "
             "checkpoints excluded)",
             "time_to_psnr": "train_seconds at the first periodic evaluation (on "
-            f"{cfg.eval.periodic_views} test views, every {cfg.train.eval_every} steps and "
+            f"{periodic_what(cfg)}, every {cfg.train.eval_every} steps and "
             f"every {cfg.train.eval_every_seconds} s of training) at or above each PSNR",
+        },
+        "evaluation": {
+            "final_seconds": final_seconds,
+            "final_views": len(final["per_view_psnr"]),
+            "periodic": periodic_what(cfg),
+            "periodic_count": len(evals),
+            "periodic_seconds": sum(e.get("eval_seconds", 0.0) for e in evals),
         },
         "depth": "expected termination distance of the medium, int t sigma T dt, with the "
         "exact in-interval termination point (composite's closed form)",
@@ -404,6 +413,16 @@ def report(
             su, scene, images, run_dir, result.state.params, final["per_view_psnr"], grid=grid
         )
     return summary
+
+
+def periodic_what(cfg: config_lib.Config) -> str:
+    """What periodic evaluation measures, in words (for ``metrics.json``)."""
+    if cfg.eval.periodic_pixels:
+        return (
+            f"{cfg.eval.periodic_pixels} fixed random pixels of all test views (PSNR of their "
+            "pooled MSE)"
+        )
+    return f"the first {cfg.eval.periodic_views} test views (mean of per-view PSNRs)"
 
 
 def metric_sources(scene, test) -> dict:
@@ -458,7 +477,19 @@ def derived_choices(su: T.Setup) -> dict:
         "skip": bool(r.skip_candidates),
         "skip_candidates": r.skip_candidates,
         "field_evaluations_per_ray": r.samples_per_ray,
+        **_grid_shape(su),
     }
+
+
+def _grid_shape(su: T.Setup) -> dict:
+    """The grid field's levels and finest resolution, and how the data sized them."""
+    f = su.field_cfg
+    if f.encoding != "hashgrid":
+        return {}
+    out = {"grid_levels": f.grid_levels, "grid_max_res": f.grid_max_res}
+    if su.field_sizing:
+        out["grid_sized_by_data"] = su.field_sizing
+    return out
 
 
 def write_test_images(
@@ -563,7 +594,7 @@ def run(
     )
     log(
         f"field: {field_lib.num_params(su.state.params)} parameters, "
-        f"{su.renderer.samples_per_ray} samples/ray, {su.data.origins.shape[0]} training rays, "
+        f"{su.renderer.samples_per_ray} samples/ray, {su.data.num_rays} training rays, "
         f"{su.mesh.devices.size} device(s) in {jax.process_count()} process(es)"
     )
     result, _, evals = fit_run(

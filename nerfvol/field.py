@@ -88,10 +88,16 @@ class FieldConfig:
         choices=("frequency", "hashgrid"),
         doc="position encoding: frequency (NeRF PE + depth-layer MLP) or hashgrid (tables + tiny MLP)",
     )
-    grid_levels: int = spec(4, range=(1, 32), doc="hashgrid: resolution levels")
+    grid_levels: int = spec(
+        4, range=(0, 32), doc="hashgrid: resolution levels; 0 = sized by the data (footprint)"
+    )
     grid_features: int = spec(2, range=(1, 16), doc="hashgrid: features per level")
     grid_min_res: int = spec(8, range=(1, 2**16), doc="hashgrid: cells per axis, coarsest level")
-    grid_max_res: int = spec(64, range=(1, 2**16), doc="hashgrid: cells per axis, finest level")
+    grid_max_res: int = spec(
+        64,
+        range=(0, 2**16),
+        doc="hashgrid: cells per axis, finest level; 0 = one cell per pixel footprint (footprint)",
+    )
     grid_log2_size: int = spec(
         15, range=(4, 24), doc="hashgrid: log2 of a hashed level's rows (denser levels fit)"
     )
@@ -126,6 +132,11 @@ def init(key, cfg: FieldConfig, dtype=jnp.float32) -> dict:
             f"field.init: unknown encoding {cfg.encoding!r}; allowed: frequency, hashgrid"
         )
     grid = cfg.encoding == "hashgrid"
+    if grid and (cfg.grid_levels < 1 or cfg.grid_max_res < 1):
+        raise ValueError(
+            "field.init: grid_levels / grid_max_res = 0 means sized by the data; decide them "
+            "first with nerfvol.footprint.size_field (train.setup does)"
+        )
     depth = cfg.grid_depth if grid else cfg.depth
     if cfg.width < 1 or depth < 1:
         raise ValueError(f"field width and depth must be >= 1, got {cfg.width} x {depth}")

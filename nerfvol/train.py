@@ -31,11 +31,12 @@ import optax
 from jax.sharding import Mesh, NamedSharding, PartitionSpec
 
 from nerfvol import field as field_lib
-from nerfvol import losses, metrics, occupancy
+from nerfvol import footprint, losses, metrics, occupancy
 from nerfvol.config import Config, ConfigError, LossConfig
 from nerfvol.field import FieldConfig
-from nerfvol.rays import camera_rays, intersect_box
-from nerfvol.render import Field, Renderer, render_image, render_rays
+from nerfvol.numerics import safe_normalize
+from nerfvol.rays import Camera, camera_rays, intersect_box, pixel_directions
+from nerfvol.render import Field, Renderer, RenderOutput, render_flat, render_rays
 from nerfvol.resolve import grid_rule, resolve
 
 
@@ -52,35 +53,153 @@ class TrainState(NamedTuple):
 
 
 class RayData(NamedTuple):
-    """Training rays, flattened across all training views: ``[N, 3]`` each."""
+    """Explicit training rays, flattened: ``[N, 3]`` each (any rays, e.g. not from a camera).
+    The step draws from all ``N``; placed on a mesh they are split across its devices."""
 
     origins: jax.Array
     directions: jax.Array
     colors: jax.Array
 
+    @property
+    def num_rays(self) -> int:
+        return int(self.origins.shape[0])
 
-# ----------------------------------------------------------------------------- data
+    def rays(self, index) -> tuple[jax.Array, jax.Array]:
+        """``origins, directions`` of the entries ``index``."""
+        return self.origins[index], self.directions[index]
 
 
-def rays_from_views(camera, poses, images, renderer: Renderer | None = None) -> RayData:
-    """Flatten views into training rays. With box bounds, rays that miss the box are dropped:
-    they render the background exactly whatever the parameters, so they carry no gradient."""
-    bad = ~np.all(np.isfinite(np.asarray(poses)), axis=(-2, -1))
+@jax.tree_util.register_pytree_node_class
+@dataclasses.dataclass(frozen=True)
+class PixelData:
+    """Training pixels of camera views, stored once: no per-ray origin or direction.
+
+    ``pixels [N]`` int32: flat index ``view * H * W + row * W + col`` of each training pixel;
+    ``colors [N, 3]`` float32: its target radiance (the exact float colour, not quantised);
+    ``poses [V, 4, 4]`` float32 camera-to-world; ``count`` int32 scalar: the step draws from the
+    first ``count`` entries (the rest pads ``N`` to a multiple of the device count);
+    ``camera``: the intrinsics (static). 16 bytes a pixel, against 36 for explicit rays; placed
+    on a mesh (:func:`place_data`) ``pixels`` and ``colors`` are split across its devices, so
+    the memory does not grow with the device count. The step makes each drawn pixel's ray
+    from its pose and the camera (:func:`pixel_rays`), the same ray as ``camera_rays``.
+    """
+
+    pixels: jax.Array
+    colors: jax.Array
+    poses: jax.Array
+    count: jax.Array
+    camera: Camera
+
+    def tree_flatten(self):
+        return (self.pixels, self.colors, self.poses, self.count), self.camera
+
+    @classmethod
+    def tree_unflatten(cls, camera, leaves):
+        return cls(*leaves, camera)
+
+    @property
+    def num_rays(self) -> int:
+        return int(self.count)
+
+    def rays(self, index) -> tuple[jax.Array, jax.Array]:
+        """``origins, directions`` of the entries ``index`` (:func:`pixel_rays`)."""
+        return pixel_rays(self.camera, self.poses, jnp.asarray(self.pixels)[index])
+
+
+def pixel_rays(camera: Camera, poses, pixels) -> tuple[jax.Array, jax.Array]:
+    """Rays ``origins, directions [B, 3]`` through flat pixel indices ``pixels [B]`` (``view *
+    H * W + row * W + col``) of the views ``poses [V, 4, 4]``: ``camera_rays``'s formula
+    (pixel centres, ``rays_through``), per pixel."""
+    w, hw = camera.width, camera.width * camera.height
+    view = pixels // hw
+    rest = pixels - view * hw
+    row = rest // w
+    col = rest - row * w
+    c2w = jnp.asarray(poses)[view]
+    uv = jnp.stack([col, row], axis=-1).astype(c2w.dtype) + 0.5
+    d_cam = pixel_directions(camera, uv).astype(c2w.dtype)
+    d = safe_normalize(jnp.einsum("bij,bj->bi", c2w[:, :3, :3], d_cam))
+    return c2w[:, :3, 3], d
+
+
+def _check_poses(poses) -> np.ndarray:
+    poses = np.asarray(poses, np.float32)
+    bad = ~np.all(np.isfinite(poses), axis=(-2, -1))
     if np.any(bad):
         raise TrainingError(f"camera pose(s) {np.flatnonzero(bad).tolist()} contain NaN or inf")
-    rays = jax.vmap(lambda p: camera_rays(camera, p))(jnp.asarray(poses, jnp.float32))
-    o = rays.origins.reshape(-1, 3)
-    d = rays.directions.reshape(-1, 3)
-    c = jnp.asarray(images, jnp.float32).reshape(-1, 3)
-    if renderer is not None and renderer.use_box_bounds:
-        _, _, hit = intersect_box(o, d, renderer.box_min, renderer.box_max)
-        keep = np.asarray(hit)
-        o, d, c = o[keep], d[keep], c[keep]
-    if o.shape[0] == 0:
+    return poses
+
+
+def pixels_from_views(camera, poses, images, renderer: Renderer | None = None) -> PixelData:
+    """Training pixels of views ``images [V, H, W, 3]`` seen from ``poses [V, 4, 4]`` (host
+    numpy, one copy). With box bounds, pixels whose rays miss the box are dropped: they render
+    the background exactly whatever the parameters, so they carry no gradient. The box test
+    runs one view at a time (memory of one view's rays)."""
+    poses = _check_poses(poses)
+    images = np.asarray(images)
+    v, h, w = len(poses), camera.height, camera.width
+    if images.shape != (v, h, w, 3):
+        raise TrainingError(f"images {images.shape} do not match {v} views of {h} x {w} x 3")
+    flat = images.reshape(v * h * w, 3)
+    if renderer is None or not renderer.use_box_bounds:
+        pixels = np.arange(v * h * w, dtype=np.int64)
+    else:
+        keep = []
+        for i, pose in enumerate(poses):
+            r = camera_rays(camera, jnp.asarray(pose))
+            o, d = r.origins.reshape(-1, 3), r.directions.reshape(-1, 3)
+            _, _, hit = intersect_box(o, d, renderer.box_min, renderer.box_max)
+            keep.append(np.flatnonzero(np.asarray(hit)) + i * h * w)
+        pixels = np.concatenate(keep) if keep else np.zeros(0, np.int64)
+    if pixels.size == 0:
         raise TrainingError(
             "no training ray hits the scene bounds: check the scene's rig and bounds"
         )
-    return RayData(o, d, c)
+    if v * h * w >= 2**31:
+        raise TrainingError(f"{v} views of {w} x {h} pixels exceed int32 pixel indices")
+    colors = np.ascontiguousarray(flat[pixels], dtype=np.float32)
+    return PixelData(pixels.astype(np.int32), colors, poses, np.int32(pixels.size), camera)
+
+
+def rays_from_views(camera, poses, images, renderer: Renderer | None = None) -> RayData:
+    """Explicit rays of every kept pixel (see :func:`pixels_from_views`): ``[N, 3]`` each."""
+    px = pixels_from_views(camera, poses, images, renderer)
+    o, d = pixel_rays(camera, jnp.asarray(px.poses), jnp.asarray(px.pixels))
+    return RayData(o, d, jnp.asarray(px.colors))
+
+
+def place_data(data, mesh: Mesh):
+    """``data`` laid out on ``mesh`` once, for the step: per-pixel (per-ray) arrays split
+    across the devices (``PixelData`` padded by repeating its last pixel to a multiple of the
+    device count; the step never draws the padding), poses and count replicated. A
+    ``RayData`` whose length the device count does not divide stays replicated. Arrays that
+    already have that layout (a multi-host global array) are not copied."""
+    n_dev = mesh.devices.size
+    split = NamedSharding(mesh, PartitionSpec("data"))
+    replicated = NamedSharding(mesh, PartitionSpec())
+    if isinstance(data, RayData):
+        n = data.origins.shape[0]
+        return jax.device_put(data, split if n % n_dev == 0 else replicated)
+    n = data.pixels.shape[0]
+    pad = (-n) % n_dev
+    if pad and not isinstance(data.pixels, jax.Array):
+
+        def grow(x):
+            return np.concatenate([x, np.repeat(x[-1:], pad, axis=0)])
+
+        data = dataclasses.replace(data, pixels=grow(data.pixels), colors=grow(data.colors))
+    elif pad:
+        raise ValueError(f"place_data: {n} placed pixels do not split over {n_dev} devices")
+    lay = PixelData(split, split, replicated, replicated, data.camera)
+    return jax.device_put(data, lay)
+
+
+def _draw(data, idx):
+    """``origins, directions, colors [B, 3]`` of the training entries ``idx [B]``."""
+    if isinstance(data, RayData):
+        return data.origins[idx], data.directions[idx], data.colors[idx]
+    o, d = pixel_rays(data.camera, data.poses, data.pixels[idx])
+    return o, d, data.colors[idx]
 
 
 # ----------------------------------------------------------------------------- optimisation
@@ -179,15 +298,17 @@ def make_step(
     a hierarchical renderer) is what the step minimises; ``metrics`` holds ``"loss"`` (its
     total), ``"grad_norm"`` and every active term by name (``"mse"`` always).
 
-    The batch (uniform over all training rays, with replacement) and the sample jitter come
+    The batch (uniform over all training entries, with replacement) and the sample jitter come
     from ``fold_in(state.key, state.step)``: the step is a pure function of its inputs, and the
-    batch does not depend on the number of devices. Parameters, optimiser state and the
-    training rays are replicated; the ray batch is split across the mesh's ``"data"`` axis and
-    XLA inserts the gradient all-reduce. One device is the same program on a mesh of one.
-
-    ``sharded_data=True`` (multi-host, see ``shard_training_rays``): the training rays are a
-    global array split across the mesh, each host holding only its share; the same global
-    indices are drawn and XLA gathers the selected rows across hosts.
+    batch does not depend on the number of devices. ``data`` is a :class:`PixelData` (views
+    stored once; each drawn pixel's ray is made in the step from its pose and the camera) or
+    a :class:`RayData` (explicit rays). Parameters and optimiser state are replicated; the
+    training data is split across the mesh's ``"data"`` axis (:func:`place_data`, done once
+    per data object here, never per step), the gather of the drawn rows is partitioned by XLA
+    (each device picks the rows it holds, one small all-reduce of the ``[B, 3]`` batch), and
+    the batch is split across the devices, XLA inserting the gradient all-reduce. One device
+    is the same program on a mesh of one. A multi-host global array (``shard_training_rays``)
+    already has this layout; ``sharded_data`` is accepted for compatibility and not needed.
 
     A skipping renderer needs ``grid_rule`` and a state with a ``grid``: every
     ``grid_rule.every`` steps (``lax.cond``: one program, no recompilation) the grid is updated
@@ -207,11 +328,12 @@ def make_step(
     replicated = NamedSharding(mesh, PartitionSpec())
     split = NamedSharding(mesh, PartitionSpec("data"))
 
-    def step(state: TrainState, data: RayData):
+    def step(state: TrainState, data):
         key = jax.random.fold_in(state.key, state.step)
         k_batch, k_render = jax.random.split(key)
-        idx = jax.random.randint(k_batch, (batch_rays,), 0, data.origins.shape[0])
-        o, d, c = (jax.lax.with_sharding_constraint(x[idx], split) for x in data)
+        count = data.origins.shape[0] if isinstance(data, RayData) else data.count
+        idx = jax.random.randint(k_batch, (batch_rays,), 0, count)
+        o, d, c = (jax.lax.with_sharding_constraint(x, split) for x in _draw(data, idx))
         grid = state.grid
         if renderer.skip:
             k_grid = jax.random.fold_in(key, 0x6F63)  # leaves the batch/render keys unchanged
@@ -233,20 +355,28 @@ def make_step(
         metrics = {**terms, "loss": total, "grad_norm": optax.tree.norm(grads)}
         return TrainState(params, opt_state, state.step + 1, state.key, grid), metrics
 
-    data_sharding = split if sharded_data else replicated
-    jitted = jax.jit(
-        step,
-        in_shardings=(replicated, data_sharding),
-        out_shardings=(replicated, replicated),
-        donate_argnums=(0,),
-    )
+    del sharded_data  # the data is always split across the mesh now (place_data)
+    jitted = jax.jit(step, out_shardings=(replicated, replicated), donate_argnums=(0,))
+    placed = {"in": None, "out": None}
 
-    def placed_step(state: TrainState, data: RayData):
+    def place(data):
+        # Laid out once per data object (a placed one is passed through unchanged): the step
+        # never copies the training data (a jit input with another layout would be copied to
+        # every device on every call: 6x slower at 256 px on 4 devices, see benchmarks/scale).
+        if data is not placed["in"] and data is not placed["out"]:
+            placed["in"], placed["out"] = data, place_data(data, mesh)
+        return placed["out"]
+
+    def placed_step(state: TrainState, data):
         # A fresh (or restored) state is not yet laid out on the mesh; placing it here keeps
         # the jitted step's input types identical from the first step on (no recompile).
-        return jitted(jax.device_put(state, replicated), data)
+        return jitted(jax.device_put(state, replicated), place(data))
 
-    placed_step.lower = jitted.lower  # for memory and cost analysis of the compiled step
+    def lower(state, data):  # for memory and cost analysis of the compiled step
+        return jitted.lower(jax.device_put(state, replicated), place(data))
+
+    placed_step.lower = lower
+    placed_step.place = place
     return placed_step
 
 
@@ -274,6 +404,31 @@ def shard_training_rays(local: RayData, mesh: Mesh) -> RayData:
 # ----------------------------------------------------------------------------- evaluation
 
 
+def eval_chunk(camera, chunk: int, devices: int | None = None) -> int:
+    """Rays per device per rendering call of evaluation: ``chunk``, or less so that one view
+    (``H W`` rays) fills the local devices' calls exactly when it is smaller. Periodic and
+    final evaluation render in blocks of ``eval_chunk * devices`` rays (the last one padded),
+    so they share one compiled shape and memory stays that of one block and one view."""
+    n_dev = devices or len(jax.local_devices())
+    return int(max(1, min(chunk, -(-camera.width * camera.height // n_dev))))
+
+
+def render_blocks(field_fn, params, renderer, origins, directions, chunk: int, grid=None):
+    """``render_flat`` of rays ``[N, 3]`` in blocks of ``chunk`` rays per local device (the
+    last block padded): every call has the same shape whatever ``N``. Numpy outputs."""
+    block = chunk * len(jax.local_devices())
+    n = origins.shape[0]
+    outs = []
+    for i in range(0, n, block):
+        o, d = np.asarray(origins[i : i + block]), np.asarray(directions[i : i + block])
+        m = o.shape[0]
+        if m < block:
+            o, d = (np.concatenate([x, np.broadcast_to(x[:1], (block - m, 3))]) for x in (o, d))
+        out = render_flat(field_fn, params, renderer, o, d, chunk, grid)
+        outs.append(jax.tree_util.tree_map(lambda x, m=m: np.asarray(x)[:m], out))
+    return jax.tree_util.tree_map(lambda *xs: np.concatenate(xs), *outs)
+
+
 def evaluate(
     field_fn: Field,
     params,
@@ -282,19 +437,31 @@ def evaluate(
     poses,
     truth,
     chunk: int = 4096,
-    keep_images: bool = False,
+    keep_images: bool | int = False,
     grid: occupancy.Grid | None = None,
 ) -> dict:
     """Render ``poses`` and compare with exact ground truth (``grid``: a skipping renderer's
-    occupancy grid).
+    occupancy grid), one view at a time in blocks of :func:`eval_chunk` rays per device.
 
     ``truth`` is a dict of float arrays: ``color [N, H, W, 3]`` and, where known,
     ``depth [N, H, W]`` (unnormalised expected termination distance) and ``opacity``.
-    Returns mean PSNR (of per-view PSNRs), SSIM, depth and opacity RMSE over all pixels.
+    Returns mean PSNR (of per-view PSNRs), SSIM, depth and opacity RMSE over all pixels;
+    ``images``: the renders of the first ``keep_images`` views (``True``: all).
     """
+    chunk = eval_chunk(camera, chunk)
+    keep = len(poses) if keep_images is True else int(keep_images)
+    h, w = camera.height, camera.width
     psnrs, ssims, d_err, a_err, images = [], [], [], [], []
     for i, pose in enumerate(poses):
-        out = render_image(field_fn, params, renderer, camera, pose, chunk, grid)
+        rays = camera_rays(camera, jnp.asarray(pose, jnp.float32))
+        o, d = rays.origins.reshape(-1, 3), rays.directions.reshape(-1, 3)
+        flat = render_blocks(field_fn, params, renderer, o, d, chunk, grid)
+        out = RenderOutput(
+            flat.color.reshape(h, w, 3),
+            flat.depth.reshape(h, w),
+            flat.opacity.reshape(h, w),
+            flat.coarse_color.reshape(h, w, 3),
+        )
         gt = np.asarray(truth["color"][i])
         psnrs.append(metrics.psnr(np.clip(out.color, 0, 1), gt))
         ssims.append(metrics.ssim(np.clip(out.color, 0, 1), np.clip(gt, 0, 1)))
@@ -302,7 +469,7 @@ def evaluate(
             d_err.append(metrics.mse(out.depth, truth["depth"][i]))
         if truth.get("opacity") is not None:
             a_err.append(metrics.mse(out.opacity, truth["opacity"][i]))
-        if keep_images:
+        if i < keep:
             images.append(out)
     result = {
         "test_psnr": float(np.mean(psnrs)),
@@ -311,9 +478,46 @@ def evaluate(
     }
     result["depth_rmse"] = float(np.sqrt(np.mean(d_err))) if d_err else None
     result["opacity_rmse"] = float(np.sqrt(np.mean(a_err))) if a_err else None
-    if keep_images:
+    if keep:
         result["images"] = images
     return result
+
+
+def eval_pixels(test, count: int, seed: int = 0) -> np.ndarray:
+    """A fixed subset of ``count`` distinct flat pixel indices (``view * H * W + row * W +
+    col``, sorted) drawn uniformly from all views of the split ``test``: what periodic
+    evaluation with ``eval.periodic_pixels`` measures."""
+    total = len(test.poses) * test.camera.width * test.camera.height
+    rng = np.random.default_rng(seed)
+    return np.sort(rng.choice(total, size=min(count, total), replace=False)).astype(np.int32)
+
+
+def evaluate_pixels(
+    field_fn, params, renderer: Renderer, camera, poses, truth, pixels, chunk=4096, grid=None
+) -> dict:
+    """Render the pixels ``pixels [P]`` (flat indices, see :func:`eval_pixels`) of the views
+    ``poses`` and compare with ``truth`` (as in :func:`evaluate`): ``test_psnr`` is the PSNR
+    of the pooled MSE over the pixels (an estimate of the all-pixel MSE; by Jensen's
+    inequality at most the mean of per-view PSNRs), ``test_ssim`` None (no images), depth and
+    opacity RMSE over the pixels. Same block shape as :func:`evaluate` (no recompilation)."""
+    pix = np.asarray(pixels)
+    o, d = pixel_rays(camera, jnp.asarray(poses, jnp.float32), jnp.asarray(pix))
+    out = render_blocks(field_fn, params, renderer, o, d, eval_chunk(camera, chunk), grid)
+
+    def at(a):  # truth at the pixels: [V, H, W, ...] -> [P, ...]
+        a = np.asarray(a)
+        return a.reshape(-1, *a.shape[3:])[pix]
+
+    def rmse(pred, key):
+        return None if truth.get(key) is None else metrics.rmse(pred, at(truth[key]))
+
+    return {
+        "test_psnr": metrics.psnr(np.clip(out.color, 0, 1), at(truth["color"])),
+        "test_ssim": None,
+        "depth_rmse": rmse(out.depth, "depth"),
+        "opacity_rmse": rmse(out.opacity, "opacity"),
+        "pixels": int(pix.size),
+    }
 
 
 # ----------------------------------------------------------------------------- loop
@@ -473,8 +677,9 @@ class Setup:
     """Everything a training run needs, built once by :func:`setup`.
 
     ``step(state, data) -> (state, metrics)`` is the jitted data-parallel step;
-    ``evaluate(params, views=0, keep_images=False, grid=None)`` renders the first ``views``
-    test views (0: all) and compares them with the test split; a skipping renderer renders
+    ``evaluate(params, views=0, keep_images=False, grid=None, pixels=0)`` renders the first
+    ``views`` test views (0: all), or a fixed subset of ``pixels`` test pixels, and compares
+    them with the test split; a skipping renderer renders
     through ``grid``: pass the training state's (``state.grid``, the grid the field was
     trained through, also in every checkpoint). Without one it falls back to
     ``eval_grid(params)``, an occupancy re-derived from the parameters alone, which can miss
@@ -493,6 +698,7 @@ class Setup:
     mesh: Mesh
     test: object | None = None
     grid_rule: occupancy.UpdateRule | None = None
+    field_sizing: dict = dataclasses.field(default_factory=dict)  # footprint.size_field's
 
     def eval_grid(self, params) -> occupancy.Grid | None:
         """The occupancy grid of ``params`` now (4 jittered points per cell, max; None without
@@ -505,29 +711,28 @@ class Setup:
             jax.random.PRNGKey(0), self.field_fn, params, cells, rule=self.grid_rule
         )
 
-    def evaluate(self, params, views: int = 0, keep_images: bool = False, grid=None) -> dict:
+    def evaluate(
+        self, params, views: int = 0, keep_images: bool | int = False, grid=None, pixels: int = 0
+    ) -> dict:
+        """The first ``views`` test views (0: all), or with ``pixels > 0`` a fixed subset of
+        that many pixels of all test views (:func:`eval_pixels`, seed 0; pooled PSNR, no
+        SSIM): see :func:`evaluate` and :func:`evaluate_pixels`."""
         if grid is None:
             grid = self.eval_grid(params)
         if self.test is None:
             raise ValueError("this setup has no test split to evaluate on")
         t = self.test
-        n = views or len(t.poses)
+        n = len(t.poses) if pixels else (views or len(t.poses))
         truth = {
             "color": t.color[:n],
             "depth": t.depth[:n] if t.depth is not None else None,
             "opacity": t.opacity[:n] if t.opacity is not None else None,
         }
-        return evaluate(
-            self.field_fn,
-            params,
-            self.renderer,
-            t.camera,
-            t.poses[:n],
-            truth,
-            self.cfg.eval.chunk,
-            keep_images=keep_images,
-            grid=grid,
-        )
+        args = (self.field_fn, params, self.renderer, t.camera, t.poses[:n], truth)
+        if pixels:
+            subset = eval_pixels(t, pixels)
+            return evaluate_pixels(*args, subset, self.cfg.eval.chunk, grid=grid)
+        return evaluate(*args, self.cfg.eval.chunk, keep_images=keep_images, grid=grid)
 
 
 def setup(cfg: Config, scene, train_split, test_split=None, *, mesh: Mesh | None = None) -> Setup:
@@ -538,6 +743,9 @@ def setup(cfg: Config, scene, train_split, test_split=None, *, mesh: Mesh | None
     training views and the rays become one global array (see ``shard_training_rays``).
     """
     renderer, field_cfg = resolve(cfg, scene)
+    field_cfg, sizing = footprint.size_field(
+        field_cfg, train_split.camera, train_split.poses, renderer.box_min, renderer.box_max
+    )
     field_fn = field_lib.NeuralField(renderer.box_min, renderer.box_max)
     n_proc, proc = jax.process_count(), jax.process_index()
     if mesh is None:
@@ -552,7 +760,7 @@ def setup(cfg: Config, scene, train_split, test_split=None, *, mesh: Mesh | None
         )
         data = shard_training_rays(local, mesh)
     else:
-        data = rays_from_views(train_split.camera, train_split.poses, train_split.color, renderer)
+        data = pixels_from_views(train_split.camera, train_split.poses, train_split.color, renderer)
     optimizer = make_optimizer(cfg.optim, cfg.train.steps, field_cfg)
     state = init_state(cfg.train.seed, field_cfg, optimizer)
     rule = grid_rule(cfg, renderer)
@@ -566,10 +774,21 @@ def setup(cfg: Config, scene, train_split, test_split=None, *, mesh: Mesh | None
         optimizer,
         cfg.train.batch_rays,
         mesh,
-        sharded_data=n_proc > 1,
         grid_rule=rule,
         loss=losses.from_config(cfg.loss, hierarchical=renderer.num_fine > 0),
     )
+    data = step.place(data)  # on the mesh once: split across its devices
     return Setup(
-        cfg, renderer, field_cfg, field_fn, optimizer, state, step, data, mesh, test_split, rule
+        cfg,
+        renderer,
+        field_cfg,
+        field_fn,
+        optimizer,
+        state,
+        step,
+        data,
+        mesh,
+        test_split,
+        rule,
+        sizing,
     )

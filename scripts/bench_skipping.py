@@ -104,7 +104,7 @@ def grid_report(su, state, scene, test_split) -> dict:
 def evaluated_fraction(su, state) -> float:
     """Share of the candidate steps of a training batch that fall in occupied cells."""
     r = su.renderer
-    o, d = su.data.origins[:2048], su.data.directions[:2048]
+    o, d = su.data.rays(np.arange(2048))
     from nerfvol.render import ray_bounds
     from nerfvol.sampling import stratified
 
