@@ -12,6 +12,13 @@ A generated block in README.md looks like::
 
 and names the json it came from in its last line. Text outside the blocks is hand-written;
 figures inside them are not.
+
+report.py is the only formatter: it also writes benchmarks/<name>.md from <name>.json (the
+benchmark scripts call ``write_markdown`` through ``scripts/harness.py``; ``python
+scripts/report.py`` rewrites the committed ones, ``--check`` checks them too). The file is two
+lists of one function per table: ``TABLES`` (README blocks, each reading the committed json)
+and ``MARKDOWN`` (one per benchmarks/*.md, each given its json as a dict). A new benchmark
+adds one function to each list it needs.
 """
 
 from __future__ import annotations
@@ -126,7 +133,8 @@ def training() -> str:
     rows = [_training_row(name, r) for name, r in t["configs"].items()]
     head = ["configuration (default scene)", *_training_head(t["budget_s"])]
     note = (
-        f"{t['cores']} cores, {t['host_devices']['host_devices']} host devices; "
+        f"{t['meta']['cpu_count']} cores, {t['meta']['devices']['host']['host_devices']} host "
+        "devices; "
         f"{t['budget_s']:.0f} s budget per configuration. Periodic evaluations (every few "
         "seconds of training) use 2 test views, the final one all 8; time to a PSNR is the "
         "first evaluation at or above it. Memory: parameters, optimiser moments and occupancy "
@@ -194,7 +202,8 @@ def devices() -> str:
         for k, v in t["devices"].items()
     ]
     head = ["how it ran (the default config)", "devices", "steps/s", "vs pinned to one core"]
-    return "\n".join(_table(head, rows) + ["", f"{t['cores']} cores. " + _src("training.json")])
+    cores = t["meta"]["cpu_count"]
+    return "\n".join(_table(head, rows) + ["", f"{cores} cores. " + _src("training.json")])
 
 
 def throughput() -> str:
@@ -454,6 +463,346 @@ TABLES = {
 }
 
 
+# ----------------------------------------------------------------------------- benchmarks/*.md
+# One function per file: given the benchmark's json as a dict, the whole markdown.
+
+
+def _f(x, fmt="{:.2f}"):
+    """A number cell; "—" for a missing or non-finite value."""
+    return "—" if x is None or x != x or x in (float("inf"), float("-inf")) else fmt.format(x)
+
+
+def _la(v) -> str:
+    return "not recorded" if v is None else " / ".join(_f(x, "{:.2f}") for x in v)
+
+
+def _run_line(meta) -> str:
+    """One paragraph saying how, where and when a json was measured (its metadata block)."""
+    m, d = meta, meta.get("devices") or {}
+    kernel = m.get("composite_kernel") or {}
+    parts = [
+        f"`{m['command']}`" if m.get("command") else "command not recorded",
+        f"{m.get('date') or 'date not recorded'}, commit {(m.get('git_commit') or 'not recorded')[:12]}",
+        f"{m.get('cpu_model') or 'CPU not recorded'}, {m.get('cpu_count')} cores, "
+        f"{d.get('count') or '?'} {d.get('backend') or '?'} device(s), jax {m.get('jax') or '?'}",
+        "fused compositing kernel "
+        + ("not recorded" if not kernel else ("in use" if kernel.get("in_use") else "not in use")),
+        f"load average (1/5/15 min) before {_la(m.get('load_average_before'))}, "
+        f"after {_la(m.get('load_average_after'))}",
+        f"wall {_f(m.get('wall_seconds'), '{:.0f} s')}",
+    ]
+    if m.get("timing"):
+        parts.append(f"timing: {m['timing']}")
+    if m.get("quick"):
+        parts.append("**a --quick smoke run: not a measurement**")
+    text = "; ".join(parts) + "."
+    if m.get("not_recorded"):
+        text += f" Not recorded by this run (it predates the metadata block): {', '.join(m['not_recorded'])}."
+    return text
+
+
+def _doc(title: str, meta: dict, *sections) -> str:
+    lines = [f"# {title}", "", _run_line(meta), ""]
+    for sec in sections:
+        lines += [*sec, ""]
+    return "\n".join(lines).rstrip("\n") + "\n"
+
+
+def composite_md(c: dict) -> str:
+    rows, stages = [], []
+    kernels = [
+        ("ours", "constant"),
+        ("ours_linear", "linear"),
+        ("ours_pure_jax", "constant, pure JAX"),
+    ]
+    for r in c["per_n"].values():
+        fwd, bwd, samples = r["times_fwd_s"], r["times_fwdbwd_s"], r["n"] * r["rays"]
+        ceiling = min(fwd["ceiling_compute_xla_cumsum"], fwd["ceiling_compute_blocked_cumsum"])
+        for key, rule in kernels:
+            first = key == "ours"
+            rows.append([
+                r["n"], r["rays"], rule, _f(samples / fwd[key] / 1e6, "{:.1f}"),
+                _f(samples / bwd[key] / 1e6, "{:.1f}"),
+                _f(samples / fwd["baseline_classic"] / 1e6, "{:.1f}"),
+                _f(samples / bwd["baseline_classic"] / 1e6, "{:.1f}"),
+                _f(fwd["baseline_classic"] / fwd[key]), _f(bwd["baseline_classic"] / bwd[key]),
+                _f(ceiling / fwd[key]) if first else "-",
+                _f(bwd["ceiling_compute_blocked_cumsum"] / bwd[key]) if first else "-",
+                _f(fwd["ceiling_memory_read"] / fwd[key]) if first else "-",
+            ])  # fmt: skip
+        names = [k for k in fwd if k.startswith(("intervals", "prefix", "color_sum"))]
+        stages.append([r["n"], *(_f(fwd[k] * 1e3, "{:.1f}") for k in names),
+                       _f(fwd["ours_pure_jax"] * 1e3, "{:.1f}")])  # fmt: skip
+    head = ["n", "rays", "rule", "fwd (Msamples/s)", "fwd+bwd", "baseline classic fwd", "fwd+bwd",
+            "speedup fwd", "speedup fwd+bwd", "fraction of compute ceiling fwd", "fwd+bwd",
+            "fraction of memory-read ceiling fwd"]  # fmt: skip
+    head_n = c["per_n"][str(c["headline_n"])]
+    notes = [
+        "- *baseline classic*: jaxnerf's `raw2outputs` (1e10 last delta, exclusive "
+        "`cumprod(1 - alpha + 1e-10)`), same inputs, same outputs (colour, depth, opacity).",
+        "- *compute ceiling*: the kernel's irreducible compute, `exp(-exclusive cumsum(tau))` "
+        "and `expm1(-tau)` alone on the same arrays (faster of XLA's cumsum and the blocked "
+        "one); *fraction* = ceiling time / kernel time.",
+        "- *memory-read ceiling*: a plain reduction over the same input bytes "
+        f"({head_n['ceiling_memory_read_GB_per_s']:.1f} GB/s at n = {head_n['n']}).",
+        "- fwd+bwd: grad of sum(colour) w.r.t. sigma and colour.",
+        "- *constant*, *linear*: the fused CPU kernel (nerfvol/_native/composite.cc), in use: "
+        f"{(c['meta']['composite_kernel'] or {}).get('in_use')}; *pure JAX*: the same call traced with "
+        "`nerfvol.native.disabled()` (what other platforms run).",
+    ]
+    stage_head = ["n", *names, "pure-JAX kernel fwd (whole)"]
+    return _doc(
+        "composite benchmark", c["meta"], notes, _table(head, rows),
+        ["Where the pure-JAX kernel's forward time goes (ms, each stage alone on the same arrays):",
+         "", *_table(stage_head, stages)],
+    )  # fmt: skip
+
+
+def hashgrid_md(h: dict) -> str:
+    rows = [
+        [name, r["num_params"], _f(r["step_ms"], "{:.0f}"), _f(r["step_time_vs_baseline"]),
+         _f(r["field_fwd_ms"], "{:.0f}"), _f(r["field_fwd_bwd_ms"], "{:.0f}"),
+         _f(r.get("encode_fwd_ms"), "{:.0f}"), _f(r.get("encode_grad_ms"), "{:.0f}")]
+        for name, r in h["profile"].items()
+    ]  # fmt: skip
+    head = ["setting", "params", "step", "vs baseline", "field fwd", "field fwd+bwd",
+            "encode fwd", "encode grad"]  # fmt: skip
+    return _doc(
+        "Grid-encoded field vs the PE MLP (baseline), default scene", h["meta"],
+        ["## Where a training step's time goes (ms, warm, jitted, one device)"],
+        _table(head, rows),
+    )  # fmt: skip
+
+
+def presets_md(p: dict) -> str:
+    rows = [
+        [name, " ".join(r["args"]), r["samples_per_ray"], r["steps"], _f(r["test_psnr"]),
+         _f(r.get("test_ssim"), "{:.4f}"), _f(r["depth_rmse"], "{:.4f}"), _s(r["train_seconds"]),
+         *_ttp(r["time_to_psnr"]), _la(r.get("load_average_before")),
+         _la(r.get("load_average_after"))]
+        for name, r in p["runs"].items()
+    ]  # fmt: skip
+    head = ["run", "train.py arguments", "samples/ray", "steps", "test PSNR", "SSIM",
+            "depth RMSE", "training time", "to 25 dB", "to 30 dB", "to 35 dB",
+            "load before", "load after"]  # fmt: skip
+    note = ["Each run a fresh `python scripts/train.py` process, one after another; figures from "
+            "its metrics.json. Times count training steps only, from the first (compile included)."]  # fmt: skip
+    return _doc(
+        "The shipped configs, trained as a user runs them", p["meta"], note, _table(head, rows)
+    )
+
+
+def solver_md(s: dict) -> str:
+    base = s["baseline"]["rays_per_s"]
+    rows = [
+        [r["case"], r["primitives"], r["intervals"], r["ground_truth"], r["rays"],
+         _f(r["rays_per_s"], "{:.3g}"), _f(r["x_baseline"], "{:.1f}"),
+         _f(r["max_error_bound"], "{:.1e}")]
+        for r in s["rows"]
+    ]  # fmt: skip
+    head = ["case", "primitives", "intervals", "ground truth", "rays", "rays/s", "x baseline",
+            "max bound"]  # fmt: skip
+    note = [
+        f"float64, `solve()` end to end (numpy in, numpy out). Baseline in the same run: the "
+        f"ray/bounds slab test alone, {base:.3g} rays/s; *x baseline* = slab tests per solved "
+        "ray. Blob scenes: largest `error_bound` of the timed rays (tol 1e-11)."
+        + (f" Earlier: {s['previous_blob_path']}." if s.get("previous_blob_path") else "")
+    ]
+    return _doc("Exact solver throughput", s["meta"], note, _table(head, rows))
+
+
+def _curve_rows(runs: dict, prefix=()) -> list:
+    return [
+        [*prefix, name, r["samples_per_ray"], _f(r["steps_per_s"], "{:.1f}"),
+         _f(r.get("samples_per_s", 0) / 1e6), *_ttp(r["time_to_psnr"]), _f(r["final_psnr"]),
+         _f(r.get("final_ssim"), "{:.4f}"), _f(r.get("depth_rmse"), "{:.4f}"),
+         _f(r.get("compile_seconds"), "{:.1f} s")]
+        for name, r in runs.items()
+    ]  # fmt: skip
+
+
+_CURVE_HEAD = ["samples/ray", "steps/s", "Msamples/s", "to 25 dB", "to 30 dB", "to 35 dB",
+               "final PSNR", "SSIM", "depth RMSE", "compile"]  # fmt: skip
+
+
+def _throughput_md(tp: dict) -> list[str]:
+    text = (
+        f"Training step: {tp['samples_per_s_step'] / 1e6:.2f} Msamples/s "
+        f"({tp['step_gflops']:.1f} GFLOP/s of MLP work). Baseline, the same narrow dense layers "
+        f"alone (jitted matmuls, forward + backward): {tp['baseline_same_shape_dense_gflops']:.1f}"
+        f" GFLOP/s, so the step is {tp['fraction_of_same_shape_baseline']:.2f} of its own "
+        "matmuls. Ceiling, the machine's large-matmul rate (one 2048^3 product): "
+        f"{tp['ceiling_large_matmul_gflops']:.1f} GFLOP/s: **the step reaches "
+        f"{tp['fraction_of_matmul_ceiling']:.2f} of the machine.**"
+    )
+    rows = [[k, _f(v * 1e3, "{:.1f}")] for k, v in tp["breakdown_seconds"].items()]
+    return ["## Throughput against the machine", "", text, "",
+            *_table(["part of one step (fwd+bwd, same shapes)", "ms"], rows)]  # fmt: skip
+
+
+def training_md(t: dict) -> str:
+    secs = [
+        [f"{t['budget_s']:g} s training budget per configuration (steps fitted to it from a "
+         "probe's warm rate), test PSNR against the exact ground truth every few seconds of "
+         "training on 2 views, finally on all; times count from the first step, evaluation "
+         "excluded."],
+        _table(["configuration", *_CURVE_HEAD], _curve_rows(t["configs"])),
+    ]  # fmt: skip
+    if t.get("scenes"):
+        rows = [row for sc, runs in t["scenes"].items() for row in _curve_rows(runs, (sc,))]
+        secs += [["## Other scenes"], _table(["scene", "configuration", *_CURVE_HEAD], rows)]
+    if t.get("throughput"):
+        secs.append(_throughput_md(t["throughput"]))
+    if t.get("devices"):
+        rows = [[k, v["mesh_devices"], _f(v["steps_per_s"]), _f(v["samples_per_s"] / 1e6),
+                 _f(v["speedup_vs_pinned"])] for k, v in t["devices"].items()]  # fmt: skip
+        secs.append(["## Devices and cores", "", "Default config, one fresh process per row.", "",
+                     *_table(["how it ran", "devices", "steps/s", "Msamples/s", "x pinned"], rows)])  # fmt: skip
+    return _doc("Training trade (default scene)", t["meta"], *secs)
+
+
+def skipping_md(k: dict) -> str:
+    rows = []
+    for scene, runs in k["scenes"].items():
+        for name, r in runs.items():
+            pa, g = r["psnr_at_s"], r.get("grid") or {}
+            rows.append([
+                scene, name, r["field_evals_per_ray"], _f(r.get("evaluated_candidate_fraction")),
+                _f(r["steps_per_s"], "{:.1f}"), *_ttp(r["time_to_psnr"]),
+                *(_f(pa.get(t)) for t in ("20", "60", "120")), _f(r["final_psnr"]),
+                g.get("false_negative_cells", "—"), _f(g.get("fn_colour_rmse"), "{:.1e}"),
+            ])  # fmt: skip
+    head = ["scene", "configuration", "field evals/ray", "evaluated share of candidates",
+            "steps/s", "to 25 dB", "to 30 dB", "to 35 dB", "PSNR @20 s", "@60 s", "@120 s",
+            "final PSNR", "FN cells", "FN colour RMSE"]  # fmt: skip
+    note = [
+        f"{k['budget_s']:g} s of training per run. Baseline: the same job without skipping. FN "
+        "cells: occupied in the scene's exact grid at the learned grid's density threshold, "
+        "skipped by the learned grid; FN colour: RMSE those cells cost the exact field. "
+        "Periodic evaluations use 2 test views, the final PSNR all of them."
+    ]
+    return _doc(
+        "Empty-space skipping: PSNR versus training time", k["meta"], note, _table(head, rows)
+    )
+
+
+def _quadrature_best(configs, eps, metric="color_rmse"):
+    """The (config, row) of least time per ray with ``metric <= eps`` (classic excluded)."""
+    best = None
+    for name, c in configs.items():
+        if c["classic_1e10"]:  # biased by construction; shown as a counter-example only
+            continue
+        for r in c["results"]:
+            if r[metric] <= eps and (
+                best is None or r["time_per_ray_s"] < best[1]["time_per_ray_s"]
+            ):
+                best = (name, r)
+    return best
+
+
+def _quadrature_scene_md(sname: str, sc: dict, n_show, n_max) -> list[str]:
+    gt = sc["ground_truth"]
+    lines = [f"## {sname}", "", *([sc["description"], ""] if sc["description"] else [])]
+    lines += [f"{sc['n_rays']} rays; ground truth colour {gt['color']}, depth {gt['depth']} "
+              f"(max error bound {gt['max_error_bound']:.1e}).", ""]  # fmt: skip
+    head = ["config", *(f"RMSE n={n}" for n in n_show), "slope colour", "slope opacity",
+            "slope depth", "µs/ray n=64"]  # fmt: skip
+    rows = []
+    for cname, c in sc["configs"].items():
+        by_n, sl = {r["n"]: r for r in c["results"]}, c["slopes"]
+        t64 = by_n.get(64, {}).get("time_per_ray_s")
+        rows.append([cname, *(_f(by_n[n]["color_rmse"], "{:.1e}") for n in n_show),
+                     *(_f(sl[m], "{:+.2f}") for m in ("color_rmse", "opacity_rmse", "depth_rmse")),
+                     _f(None if t64 is None else 1e6 * t64)])  # fmt: skip
+    lines += [*_table(head, rows), ""]
+    for eps in (1e-2, 1e-3):
+        b = _quadrature_best(sc["configs"], eps)
+        if b is None:
+            lines.append(f"- colour RMSE <= {eps:g}: not reached up to n = {n_max}.")
+        else:
+            name, r = b
+            lines.append(
+                f"- colour RMSE <= {eps:g}: use **{name}** with n = {r['n']} "
+                f"({r['evals_per_ray']} evaluations/ray, RMSE {r['color_rmse']:.1e}, "
+                f"{1e6 * r['time_per_ray_s']:.2f} µs/ray)."
+            )
+    return lines
+
+
+_QUADRATURE_READING = (
+    "Reading the slopes: on the smooth blob scenes they are the asymptotic orders (left -1, "
+    "midpoint -2, linear -2, jitter -1.5 as a random error; `tests/test_quadrature_orders.py` "
+    "asserts them in float64). On scenes with hard surfaces inside intervals every rule is "
+    "first order at best, and with opaque media (sigma delta >> 1 even at n = 1024) the "
+    "colour error comes from a handful of silhouette/grazing rays whose chord is shorter "
+    "than an interval, so the RMSE jumps with n and the fitted slope is not an order. The "
+    "linear rule weights the two fencepost colours by their densities, so an interval that "
+    "enters an opaque surface takes the surface's colour (with the plain mean it would take "
+    "half of it, since empty space emits nothing: an O(1) error). The classic 1e10 last "
+    "interval is identical to left-end where sigma(far) = 0 and has an n-independent floor "
+    "where it is not (blobs, fog). Classic is excluded from the recommendations and the "
+    "Pareto front."
+)
+
+
+def quadrature_md(q: dict) -> str:
+    st = q["settings"]
+    intro = (
+        "Each scene: a fixed set of rays from two test-rig views that hit the bounds box, "
+        "rendered with the true field and compared with the exact solver (colour incl. "
+        "background). `n` is the interval budget: field evaluations per ray are n (constant), "
+        "n + 1 (linear, uniform) and n + 2 (linear, hierarchical). Hierarchical: "
+        f"{st['hierarchical_split']}. Jitter: RMSE over {st['keys']} keys and all rays. Slopes: "
+        f"least-squares log–log fit over n in [{st['fit_range'][0]}, {st['fit_range'][1]}] "
+        f"using points with error >= {st['fit_floor']:g} (above the float32 rounding floor). "
+        f"{st['dtype']}; scenes from {st['scenes_from']}; "
+        f"{_f(st.get('compile_and_first_call_s'), '{:.0f} s')} of the run compiling and first "
+        "calls. Time: warm jitted call per ray; at small n it is dispatch overhead, and the "
+        "machine is shared, so read time ratios, not absolutes."
+    )
+    names = list(q["scenes"])
+    cnames = list(q["scenes"][names[0]]["configs"])
+    slopes = [
+        [c, *(_f(q["scenes"][s]["configs"][c]["slopes"]["color_rmse"], "{:+.2f}") for s in names)]
+        for c in cnames
+    ]
+    n_show = [n for n in (16, 64, 256) if n in st["n"]]
+    scenes = [_quadrature_scene_md(s, q["scenes"][s], n_show, st["n"][-1]) for s in names]
+    return _doc(
+        "Quadrature on the exact field", q["meta"], [intro],
+        ["## Fitted colour-RMSE slopes (all scenes)", "", *_table(["config", *names], slopes)],
+        [_QUADRATURE_READING], *scenes,
+    )  # fmt: skip
+
+
+MARKDOWN = {  # benchmarks/<name>.md from <name>.json, one function each
+    "composite": composite_md,
+    "hashgrid": hashgrid_md,
+    "presets": presets_md,
+    "quadrature": quadrature_md,
+    "skipping": skipping_md,
+    "solver": solver_md,
+    "training": training_md,
+}
+
+
+def write_markdown(name: str, data: dict, out_dir: Path) -> Path | None:
+    """``out_dir/<name>.md`` from ``data`` (the json) if ``MARKDOWN`` has ``name``; its path."""
+    if name not in MARKDOWN:
+        return None
+    path = Path(out_dir) / f"{name}.md"
+    path.write_text(MARKDOWN[name](data))
+    return path
+
+
+def stale_markdown() -> list[str]:
+    """The committed benchmarks/*.md that differ from what their json makes."""
+    return [
+        n for n, fn in MARKDOWN.items()
+        if (BENCH / f"{n}.md").read_text() != fn(_load(f"{n}.json"))
+    ]  # fmt: skip
+
+
 def render(text: str) -> tuple[str, list[str]]:
     """``text`` with every generated block rewritten; also the names of blocks that changed."""
     changed = []
@@ -477,12 +826,17 @@ def main(argv=None) -> int:
     text = README.read_text()
     new, changed = render(text)
     if args.check:
-        if changed:
-            print(f"README blocks out of date with their json: {changed}", file=sys.stderr)
+        stale = stale_markdown()
+        if changed or stale:
+            print(
+                f"out of date with their json: README blocks {changed}, md {stale}", file=sys.stderr
+            )
             return 1
         return 0
     README.write_text(new)
-    print(f"rewrote {len(changed)} block(s): {changed}")
+    for name in MARKDOWN:
+        write_markdown(name, _load(f"{name}.json"), BENCH)
+    print(f"rewrote {len(changed)} block(s): {changed}; benchmarks/{{{','.join(MARKDOWN)}}}.md")
     return 0
 
 
