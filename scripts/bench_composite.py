@@ -15,28 +15,25 @@ against, on the same inputs:
   nerfvol's blocked prefix sum.  fwd+bwd: the gradient of that function.
 
 plus a breakdown of where the kernel's time goes (each stage alone, same arrays).
-Every function is jitted, warmed up, timed with ``block_until_ready``, repetitions
-interleaved round-robin (so load drift hits every variant alike), median reported; the
-1-minute load average is recorded before and after.  Writes benchmarks/composite.json,
-benchmarks/composite.md and benchmarks/composite.png.
+Every function is jitted and timed by ``harness.time_variants`` (warm, ``block_until_ready``,
+rounds interleaved so load drift hits every variant alike, the minimum over rounds); the
+metadata block records the load average before and after.  Writes benchmarks/composite.json,
+benchmarks/composite.md (scripts/report.py) and benchmarks/composite.png.
 
-    python scripts/bench_composite.py            # 2^16 rays, n = 64 and 256, 7 repeats
-    python scripts/bench_composite.py --quick    # 2^14 rays, 3 repeats (a smoke run)
+    python scripts/bench_composite.py            # 2^16 rays, n = 64 and 256, 7 rounds
+    python scripts/bench_composite.py --quick    # 2^10 rays, n = 16, 1 round, no profile
 """
 
 from __future__ import annotations
 
-import argparse
+import functools
 import json
-import os
-import platform
 import sys
-import time
 from pathlib import Path
 
+import harness
 import jax
 import jax.numpy as jnp
-import numpy as np
 
 ROOT = Path(__file__).resolve().parents[1]
 sys.path.insert(0, str(ROOT))
@@ -175,18 +172,11 @@ def fwdbwd(fn):
     return jax.grad(loss, argnums=(0, 1))
 
 
-def timeit_interleaved(fns, args, repeats):
-    """Median seconds per call of each jitted fn, timed round-robin so load drift hits all."""
-    for fn, a in zip(fns, args, strict=True):
-        jax.block_until_ready(fn(*a))  # compile + warm up
-        jax.block_until_ready(fn(*a))
-    times = [[] for _ in fns]
-    for _ in range(repeats):
-        for k, (fn, a) in enumerate(zip(fns, args, strict=True)):
-            t0 = time.perf_counter()
-            jax.block_until_ready(fn(*a))
-            times[k].append(time.perf_counter() - t0)
-    return [float(np.median(t)) for t in times]
+def timed(fns, args, repeats):
+    """Seconds per call of each jitted fn on its args (harness.time_variants)."""
+    calls = {k: functools.partial(fn, *a) for k, (fn, a) in enumerate(zip(fns, args, strict=True))}
+    times = harness.time_variants(calls, repeats)
+    return [times[k] for k in range(len(fns))]
 
 
 def make_inputs(rays, n, key=0):
@@ -198,19 +188,19 @@ def make_inputs(rays, n, key=0):
     return t, sigma, color
 
 
-def bench(rays, n, repeats):
+def bench(rays, n, repeats, profile=True):
     args = make_inputs(rays, n)
     samples = rays * n
     names = list(FORWARD) + list(STAGES)
     fns = [jax.jit(f) for f in list(FORWARD.values()) + list(STAGES.values())]
     linear_args = jax.block_until_ready(fencepost_inputs(*args))
     fargs = [linear_args if k == "ours_linear" else args for k in names]
-    fwd = dict(zip(names, timeit_interleaved(fns, fargs, repeats), strict=True))
+    fwd = dict(zip(names, timed(fns, fargs, repeats), strict=True))
     bfns = [jax.jit(fwdbwd(FORWARD[k])) for k in BACKWARD]
     bargs = [
         (a[1], a[2], a[0]) for a in (linear_args if k == "ours_linear" else args for k in BACKWARD)
     ]
-    bwd = dict(zip(BACKWARD, timeit_interleaved(bfns, bargs, repeats), strict=True))
+    bwd = dict(zip(BACKWARD, timed(bfns, bargs, repeats), strict=True))
     nbytes = sum(a.size * a.dtype.itemsize for a in args)
     compute_fwd = min(fwd["ceiling_compute_xla_cumsum"], fwd["ceiling_compute_blocked_cumsum"])
     base = fwd["baseline_classic"]
@@ -237,10 +227,11 @@ def bench(rays, n, repeats):
         "ours_GB_per_s_fwd": nbytes / fwd["ours"] / 1e9,
         "times_fwd_s": fwd,
         "times_fwdbwd_s": bwd,
-        "profile_fwd_ms": xla_profile(jax.jit(ours), args),
-        "profile_fwd_pure_jax_ms": xla_profile(jax.jit(ours_pure_jax), args),
-        "profile_fwdbwd_ms": xla_profile(jax.jit(fwdbwd(ours)), (args[1], args[2], args[0])),
     }
+    if profile:
+        row["profile_fwd_ms"] = xla_profile(jax.jit(ours), args)
+        row["profile_fwd_pure_jax_ms"] = xla_profile(jax.jit(ours_pure_jax), args)
+        row["profile_fwdbwd_ms"] = xla_profile(jax.jit(fwdbwd(ours)), (args[1], args[2], args[0]))
     return row
 
 
@@ -315,18 +306,16 @@ def write_png(per_n, path):
     plt.close(fig)
 
 
-def main():
-    ap = argparse.ArgumentParser(description=__doc__.split("\n")[0])
+def main(argv=None):
+    ap = harness.parser(__doc__)
     ap.add_argument("--rays", type=int, default=2**16)
     ap.add_argument("--ns", type=int, nargs="+", default=[64, 256])
-    ap.add_argument("--repeats", type=int, default=7)
-    ap.add_argument("--quick", action="store_true", help="2^14 rays, 3 repeats")
-    ap.add_argument("--out", type=Path, default=ROOT / "benchmarks")
-    a = ap.parse_args()
+    ap.add_argument("--repeats", type=int, default=7, help="interleaved timing rounds")
+    a = ap.parse_args(argv)
     if a.quick:
-        a.rays, a.repeats = 2**14, 3
-    load_before = os.getloadavg()[0]
-    per_n = {str(n): bench(a.rays, n, a.repeats) for n in a.ns}
+        a.rays, a.ns, a.repeats = 2**10, [16], 1
+    run = harness.begin("composite", a)
+    per_n = {str(n): bench(a.rays, n, a.repeats, profile=not a.quick) for n in a.ns}
     head = per_n[str(a.ns[0])]
     keys = [
         "samples_per_s_fwd",
@@ -337,89 +326,13 @@ def main():
         "fraction_of_ceiling_memory_read_fwd",
     ]
     result = {
+        "settings": {"dtype": "float32", "repeats": a.repeats, "rays": a.rays, "ns": a.ns},
         **{k: head[k] for k in keys},
         "headline_n": a.ns[0],
         "per_n": per_n,
-        "fused_kernel": {k: v for k, v in native.status().items() if k != "path"},
-        "machine": {
-            "device": str(jax.devices()[0]),
-            "cpu_count": os.cpu_count(),
-            "platform": platform.platform(),
-            "jax": jax.__version__,
-            "dtype": "float32",
-            "repeats": a.repeats,
-            "load_average_1min_before": load_before,
-            "load_average_1min_after": os.getloadavg()[0],
-        },
     }
-    a.out.mkdir(parents=True, exist_ok=True)
-    (a.out / "composite.json").write_text(json.dumps(result, indent=2) + "\n")
-    write_png(per_n, a.out / "composite.png")
-    rows = [
-        "| n | rays | rule | fwd (Msamples/s) | fwd+bwd | baseline classic fwd | fwd+bwd "
-        "| speedup fwd | speedup fwd+bwd | fraction of compute ceiling fwd | fwd+bwd "
-        "| fraction of memory-read ceiling fwd |",
-        "|---|---|---|---|---|---|---|---|---|---|---|---|",
-    ]
-    for r in per_n.values():
-        for rule, p in (
-            ("constant", ""),
-            ("linear", "linear_"),
-            ("constant, pure JAX", "pure_jax_"),
-        ):
-            comp = (
-                f"{r['fraction_of_ceiling_compute_fwd']:.2f} "
-                f"| {r['fraction_of_ceiling_compute_fwdbwd']:.2f} "
-                f"| {r['fraction_of_ceiling_memory_read_fwd']:.2f}"
-                if rule == "constant"
-                else "- | - | -"
-            )
-            key = {"": "ours", "linear_": "ours_linear", "pure_jax_": "ours_pure_jax"}[p]
-            samples = r["n"] * r["rays"]
-            rows.append(
-                f"| {r['n']} | {r['rays']} | {rule} | {samples / r['times_fwd_s'][key] / 1e6:.1f} "
-                f"| {samples / r['times_fwdbwd_s'][key] / 1e6:.1f} "
-                f"| {r['baseline_classic_samples_per_s_fwd'] / 1e6:.1f} "
-                f"| {r['baseline_classic_samples_per_s_fwdbwd'] / 1e6:.1f} "
-                f"| {r[p + 'speedup_vs_baseline_classic_fwd']:.2f} "
-                f"| {r[p + 'speedup_vs_baseline_classic_fwdbwd']:.2f} | {comp} |"
-            )
-    stage_rows = ["| n | " + " | ".join(STAGES) + " | pure-JAX kernel fwd (whole) |"]
-    stage_rows.append("|---" * (len(STAGES) + 2) + "|")
-    for r in per_n.values():
-        cells = " | ".join(f"{r['times_fwd_s'][k] * 1e3:.1f}" for k in STAGES)
-        whole = r["times_fwd_s"]["ours_pure_jax"] * 1e3
-        stage_rows.append(f"| {r['n']} | {cells} | {whole:.1f} |")
-    m = result["machine"]
-    notes = [
-        "# composite benchmark",
-        "",
-        f"`python scripts/bench_composite.py` on {m['device']}, {m['cpu_count']} cores, "
-        f"jax {jax.__version__}, float32, {a.rays} rays; median of {a.repeats} interleaved "
-        f"repeats, jitted, warm, `block_until_ready`. 1-min load average before / after: "
-        f"{m['load_average_1min_before']:.1f} / {m['load_average_1min_after']:.1f}.",
-        "",
-        "- *baseline classic*: jaxnerf's `raw2outputs` (1e10 last delta, exclusive "
-        "`cumprod(1 - alpha + 1e-10)`), same inputs, same outputs (colour, depth, opacity).",
-        "- *compute ceiling*: the kernel's irreducible compute, `exp(-exclusive cumsum(tau))` "
-        "and `expm1(-tau)` alone on the same arrays (faster of XLA's cumsum and the blocked "
-        "one); *fraction* = ceiling time / kernel time.",
-        "- *memory-read ceiling*: a plain reduction over the same input bytes "
-        f"({head['ceiling_memory_read_GB_per_s']:.1f} GB/s at n = {head['n']}).",
-        "- fwd+bwd: grad of sum(colour) w.r.t. sigma and colour.",
-        "- *constant*, *linear*: the fused CPU kernel (nerfvol/_native/composite.cc), in use: "
-        f"{result['fused_kernel']['in_use']}; *pure JAX*: the same call traced with "
-        "`nerfvol.native.disabled()` (what other platforms run). The stage breakdown below "
-        "is of the pure-JAX kernel's stages.",
-        "",
-        *rows,
-        "",
-        "Where the pure-JAX kernel's forward time goes (ms, each stage alone on the same arrays):",
-        "",
-        *stage_rows,
-    ]
-    (a.out / "composite.md").write_text("\n".join(notes) + "\n")
-    print("\n".join(rows + [""] + stage_rows))
+    harness.write(run, result, timing=harness.timing_note(a.repeats))
+    write_png(per_n, run.out / "composite.png")
     return result
 
 

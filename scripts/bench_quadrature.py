@@ -18,26 +18,25 @@ at the sample positions) and compared with the exact solver ``nerfvol.scenes.sol
 Colour error is against the exact colour including the background; depth is the composite's
 ``depth_when_empty="zero"`` (sum_i w_i m_i), the same definition as the solver's unnormalised
 ``int t sigma T dt`` (its error converges at the rule's order, which checks the definition).
-Rendering is in float32 (``--x64`` for float64). Time per ray: warm, jitted once per
-(config, n) and shared by all scenes (scenes are passed as zero-padded parameter arrays),
-``block_until_ready``, median of ``--repeats`` calls (of the ``--keys`` calls for jitter),
-divided by the number of rays.
+Rendering is in float32 (``--x64`` for float64). Time per ray: jitted once per (config, n)
+and shared by all scenes (scenes are passed as zero-padded parameter arrays), the scenes'
+calls timed by ``harness.time_variants`` (interleaved rounds, warm, the minimum; the first key
+for jitter), divided by the number of rays.
 
-Writes benchmarks/quadrature.json, benchmarks/quadrature.md, benchmarks/quadrature_error_vs_n.png
-and benchmarks/quadrature_pareto.png.
+Writes benchmarks/quadrature.json, benchmarks/quadrature.md (scripts/report.py),
+benchmarks/quadrature_error_vs_n.png and benchmarks/quadrature_pareto.png.
 
     python scripts/bench_quadrature.py            # full run (a few minutes on 2 cores)
-    python scripts/bench_quadrature.py --quick    # n <= 256, fewer rays and keys
+    python scripts/bench_quadrature.py --quick    # one scene, two configs, n = 16 and 32
 """
 
 from __future__ import annotations
 
-import argparse
-import json
-import platform
+import functools
 import time
 from pathlib import Path
 
+import harness
 import jax
 import jax.numpy as jnp
 import numpy as np
@@ -49,7 +48,7 @@ from nerfvol.scenes import exact_field, packed_field, solve
 ROOT = Path(__file__).resolve().parents[1]
 FIT_RANGE = (16, 256)  # n range of the slope fits
 FIT_FLOOR = 1e-5  # points below this error are left out of fits (float32 rounding floor)
-TARGETS = (1e-2, 1e-3)
+TARGETS = (1e-2, 1e-3)  # colour-RMSE lines on the plots
 
 
 # ----------------------------------------------------------------------------- scenes
@@ -136,17 +135,6 @@ def scene_params(scenes):
 # ----------------------------------------------------------------------------- measuring
 
 
-def time_calls(fn, args_list):
-    """Median wall time of ``fn(*args)`` over ``args_list`` (call it warm)."""
-    times, outs = [], []
-    for args in args_list:
-        t0 = time.perf_counter()
-        out = jax.block_until_ready(fn(*args))
-        times.append(time.perf_counter() - t0)
-        outs.append(out)
-    return float(np.median(times)), outs
-
-
 def stack(outs):
     return jax.tree_util.tree_map(lambda *a: np.stack([np.asarray(v) for v in a]), *outs)
 
@@ -158,16 +146,11 @@ def fit(ns, errs, lo=FIT_RANGE[0], hi=FIT_RANGE[1], floor=FIT_FLOOR):
     return Q.loglog_slope(*zip(*pts, strict=True))
 
 
-def run(args):
-    dtype = jnp.float64 if args.x64 else jnp.float32
-    scenes, from_files = load_scenes(args.scenes)
-    ns = [2**k for k in range(2, 11 if not args.quick else 9)]
-    configs = Q.standard_configs()
-    t_start = time.perf_counter()
-
+def ground_truths(scenes, n_rays, dtype):
+    """Per scene: the solver's answer on its ray set, the rays (as ``dtype``) and its json."""
     data, gts, rays = {}, {}, {}
     for s in scenes:
-        o, d, near, far = ray_set(s, args.rays)
+        o, d, near, far = ray_set(s, n_rays)
         t0 = time.perf_counter()
         gt = solve(s, o, d, near, far)
         kind = s.ground_truth_kind()
@@ -187,78 +170,97 @@ def run(args):
             },
             "configs": {},
         }
+    return data, gts, rays
 
+
+def measure(cfg, n, scenes, fields, params, rays, gts, keys, repeats, dtype):
+    """Rows (errors, time per ray) of one (config, n) for every scene, and the seconds spent
+    on first calls (compiling). The scenes' calls are timed in interleaved rounds."""
+    renderers = {}
+    for s in scenes:
+        if id(fields[s.name]) not in renderers:
+            renderers[id(fields[s.name])] = Q.make_renderer(fields[s.name], n, cfg)
+    rows, calls, compile_s = {}, {}, 0.0
+    for s in scenes:
+        fn = renderers[id(fields[s.name])]
+        a = (params[s.name], *rays[s.name], jnp.asarray(s.background, dtype))
+        t0 = time.perf_counter()
+        outs = [jax.block_until_ready(fn(k, *a)) for k in (keys if cfg.random else [None])]
+        compile_s += time.perf_counter() - t0
+        pred = stack(outs) if cfg.random else outs[0]
+        gt = gts[s.name]
+        row = {"n": n, "evals_per_ray": Q.field_evaluations(cfg, n)}
+        if cfg.sampler == "hierarchical":
+            row["n_c"], row["n_f"] = Q.hierarchical_split(n)
+        row.update(Q.errors(pred, gt.color, gt.opacity, gt.depth))
+        rows[s.name] = row
+        calls[s.name] = functools.partial(fn, keys[0] if cfg.random else None, *a)
+    times = harness.time_variants(calls, repeats, warmup=1)
+    for s in scenes:
+        rows[s.name]["time_per_ray_s"] = times[s.name] / rays[s.name][0].shape[0]
+    return rows, compile_s
+
+
+def depth_study(s, field, params, rays, gt, dtype) -> dict:
+    """Depth at n = 32 (midpoint rule, the main job's sample count): the exact in-interval
+    termination point that composite uses now, against the interval midpoints it used before."""
+    fn = Q.make_renderer(field, 32, Q.Config("constant", "midpoint"))
+    out = fn(None, params, *rays, jnp.asarray(s.background, dtype))
+    t, w = np.asarray(out.t, np.float64), np.asarray(out.weights, np.float64)
+    midpoint_depth = np.sum(w * (0.5 * t[..., :-1] + 0.5 * t[..., 1:]), axis=-1)
+    gt = np.asarray(gt.depth, np.float64)
+    return {
+        "exact_in_interval_rmse": float(np.sqrt(np.mean((np.asarray(out.depth) - gt) ** 2))),
+        "interval_midpoint_rmse": float(np.sqrt(np.mean((midpoint_depth - gt) ** 2))),
+    }
+
+
+def fields_and_params(scenes):
     padded = scene_params(scenes)
     if padded is None:
-        params = {s.name: None for s in scenes}
-        fields = {s.name: exact_field(s) for s in scenes}
-    else:
-        params = {s.name: p for s, p in zip(scenes, padded, strict=True)}
-        fields = {s.name: packed_field for s in scenes}
+        return {s.name: exact_field(s) for s in scenes}, {s.name: None for s in scenes}
+    return {s.name: packed_field for s in scenes}, dict(
+        zip([s.name for s in scenes], padded, strict=True)
+    )
 
+
+def run(args):
+    dtype = jnp.float64 if args.x64 else jnp.float32
+    scenes, from_files = load_scenes(args.scenes)
+    ns = args.ns or [2**k for k in range(2, 11)]
+    configs = [c for c in Q.standard_configs() if not args.configs or c.name in args.configs]
+    data, gts, rays = ground_truths(scenes, args.rays, dtype)
+    fields, params = fields_and_params(scenes)
     keys = [jax.random.key(1000 + k) for k in range(args.keys)]
-    compile_s = 0.0
+    compile_s, t_start = 0.0, time.perf_counter()
     for cfg in configs:
+        results = {s.name: [] for s in scenes}
+        for n in ns:
+            rows, c_s = measure(
+                cfg, n, scenes, fields, params, rays, gts, keys, args.repeats, dtype
+            )
+            compile_s += c_s
+            for name, row in rows.items():
+                results[name].append(row)
         for s in scenes:
+            res = results[s.name]
             data[s.name]["configs"][cfg.name] = {
                 "rule": cfg.rule,
                 "placement": cfg.placement,
                 "sampler": cfg.sampler,
                 "classic_1e10": cfg.classic,
-                "results": [],
+                "results": res,
+                "slopes": {
+                    m: fit([r["n"] for r in res], [r[m] for r in res])
+                    for m in ("color_rmse", "color_max", "opacity_rmse", "depth_rmse")
+                },
             }
-        for n in ns:
-            renderers = {}
-            for s in scenes:
-                fld = fields[s.name]
-                if id(fld) not in renderers:
-                    renderers[id(fld)] = Q.make_renderer(fld, n, cfg)
-            for s in scenes:
-                fn = renderers[id(fields[s.name])]
-                o, d, near, far = rays[s.name]
-                bg = jnp.asarray(s.background, dtype)
-                a = (params[s.name], o, d, near, far, bg)
-                if cfg.random:
-                    calls = [(k, *a) for k in keys]
-                else:
-                    calls = [(None, *a)] * args.repeats
-                t0 = time.perf_counter()
-                jax.block_until_ready(fn(*calls[0]))
-                compile_s += time.perf_counter() - t0
-                sec, outs = time_calls(fn, calls)
-                pred = stack(outs) if cfg.random else outs[0]
-                gt = gts[s.name]
-                row = {"n": n, "evals_per_ray": Q.field_evaluations(cfg, n)}
-                if cfg.sampler == "hierarchical":
-                    row["n_c"], row["n_f"] = Q.hierarchical_split(n)
-                row.update(Q.errors(pred, gt.color, gt.opacity, gt.depth))
-                row["time_per_ray_s"] = sec / o.shape[0]
-                data[s.name]["configs"][cfg.name]["results"].append(row)
         print(f"{cfg.name:34s} done at {time.perf_counter() - t_start:6.1f} s", flush=True)
-
     for s in scenes:
-        for c in data[s.name]["configs"].values():
-            res = c["results"]
-            c["slopes"] = {
-                m: fit([r["n"] for r in res], [r[m] for r in res])
-                for m in ("color_rmse", "color_max", "opacity_rmse", "depth_rmse")
-            }
-    # Depth at n = 32 (midpoint rule, the main job's sample count): the exact in-interval
-    # termination point that composite uses now, against the interval midpoints it used before.
-    depth_cfg = Q.Config("constant", "midpoint")
-    for s in scenes:
-        fn = Q.make_renderer(fields[s.name], 32, depth_cfg)
-        o, d, near, far = rays[s.name]
-        out = fn(None, params[s.name], o, d, near, far, jnp.asarray(s.background, dtype))
-        t, w = np.asarray(out.t, np.float64), np.asarray(out.weights, np.float64)
-        midpoint_depth = np.sum(w * (0.5 * t[..., :-1] + 0.5 * t[..., 1:]), axis=-1)
-        gt = np.asarray(gts[s.name].depth, np.float64)
-        data[s.name]["depth_n32_midpoint_rule"] = {
-            "exact_in_interval_rmse": float(np.sqrt(np.mean((np.asarray(out.depth) - gt) ** 2))),
-            "interval_midpoint_rmse": float(np.sqrt(np.mean((midpoint_depth - gt) ** 2))),
-        }
-    total = time.perf_counter() - t_start
-    meta = {
+        data[s.name]["depth_n32_midpoint_rule"] = depth_study(
+            s, fields[s.name], params[s.name], rays[s.name], gts[s.name], dtype
+        )
+    settings = {
         "dtype": str(jnp.dtype(dtype)),
         "n": ns,
         "keys": args.keys,
@@ -268,120 +270,9 @@ def run(args):
         "fit_range": list(FIT_RANGE),
         "fit_floor": FIT_FLOOR,
         "hierarchical_split": "n_c = max(1, n // 4), n_f = n - 2 n_c - 1 (fine pass: n - n_c merged intervals)",
-        "quick": args.quick,
-        "runtime_s": total,
         "compile_and_first_call_s": compile_s,
-        "jax": jax.__version__,
-        "backend": jax.default_backend(),
-        "machine": platform.machine(),
-        "processor": platform.processor() or platform.machine(),
     }
-    return {"meta": meta, "scenes": data}
-
-
-# ----------------------------------------------------------------------------- reporting
-
-
-def best_for(configs, eps, metric="color_rmse"):
-    """The (config, row) of smallest time per ray with ``metric <= eps``."""
-    best = None
-    for name, c in configs.items():
-        if c["classic_1e10"]:  # biased by construction; shown as a counter-example only
-            continue
-        for r in c["results"]:
-            if r[metric] <= eps and (
-                best is None or r["time_per_ray_s"] < best[1]["time_per_ray_s"]
-            ):
-                best = (name, r)
-    return best
-
-
-def fmt(x):
-    return "—" if x is None or not np.isfinite(x) else f"{x:.1e}"
-
-
-def write_markdown(res, path):
-    meta = res["meta"]
-    n_show = [n for n in (16, 64, 256) if n in meta["n"]]
-    lines = [
-        "# Quadrature on the exact field",
-        "",
-        "Written by `scripts/bench_quadrature.py`"
-        + (" `--quick`" if meta["quick"] else "")
-        + f" in {meta['runtime_s']:.0f} s ({meta['compile_and_first_call_s']:.0f} s of it compiling "
-        f"and first calls) on {meta['machine']} ({meta['backend']}, 2 cores shared, jax {meta['jax']}); "
-        f"{meta['dtype']}; scenes from {meta['scenes_from']}.",
-        "",
-        "Each scene: a fixed set of rays from two test-rig views that hit the bounds box, rendered "
-        "with the true field and compared with the exact solver (colour incl. background). "
-        "`n` is the interval budget: field evaluations per ray are n (constant), n + 1 (linear, "
-        "uniform) and n + 2 (linear, hierarchical). Hierarchical: "
-        f"{meta['hierarchical_split']}. Jitter: RMSE over {meta['keys']} keys and all rays. "
-        f"Slopes: least-squares log–log fit over n in [{meta['fit_range'][0]}, "
-        f"{meta['fit_range'][1]}] using points with error >= {meta['fit_floor']:g} (above the "
-        "float32 rounding floor). Time: warm jitted call per ray, median; at small n it is "
-        "dispatch overhead, and the machine is shared, so read time ratios, not absolutes.",
-        "",
-        "## Fitted colour-RMSE slopes (all scenes)",
-        "",
-    ]
-    names = list(res["scenes"])
-    cnames = list(next(iter(res["scenes"].values()))["configs"])
-    lines += ["| config | " + " | ".join(names) + " |", "|" + "---|" * (len(names) + 1)]
-    for cname in cnames:
-        sl = [res["scenes"][s]["configs"][cname]["slopes"]["color_rmse"] for s in names]
-        lines.append(f"| {cname} | " + " | ".join(f"{x:+.2f}" for x in sl) + " |")
-    lines += [
-        "",
-        "Reading the slopes: on the smooth blob scenes they are the asymptotic orders (left -1, "
-        "midpoint -2, linear -2, jitter -1.5 as a random error; `tests/test_quadrature_orders.py` "
-        "asserts them in float64). On scenes with hard surfaces inside intervals every rule is "
-        "first order at best, and with opaque media (sigma delta >> 1 even at n = 1024) the "
-        "colour error comes from a handful of silhouette/grazing rays whose chord is shorter "
-        "than an interval, so the RMSE jumps with n and the fitted slope is not an order. The "
-        "linear rule weights the two fencepost colours by their densities, so an interval that "
-        "enters an opaque surface takes the surface's colour (with the plain mean it would take "
-        "half of it, since empty space emits nothing: an O(1) error). The "
-        "classic 1e10 last interval is identical to left-end where sigma(far) = 0 and has an "
-        "n-independent floor where it is not (blobs, fog). Classic is excluded from the "
-        "recommendations and the Pareto front.",
-        "",
-    ]
-    for sname, sc in res["scenes"].items():
-        lines += [f"## {sname}", ""]
-        if sc["description"]:
-            lines += [sc["description"], ""]
-        gt = sc["ground_truth"]
-        lines += [
-            f"{sc['n_rays']} rays; ground truth colour {gt['color']}, depth {gt['depth']} "
-            f"(max error bound {gt['max_error_bound']:.1e}).",
-            "",
-        ]
-        head = ["config"] + [f"RMSE n={n}" for n in n_show]
-        head += ["slope colour", "slope opacity", "slope depth", "µs/ray n=64"]
-        lines += ["| " + " | ".join(head) + " |", "|" + "---|" * len(head)]
-        for cname, c in sc["configs"].items():
-            by_n = {r["n"]: r for r in c["results"]}
-            cells = [cname] + [fmt(by_n[n]["color_rmse"]) for n in n_show]
-            sl = c["slopes"]
-            cells += [f"{sl[m]:+.2f}" for m in ("color_rmse", "opacity_rmse", "depth_rmse")]
-            t64 = by_n.get(64, {}).get("time_per_ray_s")
-            cells.append("—" if t64 is None else f"{1e6 * t64:.2f}")
-            lines.append("| " + " | ".join(cells) + " |")
-        lines.append("")
-        for eps in TARGETS:
-            b = best_for(sc["configs"], eps)
-            if b is None:
-                lines.append(f"- colour RMSE <= {eps:g}: not reached up to n = {meta['n'][-1]}.")
-            else:
-                name, r = b
-                lines.append(
-                    f"- colour RMSE <= {eps:g}: use **{name}** with n = {r['n']} "
-                    f"({r['evals_per_ray']} evaluations/ray, RMSE {r['color_rmse']:.1e}, "
-                    f"{1e6 * r['time_per_ray_s']:.2f} µs/ray)."
-                )
-        lines.append("")
-    path.write_text("\n".join(lines))
+    return {"settings": settings, "scenes": data}
 
 
 STYLE = {
@@ -453,41 +344,32 @@ def plot(res, out_dir):
             if kind == "error_vs_n"
             else "colour RMSE vs time per ray, Pareto front (classic excluded) in gold"
         )
-        fig.suptitle(f"Quadrature on the exact field: {title} ({res['meta']['dtype']})")
+        fig.suptitle(f"Quadrature on the exact field: {title} ({res['settings']['dtype']})")
         fig.tight_layout()
         fig.savefig(out_dir / f"quadrature_{kind}.png", dpi=100)
         plt.close(fig)
 
 
-def main():
-    ap = argparse.ArgumentParser(description=__doc__.split("\n")[0])
-    ap.add_argument("--quick", action="store_true", help="n <= 256, 256 rays, 4 keys")
-    ap.add_argument("--rays", type=int, default=None, help="rays per scene (default 512)")
-    ap.add_argument("--keys", type=int, default=None, help="keys for jitter (default 8)")
-    ap.add_argument("--repeats", type=int, default=3)
+def main(argv=None):
+    ap = harness.parser(__doc__)
+    ap.add_argument("--rays", type=int, default=512, help="rays per scene")
+    ap.add_argument("--keys", type=int, default=8, help="keys for jitter")
+    ap.add_argument("--repeats", type=int, default=3, help="interleaved timing rounds")
+    ap.add_argument("--ns", type=int, nargs="*", default=None, help="budgets (default 4..1024)")
+    ap.add_argument("--configs", nargs="*", default=None, help="only these config names")
     ap.add_argument("--x64", action="store_true", help="render in float64")
     ap.add_argument("--scenes", nargs="*", default=None, help="only these scene names")
-    ap.add_argument("--out", type=Path, default=ROOT / "benchmarks")
-    ap.add_argument("--from-json", type=Path, default=None, help="only redo md/png from a json")
-    args = ap.parse_args()
-    if args.from_json is not None:
-        res = json.loads(args.from_json.read_text())
-        write_markdown(res, args.out / "quadrature.md")
-        plot(res, args.out)
-        return
-    if args.rays is None:
-        args.rays = 256 if args.quick else 512
-    if args.keys is None:
-        args.keys = 4 if args.quick else 8
+    args = ap.parse_args(argv)
+    if args.quick:
+        args.rays, args.keys, args.repeats, args.ns = 16, 2, 1, [16, 32]
+        args.scenes = args.scenes or ["default"]
+        args.configs = args.configs or ["constant/midpoint/uniform", "linear/fencepost/uniform"]
     if args.x64:
         jax.config.update("jax_enable_x64", True)
+    run_ = harness.begin("quadrature", args)
     res = run(args)
-    args.out.mkdir(parents=True, exist_ok=True)
-    (args.out / "quadrature.json").write_text(json.dumps(res, indent=1))
-    write_markdown(res, args.out / "quadrature.md")
-    plot(res, args.out)
-    print(f"wrote {args.out}/quadrature.{{json,md}} and quadrature_*.png "
-          f"in {res['meta']['runtime_s']:.0f} s")  # fmt: skip
+    harness.write(run_, res, timing=harness.timing_note(args.repeats, "scenes interleaved"))
+    plot(res, run_.out)
 
 
 if __name__ == "__main__":

@@ -246,7 +246,9 @@ def finish(run: Run, timing: str | None = None) -> dict:
         timing=timing,
     )
     meta["not_recorded"] = [
-        k for k in META_FIELDS if meta.get(k) is None and k not in NULLABLE_IN_FRESH_RUNS
+        k
+        for k in META_FIELDS
+        if meta.get(k) is None and k not in NULLABLE_IN_FRESH_RUNS and k != "not_recorded"
     ]
     return {k: meta.get(k) for k in META_FIELDS}
 
