@@ -26,6 +26,7 @@ parameters) for ``scripts/render.py``, ``eval.py`` and ``export_mesh.py``.
 
 from __future__ import annotations
 
+import contextlib
 import json
 import shutil
 import time
@@ -37,7 +38,7 @@ import jax
 import numpy as np
 
 from nerfvol import checkpoint as ckpt
-from nerfvol import compile_cache, devices, native
+from nerfvol import compile_cache, devices, native, runlock
 from nerfvol import config as config_lib
 from nerfvol import data as data_lib
 from nerfvol import field as field_lib
@@ -53,6 +54,7 @@ INPUT_ERRORS = (
     SceneError,
     data_lib.DatasetError,
     ckpt.CheckpointError,
+    runlock.RunFolderBusy,  # a second writer on one run folder
     OSError,  # a missing file, a folder that cannot be created, a full disk
 )
 
@@ -257,8 +259,11 @@ def load_folder(cfg: config_lib.Config):
     )
 
 
-# Sections that must not change on --resume (the model, what it is trained on, how it renders).
-_FIXED_ON_RESUME = ("scene", "data", "sampling", "field")
+# What must not change on --resume: the model, what it is trained on, how it renders, what it
+# minimises and how (the optimiser and loss sections, the batch and the seed the batches are
+# drawn from). The loop's length and its logging, evaluation and checkpoint periods may.
+_FIXED_ON_RESUME = ("scene", "data", "sampling", "field", "optim", "loss")
+_FIXED_TRAIN_KEYS = ("batch_rays", "seed")
 
 
 def check_resumable(run_dir: Path, cfg: config_lib.Config) -> None:
@@ -269,12 +274,14 @@ def check_resumable(run_dir: Path, cfg: config_lib.Config) -> None:
         raise FileNotFoundError(f"--resume: no checkpoint in {run_dir / 'checkpoints'}")
     saved = ckpt.meta(latest)["config"]
     now = config_lib.to_dict(cfg)
-    changed = [
-        f"{sec}.{k}"
-        for sec in _FIXED_ON_RESUME
-        for k in now[sec]
-        if saved.get(sec, {}).get(k) != now[sec][k]
-    ]
+    fixed = [(sec, k) for sec in _FIXED_ON_RESUME for k in now[sec]]
+    fixed += [("train", k) for k in _FIXED_TRAIN_KEYS]
+    default = config_lib.to_dict(config_lib.Config())  # a key older checkpoints did not have
+
+    def was(sec, k):
+        return saved.get(sec, {}).get(k, default[sec][k])
+
+    changed = [f"{sec}.{k}" for sec, k in fixed if was(sec, k) != now[sec][k]]
     if changed:
         raise config_lib.ConfigError(
             f"--resume: {latest} was trained with different {', '.join(changed)}; start a new run (--out) instead"
@@ -321,12 +328,13 @@ def fit_run(su: T.Setup, run_dir: Path, *, resume: bool, progress: bool, writer:
             fh.write(json.dumps(rec) + "\n")
 
     sink = sink if writer else None
-    k = cfg.eval.periodic_views
+    k, px = cfg.eval.periodic_views, cfg.eval.periodic_pixels
     keys = ("test_psnr", "test_ssim", "depth_rmse", "opacity_rmse")
 
     def eval_fn(state):
-        ev = su.evaluate(state.params, views=k, grid=state.grid)
-        return {key: ev[key] for key in keys}
+        t0 = time.perf_counter()
+        ev = su.evaluate(state.params, views=k, grid=state.grid, pixels=px)
+        return {**{key: ev[key] for key in keys}, "eval_seconds": time.perf_counter() - t0}
 
     logger = T.Logger(cfg.train.log_every, sink)
     evals = T.EvalSchedule(eval_fn, cfg.train.eval_every, cfg.train.eval_every_seconds, sink)
@@ -355,15 +363,14 @@ def report(
     evals: list,
     run_dir: Path,
     write_images: bool,
-    eval_seconds=(),
 ) -> dict:
-    """Final evaluation on the test views, images, and the ``metrics.json`` summary
-    (``eval_seconds``: the periodic evaluations' wall times, for ``compile_seconds``)."""
+    """Final evaluation on the test views, images, and the ``metrics.json`` summary."""
     cfg = su.cfg
     grid = result.state.grid
-    final = su.evaluate(
-        result.state.params, views=cfg.eval.num_views, keep_images=write_images, grid=grid
-    )
+    t0 = time.perf_counter()
+    keep = cfg.eval.keep_views if write_images else 0
+    final = su.evaluate(result.state.params, views=cfg.eval.num_views, keep_images=keep, grid=grid)
+    final_seconds = time.perf_counter() - t0
     images = final.pop("images", [])
     curve = [*evals, {"test_psnr": final["test_psnr"], "train_seconds": result.train_seconds}]
     summary = {
@@ -375,14 +382,21 @@ def report(
         "steps": int(result.state.step),
         "per_view_psnr": final["per_view_psnr"],
         "time_to_psnr": time_to_psnr(curve),
-        **fixed_costs(su, result, curve, eval_seconds),
+        **fixed_costs(su, result, curve),
         "timing": {
             "train_seconds": "wall time of the training steps only (evaluation, logging and "
             "checkpoints excluded; the first step's compile included, the kernel build not)",
             "time_to_psnr": "train_seconds at the first periodic evaluation (on "
-            f"{cfg.eval.periodic_views} test views, every {cfg.train.eval_every} steps and "
+            f"{periodic_what(cfg)}, every {cfg.train.eval_every} steps and "
             f"every {cfg.train.eval_every_seconds} s of training) at or above each PSNR",
             **FIXED_COST_DOCS,
+        },
+        "evaluation": {
+            "final_seconds": final_seconds,
+            "final_views": len(final["per_view_psnr"]),
+            "periodic": periodic_what(cfg),
+            "periodic_count": len(evals),
+            "periodic_seconds": sum(e.get("eval_seconds", 0.0) for e in evals),
         },
         "depth": "expected termination distance of the medium, int t sigma T dt, with the "
         "exact in-interval termination point (composite's closed form)",
@@ -410,6 +424,16 @@ def report(
     return summary
 
 
+def periodic_what(cfg: config_lib.Config) -> str:
+    """What periodic evaluation measures, in words (for ``metrics.json``)."""
+    if cfg.eval.periodic_pixels:
+        return (
+            f"{cfg.eval.periodic_pixels} fixed random pixels of all test views (PSNR of their "
+            "pooled MSE)"
+        )
+    return f"the first {cfg.eval.periodic_views} test views (mean of per-view PSNRs)"
+
+
 FIXED_COST_DOCS = {
     "build_seconds": "building the fused compositing kernel (once per machine; at set-up, "
     "before training starts; 0 when a build was loaded)",
@@ -424,10 +448,11 @@ FIXED_COST_DOCS = {
 }
 
 
-def fixed_costs(su: T.Setup, result: T.FitResult, curve: list, eval_seconds) -> dict:
-    """What a run pays once, beside ``train_seconds`` (see ``FIXED_COST_DOCS``)."""
+def fixed_costs(su: T.Setup, result: T.FitResult, curve: list) -> dict:
+    """What a run pays once, beside ``train_seconds`` (see ``FIXED_COST_DOCS``; ``curve``:
+    the periodic evaluations, each with its ``eval_seconds``, then the final one)."""
     first = result.first_step_seconds or 0.0
-    ev = list(eval_seconds)
+    ev = [e["eval_seconds"] for e in curve if "eval_seconds" in e]
     compiled = [{**e, "train_seconds": e["train_seconds"] - first} for e in curve]
     return {
         "build_seconds": su.build_seconds,
@@ -493,7 +518,19 @@ def derived_choices(su: T.Setup) -> dict:
         "skip": bool(r.skip_candidates),
         "skip_candidates": r.skip_candidates,
         "field_evaluations_per_ray": r.samples_per_ray,
+        **_grid_shape(su),
     }
+
+
+def _grid_shape(su: T.Setup) -> dict:
+    """The grid field's levels and finest resolution, and how the data sized them."""
+    f = su.field_cfg
+    if f.encoding != "hashgrid":
+        return {}
+    out = {"grid_levels": f.grid_levels, "grid_max_res": f.grid_max_res}
+    if su.field_sizing:
+        out["grid_sized_by_data"] = su.field_sizing
+    return out
 
 
 def write_test_images(
@@ -591,6 +628,27 @@ def run(
         else Path(cfg.train.out_dir) / (cfg.train.name or scene.name)
     )
     writer = jax.process_index() == 0  # one process writes the run folder
+    # ... and one writer at a time (nerfvol.runlock): a second is refused before any change.
+    with runlock.hold(run_dir) if writer else contextlib.nullcontext():
+        return _run_in(
+            cfg,
+            scene,
+            train_split,
+            test_split,
+            run_dir,
+            resume,
+            progress,
+            write_images,
+            log,
+            writer,
+            wall0,
+        )
+
+
+def _run_in(
+    cfg, scene, train_split, test_split, run_dir, resume, progress, write_images, log, writer, wall0
+) -> dict:
+    """``run``'s work in ``run_dir`` (owned by this process if ``writer``)."""
     if writer or resume:
         prepare_run_dir(cfg, run_dir, resume) if writer else check_resumable(run_dir, cfg)
     su = T.setup(cfg, scene, train_split, test_split)
@@ -600,7 +658,7 @@ def run(
     )
     log(
         f"field: {field_lib.num_params(su.state.params)} parameters, "
-        f"{su.renderer.samples_per_ray} samples/ray, {su.data.origins.shape[0]} training rays, "
+        f"{su.renderer.samples_per_ray} samples/ray, {su.data.num_rays} training rays, "
         f"{su.mesh.devices.size} device(s) in {jax.process_count()} process(es)"
     )
     result, _, evals = fit_run(
@@ -608,7 +666,7 @@ def run(
     )
     if not writer:
         return {"steps": int(result.state.step), "train_seconds": result.train_seconds}
-    summary = report(su, scene, result, evals.evals, run_dir, write_images, evals.seconds)
+    summary = report(su, scene, result, evals.evals, run_dir, write_images)
     summary["wall_seconds"] = time.perf_counter() - wall0
     (run_dir / "metrics.json").write_text(json.dumps(summary, indent=2))
     log(

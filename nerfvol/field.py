@@ -66,7 +66,7 @@ class FieldConfig:
     """Shape of the field, and the ``[field]`` section of a training config.
 
     ``viewdirs = "auto"`` (the training config's default) is decided from the scene by
-    ``nerfvol.train.resolve`` (no view branch for an isotropic scene); ``init`` needs a bool.
+    ``nerfvol.resolve`` (no view branch for an isotropic scene); ``init`` needs a bool.
     """
 
     width: int = spec(64, range=(1, 4096), doc="hidden width of the MLP")
@@ -88,10 +88,16 @@ class FieldConfig:
         choices=("frequency", "hashgrid"),
         doc="position encoding: frequency (NeRF PE + depth-layer MLP) or hashgrid (tables + tiny MLP)",
     )
-    grid_levels: int = spec(4, range=(1, 32), doc="hashgrid: resolution levels")
+    grid_levels: int = spec(
+        4, range=(0, 32), doc="hashgrid: resolution levels; 0 = sized by the data (footprint)"
+    )
     grid_features: int = spec(2, range=(1, 16), doc="hashgrid: features per level")
     grid_min_res: int = spec(8, range=(1, 2**16), doc="hashgrid: cells per axis, coarsest level")
-    grid_max_res: int = spec(64, range=(1, 2**16), doc="hashgrid: cells per axis, finest level")
+    grid_max_res: int = spec(
+        64,
+        range=(0, 2**16),
+        doc="hashgrid: cells per axis, finest level; 0 = one cell per pixel footprint (footprint)",
+    )
     grid_log2_size: int = spec(
         15, range=(4, 24), doc="hashgrid: log2 of a hashed level's rows (denser levels fit)"
     )
@@ -119,13 +125,18 @@ def init(key, cfg: FieldConfig, dtype=jnp.float32) -> dict:
     if not isinstance(cfg.viewdirs, bool):
         raise ValueError(
             f"field.init: viewdirs must be True or False, got {cfg.viewdirs!r} "
-            '("auto" is decided from the scene by nerfvol.train.resolve)'
+            '("auto" is decided from the scene by nerfvol.resolve)'
         )
     if cfg.encoding not in ("frequency", "hashgrid"):
         raise ValueError(
             f"field.init: unknown encoding {cfg.encoding!r}; allowed: frequency, hashgrid"
         )
     grid = cfg.encoding == "hashgrid"
+    if grid and (cfg.grid_levels < 1 or cfg.grid_max_res < 1):
+        raise ValueError(
+            "field.init: grid_levels / grid_max_res = 0 means sized by the data; decide them "
+            "first with nerfvol.footprint.size_field (train.setup does)"
+        )
     depth = cfg.grid_depth if grid else cfg.depth
     if cfg.width < 1 or depth < 1:
         raise ValueError(f"field width and depth must be >= 1, got {cfg.width} x {depth}")
@@ -226,3 +237,13 @@ class NeuralField:
         center, half = 0.5 * (lo + hi), 0.5 * (hi - lo)
         xn = (x - jnp.broadcast_to(center, x.shape)) / jnp.broadcast_to(half, x.shape)
         return apply(params, xn, d if "view" in params else None)
+
+    def finest_scale(self, params: dict) -> float:
+        """The length (world units) of the field's finest feature, read from ``params``'
+        static structure: the finest grid level's cell (hashgrid: box extent / max resolution)
+        or half the period of the highest positional-encoding frequency (box extent /
+        2^num_freqs; the box extent without encoding), on the box's shortest axis."""
+        extent = min(hi - lo for lo, hi in zip(self.box_min, self.box_max, strict=True))
+        if "grid" in params:
+            return float(extent / max(params["grid"].spec.resolutions))
+        return float(extent / 2 ** _freqs_from_fan_in(params["trunk"][0]["w"].shape[0]))

@@ -76,6 +76,7 @@ __all__ = [
     "enabled",
     "fused_medium",
     "library_path",
+    "mode",
     "prepare",
     "shard_rays",
     "status",
@@ -118,13 +119,19 @@ def disabled():
         _off.reset(token)
 
 
-def _mode() -> str:
+def mode() -> str:
+    """``NERFVOL_NATIVE`` read: ``"auto"``, ``"off"`` or ``"require"``; any other value is a
+    one-line ``ValueError`` naming the allowed values. Entry points call this before any
+    tracing (raised inside a traced function, the error reaches the user as a traceback)."""
     raw = os.environ.get(ENV, "auto").strip().lower()
     modes = {"auto": "auto", "": "auto", "0": "off", "off": "off", "1": "require",
              "require": "require"}  # fmt: skip
     if raw not in modes:
         raise ValueError(f"{ENV}={raw!r}: allowed values are auto, 0 (off), 1 (require)")
     return modes[raw]
+
+
+_mode = mode
 
 
 def _compiler() -> list[str]:
