@@ -1,30 +1,28 @@
 """Where a training step's time goes: the grid-encoded field against the PE MLP (the baseline).
 
     python scripts/bench_hashgrid.py            # every setting below (about 3 min)
-    python scripts/bench_hashgrid.py --quick    # the baseline, the preset and one more
+    python scripts/bench_hashgrid.py --quick    # the baseline and the preset, tiny (seconds)
 
-Writes benchmarks/hashgrid.json and benchmarks/hashgrid.md. For each field setting: the warm
+Writes benchmarks/hashgrid.json and benchmarks/hashgrid.md (scripts/report.py). For each field setting: the warm
 jitted training step (built by ``train.setup``, the main job's path; empty-space skipping off so
 that every setting marches the same 32 samples per ray) and its parts on the same points: the
 field's forward, forward+backward, and for grid fields the encoding's forward and its gradient
-(the gather and the scatter-add into the table). Times are minima over rounds that visit every
-setting in turn (a change of load hits them all alike); each step is a ratio against the PE
+(the gather and the scatter-add into the table). Times are ``harness.time_variants``'s minima
+over rounds that visit every setting in turn (a change of load hits them all alike); each step is a ratio against the PE
 baseline's step in the same run. PSNR versus time of the grid field is measured with the other
 training configurations by ``scripts/bench_training.py``.
 """
 
 from __future__ import annotations
 
-import argparse
-import json
-import os
-import platform
+import functools
 import sys
-import time
 from pathlib import Path
 
 ROOT = Path(__file__).resolve().parents[1]
 sys.path.insert(0, str(ROOT))
+
+import harness
 
 from nerfvol import devices  # before jax starts
 
@@ -67,11 +65,7 @@ SETTINGS = {  # every grid key explicit, so a table row does not change with the
     "grid L8 F2 T2^12 8..128 lr x10": _grid(8, 128, log2=12),
     "grid L8 F2 T2^18 8..128 lr x10 (dense to 63)": _grid(8, 128, log2=18),
 }
-QUICK = [BASELINE, "grid L4 F2 T2^15 8..64 lr x10 (preset)", "grid L8 F2 T2^15 8..128 lr x10"]
-
-
-def _loadavg():
-    return list(os.getloadavg())
+QUICK = [BASELINE, "grid L4 F2 T2^15 8..64 lr x10 (preset)"]
 
 
 def _setup(overrides, splits, steps):
@@ -83,109 +77,61 @@ def _setup(overrides, splits, steps):
     return T.setup(cfg, scene, train_split, mesh=T.data_mesh(jax.devices()[:1]))
 
 
-def profile(names, splits, log, rounds=5):
-    """Per setting: its jitted step and parts, timed round-robin across the settings (so a
-    change of load hits them all alike); each figure is the minimum over ``rounds``."""
-    cases = {}
+def case(name, overrides, splits) -> tuple[dict, dict]:
+    """One setting's record and its timed calls: the jitted step (carrying its donated
+    state) and the field's and encoding's parts on the step's points."""
+    su = _setup(overrides, splits, 100)
+    n_pts = su.cfg.train.batch_rays * su.renderer.samples_per_ray
+    x = jax.random.uniform(jax.random.PRNGKey(0), (n_pts, 3), minval=-1, maxval=1)
+    p = jax.tree_util.tree_map(jnp.copy, su.state.params)  # the step donates its state
+    fwd = jax.jit(lambda p, x: F.apply(p, x))
+    fwd_bwd = jax.jit(jax.grad(lambda p, x: sum(jnp.sum(o) for o in F.apply(p, x))))
+    calls = {
+        "step_ms": harness.stepper(su.step, su.state, su.data),
+        "field_fwd_ms": functools.partial(fwd, p, x),
+        "field_fwd_bwd_ms": functools.partial(fwd_bwd, p, x),
+    }
+    row = {"overrides": SETTINGS[name], "num_params": F.num_params(p), "points_per_step": n_pts}
+    if "grid" in p:
+        enc_grad = jax.jit(jax.grad(lambda g, x: jnp.sum(hashgrid_encode(g, x) ** 2)))
+        calls["encode_fwd_ms"] = functools.partial(jax.jit(hashgrid_encode), p["grid"], x)
+        calls["encode_grad_ms"] = functools.partial(enc_grad, p["grid"], x)
+        row["grid_resolutions"] = list(p["grid"].spec.resolutions)
+        row["grid_dense_levels"] = int(sum(p["grid"].spec.dense))
+    return row, calls
+
+
+def profile(names, splits, log, rounds=5, extra=()):
+    """Per setting: its jitted step and parts, all timed together by harness.time_variants
+    (interleaved rounds across the settings, so a change of load hits them all alike)."""
+    rows, calls = {}, {}
     for name in names:
-        su = _setup(SETTINGS[name], splits, 100)
-        step, data = su.step, su.data
-        state, m = step(su.state, data)  # compile; the step donates its input state
-        jax.block_until_ready(m)
-        n_pts = su.cfg.train.batch_rays * su.renderer.samples_per_ray
-        x = jax.random.uniform(jax.random.PRNGKey(0), (n_pts, 3), minval=-1, maxval=1)
-        p = jax.tree_util.tree_map(jnp.copy, state.params)  # the step donates its state
-        parts = {
-            "field_fwd_ms": (jax.jit(lambda p, x: F.apply(p, x)), p),
-            "field_fwd_bwd_ms": (
-                jax.jit(jax.grad(lambda p, x: sum(jnp.sum(o) for o in F.apply(p, x)))),
-                p,
-            ),
-        }
-        if "grid" in p:
-            parts["encode_fwd_ms"] = (jax.jit(hashgrid_encode), p["grid"])
-            parts["encode_grad_ms"] = (
-                jax.jit(jax.grad(lambda g, x: jnp.sum(hashgrid_encode(g, x) ** 2))),
-                p["grid"],
-            )
-        for fn, arg in parts.values():
-            jax.block_until_ready(fn(arg, x))
-        row = {"overrides": SETTINGS[name], "num_params": F.num_params(p), "points_per_step": n_pts}
-        if "grid" in p:
-            row["grid_resolutions"] = list(p["grid"].spec.resolutions)
-            row["grid_dense_levels"] = int(sum(p["grid"].spec.dense))
-        cases[name] = dict(row=row, step=step, state=[state], data=data, x=x, parts=parts)
-    times = {n: {} for n in names}
-    for _ in range(rounds):
-        for name, c in cases.items():
-            t0 = time.perf_counter()
-            st, m = c["step"](c["state"][0], c["data"])
-            jax.block_until_ready(m)
-            c["state"][0] = st
-            times[name].setdefault("step_ms", []).append(time.perf_counter() - t0)
-            for key, (fn, arg) in c["parts"].items():
-                t0 = time.perf_counter()
-                jax.block_until_ready(fn(arg, c["x"]))
-                times[name].setdefault(key, []).append(time.perf_counter() - t0)
-    rows = {}
-    for name, c in cases.items():
-        row = c["row"]
-        row.update({k: 1e3 * min(v) for k, v in times[name].items()})
-        rows[name] = row
-        log(f"{name:42s} " + " ".join(f"{k} {v:.1f}" for k, v in row.items() if k.endswith("_ms")))
+        rows[name], parts = case(name, [*SETTINGS[name], *extra], splits)
+        calls.update({(name, k): fn for k, fn in parts.items()})
+    times = harness.time_variants(calls, rounds)
+    for (name, key), sec in times.items():
+        rows[name][key] = 1e3 * sec
     base = rows[names[0]]["step_ms"]
-    for r in rows.values():
+    for name, r in rows.items():
         r["step_time_vs_baseline"] = r["step_ms"] / base
+        log(f"{name:42s} " + " ".join(f"{k} {v:.1f}" for k, v in r.items() if k.endswith("_ms")))
     return rows
 
 
-def write_outputs(result, out_dir: Path):
-    out_dir.mkdir(parents=True, exist_ok=True)
-    (out_dir / "hashgrid.json").write_text(json.dumps(result, indent=1))
-    lines = [
-        "# Grid-encoded field vs the PE MLP (baseline), default scene",
-        "",
-        f"Machine: {result['machine']}; load average before {result['load_before']}, "
-        f"after {result['load_after']} (1, 5, 15 min).",
-        "",
-    ]
-    if result.get("profile"):
-        lines += [
-            "## Where a training step's time goes (ms, min over round-robin rounds, warm, jitted)",
-            "",
-            "| setting | params | step | vs baseline | field fwd | field fwd+bwd "
-            "| encode fwd | encode grad |",
-            "|---|---:|---:|---:|---:|---:|---:|---:|",
-        ]
-        for name, r in result["profile"].items():
-            lines.append(
-                f"| {name} | {r['num_params']} | {r['step_ms']:.0f} "
-                f"| {r['step_time_vs_baseline']:.2f} | {r['field_fwd_ms']:.0f} "
-                f"| {r['field_fwd_bwd_ms']:.0f} | {r.get('encode_fwd_ms', float('nan')):.0f} "
-                f"| {r.get('encode_grad_ms', float('nan')):.0f} |"
-            )
-        lines.append("")
-    (out_dir / "hashgrid.md").write_text("\n".join(lines))
-
-
-def main():
-    ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawTextHelpFormatter)
-    ap.add_argument("--quick", action="store_true", help="3 settings")
+def main(argv=None):
+    ap = harness.parser(__doc__)
     ap.add_argument("--settings", nargs="*", help="names from SETTINGS (default: all)")
-    ap.add_argument("--out", default=str(ROOT / "benchmarks"))
-    args = ap.parse_args()
+    ap.add_argument("--rounds", type=int, default=5, help="interleaved timing rounds")
+    args = ap.parse_args(argv)
     names = args.settings or (QUICK if args.quick else list(SETTINGS))
     names = [BASELINE, *[n for n in names if n != BASELINE]]  # the baseline first, always
-    splits = load_data(C.load(ROOT / "configs/default.toml"), progress=False)
-    result = {
-        "machine": f"{platform.processor() or platform.machine()}, {os.cpu_count()} cores, "
-        f"jax {jax.__version__} {jax.default_backend()}",
-        "load_before": _loadavg(),
-    }
-    result["profile"] = profile(names, splits, print)
-    result["load_after"] = _loadavg()
-    write_outputs(result, Path(args.out))
-    print(f"wrote {args.out}/hashgrid.json and .md; load {result['load_after']}")
+    extra = harness.quick_data_overrides() if args.quick else []
+    rounds = 1 if args.quick else args.rounds
+    run = harness.begin("hashgrid", args)
+    splits = load_data(C.load(ROOT / "configs/default.toml", extra), progress=False)
+    result = {"settings": {"rounds": rounds, "overrides": extra}}
+    result["profile"] = profile(names, splits, print, rounds, extra)
+    harness.write(run, result, timing=harness.timing_note(rounds, "one device"))
 
 
 if __name__ == "__main__":

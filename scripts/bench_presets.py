@@ -3,25 +3,32 @@
     python scripts/bench_presets.py                  # default, default without skipping,
                                                      # fast, balanced, accurate
     python scripts/bench_presets.py --only fast      # a subset
+    python scripts/bench_presets.py --quick          # configs/quick.toml, 5 steps (seconds)
 
 Each run is a fresh ``scripts/train.py`` process (its own host devices, dataset cache shared),
 one after another; its ``metrics.json`` (test PSNR, SSIM, depth RMSE, steps, training time,
 time to 25 / 30 / 35 dB, how the times were measured) is collected into
-benchmarks/presets.json, with the 1-minute load average before and after each run.
+benchmarks/presets.json (and benchmarks/presets.md, scripts/report.py), with the 1-minute load
+average before and after each run beside the metadata block's.
 """
 
 from __future__ import annotations
 
-import argparse
 import json
 import os
-import platform
 import subprocess
 import sys
 import tempfile
 from pathlib import Path
 
 ROOT = Path(__file__).resolve().parents[1]
+sys.path.insert(0, str(ROOT))
+
+import harness
+
+from nerfvol import devices
+
+devices.configure()  # the metadata block then sees the host devices train.py will use
 
 RUNS = {  # name -> train.py arguments
     "default": ["--config", "configs/default.toml"],
@@ -34,6 +41,14 @@ RUNS = {  # name -> train.py arguments
     "fast": ["--config", "configs/fast.toml"],
     "balanced": ["--config", "configs/balanced.toml"],
     "accurate": ["--config", "configs/accurate.toml"],
+}
+QUICK = {  # the smoke run: the quick config, 5 steps on 16 x 16 views
+    "quick (smoke run)": [
+        "--config",
+        "configs/quick.toml",
+        *("--set", "train.steps=5", "--set", "eval.gif_frames=0"),
+        *(a for o in harness.quick_data_overrides() for a in ("--set", o)),
+    ]
 }
 KEYS = (
     "test_psnr",
@@ -69,20 +84,14 @@ def run_one(name: str, args: list[str], tmp: Path) -> dict:
 
 
 def main(argv=None) -> int:
-    ap = argparse.ArgumentParser(description=__doc__.split("\n")[0])
+    ap = harness.parser(__doc__)
     ap.add_argument("--only", nargs="*", choices=list(RUNS), help="runs to do")
-    ap.add_argument("--out", type=Path, default=ROOT / "benchmarks")
     a = ap.parse_args(argv)
-    names = a.only or list(RUNS)
+    runs = QUICK if a.quick else {n: RUNS[n] for n in a.only or RUNS}
+    run = harness.begin("presets", a)
     with tempfile.TemporaryDirectory() as d:
-        runs = {n: run_one(n, RUNS[n], Path(d)) for n in names}
-    result = {
-        "runs": runs,
-        "machine": {"cpu_count": os.cpu_count(), "platform": platform.platform()},
-    }
-    a.out.mkdir(parents=True, exist_ok=True)
-    (a.out / "presets.json").write_text(json.dumps(result, indent=2) + "\n")
-    print(f"wrote {a.out / 'presets.json'}")
+        result = {"runs": {n: run_one(n, args, Path(d)) for n, args in runs.items()}}
+    harness.write(run, result, timing="each run's metrics.json (train.fit's training seconds)")
     return 0
 
 

@@ -1,49 +1,48 @@
 """Empty-space skipping: PSNR versus training time with and without a learned occupancy grid.
 
     python scripts/bench_skipping.py                 # full run: 4 scenes, 120 s budget each
-    python scripts/bench_skipping.py --quick         # default scene, 2 configurations, 20 s
+    python scripts/bench_skipping.py --quick         # default scene, 2 configurations, 5 steps
     python scripts/bench_skipping.py --budget 60     # any budget (seconds of training per run)
 
-Writes benchmarks/skipping.json, benchmarks/skipping.md and benchmarks/skipping.png.
+Writes benchmarks/skipping.json, benchmarks/skipping.md (scripts/report.py) and
+benchmarks/skipping.png.
 
-Every run is configs/default.toml on a scene with a few overrides, through ``train.setup``
-(the main job's path). The baseline is the same job without skipping (``sampling.skip=none``:
-32 uniform samples per ray inside the box). The step count is set from a measured warm step
-rate so that the learning-rate schedule completes inside the budget (and training stops at the
-budget whatever the rate does under load); test PSNR (2 views) is
-evaluated every 2.5 s of training, evaluation time excluded. Per run: field evaluations per
+Every run is configs/default.toml on a scene with a few overrides, trained by
+``harness.train_curve`` (through ``train.setup``, the main job's path). The baseline is the same
+job without skipping (``sampling.skip=none``: 32 uniform samples per ray inside the box). The
+step count is set from a probe's warm step rate so that the learning-rate schedule completes
+inside the budget (and training stops at the budget whatever the rate does under load); test
+PSNR (2 views) is evaluated every 2.5 s of training, times count from the first step
+(compilation included, reported beside them), evaluation time excluded. Per run: field evaluations per
 ray, steps/s, time to 25 / 30 / 35 dB, PSNR after 60 and 120 s, and for the learned grid at
 the end: occupied fraction, *false-negative cells* (occupied in the exact grid of the scene at
 the learned grid's own density threshold, skipped by the learned one), and the colour error
 those cells cost the *exact* field (rendered through the learned grid versus through the exact
-grid, same candidates, 2048 test rays). Load average before and after is recorded.
+grid, same candidates, 2048 test rays). The metadata block records the load average.
 """
 
 from __future__ import annotations
 
-import argparse
 import dataclasses
 import json
-import os
-import platform
 import sys
 from pathlib import Path
 
 ROOT = Path(__file__).resolve().parents[1]
 sys.path.insert(0, str(ROOT))
 
+import harness
+
 from nerfvol import devices  # before jax starts: the training runs use every core
 
 devices.configure()
 
-import jax
 import jax.numpy as jnp
 import numpy as np
 
 from nerfvol import config as C
 from nerfvol import occupancy as O
-from nerfvol import train as T
-from nerfvol.experiment import load_data, psnr_at, step_rate, time_to_psnr
+from nerfvol.experiment import load_data
 from nerfvol.rays import camera_rays
 from nerfvol.render import render_rays
 from nerfvol.scenes import exact_field
@@ -64,10 +63,6 @@ RECOMMENDED = "grid, 32 of 128 (default)"
 THRESHOLDS = (25.0, 30.0, 35.0)
 EVAL_SECONDS = 2.5
 PSNR_AT = (20.0, 60.0, 120.0)
-
-
-def _with(cfg, **train):
-    return C.apply_overrides(cfg, [f"train.{k}={v}" for k, v in train.items()])
 
 
 def grid_report(su, state, scene, test_split) -> dict:
@@ -114,89 +109,36 @@ def evaluated_fraction(su, state) -> float:
     return float(jnp.mean(O.occupied(state.grid, x)))
 
 
-def run_one(name, overrides, scene_file, budget, data, log) -> dict:
-    scene, train_split, test_split = data
+def run_one(name, overrides, scene_file, budget, data, log, quick=False) -> dict:
+    """One variant's curve (harness.train_curve: ``budget`` seconds, or 5 steps in a quick
+    run) and, with skipping, its learned grid against the scene's exact grid."""
+    scene, _, test_split = data
+    extra = harness.quick_data_overrides() if quick else []
     cfg = C.load(
-        ROOT / "configs/default.toml", [f"scene.file={json.dumps(scene_file)}", *overrides]
+        ROOT / "configs/default.toml",
+        [f"scene.file={json.dumps(scene_file)}", *overrides, *extra],
     )
-    probe = T.setup(_with(cfg, steps=1000), scene, train_split)
-    rate, _ = step_rate(probe.step, probe.state, probe.data, 15, warmup=4)
-    steps = max(int(rate * budget), 50)
-    su = T.setup(_with(cfg, steps=steps), scene, train_split, test_split)
-    k = cfg.eval.periodic_views
-    evals = T.EvalSchedule(
-        lambda s: {"test_psnr": su.evaluate(s.params, views=k, grid=s.grid)["test_psnr"]},
-        every_seconds=EVAL_SECONDS,
+    budget_kw = {"steps": 5} if quick else {"seconds": budget}
+    curve = harness.train_curve(
+        cfg, data, **budget_kw, eval_every_s=EVAL_SECONDS, thresholds=THRESHOLDS, psnr_at=PSNR_AT
     )
-    res = T.fit(
-        su.state, su.step, su.data, steps, callbacks=[evals], progress=False, max_seconds=budget
-    )
-    final = su.evaluate(res.state.params, grid=res.state.grid)
-    curve_evals = [
-        *evals.evals,
-        {"train_seconds": res.train_seconds, "test_psnr": final["test_psnr"]},
-    ]
-    curve = [(e["train_seconds"], e["test_psnr"]) for e in curve_evals]
-    r = su.renderer
+    su, state, r = curve.setup, curve.state, curve.setup.renderer
     out = {
         "overrides": overrides,
         "skip": r.skip,
         "candidates": r.skip_candidates or r.num_samples,
         "field_evals_per_ray": r.samples_per_ray,
-        "steps": steps,
-        "steps_per_s": rate,
-        "train_seconds": res.train_seconds,
-        "final_psnr": final["test_psnr"],
-        "time_to_psnr": time_to_psnr(curve_evals, THRESHOLDS),
-        "psnr_at_s": {f"{t:g}": psnr_at(curve, t) for t in PSNR_AT if t <= budget + 1e-9},
-        "curve": curve,
+        **curve.record,
     }
     if r.skip:
-        out["grid"] = grid_report(su, res.state, scene, test_split)
-        out["evaluated_candidate_fraction"] = evaluated_fraction(su, res.state)
+        out["grid"] = grid_report(su, state, scene, test_split)
+        out["evaluated_candidate_fraction"] = evaluated_fraction(su, state)
     g = out.get("grid", {})
     log(
-        f"{scene.name:8s} {name:30s} {steps:5d} steps {rate:6.2f} it/s  PSNR "
-        f"{final['test_psnr']:.2f}  ttp {out['time_to_psnr']}  FN {g.get('false_negative_cells')}"
+        f"{scene.name:8s} {name:30s} {out['steps_done']:5d} steps {out['steps_per_s']:6.2f} it/s "
+        f"PSNR {out['final_psnr']:.2f}  ttp {out['time_to_psnr']}  FN {g.get('false_negative_cells')}"
     )
     return out
-
-
-def _fmt(v, spec="{:.0f} s"):
-    return "—" if v is None else spec.format(v)
-
-
-def write_markdown(result, path):
-    lines = [
-        "# Empty-space skipping: PSNR versus training time",
-        "",
-        f"`python scripts/bench_skipping.py{' --quick' if result['quick'] else ''} --budget "
-        f"{result['budget_s']:g}`; {result['machine']}, load average before "
-        f"{result['loadavg_before'][0]:.2f}, after {result['loadavg_after'][0]:.2f}. Baseline: "
-        "the same job without skipping. FN cells: occupied in the scene's exact grid at the "
-        "learned grid's density threshold, skipped by the learned grid; FN colour: RMSE those "
-        "cells cost the exact field. Periodic evaluations use 2 test views, the final PSNR all "
-        "of them.",
-        "",
-        "| scene | configuration | field evals/ray | evaluated share of candidates | steps/s "
-        "| to 25 dB | to 30 dB | to 35 dB | PSNR @20 s | @60 s | @120 s | final PSNR "
-        "| FN cells | FN colour RMSE |",
-        "|---|---|---|---|---|---|---|---|---|---|---|---|---|---|",
-    ]
-    for scene, runs in result["scenes"].items():
-        for name, r in runs.items():
-            ttp, pa, g = r["time_to_psnr"], r["psnr_at_s"], r.get("grid", {})
-            frac = r.get("evaluated_candidate_fraction")
-            lines.append(
-                f"| {scene} | {name} | {r['field_evals_per_ray']} | "
-                f"{_fmt(frac, '{:.2f}')} | {r['steps_per_s']:.1f} | "
-                f"{_fmt(ttp['25'])} | {_fmt(ttp['30'])} | {_fmt(ttp['35'])} | "
-                f"{_fmt(pa.get('20'), '{:.2f}')} | {_fmt(pa.get('60'), '{:.2f}')} | "
-                f"{_fmt(pa.get('120'), '{:.2f}')} | {r['final_psnr']:.2f} | "
-                f"{g.get('false_negative_cells', '—')} | "
-                f"{_fmt(g.get('fn_colour_rmse'), '{:.1e}')} |"
-            )
-    Path(path).write_text("\n".join(lines) + "\n")
 
 
 def plot(result, path):
@@ -221,33 +163,20 @@ def plot(result, path):
 
 
 def main(argv=None):
-    ap = argparse.ArgumentParser(description=__doc__.split("\n")[0])
-    ap.add_argument(
-        "--quick",
-        action="store_true",
-        help="default scene, baseline and recommended grid, 20 s budget",
-    )
-    ap.add_argument("--budget", type=float, default=None, help="seconds of training per run")
-    ap.add_argument("--out", default=str(ROOT / "benchmarks"))
+    ap = harness.parser(__doc__)
+    ap.add_argument("--budget", type=float, default=120.0, help="seconds of training per run")
     args = ap.parse_args(argv)
-    budget = args.budget if args.budget is not None else (20.0 if args.quick else 120.0)
-    if not budget > 0:
-        ap.error(f"--budget must be > 0 seconds, got {budget}")
+    if not args.budget > 0:
+        ap.error(f"--budget must be > 0 seconds, got {args.budget}")
+    run = harness.begin("skipping", args)
     scenes = ("default",) if args.quick else SCENES
-    out_dir = Path(args.out)
-    out_dir.mkdir(parents=True, exist_ok=True)
-    load_before = os.getloadavg()
-    result = {
-        "quick": args.quick,
-        "budget_s": budget,
-        "machine": f"{platform.processor() or platform.machine()}, {os.cpu_count()} CPUs, "
-        f"jax {jax.__version__} on {jax.default_backend()}",
-        "loadavg_before": load_before,
-        "scenes": {},
-    }
+    extra = harness.quick_data_overrides() if args.quick else []
+    result = {"budget_s": args.budget, "scenes": {}}
     for name in scenes:
         scene_file = f"synthetic_scenes/{name}.toml"
-        cfg = C.load(ROOT / "configs/default.toml", [f"scene.file={json.dumps(scene_file)}"])
+        cfg = C.load(
+            ROOT / "configs/default.toml", [f"scene.file={json.dumps(scene_file)}", *extra]
+        )
         data = load_data(cfg, progress=False)
         variants = (
             VARIANTS
@@ -255,13 +184,11 @@ def main(argv=None):
             else {k: VARIANTS[k] for k in (BASELINE, RECOMMENDED)}
         )
         result["scenes"][name] = {
-            v: run_one(v, ov, scene_file, budget, data, print) for v, ov in variants.items()
+            v: run_one(v, ov, scene_file, args.budget, data, print, args.quick)
+            for v, ov in variants.items()
         }
-    result["loadavg_after"] = os.getloadavg()
-    (out_dir / "skipping.json").write_text(json.dumps(result, indent=2))
-    write_markdown(result, out_dir / "skipping.md")
-    plot(result, out_dir / "skipping.png")
-    print(f"wrote {out_dir / 'skipping.json'}, skipping.md, skipping.png")
+    harness.write(run, result, timing="curves: train.fit's training seconds from the first step")
+    plot(result, run.out / "skipping.png")
 
 
 if __name__ == "__main__":

@@ -36,7 +36,7 @@ state) carries its state in a closure.
 
 **Training curves** (``train_curve``): one configuration trained through ``train.setup`` (the
 main job's path) for a budget in steps or in seconds, evaluated every ``eval_every_s`` seconds
-of training on the config's periodic views and finally on every test view. Times (time to a
+of training on the config's periodic views and finally on ``eval.num_views`` (0: all). Times (time to a
 PSNR, PSNR at a time) are training seconds counted from the first step, compilation included
 (what a user waits); ``compile_seconds`` beside them is the first step's time less one warm
 step's, evaluation time is excluded.
@@ -386,7 +386,7 @@ def train_curve(
         su.state, su.step, su.data, steps, callbacks=[first, evals], progress=False,
         max_seconds=seconds or 0.0,
     )  # fmt: skip
-    final = su.evaluate(res.state.params, grid=res.state.grid)
+    final = su.evaluate(res.state.params, views=cfg.eval.num_views, grid=res.state.grid)
     done = int(res.state.step)
     warm = (done - 1) / (res.train_seconds - first.seconds) if done > 1 else float("nan")
     points = [*evals.evals, {"train_seconds": res.train_seconds, "test_psnr": final["test_psnr"]}]

@@ -578,13 +578,13 @@ def presets_md(p: dict) -> str:
     rows = [
         [name, " ".join(r["args"]), r["samples_per_ray"], r["steps"], _f(r["test_psnr"]),
          _f(r.get("test_ssim"), "{:.4f}"), _f(r["depth_rmse"], "{:.4f}"), _s(r["train_seconds"]),
-         *_ttp(r["time_to_psnr"]), _la(r.get("load_average_before")),
-         _la(r.get("load_average_after"))]
+         *_ttp(r["time_to_psnr"]), _f(r.get("load_average_1min_before")),
+         _f(r.get("load_average_1min_after"))]
         for name, r in p["runs"].items()
     ]  # fmt: skip
     head = ["run", "train.py arguments", "samples/ray", "steps", "test PSNR", "SSIM",
             "depth RMSE", "training time", "to 25 dB", "to 30 dB", "to 35 dB",
-            "load before", "load after"]  # fmt: skip
+            "1-min load before", "after"]  # fmt: skip
     note = ["Each run a fresh `python scripts/train.py` process, one after another; figures from "
             "its metrics.json. Times count training steps only, from the first (compile included)."]  # fmt: skip
     return _doc(

@@ -31,3 +31,8 @@ def test_a_changed_figure_is_caught(tmp_path):
     tampered = text.replace(m.group(2), m.group(2).replace("|", "| 9", 1), 1)
     _, changed = report.render(tampered)
     assert changed, "a hand-edited table must be detected"
+
+
+def test_benchmark_markdown_agrees_with_its_json():
+    report = _report()
+    assert report.stale_markdown() == [], "run `python scripts/report.py`: benchmarks/*.md stale"
