@@ -217,9 +217,8 @@ class Rotation:
                 os.replace(path, aside)
             except OSError as e:
                 raise CheckpointError(f"{why}; cannot move it aside: {_os_error(e)}") from None
-            warnings.warn(
-                f"{why}; moved to {aside} (kept, not used)", DamagedCheckpoint, stacklevel=1
-            )
+            msg = f"moved the damaged checkpoint {path} to {aside} (kept, never used)"
+            warnings.warn(msg, DamagedCheckpoint, stacklevel=1)
 
     def __call__(self, state) -> Path:
         step = int(state.step)

@@ -19,6 +19,8 @@ config or the cameras (``nerfvol.data.open_folder``).
   (view, PSNR), ``orbit.gif``,
 - ``checkpoints/step_XXXXXXXXX.npz`` (atomic; the newest two are kept; a fresh run in a used
   folder starts with an empty ``checkpoints/``).
+- ``.lock``: held (``flock``) by the one process writing the folder, which it names
+  (``nerfvol.runlock``); a second writer is refused before anything in the folder changes.
 
 ``load_run(run_dir, step=None)`` rebuilds a finished run (its ``Setup`` and a checkpoint's
 parameters) for ``scripts/render.py``, ``eval.py`` and ``export_mesh.py``.

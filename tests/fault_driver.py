@@ -8,6 +8,9 @@
   the temporary file, flushes and fsyncs them, then the process SIGKILLs itself: a crash in
   the middle of a checkpoint write, deterministically.
 - ``enospc:K``: the K-th checkpoint write fails with ``OSError(ENOSPC)``, as on a full disk.
+- ``pause_in_write:K``: before the K-th checkpoint write, the process creates the file
+  ``paused`` in its working folder and waits until that file is removed: a run held at a
+  known point (mid-run, its run folder owned) for as long as a test needs it.
 
 Everything else is the real main job: this calls ``scripts/train.py`` as ``__main__``.
 """
@@ -20,6 +23,7 @@ import os
 import runpy
 import signal
 import sys
+import time
 from pathlib import Path
 
 import numpy as np
@@ -29,7 +33,7 @@ ROOT = Path(__file__).resolve().parents[1]
 
 def _install(fault: str) -> None:
     kind, _, k = fault.partition(":")
-    if kind not in ("kill_in_write", "enospc") or not k.isdigit():
+    if kind not in ("kill_in_write", "enospc", "pause_in_write") or not k.isdigit():
         raise SystemExit(f"fault_driver: bad NERFVOL_TEST_FAULT {fault!r}")
     target = int(k)
     real_savez = np.savez
@@ -41,6 +45,12 @@ def _install(fault: str) -> None:
             return real_savez(file, *args, **kwargs)
         if kind == "enospc":
             raise OSError(errno.ENOSPC, os.strerror(errno.ENOSPC))
+        if kind == "pause_in_write":
+            flag = Path("paused")
+            flag.touch()
+            while flag.exists():
+                time.sleep(0.01)
+            return real_savez(file, *args, **kwargs)
         buf = io.BytesIO()
         real_savez(buf, *args, **kwargs)
         data = buf.getvalue()

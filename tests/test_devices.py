@@ -50,11 +50,25 @@ def test_auto_user_flag_and_off_switch():
     assert _probe({}, prefix=("taskset", "-c", "0"))[0] == 1
 
 
-def test_bad_request_is_a_clear_error():
+def test_bad_request_is_a_clear_error(monkeypatch):
     with pytest.raises(ValueError, match="'auto' or a positive integer"):
         devices.configure("many")
     with pytest.raises(ValueError, match="positive integer"):
         devices.configure(0)
+    # The same with the user's own device count in XLA_FLAGS (which used to skip the check).
+    monkeypatch.setenv("XLA_FLAGS", "--xla_force_host_platform_device_count=4")
+    with pytest.raises(ValueError, match="--host-devices must be 'auto' or a positive integer"):
+        devices.configure("many", what="--host-devices")
+    with pytest.raises(ValueError, match=f"{devices.ENV} must be .* got '-2'"):
+        monkeypatch.setenv(devices.ENV, "-2")
+        devices.configure()
+    # An explicit count that XLA_FLAGS contradicts: one of them would be ignored silently.
+    with pytest.raises(ValueError, match="--host-devices=2 contradicts XLA_FLAGS, which sets"):
+        devices.configure(2, what="--host-devices")
+    # A device count XLA itself would abort on.
+    monkeypatch.setenv("XLA_FLAGS", "--xla_force_host_platform_device_count=two")
+    with pytest.raises(ValueError, match="XLA_FLAGS sets .*=two: the device count must be"):
+        devices.configure("auto")
 
 
 def test_resume_on_another_device_count_is_refused(tmp_path):

@@ -34,6 +34,7 @@ from hypothesis import strategies as st
 
 from nerfvol import checkpoint as ckpt
 from nerfvol import config as config_lib
+from nerfvol import runlock
 from nerfvol.scenes.loader import SceneError, load_scene
 
 ROOT = Path(__file__).resolve().parents[1]
@@ -288,6 +289,44 @@ def test_disk_full_is_a_clear_error_and_keeps_the_previous_checkpoint(tmp_path, 
     assert ckpt.latest(tmp_path) == first and _leaves(first)["leaf_0000"].tolist()[0][0] == 1.0
 
 
+def test_damaged_checkpoints_are_passed_over_and_kept(tmp_path):
+    rot = ckpt.Rotation(tmp_path, {"x": 1}, keep=3)
+    one, two, three = (rot(_state(v)) for v in (1.0, 2.0, 3.0))
+    (tmp_path / "checkpoints" / "step_abc.npz").write_text("not ours")  # ignored: not a name
+    flipped = bytearray(two.read_bytes())
+    flipped[len(flipped) // 3] ^= 0xFF  # one byte: only the CRC check finds it
+    two.write_bytes(bytes(flipped))
+    three.write_bytes(three.read_bytes()[:50])  # truncated
+    for path, why in ((two, "Bad CRC-32"), (three, "BadZipFile")):
+        with pytest.raises(ckpt.CheckpointError, match=f"checkpoint {path} is damaged .*{why}"):
+            ckpt.load(path, _state(0.0))
+        with pytest.raises(ckpt.CheckpointError, match="is damaged"):
+            ckpt.meta(path)
+    with pytest.warns(ckpt.DamagedCheckpoint) as warned:
+        assert ckpt.latest(tmp_path) == one
+    assert [str(w.message).split(" is damaged")[0] for w in warned] == [
+        f"checkpoint {three}",
+        f"checkpoint {two}",
+    ]
+    assert all(str(w.message).endswith(f"using the newest intact one, {one}") for w in warned)
+    # The run's writer moves them aside (kept, byte for byte) before it saves again, so a
+    # new step_3 does not overwrite the damaged one and the rotation keeps only intact files.
+    before = {p: p.read_bytes() for p in (two, three)}
+    with pytest.warns(ckpt.DamagedCheckpoint, match="moved the damaged checkpoint"):
+        rot = ckpt.Rotation(tmp_path, {"x": 1}, keep=2)
+    aside = tmp_path / "checkpoints" / "damaged"
+    assert {aside / p.name: b for p, b in before.items()} == {
+        p: p.read_bytes() for p in aside.iterdir()
+    }
+    rot(_state(3.0))
+    assert [p.name for p in ckpt.checkpoints(tmp_path)] == [one.name, three.name]
+    # Nothing intact at all: a clear error naming each damaged file.
+    for path in ckpt.checkpoints(tmp_path):
+        path.write_bytes(b"")
+    with pytest.raises(ckpt.CheckpointError, match=r"no intact checkpoint in .*EOFError"):
+        ckpt.latest(tmp_path)
+
+
 def test_unwritable_run_folder_is_a_clear_error(tmp_path, monkeypatch):
     # The run folder is a file: mkdir fails (permissions cannot be used: tests run as root).
     blocker = tmp_path / "run"
@@ -396,13 +435,16 @@ def test_killed_mid_run_resumes_bit_for_bit(tmp_path):
 
     # Phase 1, two jobs at once: the uninterrupted reference, and a run SIGKILLed in the middle
     # of its 3rd checkpoint write (step 60), which leaves half a temporary file.
+    killed_job = _start(tmp_path, ["--config", str(cfg), "--out", str(run)], "kill_in_write:3")
     (rc_ref, err_ref), (rc, err) = _wait(
         _start(tmp_path, ["--config", str(cfg), "--out", str(ref)]),
-        _start(tmp_path, ["--config", str(cfg), "--out", str(run)], "kill_in_write:3"),
+        killed_job,
         watch=lambda procs: readers.check(),
     )
     assert rc_ref == 0, err_ref[-2000:]
     assert rc == -signal.SIGKILL, err[-2000:]
+    # Its lock file stays, naming it; its lock does not (phase 2 resumes in that folder).
+    assert runlock.owner(run)["pid"] == killed_job.pid
     assert ckpt.step_of(ckpt.latest(ref)) == 200
     reference = _leaves(ckpt.latest(ref))
     names = sorted(p.name for p in (run / "checkpoints").iterdir())
@@ -449,3 +491,267 @@ def test_killed_mid_run_resumes_bit_for_bit(tmp_path):
     for k in reference:
         np.testing.assert_array_equal(final[k], reference[k], err_msg=k)
     assert len(readers.seen) >= 3, readers.seen  # the readers did open checkpoints
+
+
+# ----------------------------------------------------------------------------- round three
+# Every failure one line on stderr and exit status 2, through the real command line; a run
+# folder has one writer; a damaged checkpoint is passed over and kept.
+
+
+def _cli(script: str, args: list[str], cwd: Path, **env_extra) -> subprocess.CompletedProcess:
+    """``scripts/<script> args`` in ``cwd`` (sharing ``_start``'s compilation cache there)."""
+    env = dict(os.environ, JAX_COMPILATION_CACHE_DIR=str(cwd / "jax-cache"))
+    env["JAX_PERSISTENT_CACHE_MIN_COMPILE_TIME_SECS"] = "0"
+    env["JAX_PERSISTENT_CACHE_MIN_ENTRY_SIZE_BYTES"] = "0"
+    env.update(env_extra)
+    env["PYTHONPATH"] = os.pathsep.join([str(ROOT), env.get("PYTHONPATH", "")])
+    cmd = [sys.executable, str(ROOT / "scripts" / script), *args]
+    return subprocess.run(cmd, cwd=cwd, env=env, capture_output=True, text=True, timeout=600)
+
+
+def _one_line(p: subprocess.CompletedProcess, message: str) -> str:
+    """The process failed as bad input: status 2, one line on stderr containing ``message``."""
+    err = p.stderr.strip()
+    assert p.returncode == 2, (p.returncode, p.stderr[-2000:])
+    assert "\n" not in err and "Traceback" not in err, err[-2000:]
+    assert err.startswith("error: ") and message in err, err
+    return err
+
+
+FLAG4 = "--xla_force_host_platform_device_count=4"
+
+
+@pytest.mark.parametrize(
+    "script, args, env, message",
+    [
+        ("train.py", [], {"NERFVOL_NATIVE": "banana"}, "NERFVOL_NATIVE='banana': allowed values"),
+        ("render.py", ["RUN"], {"NERFVOL_NATIVE": "banana"}, "NERFVOL_NATIVE='banana'"),
+        ("eval.py", ["RUN"], {"NERFVOL_HOST_DEVICES": "many"}, "NERFVOL_HOST_DEVICES must be"),
+        ("train.py", ["--host-devices", "many"], {"XLA_FLAGS": FLAG4},
+         "--host-devices must be 'auto' or a positive integer, got 'many'"),
+        ("train.py", ["--host-devices", "0"], {"XLA_FLAGS": FLAG4}, "got '0'"),
+        ("train.py", ["--host-devices", "2"], {"XLA_FLAGS": FLAG4},
+         f"--host-devices=2 contradicts XLA_FLAGS, which sets {FLAG4}"),
+        ("train.py", [], {"XLA_FLAGS": FLAG4[:-1] + "x"}, "the device count must be a positive"),
+        ("train.py", [], {"JAX_PLATFORMS": "banana"}, "jax cannot start: Unable to initialize"),
+        ("export_mesh.py", ["--exact", "s.toml", "--out", "m.ply"], {"JAX_ENABLE_X64": "maybe"},
+         "jax cannot start: invalid truth value 'maybe'"),
+        ("train.py", [], {"JAX_NUM_PROCESSES": "2"}, "multi-host needs --coordinator"),
+        ("train.py", ["--frobnicate"], {}, "unrecognized arguments: --frobnicate (see train.py"),
+    ],
+)  # fmt: skip
+def test_bad_environment_and_arguments_are_one_line(tmp_path, script, args, env, message):
+    out = tmp_path / "run"
+    extra = ["--out", str(out), "--no-progress"] if script == "train.py" else []
+    p = _cli(script, [a.replace("RUN", str(out)) for a in args] + extra, tmp_path, **env)
+    _one_line(p, message)
+    assert not out.exists()  # nothing written that could be mistaken for a result
+
+
+def _script_main(name: str):
+    import importlib.util
+
+    spec = importlib.util.spec_from_file_location(name, ROOT / "scripts" / f"{name}.py")
+    module = importlib.util.module_from_spec(spec)
+    spec.loader.exec_module(module)
+    return module.main
+
+
+@pytest.mark.parametrize(
+    "script, args, message",
+    [
+        ("render", ["R", "--chunk", "0"], "--chunk must be >= 1 rays, got 0"),
+        ("render", ["R", "--fps", "nan"], "--fps must be a finite number > 0, got nan"),
+        ("render", ["R", "--tol", "-1"], "--tol must be a finite number > 0, got -1.0"),
+        ("render", ["R", "--elevation", "inf"], "--elevation must be a finite number"),
+        ("render", ["R", "--frames", "x"], "argument --frames: invalid int value: 'x'"),
+        ("render", ["R", "--out", "x.avi"], "--out must be FILE.gif, FILE.mp4 or a folder"),
+        ("eval", ["R", "--images-dir", "FILE"], "--images-dir FILE: exists and is not a folder"),
+        ("export_mesh", ["R", "--out", "m.ply", "--level", "-1"], "--level must be a finite"),
+        ("export_mesh", ["R", "--out", "m.ply", "--surface-opacity", "1"], "must be in (0, 1)"),
+        ("export_mesh", ["--out", "m.stl", "R"], "--out must end in .ply or .obj"),
+        ("make_dataset", ["s.toml", "--out", "d", "--resolution", "0"], "must be in 1..8192"),
+    ],
+)
+def test_script_arguments_are_one_line(tmp_path, monkeypatch, capsys, script, args, message):
+    """Numbers no rendering can use are refused before any work (the scripts' own main, as
+    the command line calls it; the run folder need not exist: nothing is loaded)."""
+    import warnings
+
+    monkeypatch.chdir(tmp_path)
+    monkeypatch.setattr(warnings, "formatwarning", warnings.formatwarning)  # restored after
+    (tmp_path / "FILE").write_text("a file")
+    try:
+        status = _script_main(script)([a.replace("R", "run") if a == "R" else a for a in args])
+    except SystemExit as e:  # argparse
+        status = e.code
+    err = capsys.readouterr().err.strip()
+    assert status == 2 and "\n" not in err and err.startswith("error: ") and message in err, err
+
+
+def test_run_folder_lock_is_released_by_the_kernel(tmp_path):
+    with runlock.hold(tmp_path) as me:
+        assert runlock.owner(tmp_path)["pid"] == os.getpid() == me["pid"]
+        with pytest.raises(runlock.RunFolderBusy, match=f"in use by pid {os.getpid()} on "):
+            with runlock.hold(tmp_path):
+                pass
+    with runlock.hold(tmp_path):  # released at the end of the block
+        pass
+    # A holder killed with SIGKILL leaves its lock file (naming it) but not its lock.
+    code = "import sys, time; from nerfvol import runlock\nwith runlock.hold(sys.argv[1]):\n"
+    code += "    print('held', flush=True); time.sleep(600)"
+    holder = subprocess.Popen(
+        [sys.executable, "-c", code, str(tmp_path)], stdout=subprocess.PIPE, text=True
+    )
+    assert holder.stdout.readline().strip() == "held"
+    with pytest.raises(runlock.RunFolderBusy, match=f"pid {holder.pid} "):
+        with runlock.hold(tmp_path):
+            pass
+    holder.kill()
+    holder.wait()
+    assert runlock.owner(tmp_path)["pid"] == holder.pid
+    with runlock.hold(tmp_path) as me:
+        assert runlock.owner(tmp_path)["pid"] == me["pid"] == os.getpid()
+
+
+def _wait_for(path: Path, proc: subprocess.Popen, timeout: float = 600) -> None:
+    t0 = time.monotonic()
+    while not path.exists():
+        assert proc.poll() is None, proc.communicate()[1][-2000:]
+        assert time.monotonic() - t0 < timeout, f"{path} never appeared"
+        time.sleep(0.02)
+
+
+def test_two_writers_one_run_folder_and_a_damaged_checkpoint(tmp_path):
+    """A first run held mid-run (its 2nd checkpoint write) owns its folder: a second
+    ``--out`` and a ``--resume`` on it are refused with one line naming the first, which then
+    finishes. Its newest checkpoint truncated in a copy, ``--resume`` warns, keeps the damaged
+    file (moved to checkpoints/damaged/) and ends bit for bit where the first run ended."""
+    (tmp_path / "scene.toml").write_text(TINY_SCENE)
+    cfg = tmp_path / "tiny.toml"
+    cfg.write_text(TINY_CONFIG.format(scene=tmp_path / "scene.toml", cache=tmp_path / "cache"))
+    short = ["--set", "train.steps=6", "--set", "train.checkpoint_every=2"]
+    run = tmp_path / "run"
+    first = _start(tmp_path, ["--config", str(cfg), "--out", str(run), *short], "pause_in_write:2")
+    _wait_for(tmp_path / "paused", first)
+    assert runlock.owner(run)["pid"] == first.pid
+    held = {p.name: p.read_bytes() for p in ckpt.checkpoints(run)}
+    assert list(held) == ["step_000000002.npz"]
+    owner = f"is in use by pid {first.pid} on "
+    for args in (["--config", str(cfg), "--out", str(run), *short], ["--resume", str(run)]):
+        _one_line(_cli("train.py", [*args, "--no-progress"], tmp_path), owner)
+    assert {p.name: p.read_bytes() for p in ckpt.checkpoints(run)} == held
+    (tmp_path / "paused").unlink()
+    ((rc, err),) = _wait(first, watch=lambda procs: None)
+    assert rc == 0, err[-2000:]
+    final = _leaves(run / "checkpoints" / "step_000000006.npz")
+
+    copy = tmp_path / "copy"
+    shutil.copytree(run, copy)
+    newest = copy / "checkpoints" / "step_000000006.npz"
+    damaged = newest.read_bytes()[: newest.stat().st_size // 2]
+    newest.write_bytes(damaged)
+    p = _cli("train.py", ["--resume", str(copy), "--no-progress"], tmp_path)
+    assert p.returncode == 0, p.stderr[-2000:]
+    warned = [line for line in p.stderr.splitlines() if line.startswith("warning: ")]
+    assert len(warned) == 2 and "Traceback" not in p.stderr, p.stderr[-2000:]
+    assert warned[0].startswith(f"warning: checkpoint {newest} is damaged (")
+    assert warned[0].endswith(
+        f"using the newest intact one, {newest.with_name('step_000000004.npz')}"
+    )
+    aside = copy / "checkpoints" / "damaged" / newest.name
+    assert (
+        warned[1] == f"warning: moved the damaged checkpoint {newest} to {aside} (kept, never used)"
+    )
+    assert aside.read_bytes() == damaged  # kept as it was
+    assert (copy / "checkpoints" / "step_000000004.npz").is_file()  # every intact one kept
+    resumed = _leaves(newest)
+    assert resumed.keys() == final.keys()
+    for k in final:
+        np.testing.assert_array_equal(resumed[k], final[k], err_msg=k)
+
+    # Every checkpoint damaged: nothing to resume from, one line; a damaged --step: one line.
+    for path in (copy / "checkpoints").glob("step_*.npz"):
+        path.write_bytes(path.read_bytes()[:100])
+    _one_line(
+        _cli("train.py", ["--resume", str(copy), "--no-progress"], tmp_path),
+        f"no intact checkpoint in {copy / 'checkpoints'}: checkpoint",
+    )
+    _one_line(
+        _cli("eval.py", [str(copy), "--step", "4", "--no-images"], tmp_path),
+        f"checkpoint {copy / 'checkpoints' / 'step_000000004.npz'} is damaged",
+    )
+    assert not (copy / "eval.json").exists()
+
+
+def test_quick_config_trains_on_a_data_folder(tmp_path):
+    """configs/quick.toml with --data: its scene.resolution (a scene file's render size) is
+    not used; an explicit --set scene.resolution with a data folder is still refused."""
+    from nerfvol import data as data_lib
+    from nerfvol.config import load as load_config
+
+    (tmp_path / "scene.toml").write_text(TINY_SCENE)
+    data_lib.render_dataset(load_scene(tmp_path / "scene.toml"), tmp_path / "data", progress=False)
+    quick = ["--config", str(ROOT / "configs" / "quick.toml"), "--data", str(tmp_path / "data")]
+    few = ["--set", "train.steps=2", "--set", "eval.num_views=1", "--no-progress"]
+    p = _cli("train.py", [*quick, *few, "--out", str(tmp_path / "run")], tmp_path)
+    assert p.returncode == 0 and "Traceback" not in p.stderr, p.stderr[-2000:]
+    saved = load_config(tmp_path / "run" / "config.toml")
+    assert saved.scene.resolution == 0 and saved.data.path == str(tmp_path / "data")
+    assert json.loads((tmp_path / "run" / "metrics.json").read_text())["steps"] == 2
+    p = _cli("train.py", [*quick, *few, "--set", "scene.resolution=16"], tmp_path)
+    _one_line(p, "scene.resolution = 16 renders a scene file; with data.path use data.downscale")
+
+
+def test_damaged_kernel_cache_is_rebuilt(tmp_path):
+    """A truncated build in the kernel cache (dlopen would die on it with SIGBUS): the
+    command warns in one line, removes it and rebuilds it."""
+    from nerfvol import cli, native
+
+    if not native.enabled():
+        pytest.skip("no fused kernel on this machine (CI builds it: NERFVOL_NATIVE=1)")
+    good = Path(native.status()["path"])
+    cache = tmp_path / "cache"
+    cache.mkdir()
+    (cache / good.name).write_bytes(good.read_bytes()[:4096])
+    assert "truncated" in cli.elf_damage(cache / good.name)
+    (tmp_path / "scene.toml").write_text(TINY_SCENE)
+    args = ["--exact", "scene.toml", "--resolution", "8", "--no-colors", "--out", "m.ply"]
+    p = _cli("export_mesh.py", args, tmp_path, NERFVOL_CACHE=str(cache), NERFVOL_NATIVE="1")
+    assert p.returncode == 0 and "Traceback" not in p.stderr, p.stderr[-2000:]
+    assert (
+        f"warning: the cached fused kernel {cache / good.name} is damaged (truncated: 4096 "
+        f"bytes of {good.stat().st_size}); rebuilding it"
+    ) in p.stderr.splitlines(), p.stderr[-2000:]
+    assert cli.elf_damage(cache / good.name) is None
+
+
+# The settings a user's shell may hold that used to change what the suite tests.
+HOSTILE = {
+    "XLA_FLAGS": FLAG4,
+    "NERFVOL_NATIVE": "0",
+    "NERFVOL_HOST_DEVICES": "many",
+    "CXX": "false",
+    "JAX_PLATFORMS": "banana",
+    "JAX_ENABLE_X64": "1",
+    "JAX_DISABLE_JIT": "1",
+    "JAX_NUM_PROCESSES": "2",
+    "JAX_COORDINATOR_ADDRESS": "127.0.0.1:1",
+    "JAX_PROCESS_ID": "0",
+}
+
+
+def test_suite_runs_the_same_under_a_hostile_environment(tmp_path):
+    """A few representative tests (devices, the fused kernel, the command line, the run lock)
+    in a subprocess whose environment holds every setting above: tests/conftest.py scrubs them."""
+    tests = [
+        "tests/test_devices.py::test_bad_request_is_a_clear_error",
+        "tests/test_native.py::test_transmittance_never_rises_and_weights_sum_to_opacity",
+        "tests/test_experiment.py::test_cli_bad_key_is_one_line_error",
+        "tests/test_faults.py::test_run_folder_lock_is_released_by_the_kernel",
+    ]
+    env = dict(os.environ, **HOSTILE)
+    env["PYTHONPATH"] = os.pathsep.join([str(ROOT), env.get("PYTHONPATH", "")])
+    cmd = [sys.executable, "-m", "pytest", "-q", "-p", "no:cacheprovider", *tests]
+    p = subprocess.run(cmd, cwd=ROOT, env=env, capture_output=True, text=True, timeout=600)
+    assert p.returncode == 0 and f"{len(tests)} passed" in p.stdout, p.stdout[-3000:]
