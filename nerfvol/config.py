@@ -1,8 +1,9 @@
 """Training configuration: one small frozen dataclass per concern, read from TOML.
 
 ``Config()`` *is* the main job's configuration (``python scripts/train.py``: the grid-encoded
-field, 32 samples per ray with "auto" empty-space skipping, 2500 steps); ``configs/default.toml``
-states nothing else, and every preset in ``configs/`` says only how it differs.
+field sized by the data, 32 samples per ray with "auto" empty-space skipping, 2500 steps);
+``configs/default.toml`` states nothing else, and every preset in ``configs/`` says only how it
+differs.
 
 A config file has one table per concern (``[scene]`` or ``[data]``, ``[sampling]``,
 ``[field]``, ``[optim]``, ``[loss]``, ``[train]``, ``[eval]``); every key is optional and
@@ -146,9 +147,10 @@ class SamplingConfig:
         "grid_decay",
     )
 
-    def unused_keys(self, skipping_possible: bool) -> list[str]:
-        """One line for each skipping key set away from its default when the run cannot skip
-        (``skip = "none"``, or a sampler skipping does not apply to: ``skipping_possible``)."""
+    def unused_keys(self, skipping_possible: bool, defaults=None) -> list[str]:
+        """One line for each skipping key set away from its default (``defaults``, a
+        ``SamplingConfig``; the class's own by default) when the run cannot skip (``skip =
+        "none"``, or a sampler skipping does not apply to: ``skipping_possible``)."""
         if skipping_possible:
             return []
         why = (
@@ -156,12 +158,12 @@ class SamplingConfig:
             if self.skip == "none"
             else 'skipping needs box bounds, rule = "constant" and num_fine = 0'
         )
-        defaults = {f.name: f.default for f in dataclasses.fields(SamplingConfig)}
+        defaults = defaults or SamplingConfig()
         return [
             f"sampling.{k} = {getattr(self, k)!r} has no effect: no empty-space skipping "
             f"({why}); remove it"
             for k in self.SKIP_KEYS
-            if getattr(self, k) != defaults[k]
+            if getattr(self, k) != getattr(defaults, k)
         ]
 
 
@@ -203,6 +205,11 @@ class TrainConfig:
     )
     checkpoint_every: int = spec(500, range=(0, 10**8), doc="0 = only at the end")
     out_dir: str = spec("runs")
+    compile_cache: bool = spec(
+        True,
+        doc="keep compiled programs on disk for the next run (nerfvol.compile_cache; "
+        "NERFVOL_COMPILE_CACHE=0 also turns it off)",
+    )
     name: str = spec(
         "",
         doc="run folder name under out_dir; empty = the config file's name (scripts/train.py), else the scene's name",
@@ -214,19 +221,30 @@ class EvalConfig:
     chunk: int = spec(4096, range=(1, 2**22), doc="rays per rendering chunk")
     num_views: int = spec(0, range=(0, 10**6), doc="test views to evaluate; 0 = all")
     periodic_views: int = spec(2, range=(1, 10**6), doc="test views used by periodic evaluation")
+    periodic_pixels: int = spec(
+        0,
+        range=(0, 2**26),
+        doc="periodic evaluation on this many fixed random pixels of all test views instead "
+        "of periodic_views whole views (pooled PSNR, no SSIM); 0 = whole views",
+    )
+    keep_views: int = spec(
+        8, range=(0, 10**6), doc="test views whose renders are written as images at the end"
+    )
     gif_frames: int = spec(24, range=(0, 720), doc="frames of the orbit GIF; 0 = none")
 
 
 @dataclasses.dataclass(frozen=True)
 class Config:
     """The main job (see the module docstring). ``field`` is the grid-encoded field with
-    ``viewdirs = "auto"``; ``FieldConfig()`` alone is the NeRF MLP (positional encoding), the
-    field a caller building one directly most often means."""
+    ``viewdirs = "auto"`` and its levels sized by the data; ``FieldConfig()`` alone is the NeRF
+    MLP (positional encoding), a concrete field that ``field.init`` can build directly."""
 
     scene: SceneConfig = SceneConfig()
     data: DataConfig = DataConfig()
     sampling: SamplingConfig = SamplingConfig()
-    field: FieldConfig = FieldConfig(viewdirs="auto", encoding="hashgrid")
+    field: FieldConfig = FieldConfig(
+        viewdirs="auto", encoding="hashgrid", grid_levels=0, grid_max_res=0
+    )  # the grid sized by the data (nerfvol.footprint)
     optim: OptimConfig = OptimConfig()
     loss: LossConfig = LossConfig()
     train: TrainConfig = TrainConfig()
@@ -236,10 +254,13 @@ class Config:
 def unused_keys(cfg: Config, skipping_possible: bool) -> list[str]:
     """Every key of ``cfg`` set away from its default that has no effect on this run, one line
     each saying why (``FieldConfig.unused_keys``, ``SamplingConfig.unused_keys``). A value
-    equal to its default is never reported, so a config read back from a run folder (every
+    equal to its default (``Config()``'s) is never reported, so a config read back from a run folder (every
     key written out) passes. ``nerfvol.resolve`` raises a ``ConfigError`` on any (with the
     field's resolved ``viewdirs``). No key acts only with ``num_fine > 0`` today."""
-    return cfg.field.unused_keys() + cfg.sampling.unused_keys(skipping_possible)
+    defaults = Config()
+    return cfg.field.unused_keys(defaults.field) + cfg.sampling.unused_keys(
+        skipping_possible, defaults.sampling
+    )
 
 
 _SECTION_TYPES = {f.name: type(getattr(Config(), f.name)) for f in dataclasses.fields(Config)}

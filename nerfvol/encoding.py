@@ -273,6 +273,9 @@ class Encoding(NamedTuple):
     - ``state_key``: the field parameters' key holding ``state`` (None: no parameters);
       ``table_optim``: the ``FieldConfig`` keys ``(lr_scale, eps)`` of the state's own Adam
       (None: trained with the MLP's).
+    - ``finest(static, state) -> float``: how many of its finest features span the box
+      [-1, 1] (the grid's finest resolution, ``2^num_freqs`` for the PE; ``NeuralField.
+      finest_scale``); None: one.
     """
 
     keys: tuple[str, ...]
@@ -281,6 +284,7 @@ class Encoding(NamedTuple):
     apply: Callable
     state_key: str | None = None
     table_optim: tuple[str, str] | None = None
+    finest: Callable | None = None
 
 
 def _frequency_init(key, cfg, dtype):
@@ -291,7 +295,16 @@ def _frequency_apply(num_freqs, state, x):
     return encode(x, num_freqs)
 
 
+def _frequency_finest(num_freqs, state):
+    return 2**num_freqs
+
+
 def _hashgrid_init(key, cfg, dtype):
+    if cfg.grid_levels < 1 or cfg.grid_max_res < 1:
+        raise ValueError(
+            "field.init: grid_levels / grid_max_res = 0 means sized by the data; decide them "
+            "first with nerfvol.footprint.size_field (train.setup does)"
+        )
     spec = grid_spec(
         cfg.grid_levels, cfg.grid_min_res, cfg.grid_max_res, cfg.grid_log2_size, cfg.grid_features
     )
@@ -302,9 +315,19 @@ def _hashgrid_apply(static, grid, x):
     return hashgrid_encode(grid, x)
 
 
+def _hashgrid_finest(static, grid):
+    return max(grid.spec.resolutions)
+
+
 ENCODINGS: dict[str, Encoding] = {
     # NeRF's positional encoding and a trunk of ``depth`` layers: no parameters of its own.
-    "frequency": Encoding(("num_freqs", "depth"), "depth", _frequency_init, _frequency_apply),
+    "frequency": Encoding(
+        ("num_freqs", "depth"),
+        "depth",
+        _frequency_init,
+        _frequency_apply,
+        finest=_frequency_finest,
+    ),
     # The multiresolution grid and a tiny decoder of ``grid_depth`` layers.
     "hashgrid": Encoding(
         (
@@ -323,6 +346,7 @@ ENCODINGS: dict[str, Encoding] = {
         _hashgrid_apply,
         state_key="grid",
         table_optim=("grid_lr_scale", "grid_eps"),
+        finest=_hashgrid_finest,
     ),
 }
 

@@ -19,6 +19,8 @@ config or the cameras (``nerfvol.data.open_folder``).
   (view, PSNR), ``orbit.gif``,
 - ``checkpoints/step_XXXXXXXXX.npz`` (atomic; the newest two are kept; a fresh run in a used
   folder starts with an empty ``checkpoints/``).
+- ``.lock``: held (``flock``) by the one process writing the folder, which it names
+  (``nerfvol.runlock``); a second writer is refused before anything in the folder changes.
 
 ``load_run(run_dir, step=None)`` rebuilds a finished run (its ``Setup`` and a checkpoint's
 parameters) for ``scripts/render.py``, ``eval.py`` and ``export_mesh.py``.
@@ -26,6 +28,7 @@ parameters) for ``scripts/render.py``, ``eval.py`` and ``export_mesh.py``.
 
 from __future__ import annotations
 
+import contextlib
 import json
 import shutil
 import time
@@ -37,9 +40,9 @@ import jax
 import numpy as np
 
 from nerfvol import checkpoint as ckpt
+from nerfvol import compile_cache, devices, native, runlock
 from nerfvol import config as config_lib
 from nerfvol import data as data_lib
-from nerfvol import devices, native
 from nerfvol import field as field_lib
 from nerfvol import train as T
 from nerfvol.rays import look_at
@@ -53,6 +56,7 @@ INPUT_ERRORS = (
     SceneError,
     data_lib.DatasetError,
     ckpt.CheckpointError,
+    runlock.RunFolderBusy,  # a second writer on one run folder
     OSError,  # a missing file, a folder that cannot be created, a full disk
 )
 
@@ -326,12 +330,13 @@ def fit_run(su: T.Setup, run_dir: Path, *, resume: bool, progress: bool, writer:
             fh.write(json.dumps(rec) + "\n")
 
     sink = sink if writer else None
-    k = cfg.eval.periodic_views
+    k, px = cfg.eval.periodic_views, cfg.eval.periodic_pixels
     keys = ("test_psnr", "test_ssim", "depth_rmse", "opacity_rmse")
 
     def eval_fn(state):
-        ev = su.evaluate(state.params, views=k, grid=state.grid)
-        return {key: ev[key] for key in keys}
+        t0 = time.perf_counter()
+        ev = su.evaluate(state.params, views=k, grid=state.grid, pixels=px)
+        return {**{key: ev[key] for key in keys}, "eval_seconds": time.perf_counter() - t0}
 
     logger = T.Logger(cfg.train.log_every, sink)
     evals = T.EvalSchedule(eval_fn, cfg.train.eval_every, cfg.train.eval_every_seconds, sink)
@@ -354,14 +359,20 @@ def fit_run(su: T.Setup, run_dir: Path, *, resume: bool, progress: bool, writer:
 
 
 def report(
-    su: T.Setup, scene, result: T.FitResult, evals: list, run_dir: Path, write_images: bool
+    su: T.Setup,
+    scene,
+    result: T.FitResult,
+    evals: list,
+    run_dir: Path,
+    write_images: bool,
 ) -> dict:
     """Final evaluation on the test views, images, and the ``metrics.json`` summary."""
     cfg = su.cfg
     grid = result.state.grid
-    final = su.evaluate(
-        result.state.params, views=cfg.eval.num_views, keep_images=write_images, grid=grid
-    )
+    t0 = time.perf_counter()
+    keep = cfg.eval.keep_views if write_images else 0
+    final = su.evaluate(result.state.params, views=cfg.eval.num_views, keep_images=keep, grid=grid)
+    final_seconds = time.perf_counter() - t0
     images = final.pop("images", [])
     curve = [*evals, {"test_psnr": final["test_psnr"], "train_seconds": result.train_seconds}]
     summary = {
@@ -373,12 +384,21 @@ def report(
         "steps": int(result.state.step),
         "per_view_psnr": final["per_view_psnr"],
         "time_to_psnr": time_to_psnr(curve),
+        **fixed_costs(su, result, curve),
         "timing": {
             "train_seconds": "wall time of the training steps only (evaluation, logging and "
-            "checkpoints excluded)",
+            "checkpoints excluded; the first step's compile included, the kernel build not)",
             "time_to_psnr": "train_seconds at the first periodic evaluation (on "
-            f"{cfg.eval.periodic_views} test views, every {cfg.train.eval_every} steps and "
+            f"{periodic_what(cfg)}, every {cfg.train.eval_every} steps and "
             f"every {cfg.train.eval_every_seconds} s of training) at or above each PSNR",
+            **FIXED_COST_DOCS,
+        },
+        "evaluation": {
+            "final_seconds": final_seconds,
+            "final_views": len(final["per_view_psnr"]),
+            "periodic": periodic_what(cfg),
+            "periodic_count": len(evals),
+            "periodic_seconds": sum(e.get("eval_seconds", 0.0) for e in evals),
         },
         "depth": "expected termination distance of the medium, int t sigma T dt, with the "
         "exact in-interval termination point (composite's closed form)",
@@ -404,6 +424,48 @@ def report(
             su, scene, images, run_dir, result.state.params, final["per_view_psnr"], grid=grid
         )
     return summary
+
+
+def periodic_what(cfg: config_lib.Config) -> str:
+    """What periodic evaluation measures, in words (for ``metrics.json``)."""
+    if cfg.eval.periodic_pixels:
+        return (
+            f"{cfg.eval.periodic_pixels} fixed random pixels of all test views (PSNR of their "
+            "pooled MSE)"
+        )
+    return f"the first {cfg.eval.periodic_views} test views (mean of per-view PSNRs)"
+
+
+FIXED_COST_DOCS = {
+    "build_seconds": "building the fused compositing kernel (once per machine; at set-up, "
+    "before training starts; 0 when a build was loaded)",
+    "compile_seconds": "per compiled program, its first call's wall time minus a later "
+    "call's (step: the first training step minus the median of the next ten; evaluation: "
+    "the first periodic evaluation minus the fastest later one): compiling it, or loading "
+    "it from the persistent compilation cache",
+    "time_to_psnr_compiled": "time_to_psnr counted from the end of the first training step",
+    "compile_cache": "the persistent compilation cache (nerfvol.compile_cache): its folder, "
+    "and over the whole process the programs that asked it, its hits and misses, and the "
+    "seconds spent tracing, lowering and compiling (or loading) every program",
+}
+
+
+def fixed_costs(su: T.Setup, result: T.FitResult, curve: list) -> dict:
+    """What a run pays once, beside ``train_seconds`` (see ``FIXED_COST_DOCS``; ``curve``:
+    the periodic evaluations, each with its ``eval_seconds``, then the final one)."""
+    first = result.first_step_seconds or 0.0
+    ev = [e["eval_seconds"] for e in curve if "eval_seconds" in e]
+    compiled = [{**e, "train_seconds": e["train_seconds"] - first} for e in curve]
+    return {
+        "build_seconds": su.build_seconds,
+        "first_step_seconds": result.first_step_seconds,
+        "compile_seconds": {
+            "step": result.compile_seconds,
+            "evaluation": max(ev[0] - min(ev[1:]), 0.0) if len(ev) > 1 else None,
+        },
+        "time_to_psnr_compiled": time_to_psnr(compiled),
+        "compile_cache": compile_cache.describe(),
+    }
 
 
 def metric_sources(scene, test) -> dict:
@@ -458,7 +520,19 @@ def derived_choices(su: T.Setup) -> dict:
         "skip": bool(r.skip_candidates),
         "skip_candidates": r.skip_candidates,
         "field_evaluations_per_ray": r.samples_per_ray,
+        **_grid_shape(su),
     }
+
+
+def _grid_shape(su: T.Setup) -> dict:
+    """The grid field's levels and finest resolution, and how the data sized them."""
+    f = su.field_cfg
+    if f.encoding != "hashgrid":
+        return {}
+    out = {"grid_levels": f.grid_levels, "grid_max_res": f.grid_max_res}
+    if su.field_sizing:
+        out["grid_sized_by_data"] = su.field_sizing
+    return out
 
 
 def write_test_images(
@@ -526,6 +600,7 @@ def load_run(run_dir: str | Path, step: int | None = None) -> LoadedRun:
                 f"{', '.join(map(str, have)) or 'none'}"
             )
     cfg = config_lib.load(run_dir / "config.toml")
+    compile_cache.enable(cfg.train.compile_cache)  # before loading the data compiles
     scene, train_split, test_split = load_data(cfg, progress=False)
     su = T.setup(cfg, scene, train_split, test_split)
     state, _ = ckpt.load(path, su.state)
@@ -547,6 +622,7 @@ def run(
     name with the config file's name), else ``train.out_dir / <scene name>``.
     """
     wall0 = time.perf_counter()
+    compile_cache.enable(cfg.train.compile_cache)  # before loading the data compiles
     scene, train_split, test_split = load_data(cfg, progress)
     run_dir = (
         Path(run_dir)
@@ -554,6 +630,27 @@ def run(
         else Path(cfg.train.out_dir) / (cfg.train.name or scene.name)
     )
     writer = jax.process_index() == 0  # one process writes the run folder
+    # ... and one writer at a time (nerfvol.runlock): a second is refused before any change.
+    with runlock.hold(run_dir) if writer else contextlib.nullcontext():
+        return _run_in(
+            cfg,
+            scene,
+            train_split,
+            test_split,
+            run_dir,
+            resume,
+            progress,
+            write_images,
+            log,
+            writer,
+            wall0,
+        )
+
+
+def _run_in(
+    cfg, scene, train_split, test_split, run_dir, resume, progress, write_images, log, writer, wall0
+) -> dict:
+    """``run``'s work in ``run_dir`` (owned by this process if ``writer``)."""
     if writer or resume:
         prepare_run_dir(cfg, run_dir, resume) if writer else check_resumable(run_dir, cfg)
     su = T.setup(cfg, scene, train_split, test_split)
@@ -563,7 +660,7 @@ def run(
     )
     log(
         f"field: {field_lib.num_params(su.state.params)} parameters, "
-        f"{su.renderer.samples_per_ray} samples/ray, {su.data.origins.shape[0]} training rays, "
+        f"{su.renderer.samples_per_ray} samples/ray, {su.data.num_rays} training rays, "
         f"{su.mesh.devices.size} device(s) in {jax.process_count()} process(es)"
     )
     result, _, evals = fit_run(

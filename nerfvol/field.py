@@ -87,10 +87,16 @@ class FieldConfig:
         choices=tuple(ENCODINGS),
         doc="position encoding: frequency (NeRF PE + depth-layer MLP) or hashgrid (tables + tiny MLP)",
     )
-    grid_levels: int = spec(4, range=(1, 32), doc="hashgrid: resolution levels")
+    grid_levels: int = spec(
+        4, range=(0, 32), doc="hashgrid: resolution levels; 0 = sized by the data (footprint)"
+    )
     grid_features: int = spec(2, range=(1, 16), doc="hashgrid: features per level")
     grid_min_res: int = spec(8, range=(1, 2**16), doc="hashgrid: cells per axis, coarsest level")
-    grid_max_res: int = spec(64, range=(1, 2**16), doc="hashgrid: cells per axis, finest level")
+    grid_max_res: int = spec(
+        64,
+        range=(0, 2**16),
+        doc="hashgrid: cells per axis, finest level; 0 = one cell per pixel footprint (footprint)",
+    )
     grid_log2_size: int = spec(
         15, range=(4, 24), doc="hashgrid: log2 of a hashed level's rows (denser levels fit)"
     )
@@ -105,12 +111,13 @@ class FieldConfig:
         1e-15, range=(0.0, 1.0), doc="hashgrid: Adam epsilon of the tables (sparse gradients)"
     )
 
-    def unused_keys(self) -> list[str]:
-        """One line for each key set away from its default that has no effect on this field:
-        another encoding's keys (``Encoding.keys``), ``num_dir_freqs`` without a view branch."""
+    def unused_keys(self, defaults: FieldConfig | None = None) -> list[str]:
+        """One line for each key set away from its default (``defaults``; ``FieldConfig()``'s
+        by default) that has no effect on this field: another encoding's keys
+        (``Encoding.keys``), ``num_dir_freqs`` without a view branch."""
         if self.encoding not in ENCODINGS:
             return []
-        defaults = {f.name: f.default for f in dataclasses.fields(FieldConfig)}
+        defaults = dataclasses.asdict(defaults or FieldConfig())
         mine = set(ENCODINGS[self.encoding].keys)
         readers = {}  # key -> the encodings that read it
         for name, enc in ENCODINGS.items():
@@ -257,3 +264,17 @@ class NeuralField:
         center, half = 0.5 * (lo + hi), 0.5 * (hi - lo)
         xn = (x - jnp.broadcast_to(center, x.shape)) / jnp.broadcast_to(half, x.shape)
         return apply(params, xn, d if "view" in params else None)
+
+    def finest_scale(self, params: dict) -> float:
+        """The length (world units) of the field's finest feature, read from ``params``'
+        static structure (``Encoding.finest``): the finest grid level's cell (hashgrid: box
+        extent / max resolution) or half the period of the highest positional-encoding
+        frequency (box extent / 2^num_freqs; the box extent for an encoding without a finest
+        scale), on the box's shortest axis."""
+        extent = min(hi - lo for lo, hi in zip(self.box_min, self.box_max, strict=True))
+        tag = params["encoding"]
+        enc = ENCODINGS[tag.name]
+        if enc.finest is None:
+            return float(extent)
+        state = None if enc.state_key is None else params[enc.state_key]
+        return float(extent / enc.finest(tag.static, state))
