@@ -38,8 +38,15 @@ state) carries its state in a closure.
 main job's path) for a budget in steps or in seconds, evaluated every ``eval_every_s`` seconds
 of training on the config's periodic views and finally on ``eval.num_views`` (0: all). Times (time to a
 PSNR, PSNR at a time) are training seconds counted from the first step, compilation included
-(what a user waits); ``compile_seconds`` beside them is the first step's time less one warm
-step's, evaluation time is excluded.
+(what a user waits); ``compile_seconds`` beside them is ``train.fit``'s (the first step's time
+less a warm step's), evaluation time is excluded. ``train.setup`` turns the persistent
+compilation cache on (``nerfvol.compile_cache``; off with ``NERFVOL_COMPILE_CACHE=0``), so a
+rerun's "compile" is mostly a cache load: the block's ``compile_cache`` says what it served.
+
+**Adding a benchmark** takes two files: ``scripts/bench_<name>.py`` (the shape above, with a
+``--quick`` mode of seconds) and one ``MARKDOWN`` function in ``scripts/report.py`` (plus a
+``TABLES`` function if the README shows a table of it). tests/test_benchmarks.py finds the
+script by its name and runs its quick mode.
 """
 
 from __future__ import annotations
@@ -80,6 +87,7 @@ META_FIELDS = {  # field -> what it holds; every json's "meta" has exactly these
     "jaxlib": "jaxlib version",
     "devices": "jax backend, device count and kind, nerfvol.devices.describe() as host",
     "composite_kernel": "nerfvol.native.status() less its path: mode, in_use, error if any",
+    "compile_cache": "nerfvol.compile_cache.describe() at the end: folder, hits and misses",
     "timing": "how times were taken (statistic, rounds); null where the harness took none",
     "not_recorded": "fields left null because the run did not record them (else [])",
 }
@@ -123,7 +131,7 @@ def machine() -> dict:
     import jax
     import jaxlib
 
-    from nerfvol import devices, native
+    from nerfvol import compile_cache, devices, native
 
     devs = jax.devices()
     return {
@@ -140,6 +148,7 @@ def machine() -> dict:
             "host": devices.describe(),
         },
         "composite_kernel": {k: v for k, v in native.status().items() if k != "path"},
+        "compile_cache": compile_cache.describe(),
     }
 
 
@@ -316,20 +325,11 @@ class Curve(NamedTuple):
     state: Any  # the final TrainState
 
 
-def _first_step_clock():
-    """A fit callback that remembers the training time at the first step it sees."""
-
-    def cb(tick):
-        if cb.seconds is None:
-            cb.seconds = tick.train_seconds
-
-    cb.seconds = None
-    return cb
-
-
 def _planned_steps(cfg, data, seconds, probe_steps, min_steps):
     """Steps that fill ``seconds`` of training (the schedule completes inside the budget):
     a probe setup's warm rate times the budget less the probe's first (compiling) step."""
+    import jax
+
     from nerfvol import config as C
     from nerfvol import train as T
     from nerfvol.experiment import step_rate
@@ -337,8 +337,6 @@ def _planned_steps(cfg, data, seconds, probe_steps, min_steps):
     probe = T.setup(C.apply_overrides(cfg, ["train.steps=1000"]), data[0], data[1])
     t0 = time.perf_counter()
     state, m = probe.step(probe.state, probe.data)
-    import jax
-
     jax.block_until_ready(m)
     compile_s = time.perf_counter() - t0
     rate, _ = step_rate(probe.step, state, probe.data, probe_steps, warmup=1)
@@ -381,14 +379,14 @@ def train_curve(
         lambda s: {"test_psnr": su.evaluate(s.params, views=views, grid=s.grid)["test_psnr"]},
         every_seconds=eval_every_s,
     )
-    first = _first_step_clock()
     res = T.fit(
-        su.state, su.step, su.data, steps, callbacks=[first, evals], progress=False,
+        su.state, su.step, su.data, steps, callbacks=[evals], progress=False,
         max_seconds=seconds or 0.0,
     )  # fmt: skip
     final = su.evaluate(res.state.params, views=cfg.eval.num_views, grid=res.state.grid)
     done = int(res.state.step)
-    warm = (done - 1) / (res.train_seconds - first.seconds) if done > 1 else float("nan")
+    first = res.first_step_seconds
+    warm = (done - 1) / (res.train_seconds - first) if done > 1 else float("nan")
     points = [*evals.evals, {"train_seconds": res.train_seconds, "test_psnr": final["test_psnr"]}]
     curve = [(e["train_seconds"], e["test_psnr"]) for e in points]
     r = su.renderer
@@ -403,8 +401,8 @@ def train_curve(
         "samples_per_s": warm * cfg.train.batch_rays * r.samples_per_ray,
         "num_params": field_lib.num_params(res.state.params),
         "train_seconds": res.train_seconds,
-        "first_step_seconds": first.seconds,
-        "compile_seconds": first.seconds - (1 / warm if done > 1 else 0.0),
+        "first_step_seconds": first,
+        "compile_seconds": res.compile_seconds,
         "final_psnr": final["test_psnr"],
         "final_ssim": final["test_ssim"],
         "depth_rmse": final["depth_rmse"],

@@ -136,6 +136,14 @@ def main():
         path = B / f"{name}.json"
         d = json.loads(path.read_text())
         if isinstance(d.get("meta"), dict) and d["meta"].get("schema") == harness.SCHEMA:
+            old = d.pop("meta")  # migrated before a field was added: add it as not recorded
+            meta = {k: old.get(k) for k in harness.META_FIELDS}
+            meta["not_recorded"] = [
+                k for k in harness.META_FIELDS if meta[k] is None and k != "not_recorded"
+            ]
+            text = path.read_text()
+            indent = len(text.splitlines()[1]) - len(text.splitlines()[1].lstrip())
+            path.write_text(json.dumps({"meta": meta, **d}, indent=indent) + "\n")
             continue
         meta = fn(d)
         assert harness.check_meta(meta) == [], (name, harness.check_meta(meta))
