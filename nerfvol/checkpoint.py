@@ -121,7 +121,8 @@ def _read(path: Path) -> tuple[dict, list]:
     """``(meta, leaves)`` of a checkpoint, every array read (zip CRCs checked); a file that is
     not a complete checkpoint is a ``CheckpointError`` saying it is damaged."""
     try:
-        with np.load(path) as z:
+        # Our own handle: np.load leaves its own open when the zip cannot be parsed.
+        with open(path, "rb") as fh, np.load(fh) as z:
             meta = json.loads(bytes(z["meta"]).decode())
             leaves = [z[f"leaf_{i:04d}"] for i in range(int(meta["num_leaves"]))]
     except _DAMAGE as e:

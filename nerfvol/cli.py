@@ -72,11 +72,13 @@ def start_jax() -> None:
             native.enabled()
         except RuntimeError as e:
             lines = str(e).splitlines()
-            more = f" (then {len(lines) - 1} lines of compiler output)" if len(lines) > 1 else ""
-            detail = "\n".join(lines[1:])
+            more = (
+                f" ({len(lines) - 1} lines of compiler output: python -m nerfvol.native shows them)"
+                if len(lines) > 1
+                else ""
+            )
             raise StartError(
                 f"{lines[0]}{more}; NERFVOL_NATIVE=auto falls back to the pure-JAX kernel"
-                + (f"\n{detail}" if detail else "")
             ) from None
 
 

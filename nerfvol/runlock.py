@@ -54,6 +54,8 @@ def hold(run_dir: str | Path):
     """Own ``run_dir`` (created if missing) for the ``with`` block; ``RunFolderBusy`` if
     another writer owns it."""
     run_dir = Path(run_dir)
+    if run_dir.exists() and not run_dir.is_dir():
+        raise NotADirectoryError(f"run folder {run_dir} exists and is not a folder")
     run_dir.mkdir(parents=True, exist_ok=True)
     fd = os.open(run_dir / NAME, os.O_RDWR | os.O_CREAT, 0o644)
     try:

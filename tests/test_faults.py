@@ -537,12 +537,15 @@ FLAG4 = "--xla_force_host_platform_device_count=4"
         ("export_mesh.py", ["--exact", "s.toml", "--out", "m.ply"], {"JAX_ENABLE_X64": "maybe"},
          "jax cannot start: invalid truth value 'maybe'"),
         ("train.py", [], {"JAX_NUM_PROCESSES": "2"}, "multi-host needs --coordinator"),
+        ("eval.py", ["RUN"], {"CXX": "false", "NERFVOL_NATIVE": "1", "NERFVOL_CACHE": "TMP"},
+         "NERFVOL_NATIVE=1 but the fused kernel is unavailable: compiling the fused composite"),
         ("train.py", ["--frobnicate"], {}, "unrecognized arguments: --frobnicate (see train.py"),
     ],
 )  # fmt: skip
 def test_bad_environment_and_arguments_are_one_line(tmp_path, script, args, env, message):
     out = tmp_path / "run"
     extra = ["--out", str(out), "--no-progress"] if script == "train.py" else []
+    env = {k: v.replace("TMP", str(tmp_path)) for k, v in env.items()}
     p = _cli(script, [a.replace("RUN", str(out)) for a in args] + extra, tmp_path, **env)
     _one_line(p, message)
     assert not out.exists()  # nothing written that could be mistaken for a result
