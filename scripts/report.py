@@ -420,24 +420,29 @@ def hashgrid_profile() -> str:
     return "\n".join(_table(head, rows) + ["", _src("hashgrid.json")])
 
 
+def _quadrature_best(configs, eps, metric="color_rmse"):
+    """The (config, row) of least time per ray with ``metric <= eps`` (classic excluded)."""
+    best = None
+    for name, c in configs.items():
+        if c["classic_1e10"]:  # biased by construction; shown as a counter-example only
+            continue
+        for r in c["results"]:
+            if r[metric] <= eps and (
+                best is None or r["time_per_ray_s"] < best[1]["time_per_ray_s"]
+            ):
+                best = (name, r)
+    return best
+
+
 def quadrature_picks() -> str:
     """Per scene and colour-RMSE target: the measured configuration of least time per ray
     that meets it (classic 1e10 excluded: biased by construction)."""
     q = _load("quadrature.json")
-    eps_list = (1e-2, 1e-3)
     rows = []
     for name, sc in q["scenes"].items():
         row = [name]
-        for eps in eps_list:
-            best = None
-            for cname, c in sc["configs"].items():
-                if c["classic_1e10"]:
-                    continue
-                for r in c["results"]:
-                    if r["color_rmse"] <= eps and (
-                        best is None or r["time_per_ray_s"] < best[1]["time_per_ray_s"]
-                    ):
-                        best = (cname, r)
+        for eps in (1e-2, 1e-3):
+            best = _quadrature_best(sc["configs"], eps)
             row.append("not reached" if best is None else f"{best[0]}, n = {best[1]['n']}")
         rows.append(row)
     head = ["scene", "colour RMSE <= 1e-2", "colour RMSE <= 1e-3"]
@@ -684,20 +689,6 @@ def skipping_md(k: dict) -> str:
     return _doc(
         "Empty-space skipping: PSNR versus training time", k["meta"], note, _table(head, rows)
     )
-
-
-def _quadrature_best(configs, eps, metric="color_rmse"):
-    """The (config, row) of least time per ray with ``metric <= eps`` (classic excluded)."""
-    best = None
-    for name, c in configs.items():
-        if c["classic_1e10"]:  # biased by construction; shown as a counter-example only
-            continue
-        for r in c["results"]:
-            if r[metric] <= eps and (
-                best is None or r["time_per_ray_s"] < best[1]["time_per_ray_s"]
-            ):
-                best = (name, r)
-    return best
 
 
 def _quadrature_scene_md(sname: str, sc: dict, n_show, n_max) -> list[str]:
