@@ -200,6 +200,7 @@ def test_zero_weight_terms_are_not_built():
 TINY = C.apply_overrides(
     C.Config(),
     [
+        "field.encoding=frequency",
         "field.width=16",
         "field.depth=2",
         "field.num_freqs=2",
@@ -248,7 +249,7 @@ def test_every_new_weight_at_zero_trains_bit_for_bit_as_the_colour_loss():
     )  # fmt: skip
     ref = T.setup(TINY, SCENE, split).state
     for _ in range(4):
-        ref, _ = old(ref, T.rays_from_views(split.camera, split.poses, split.color, r))
+        ref, _ = old(ref, su.data)
     la, lb = jax.tree_util.tree_leaves(state.params), jax.tree_util.tree_leaves(ref.params)
     assert all(np.array_equal(np.asarray(x), np.asarray(y)) for x, y in zip(la, lb, strict=True))
 
@@ -258,7 +259,7 @@ def test_new_terms_train_and_report_by_name():
         TINY, ["loss.random_background=1.0", "loss.opacity=0.5", "loss.distortion=0.01"]
     )
     su, state, ms = _train(cfg, _split(), steps=3)
-    assert su.data.alphas is not None and su.data.alphas.shape == su.data.origins.shape[:1]
+    assert su.data.alphas is not None and su.data.alphas.shape == su.data.colors.shape[:1]
     for m in ms:
         assert {"mse", "random_background", "opacity", "distortion", "loss"} <= set(m)
         assert all(np.isfinite(float(v)) for v in m.values())
