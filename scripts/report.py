@@ -357,7 +357,7 @@ def floaters() -> str:
                 f"{r['test_psnr']:.2f} dB",
                 f"{f(r['depth_rmse'])} ({f(r['depth_rmse_opaque'])} / {f(r['depth_rmse_clear'])})",
                 f"{f(fl.get('p99'), '{:.1e}')} / {f(fl.get('mean'), '{:.1e}')}",
-                f(r["empty_space_mass"]),
+                f(r["empty_space_mass"], "{:.1e}"),
                 f"{v['mean']:.2f} / {v['p95']:.2f}" if v else "no surface",
                 f"{r['steps_per_s']:.1f}",
             ]
