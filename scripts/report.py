@@ -354,6 +354,7 @@ def floaters() -> str:
         rows.append(
             [
                 f"{r['scene']} / {r['variant']}",
+                r["steps"],
                 f"{r['test_psnr']:.2f} dB",
                 f"{f(r['depth_rmse'])} ({f(r['depth_rmse_opaque'])} / {f(r['depth_rmse_clear'])})",
                 f"{f(fl.get('p99'), '{:.1e}')} / {f(fl.get('mean'), '{:.1e}')}",
@@ -364,6 +365,7 @@ def floaters() -> str:
         )
     head = [
         "scene / variant",
+        "steps",
         "test PSNR",
         "depth RMSE (opaque / clear)",
         "floater opacity p99 / mean",
