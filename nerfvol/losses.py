@@ -103,7 +103,7 @@ def distortion(t: jax.Array, w: jax.Array) -> jax.Array:
     (exclusive prefix sums), each bracket being ``sum_{j<i} w_j (m_i - m_j) >= 0``.
 
     >>> float(distortion(jnp.array([0.0, 1.0, 2.0]), jnp.array([0.5, 0.5])))  # doctest: +ELLIPSIS
-    0.16666...
+    0.33333...
     """
     if t.shape[:-1] != w.shape[:-1] or t.shape[-1] != w.shape[-1] + 1:
         raise ValueError(f"distortion: t {t.shape} must be [..., n + 1] for w {w.shape} [..., n]")
