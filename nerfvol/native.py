@@ -53,18 +53,7 @@ import threading
 import time
 import warnings
 from pathlib import Path
-
-import jax
-import jax.ffi
-import jax.numpy as jnp
-import numpy as np
-from jax.experimental.custom_partitioning import custom_partitioning
-from jax.extend.core import Primitive
-from jax.interpreters import ad, batching, mlir
-from jax.sharding import NamedSharding
-from jax.sharding import PartitionSpec as P
-
-from nerfvol.numerics import max_optical_depth
+from typing import NamedTuple
 
 __all__ = [
     "ENV",
@@ -166,6 +155,8 @@ def cache_root() -> Path:
 
 
 def _build(path: Path) -> None:
+    import jax.ffi
+
     path.parent.mkdir(parents=True, exist_ok=True)
     # Compile next to the target and rename: concurrent builders (pytest workers) never
     # load a half-written library.
@@ -186,6 +177,8 @@ def _build(path: Path) -> None:
 
 
 def _load() -> None:
+    import jax.ffi
+
     path = library_path()
     if not path.exists():
         t0 = time.perf_counter()
@@ -253,6 +246,9 @@ def status() -> dict:
 # never evaluates it) it is the kernel's closed-form reverse pass.  So both modes work, and
 # reverse mode runs fused.  ``reference(t, sigma, color, rule=rule)`` is composite's
 # pure-JAX medium (passed in, so that this module never imports the compositing math).
+# jax is imported inside the functions and the transforms are made on first use
+# (:func:`_transforms`): importing this module must not start jax (``nerfvol.cli`` reads the
+# switch before jax is imported, since the host device count is fixed when it starts).
 
 
 def fused_medium(t, sigma, color, rule: str, reference):
@@ -262,7 +258,7 @@ def fused_medium(t, sigma, color, rule: str, reference):
     forward and higher orders through ``reference``), batchable under vmap (the mapped axis
     joins the rays), and partitioned ray by ray when the rays are sharded (see
     :func:`shard_rays`)."""
-    return _medium_native(t, sigma, color, rule, reference)
+    return _transforms().medium(t, sigma, color, rule, reference)
 
 
 _ray_mesh = contextvars.ContextVar("nerfvol_native_ray_mesh", default=None)
@@ -288,6 +284,11 @@ def shard_rays(mesh, axis: str = "data"):
 
 
 def _attrs(dtype):
+    import jax.numpy as jnp
+    import numpy as np
+
+    from nerfvol.numerics import max_optical_depth
+
     fi = jnp.finfo(dtype)
     return {"cap": np.float64(max_optical_depth(dtype)), "tiny": np.float64(fi.tiny),
             "fmax": np.float64(fi.max)}  # fmt: skip
@@ -296,6 +297,8 @@ def _attrs(dtype):
 def _ffi(name, rule, shapes, dtype, *args, **attrs):
     """One kernel call: every operand and result has the same leading (ray) axes; they are
     flattened to one for the kernel and restored on the results."""
+    import jax.numpy as jnp
+
     batch = args[0].shape[:-1]
     rays = math.prod(batch)
     flat = [a.reshape((rays,) + a.shape[len(batch) :]) for a in args]
@@ -311,6 +314,9 @@ def _kernel_call(name, rule, dtype, attrs, in_tails, out_tails):
     """The FFI call on ``[rays, ...]`` operands: on each device's own rays when they are
     sharded (:func:`_sharded`), batched under vmap by folding the mapped axis into the rays
     (``custom_vmap``)."""
+    import jax
+    import jax.numpy as jnp
+
     target = TARGETS[(rule, name)]
     attrs = {**_attrs(dtype), **dict(attrs)}
 
@@ -342,6 +348,10 @@ def _sharded(local, in_tails, out_tails):
     """``local`` on ``[rays, ...]`` operands, run on each device's own rays: with
     ``shard_map`` under :func:`shard_rays`, else through ``custom_partitioning`` with a
     Shardy rule (every operand and result split along the ray axis, no all-gather)."""
+    import jax
+    from jax.experimental.custom_partitioning import custom_partitioning
+    from jax.sharding import NamedSharding
+    from jax.sharding import PartitionSpec as P
 
     def shardings(mesh, arg_shapes, result_shape):
         spec = getattr(arg_shapes[0].sharding, "spec", ())
@@ -393,15 +403,22 @@ def _medium_native_eval(t, sigma, color, rule):
 
 
 def _medium_tangents_eval(t, sigma, color, dt, dsigma, dcolor, *, rule, reference):
+    import jax
+
     fn = functools.partial(reference, rule=rule)
     return list(jax.jvp(fn, (t, sigma, color), (dt, dsigma, dcolor))[1])
 
 
 def _medium_tangents_abstract(t, sigma, color, *tangents, rule, reference):
+    import jax
+
     return [jax.core.ShapedArray(s, t.dtype) for s in _medium_shapes(t, color)]
 
 
 def _medium_tangents_transpose(cts, t, sigma, color, dt, dsigma, dcolor, *, rule, reference):
+    import jax.numpy as jnp
+    from jax.interpreters import ad
+
     g_rgb, g_depth, g_opacity, g_weights, g_trans, g_final, g_far = cts
     has_gw, has_gt = (not isinstance(g, ad.Zero) for g in (g_weights, g_trans))
     dummy = jnp.zeros(t.shape[:-1] + (1,), t.dtype)  # an absent per-sample cotangent
@@ -412,12 +429,11 @@ def _medium_tangents_transpose(cts, t, sigma, color, dt, dsigma, dcolor, *, rule
     need = [ad.is_undefined_primal(x) for x in (dt, dsigma, dcolor)]
     flags = dict(has_gw=has_gw, has_gt=has_gt, need_dt=need[0], need_ds=need[1],
                  need_dc=need[2])  # fmt: skip
-    grads = _native_backward(rule, tuple(flags.items()), reference, t, sigma, color, *per_ray,
+    grads = _transforms().backward(rule, tuple(flags.items()), reference, t, sigma, color, *per_ray,
                              g_weights, g_trans)  # fmt: skip
     return [None, None, None] + [g if k else None for g, k in zip(grads, need, strict=True)]
 
 
-@functools.partial(jax.custom_jvp, nondiff_argnums=(0, 1, 2))
 def _native_backward(rule, flags, reference, t, sigma, color, g_rgb, g_depth, g_opacity,
                      g_final, g_far, g_weights, g_trans):  # fmt: skip
     """The fused reverse pass: cotangents of the medium's outputs -> (d t, d sigma, d color),
@@ -429,9 +445,11 @@ def _native_backward(rule, flags, reference, t, sigma, color, g_rgb, g_depth, g_
                 g_final, g_far, g_weights, g_trans, **f)  # fmt: skip
 
 
-@_native_backward.defjvp
 def _native_backward_jvp(rule, flags, reference, primals, tangents):
     """Second order (e.g. a Hessian): the derivative of the pure-JAX kernel's reverse pass."""
+    import jax
+    import jax.numpy as jnp
+
     f = dict(flags)
 
     def ref(t, sigma, color, g_rgb, g_depth, g_opacity, g_final, g_far, g_w, g_t):
@@ -445,37 +463,54 @@ def _native_backward_jvp(rule, flags, reference, primals, tangents):
         return tuple(g if f[k] else jnp.zeros(t.shape[:-1] + (1,), t.dtype)
                      for g, k in zip(grads, keys, strict=True))  # fmt: skip
 
-    out = _native_backward(rule, flags, reference, *primals)
+    out = _transforms().backward(rule, flags, reference, *primals)
     return out, jax.jvp(ref, primals, tangents)[1]
 
 
-@functools.partial(jax.custom_jvp, nondiff_argnums=(3, 4))
 def _medium_native(t, sigma, color, rule, reference):
     """The medium in the fused kernel (see :func:`fused_medium`)."""
     return _medium_native_eval(t, sigma, color, rule)
 
 
-@_medium_native.defjvp
 def _medium_native_jvp(rule, reference, primals, tangents):
-    out = _medium_native(*primals, rule, reference)
-    return out, tuple(_medium_tangents_p.bind(*primals, *tangents, rule=rule, reference=reference))
+    f = _transforms()
+    out = f.medium(*primals, rule, reference)
+    return out, tuple(f.tangents.bind(*primals, *tangents, rule=rule, reference=reference))
 
 
 def _medium_tangents_batch(args, dims, *, rule, reference):
+    from jax.interpreters import batching
+
     size = next(a.shape[d] for a, d in zip(args, dims, strict=True) if d is not None)
     args = [batching.bdim_at_front(a, d, size) for a, d in zip(args, dims, strict=True)]
-    return _medium_tangents_p.bind(*args, rule=rule, reference=reference), [0] * 7
+    return _transforms().tangents.bind(*args, rule=rule, reference=reference), [0] * 7
 
 
-_medium_tangents_p = Primitive("nerfvol_composite_tangents")
-_medium_tangents_p.multiple_results = True
-_medium_tangents_p.def_impl(_medium_tangents_eval)
-_medium_tangents_p.def_abstract_eval(_medium_tangents_abstract)
-mlir.register_lowering(
-    _medium_tangents_p, mlir.lower_fun(_medium_tangents_eval, multiple_results=True)
-)
-ad.primitive_transposes[_medium_tangents_p] = _medium_tangents_transpose
-batching.primitive_batchers[_medium_tangents_p] = _medium_tangents_batch
+class _Transforms(NamedTuple):
+    medium: object  # custom_jvp: the fused forward pass, its JVP the tangent primitive
+    backward: object  # custom_jvp: the fused reverse pass, its JVP the reference's
+    tangents: object  # Primitive: evaluated, the reference's JVP; transposed, `backward`
+
+
+@functools.cache
+def _transforms() -> _Transforms:
+    """The custom derivatives and the tangent primitive, made (and registered) once."""
+    import jax
+    from jax.extend.core import Primitive
+    from jax.interpreters import ad, batching, mlir
+
+    medium = jax.custom_jvp(_medium_native, nondiff_argnums=(3, 4))
+    medium.defjvp(_medium_native_jvp)
+    backward = jax.custom_jvp(_native_backward, nondiff_argnums=(0, 1, 2))
+    backward.defjvp(_native_backward_jvp)
+    p = Primitive("nerfvol_composite_tangents")
+    p.multiple_results = True
+    p.def_impl(_medium_tangents_eval)
+    p.def_abstract_eval(_medium_tangents_abstract)
+    mlir.register_lowering(p, mlir.lower_fun(_medium_tangents_eval, multiple_results=True))
+    ad.primitive_transposes[p] = _medium_tangents_transpose
+    batching.primitive_batchers[p] = _medium_tangents_batch
+    return _Transforms(medium, backward, p)
 
 
 if __name__ == "__main__":  # python -m nerfvol.native: build now and report

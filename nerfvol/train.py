@@ -380,9 +380,13 @@ def make_step(
         # the jitted step's input types identical from the first step on (no recompile).
         return jitted(jax.device_put(state, replicated), place(data))
 
+    def trace(state, data):  # jax's AOT stages: .trace(...).lower().compile()
+        return jitted.trace(jax.device_put(state, replicated), place(data))
+
     def lower(state, data):  # for memory and cost analysis of the compiled step
         return jitted.lower(jax.device_put(state, replicated), place(data))
 
+    placed_step.trace = trace
     placed_step.lower = lower
     placed_step.place = place
     return placed_step

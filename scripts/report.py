@@ -444,6 +444,60 @@ def quadrature_picks() -> str:
     return "\n".join(_table(head, rows) + ["", _src("quadrature.json")])
 
 
+def _stages(p: dict | None) -> str:
+    """``trace / lower / compile`` seconds of one staged program ("—" if absent)."""
+    if not p:
+        return "—"
+    return " / ".join(_f(p[k], "{:.2f}") for k in ("trace", "lower", "compile"))
+
+
+def _run_cell(r: dict | None, key: str, fmt="{:.1f} s") -> str:
+    if not r:
+        return "—"
+    v = r.get(key)
+    if isinstance(v, dict):  # time_to_psnr
+        v = v.get("30")
+    return _f(v, fmt)
+
+
+def _compile_rows(c: dict) -> list:
+    runs, prog = c.get("runs", {}), c["programs"]
+    job = [runs.get("main_job_cold"), runs.get("main_job_warm")]
+    sixty = [runs.get("steps_60_cold"), runs.get("steps_60_warm")]
+    rows = [
+        ["main job: kernel build (`build_seconds`, not training time)",
+         *(_run_cell(r, "build_seconds") for r in job)],
+        ["main job: first training step", *(_run_cell(r, "first_step_seconds") for r in job)],
+        ["main job: `time_to_psnr[\"30\"]` (from the first step)",
+         *(_run_cell(r, "time_to_psnr") for r in job)],
+        ["main job: `time_to_psnr_compiled[\"30\"]` (from the end of the first step)",
+         *(_run_cell(r, "time_to_psnr_compiled") for r in job)],
+        ["60-step run: wall time, command to metrics.json",
+         *(_run_cell(r, "wall_seconds_to_metrics") for r in sixty)],
+        ["60-step run: programs compiled (cache misses of requests)",
+         *("—" if not r else f"{r['compile_cache']['misses']} of {r['compile_cache']['requests']}"
+           for r in sixty)],
+    ]  # fmt: skip
+    names = {"step": "training step", "grid_update": "grid update (inside the step)",
+             "evaluation_render": "evaluation / GIF render, one chunk"}  # fmt: skip
+    for k, label in names.items():
+        cold, warm = prog["cold"].get(k), prog["warm"].get(k)
+        if cold:
+            dev = f" (x {cold['devices']} devices)" if cold.get("devices", 1) > 1 else ""
+            rows.append([f"{label}{dev}: trace / lower / compile s", _stages(cold), _stages(warm)])
+    return rows
+
+
+def compile_costs() -> str:
+    c = _load("compile.json")
+    head = ["what (configs/default.toml)", "cold: first run", "warm: second run"]
+    lines = _table(head, _compile_rows(c))
+    m = c["meta"]
+    lines += ["", f"Load average (1/5/15 min) before {_la(m['load_average_before'])}, after "
+              f"{_la(m['load_average_after'])}. " + _src("compile.json", "compile.md")]  # fmt: skip
+    return "\n".join(lines)
+
+
 TABLES = {
     "main-job": main_job,
     "training": training,
@@ -460,6 +514,7 @@ TABLES = {
     "solver": solver_speed,
     "adaptive": adaptive,
     "mesh": mesh,
+    "compile": compile_costs,
 }
 
 
@@ -775,7 +830,46 @@ def quadrature_md(q: dict) -> str:
     )  # fmt: skip
 
 
+def compile_md(c: dict) -> str:
+    phases = []
+    for name in (c.get("phases") or {}).get("cold", {}):
+        cold, warm = c["phases"]["cold"][name], c["phases"]["warm"].get(name)
+        if not isinstance(cold, dict):
+            continue
+        cell = lambda p: (
+            "—"
+            if not p
+            # noqa: E731
+            else (
+                f"{_f(p['wall_seconds'])} s; {p['requests'] - p['hits']} of {p['requests']} "
+                f"compiled; {_f(p['trace_seconds'])} / {_f(p['lower_seconds'])} / "
+                f"{_f(p['compile_seconds'])} s"
+            )
+        )
+        phases.append([name.replace("_", " "), cell(cold), cell(warm)])
+    intro = (
+        f"Config `{c['config']['config']}` {' '.join(c['config']['set'])}. Cold: a fresh "
+        "process with an empty persistent compilation cache; warm: a fresh process with the "
+        "cache the cold one filled (see scripts/bench_compile.py)."
+    )
+    secs = [[intro], ["## Summary", "", *_table(["what", "cold", "warm"], _compile_rows(c))]]
+    if phases:
+        head = ["phase", "cold: wall; compiled; trace / lower / compile", "warm: the same"]
+        secs.append(["## The job's calls, one process", "", *_table(head, phases)])
+    for name, r in (c.get("runs") or {}).items():
+        cc = r.get("compile_cache") or {}
+        secs.append([f"- `{name}` ({' '.join(r['args'])}): wall to metrics.json "
+                     f"{_f(r['wall_seconds_to_metrics'])} s, build {_f(r['build_seconds'])} s, "
+                     f"first step {_f(r['first_step_seconds'])} s, compile {r['compile_seconds']}, "
+                     f"train {_f(r['train_seconds'])} s for {r['steps']} steps, time_to_psnr "
+                     f"{r['time_to_psnr']}, compiled {r['time_to_psnr_compiled']}, PSNR "
+                     f"{_f(r['test_psnr'])} dB, cache {cc.get('misses')} misses of "
+                     f"{cc.get('requests')}"])  # fmt: skip
+    return _doc("Compile and build costs, cold and warm", c["meta"], *secs)
+
+
 MARKDOWN = {  # benchmarks/<name>.md from <name>.json, one function each
+    "compile": compile_md,
     "composite": composite_md,
     "hashgrid": hashgrid_md,
     "presets": presets_md,
