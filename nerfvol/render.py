@@ -55,8 +55,9 @@ from typing import NamedTuple
 import jax
 import jax.numpy as jnp
 import numpy as np
+from jax.sharding import Mesh, NamedSharding, PartitionSpec
 
-from nerfvol import occupancy
+from nerfvol import native, occupancy
 from nerfvol.composite import RULES, composite
 from nerfvol.rays import Camera, camera_rays, intersect_box
 from nerfvol.sampling import (
@@ -363,6 +364,26 @@ def _local_copy(tree, device):
     return jax.tree_util.tree_map(one, tree)
 
 
+@functools.cache
+def _render_chunks(field_fn, renderer, devices: tuple):
+    """:func:`_render_chunk` as one program over ``devices`` (compiled once, not once per
+    device): the rays split across them, one chunk each, parameters and grid replicated; the
+    fused compositing kernel runs on each device's rays (``native.shard_rays``).  Returns
+    the jitted function and the rays' and the replicated shardings."""
+    mesh = Mesh(np.asarray(devices), ("rays",))
+    rays, replicated = (
+        NamedSharding(mesh, PartitionSpec("rays")),
+        NamedSharding(mesh, PartitionSpec()),
+    )
+
+    def render_chunks(params, origins, directions, grid):
+        with native.shard_rays(mesh, "rays"):
+            out = render_rays(field_fn, params, renderer, origins, directions, None, grid=grid)
+        return out._replace(weights=None, t=None)
+
+    return jax.jit(render_chunks, out_shardings=rays), rays, replicated
+
+
 def render_flat(
     field_fn: Field,
     params,
@@ -372,30 +393,32 @@ def render_flat(
     chunk: int = 4096,
     grid: occupancy.Grid | None = None,
 ) -> RenderOutput:
-    """Deterministic render of many rays ``[N, 3]`` in fixed chunks (one compilation per
-    device); ``grid``: the occupancy grid of a skipping renderer.
+    """Deterministic render of many rays ``[N, 3]`` in fixed chunks; ``grid``: the occupancy
+    grid of a skipping renderer.
 
-    With several local devices (see ``nerfvol.devices``) the chunks go round-robin to all of
-    them (at most ``ceil(N / devices)`` rays each), so that every core renders; each ray's
-    result does not depend on the chunk it lands in. Returns numpy arrays."""
+    With several local devices (see ``nerfvol.devices``) each call renders one chunk on each
+    of them (at most ``ceil(N / devices)`` rays each), so that every core renders, in one
+    program compiled once for them all; the last call is padded to a whole number of chunks
+    (by repeating the first ray). Each ray's result does not depend on the chunk it lands
+    in. Returns numpy arrays."""
     n = origins.shape[0]
     devs = jax.local_devices()
     chunk = int(min(chunk, max(-(-n // len(devs)), 1)))
-    pad = (-n) % chunk
+    used = tuple(devs[: min(len(devs), -(-n // chunk))])
+    group = chunk * len(used)
+    pad = (-n) % group
 
     def padded(a):
         a = np.asarray(a)
         return np.concatenate([a, np.broadcast_to(a[:1], (pad, 3))]) if pad else a
 
     o, d = padded(origins), padded(directions)
-    n_chunks = (n + pad) // chunk
-    used = devs[: min(len(devs), n_chunks)]
-    on = [_local_copy((params, grid), dev) for dev in used]
+    fn, rays, replicated = _render_chunks(field_fn, renderer, used)
+    p, g = jax.device_put(_local_copy((params, grid), used[0]), replicated)
     outs = []
-    for k, i in enumerate(range(0, n + pad, chunk)):
-        j = k % len(used)
-        oi, di = (jax.device_put(a[i : i + chunk], used[j]) for a in (o, d))
-        outs.append(_render_chunk(field_fn, on[j][0], renderer, oi, di, on[j][1]))
+    for i in range(0, n + pad, group):
+        oi, di = (jax.device_put(a[i : i + group], rays) for a in (o, d))
+        outs.append(fn(p, oi, di, g))
     return jax.tree_util.tree_map(
         lambda *xs: np.concatenate([np.asarray(x) for x in xs])[:n], *outs
     )

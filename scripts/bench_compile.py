@@ -7,8 +7,8 @@ Every figure comes from fresh processes, first with an empty persistent compilat
   AOT API, in one process: ``trace`` (Python to jaxpr), ``lower`` (jaxpr to StableHLO) and
   ``compile`` (XLA; warm: loaded from the cache) seconds of the training step, the occupancy
   grid update (part of the step's program, inside its ``lax.cond``; staged alone to show its
-  share), the evaluation render (one chunk on one device: it is compiled once per device it
-  runs on) and the GIF render (the same program: ``new_programs`` 0 says it compiles nothing);
+  share) and the evaluation render (one program for all the devices it runs on, a chunk of
+  rays each), which the GIF render reuses (the ``gif_frame`` phase compiles nothing of it);
 - **phases**: the job's own calls in one process, each with its wall time and what it
   compiled (programs that asked the persistent cache, its hits, and the seconds spent
   tracing, lowering and compiling or loading, from ``jax.monitoring``): set-up (data, state,
@@ -122,15 +122,16 @@ def child_programs(spec) -> dict:
         key = jax.random.PRNGKey(1)
         args = (state.grid, key, su.field_fn, state.params, state.step, su.grid_rule)
         out["grid_update"] = _staged(update, *args)
-    dev = jax.local_devices()[0]
     cam = su.test.camera
     chunk = T.eval_chunk(cam, su.cfg.eval.chunk)
+    devs = jax.local_devices()
+    used = tuple(devs[: min(len(devs), -(-cam.width * cam.height // chunk))])
+    fn, rays_sharding, replicated = render._render_chunks(su.field_fn, su.renderer, used)
     rays = camera_rays(cam, jax.numpy.asarray(su.test.poses[0], jax.numpy.float32))
-    o, d = (jax.device_put(np.asarray(x).reshape(-1, 3)[:chunk], dev) for x in rays[:2])
-    params, grid = jax.device_put((state.params, state.grid), dev)
-    args = (su.field_fn, params, su.renderer, o, d, grid)
-    out["evaluation_render"] = _staged(render._render_chunk, *args)
-    out["evaluation_render"]["devices"] = min(len(jax.local_devices()), -(-cam.width * cam.height // chunk))  # fmt: skip
+    o, d = (jax.device_put(np.asarray(x).reshape(-1, 3)[: chunk * len(used)], rays_sharding)
+            for x in rays[:2])  # fmt: skip
+    params, grid = jax.device_put((state.params, state.grid), replicated)
+    out["evaluation_render"] = {**_staged(fn, params, o, d, grid), "devices": len(used)}
     return out
 
 

@@ -479,11 +479,11 @@ def _compile_rows(c: dict) -> list:
            for r in sixty)],
     ]  # fmt: skip
     names = {"step": "training step", "grid_update": "grid update (inside the step)",
-             "evaluation_render": "evaluation / GIF render, one chunk"}  # fmt: skip
+             "evaluation_render": "evaluation / GIF render"}  # fmt: skip
     for k, label in names.items():
         cold, warm = prog["cold"].get(k), prog["warm"].get(k)
         if cold:
-            dev = f" (x {cold['devices']} devices)" if cold.get("devices", 1) > 1 else ""
+            dev = f" (one program, {cold['devices']} devices)" if cold.get("devices") else ""
             rows.append([f"{label}{dev}: trace / lower / compile s", _stages(cold), _stages(warm)])
     return rows
 

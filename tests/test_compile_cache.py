@@ -52,7 +52,7 @@ def test_second_run_compiles_nothing(tmp_path):
     assert cold["requests"] > 10 and cold["misses"] == cold["requests"], cold
     written = _entries(folder)
     assert any(n.startswith("jit_step-") for n in written), sorted(written)
-    assert any(n.startswith("jit__render_chunk-") for n in written), sorted(written)
+    assert any(n.startswith("jit_render_chunks-") for n in written), sorted(written)
 
     second = _train(tmp_path, "second", env)
     warm = second["compile_cache"]
