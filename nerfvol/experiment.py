@@ -385,14 +385,7 @@ def report(
         "per_view_psnr": final["per_view_psnr"],
         "time_to_psnr": time_to_psnr(curve),
         **fixed_costs(su, result, curve),
-        "timing": {
-            "train_seconds": "wall time of the training steps only (evaluation, logging and "
-            "checkpoints excluded; the first step's compile included, the kernel build not)",
-            "time_to_psnr": "train_seconds at the first periodic evaluation (on "
-            f"{periodic_what(cfg)}, every {cfg.train.eval_every} steps and "
-            f"every {cfg.train.eval_every_seconds} s of training) at or above each PSNR",
-            **FIXED_COST_DOCS,
-        },
+        "timing": timing_docs(cfg),
         "evaluation": {
             "final_seconds": final_seconds,
             "final_views": len(final["per_view_psnr"]),
@@ -424,6 +417,18 @@ def report(
             su, scene, images, run_dir, result.state.params, final["per_view_psnr"], grid=grid
         )
     return summary
+
+
+def timing_docs(cfg: config_lib.Config) -> dict:
+    """What each time in ``metrics.json`` measures, in words."""
+    return {
+        "train_seconds": "wall time of the training steps only (evaluation, logging and "
+        "checkpoints excluded; the first step's compile included, the kernel build not)",
+        "time_to_psnr": "train_seconds at the first periodic evaluation (on "
+        f"{periodic_what(cfg)}, every {cfg.train.eval_every} steps and "
+        f"every {cfg.train.eval_every_seconds} s of training) at or above each PSNR",
+        **FIXED_COST_DOCS,
+    }
 
 
 def periodic_what(cfg: config_lib.Config) -> str:

@@ -68,6 +68,7 @@ __all__ = [
     "mode",
     "prepare",
     "shard_rays",
+    "sharding_rays",
     "status",
 ]
 
@@ -281,6 +282,17 @@ def shard_rays(mesh, axis: str = "data"):
         yield
     finally:
         _ray_mesh.reset(token)
+
+
+def sharding_rays(fn, mesh, axis: str = "data"):
+    """``fn`` traced under :func:`shard_rays` (same name: jit names its program after it)."""
+
+    @functools.wraps(fn)
+    def traced(*args, **kwargs):
+        with shard_rays(mesh, axis):
+            return fn(*args, **kwargs)
+
+    return traced
 
 
 def _attrs(dtype):

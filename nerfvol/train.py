@@ -17,7 +17,6 @@ The pieces are small and pure where they can be:
 from __future__ import annotations
 
 import dataclasses
-import functools
 import math
 import time
 import warnings
@@ -356,14 +355,10 @@ def make_step(
         metrics = {**terms, "loss": total, "grad_norm": optax.tree.norm(grads)}
         return TrainState(params, opt_state, state.step + 1, state.key, grid), metrics
 
-    @functools.wraps(step)
-    def step_on_mesh(state: TrainState, data):
-        # The fused kernel on each device's rays by shard_map, not custom_partitioning: the
-        # program's persistent compilation cache key is then the same in every process.
-        with native.shard_rays(mesh, "data"):
-            return step(state, data)
-
     del sharded_data  # the data is always split across the mesh now (place_data)
+    # The fused kernel on each device's rays by shard_map, not custom_partitioning: the
+    # program's persistent compilation cache key is then the same in every process.
+    step_on_mesh = native.sharding_rays(step, mesh, "data")
     jitted = jax.jit(step_on_mesh, out_shardings=(replicated, replicated), donate_argnums=(0,))
     placed = {"in": None, "out": None}
 
@@ -380,13 +375,10 @@ def make_step(
         # the jitted step's input types identical from the first step on (no recompile).
         return jitted(jax.device_put(state, replicated), place(data))
 
-    def trace(state, data):  # jax's AOT stages: .trace(...).lower().compile()
-        return jitted.trace(jax.device_put(state, replicated), place(data))
-
     def lower(state, data):  # for memory and cost analysis of the compiled step
         return jitted.lower(jax.device_put(state, replicated), place(data))
 
-    placed_step.trace = trace
+    placed_step.trace = lambda s, d: jitted.trace(jax.device_put(s, replicated), place(d))  # AOT
     placed_step.lower = lower
     placed_step.place = place
     return placed_step
