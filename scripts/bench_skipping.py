@@ -1,7 +1,7 @@
 """Empty-space skipping: PSNR versus training time with and without a learned occupancy grid.
 
     python scripts/bench_skipping.py                 # full run: 4 scenes, 120 s budget each
-    python scripts/bench_skipping.py --quick         # default scene, 2 configurations, 5 steps
+    python scripts/bench_skipping.py --quick         # default scene, the grid variant, 2 s
     python scripts/bench_skipping.py --budget 60     # any budget (seconds of training per run)
 
 Writes benchmarks/skipping.json, benchmarks/skipping.md (scripts/report.py) and
@@ -110,18 +110,19 @@ def evaluated_fraction(su, state) -> float:
 
 
 def run_one(name, overrides, scene_file, budget, data, log, quick=False) -> dict:
-    """One variant's curve (harness.train_curve: ``budget`` seconds, or 5 steps in a quick
-    run) and, with skipping, its learned grid against the scene's exact grid."""
+    """One variant's curve (harness.train_curve: ``budget`` seconds, 2 in a quick run) and,
+    with skipping, its learned grid against the scene's exact grid."""
     scene, _, test_split = data
     extra = harness.quick_data_overrides() if quick else []
     cfg = C.load(
         ROOT / "configs/default.toml",
         [f"scene.file={json.dumps(scene_file)}", *overrides, *extra],
     )
-    budget_kw = {"steps": 5} if quick else {"seconds": budget}
+    # Quick: the full run's path (a probe, then a time budget) on a 2-second budget.
     curve = harness.train_curve(
-        cfg, data, **budget_kw, eval_every_s=EVAL_SECONDS, thresholds=THRESHOLDS, psnr_at=PSNR_AT
-    )
+        cfg, data, seconds=2.0 if quick else budget, eval_every_s=EVAL_SECONDS,
+        thresholds=THRESHOLDS, psnr_at=PSNR_AT, probe_steps=3 if quick else 15,
+    )  # fmt: skip
     su, state, r = curve.setup, curve.state, curve.setup.renderer
     out = {
         "overrides": overrides,
@@ -178,10 +179,9 @@ def main(argv=None):
             ROOT / "configs/default.toml", [f"scene.file={json.dumps(scene_file)}", *extra]
         )
         data = load_data(cfg, progress=False)
+        keep = (RECOMMENDED,) if args.quick else (BASELINE, RECOMMENDED)  # quick: the grid path
         variants = (
-            VARIANTS
-            if name == "default" and not args.quick
-            else {k: VARIANTS[k] for k in (BASELINE, RECOMMENDED)}
+            VARIANTS if name == "default" and not args.quick else {k: VARIANTS[k] for k in keep}
         )
         result["scenes"][name] = {
             v: run_one(v, ov, scene_file, args.budget, data, print, args.quick)

@@ -1,7 +1,7 @@
 """Training trade: PSNR versus wall time per configuration, and step throughput vs the machine.
 
     python scripts/bench_training.py            # full run (see README for its duration)
-    python scripts/bench_training.py --quick    # one config, 5 steps, tiny views (seconds)
+    python scripts/bench_training.py --quick    # one config, 2 s budget, tiny views
 
 Writes benchmarks/training.json, benchmarks/training.md (scripts/report.py) and
 benchmarks/training_psnr_vs_time.png.
@@ -95,14 +95,14 @@ def scene_overrides(scene: str) -> list[str]:
 
 
 def train_curve(name, overrides, budget, splits, log, quick=False):
-    """One configuration's curve (harness.train_curve: ``budget`` seconds, or 5 steps in a
-    quick run) with its overrides and the memory of its step."""
+    """One configuration's curve (harness.train_curve, ``budget`` seconds) with its overrides
+    and the memory of its step."""
     extra = harness.quick_data_overrides() if quick else []
     cfg = C.load(ROOT / "configs/default.toml", [*overrides, *extra])
-    budget = {"steps": 5} if quick else {"seconds": budget}
     curve = harness.train_curve(
-        cfg, splits, **budget, eval_every_s=EVAL_SECONDS, thresholds=THRESHOLDS, psnr_at=PSNR_AT
-    )
+        cfg, splits, seconds=budget, eval_every_s=EVAL_SECONDS, thresholds=THRESHOLDS,
+        psnr_at=PSNR_AT, probe_steps=3 if quick else 15,
+    )  # fmt: skip
     # The memory analysis compiles the step again: left out of a quick run.
     out = {
         "overrides": overrides,
@@ -111,7 +111,7 @@ def train_curve(name, overrides, budget, splits, log, quick=False):
     }
     log(
         f"{name:24s} {out['steps_done']:5d} steps {out['steps_per_s']:6.2f} it/s  PSNR "
-        f"{out['final_psnr']:.2f}  ttp {out['time_to_psnr']}  compile {out['compile_seconds']:.1f} s"
+        f"{out['final_psnr']:.2f}  ttp {out['time_to_psnr']}  compile {out['compile_seconds'] or float('nan'):.1f} s"
     )
     return out
 
@@ -295,6 +295,7 @@ def main(argv=None):
         return _devices_child(args.quick)
     run = harness.begin("training", args)
     q = args.quick
+    rounds, args.budget = (1, 2.0) if q else (10, args.budget)
     extra = harness.quick_data_overrides() if q else []
     splits = load_data(C.load(ROOT / "configs/default.toml", extra), progress=False)
     names = args.only or (QUICK if q else list(CONFIGS))
@@ -302,7 +303,7 @@ def main(argv=None):
         "budget_s": args.budget,
         "configs": {n: train_curve(n, CONFIGS[n], args.budget, splits, print, q) for n in names},
         "scenes": {},
-        "throughput": throughput(splits, print, 1 if q else 10, q),
+        "throughput": throughput(splits, print, rounds, q),
         "devices": device_scaling(quick=q),
     }
     for scene in () if q or args.only else SCENES:
@@ -312,13 +313,8 @@ def main(argv=None):
             n: train_curve(f"{scene}: {n}", [*ov, *CONFIGS[n]], args.budget, splits, print)
             for n in SCENE_CONFIGS
         }
-    harness.write(
-        run,
-        result,
-        timing=harness.timing_note(
-            10, "throughput and devices; curves: train.fit's training seconds"
-        ),
-    )
+    note = "throughput (devices: single steps, 30 per process); curves: train.fit's seconds"
+    harness.write(run, result, timing=harness.timing_note(rounds, note))
     plot(result, run.out)
 
 
