@@ -197,6 +197,55 @@ def devices() -> str:
     return "\n".join(_table(head, rows) + ["", f"{t['cores']} cores. " + _src("training.json")])
 
 
+def scale() -> str:
+    """Real-size scenes (benchmarks/scale.json, scripts/bench_scale.py)."""
+    t = _load("scale.json")
+
+    def ttp(r, th):
+        v = r["time_to_psnr"].get(th)
+        return "—" if v is None else f"{v:.0f} s"
+
+    def row(r):
+        return [
+            f"{r['scene']} {r['size']} px",
+            f"{r['training_rays'] / 1e6:.2f} M",
+            f"{r['grid']['grid_max_res']} / {r['grid']['grid_levels']}",
+            f"{r['peak_rss_MB'] / 1024:.2f} GB",
+            f"{r['dataset_seconds']:.0f} s",
+            f"{r['steps_per_s']:.1f}",
+            ttp(r, "25"),
+            ttp(r, "30"),
+            f"{r['final_psnr']:.2f} dB",
+            f"{r['final_eval_seconds']:.0f} s / {r['views']['test']} views",
+            _s(r["periodic_eval_seconds"], "{:.2f} s"),
+        ]
+
+    head = [
+        "scene, images",
+        "training rays",
+        "grid finest / levels",
+        "peak memory",
+        "dataset",
+        "steps/s",
+        "to 25 dB",
+        "to 30 dB",
+        f"PSNR at {t['budget_s']:g} s",
+        "final evaluation",
+        "periodic evaluation",
+    ]
+    rows = [row(r) for r in t["rows"]]
+    dev = [
+        row(dict(r, scene=f"{r['scene']} ({r['mesh_devices']} device(s))")) for r in t["devices"]
+    ]
+    v = t["views"]
+    lb, la = t["load_before"][0], t["load_after"][0]
+    note = (
+        f"{v['train']} training / {v['test']} test views per row; load average {lb:.1f} before, "
+        f"{la:.1f} after (2 cores, shared). "
+    )
+    return "\n".join(_table(head, rows + dev) + ["", note + _src("scale.json")])
+
+
 def throughput() -> str:
     tp = _load("training.json")["throughput"]
     rows = [
@@ -441,6 +490,7 @@ TABLES = {
     "training-scenes": training_scenes,
     "presets": presets,
     "devices": devices,
+    "scale": scale,
     "throughput": throughput,
     "quadrature-slopes": quadrature_slopes,
     "depth": depth,

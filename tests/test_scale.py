@@ -9,6 +9,7 @@ import subprocess
 import sys
 import textwrap
 import types
+from pathlib import Path
 
 import jax.numpy as jnp
 import numpy as np
@@ -252,3 +253,16 @@ def test_training_pixels_are_split_not_replicated_across_devices():
     ]
     assert not big, big[:2]
     assert one["loss"] == pytest.approx(four["loss"], rel=1e-4)  # same batches
+
+
+def test_bench_scale_scene_variant(tmp_path):
+    sys.path.insert(0, str(Path(__file__).resolve().parents[1] / "scripts"))
+    import bench_scale
+
+    from nerfvol.scenes.loader import load_scene
+
+    for name in ("default", "bricks"):
+        path = bench_scale.scene_variant(f"synthetic_scenes/{name}.toml", 7, 3, tmp_path)
+        s, ref = load_scene(path), load_scene(f"synthetic_scenes/{name}.toml")
+        assert (s.rig.train, s.rig.val, s.rig.test) == (7, 0, 3)
+        assert s.primitives == ref.primitives and s.rig.width == ref.rig.width

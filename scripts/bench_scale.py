@@ -1,0 +1,230 @@
+"""Real-size scenes (issue 24): memory, dataset, step rate, time to PSNR and evaluation by size.
+
+    python scripts/bench_scale.py                      # default and bricks at 64/128/256/400 px
+    python scripts/bench_scale.py --sizes 64 256 --scenes default --budget 60
+    python scripts/bench_scale.py --quick              # a 32 px smoke run (seconds; a test runs it)
+    python scripts/bench_scale.py --devices-only       # 256 px: 1 against 4 host devices
+
+Writes benchmarks/scale.json (``--out``). Every row runs in its own process (peak resident
+memory is that process's; the device count is fixed when XLA starts): a scene rig of
+``--train`` / ``--test`` views at the size (the scene file with its rig's counts replaced,
+cached like the main job's datasets), the scene's config (configs/default.toml,
+configs/bricks.toml) trained for ``--budget`` seconds of training with its periodic
+evaluation, then the final evaluation over every test view. Recorded per row: dataset
+seconds (render or cached read) and peak resident MB, warm steps/s, time to 25 / 30 dB
+(training seconds at the first periodic evaluation at or above), final PSNR, final and
+periodic evaluation seconds, the grid's derived size, the load average before and after.
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import os
+import re
+import resource
+import subprocess
+import sys
+import time
+from pathlib import Path
+
+ROOT = Path(__file__).resolve().parents[1]
+sys.path.insert(0, str(ROOT))
+CONFIGS = {"default": "configs/default.toml", "bricks": "configs/bricks.toml"}
+
+
+def _rss_mb() -> float:
+    return resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024.0
+
+
+def scene_variant(scene_file: str, train: int, test: int, cache: Path) -> Path:
+    """A copy of ``scene_file`` whose rig has ``train`` / ``test`` views (val 0), in ``cache``
+    (named by its content: the dataset cache keys on the bytes)."""
+    text = Path(scene_file).read_text()
+    head, sep, rest = text.partition("[rig]")
+    rig, nxt, tail = rest.partition("\n[[")
+    for key, n in (("train", train), ("val", 0), ("test", test)):
+        line = f"{key} = {n}"
+        rig, k = re.subn(rf"(?m)^{key}\s*=.*$", line, rig)
+        rig = rig if k else f"\n{line}{rig}"
+    out = cache / f"{Path(scene_file).stem}-{train}-{test}.toml"
+    out.parent.mkdir(parents=True, exist_ok=True)
+    out.write_text(head + sep + rig + nxt + tail)
+    return out
+
+
+def probe(args) -> dict:
+    """One row, in this process (see the module docstring)."""
+    from nerfvol import devices
+
+    devices.configure()
+    import jax
+
+    from nerfvol import config as C
+    from nerfvol import train as T
+    from nerfvol.experiment import derived_choices, load_data, step_rate, time_to_psnr
+
+    load0 = os.getloadavg()
+    cache = Path(args.cache)
+    scene_file = scene_variant(f"synthetic_scenes/{args.scene}.toml", args.train, args.test, cache)
+    cfg = C.load(ROOT / CONFIGS[args.scene], list(args.set))
+    over = [f"scene.file={json.dumps(str(scene_file))}", f"scene.resolution={args.size}"]
+    over += [f"scene.cache_dir={json.dumps(str(cache))}", f"train.max_seconds={args.budget}"]
+    cfg = C.apply_overrides(cfg, over)
+    t0 = time.perf_counter()
+    scene, train, test = load_data(cfg, progress=False)
+    dataset_s = time.perf_counter() - t0
+    rss_data = _rss_mb()
+    su = T.setup(cfg, scene, train, test)
+    rate, _ = step_rate(su.step, T.setup(cfg, scene, train, test).state, su.data, n=20, warmup=2)
+    px, k = cfg.eval.periodic_pixels, cfg.eval.periodic_views
+    periodic = []
+
+    def eval_fn(state):
+        t = time.perf_counter()
+        ev = su.evaluate(state.params, views=k, grid=state.grid, pixels=px)
+        periodic.append(time.perf_counter() - t)
+        return {"test_psnr": ev["test_psnr"]}
+
+    sched = T.EvalSchedule(eval_fn, cfg.train.eval_every, cfg.train.eval_every_seconds)
+    steps = max(cfg.train.steps, int(rate * args.budget * 2))
+    res = T.fit(
+        su.state,
+        su.step,
+        su.data,
+        steps,
+        callbacks=[sched],
+        progress=False,
+        max_seconds=args.budget,
+    )
+    t = time.perf_counter()
+    final = su.evaluate(res.state.params, grid=res.state.grid)
+    final_s = time.perf_counter() - t
+    curve = [*sched.evals, {"test_psnr": final["test_psnr"], "train_seconds": res.train_seconds}]
+    derived = derived_choices(su)
+    return {
+        "scene": args.scene,
+        "size": args.size,
+        "views": {"train": len(train.poses), "test": len(test.poses)},
+        "training_rays": su.data.num_rays,
+        "mesh_devices": int(su.mesh.devices.size),
+        "dataset_seconds": dataset_s,
+        "render_seconds": json.loads((Path(data_dir(cfg)) / "meta.json").read_text()).get(
+            "render_seconds"
+        ),
+        "peak_rss_MB": _rss_mb(),
+        "rss_after_data_MB": rss_data,
+        "steps_per_s": rate,
+        "budget_s": args.budget,
+        "steps": int(res.state.step),
+        "train_seconds": res.train_seconds,
+        "time_to_psnr": time_to_psnr(curve, (25.0, 30.0)),
+        "final_psnr": final["test_psnr"],
+        "final_eval_seconds": final_s,
+        "periodic_eval_seconds": sum(periodic) / len(periodic) if periodic else None,
+        "grid": {k: derived.get(k) for k in ("grid_levels", "grid_max_res")},
+        "load_before": load0,
+        "load_after": os.getloadavg(),
+        "jax_devices": len(jax.devices()),
+    }
+
+
+def data_dir(cfg) -> Path:
+    from nerfvol.data import dataset_key
+    from nerfvol.scenes.loader import load_scene
+
+    name = load_scene(cfg.scene.file).name
+    key = dataset_key(cfg.scene.file, cfg.scene.resolution or None)
+    return Path(cfg.scene.cache_dir) / f"{name}-{key}"
+
+
+def run_row(scene, size, args, devices=None) -> dict:
+    cmd = [
+        sys.executable,
+        __file__,
+        "--probe",
+        scene,
+        str(size),
+        "--budget",
+        str(args.budget),
+        "--train",
+        str(args.train),
+        "--test",
+        str(args.test),
+        "--cache",
+        args.cache,
+    ]
+    for s in args.set:
+        cmd += ["--set", s]
+    env = dict(os.environ, PYTHONPATH=str(ROOT))
+    if devices is not None:
+        env["NERFVOL_HOST_DEVICES"] = str(devices)
+    proc = subprocess.run(cmd, capture_output=True, text=True, env=env, cwd=ROOT)
+    line = [x for x in proc.stdout.splitlines() if x.startswith("RESULT ")]
+    if proc.returncode or not line:
+        raise RuntimeError(f"{scene} {size} px failed:\n{proc.stderr[-3000:]}")
+    return json.loads(line[-1][len("RESULT ") :])
+
+
+def main(argv=None) -> int:
+    ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    ap.add_argument("--quick", action="store_true", help="32 px, few views, 3 s budget")
+    ap.add_argument("--scenes", nargs="+", default=["default", "bricks"], choices=list(CONFIGS))
+    ap.add_argument("--sizes", nargs="+", type=int, default=[64, 128, 256, 400])
+    ap.add_argument("--budget", type=float, default=120.0, help="training seconds per row")
+    ap.add_argument("--train", type=int, default=100)
+    ap.add_argument("--test", type=int, default=200)
+    ap.add_argument("--devices-only", action="store_true", help="256 px, 1 and 4 devices")
+    ap.add_argument("--set", action="append", default=[], help="config override for every row")
+    ap.add_argument("--cache", default=str(ROOT / ".cache" / "datasets"))
+    ap.add_argument("--out", default=str(ROOT / "benchmarks" / "scale.json"))
+    ap.add_argument("--probe", nargs=2, metavar=("SCENE", "SIZE"), help=argparse.SUPPRESS)
+    args = ap.parse_args(argv)
+    if args.probe:
+        args.scene, args.size = args.probe[0], int(args.probe[1])
+        print("RESULT " + json.dumps(probe(args)))
+        return 0
+    if args.quick:
+        args.scenes, args.sizes, args.budget, args.train, args.test = ["default"], [32], 3.0, 4, 2
+        args.set = [*args.set, "train.eval_every_seconds=1.0", "eval.periodic_views=1"]
+    load0 = os.getloadavg()
+    rows, dev_rows = [], []
+    if not args.devices_only:
+        for scene in args.scenes:
+            for size in args.sizes:
+                rows.append(run_row(scene, size, args))
+                print(
+                    json.dumps(
+                        {
+                            k: rows[-1][k]
+                            for k in ("scene", "size", "steps_per_s", "peak_rss_MB", "final_psnr")
+                        }
+                    ),
+                    flush=True,
+                )
+    if args.devices_only or not args.quick:
+        size = 256 if not args.quick else args.sizes[0]
+        for n in (1, 4):
+            dev_rows.append(run_row(args.scenes[0], size, args, devices=n))
+    result = {
+        "quick": args.quick,
+        "budget_s": args.budget,
+        "views": {"train": args.train, "test": args.test},
+        "overrides": args.set,
+        "rows": rows,
+        "devices": dev_rows,
+        "load_before": load0,
+        "load_after": os.getloadavg(),
+        "cpu_count": os.cpu_count(),
+    }
+    out = Path(args.out)
+    if args.devices_only and out.is_file():  # keep the size rows of an earlier run
+        result = {**json.loads(out.read_text()), "devices": dev_rows}
+    out.parent.mkdir(parents=True, exist_ok=True)
+    out.write_text(json.dumps(result, indent=1))
+    print(out)
+    return 0
+
+
+if __name__ == "__main__":
+    raise SystemExit(main())
