@@ -545,12 +545,20 @@ def test_training_with_a_learned_grid_converges_and_never_starts_empty():
     assert su.evaluate(state.params, grid=state.grid)["test_psnr"] > 24.0
 
 
+def _without_skipping(cfg):
+    """``cfg`` with ``skip = "none"`` and its skipping keys back at their defaults (set, they
+    would have no effect: a ConfigError)."""
+    base = C.Config().sampling
+    keys = {k: getattr(base, k) for k in C.SamplingConfig.SKIP_KEYS}
+    return dataclasses.replace(cfg, sampling=dataclasses.replace(cfg.sampling, skip="none", **keys))
+
+
 def test_tiny_initial_densities_still_converge_with_skipping():
     """density_bias -12 (initial sigma ~ 6e-6): the run with the grid keeps learning, close
     to the same run without skipping (the grid counts every cell until the field commits)."""
     tiny = C.apply_overrides(TINY, ["field.density_bias=-12.0"])
     _, _, state, psnr_skip, psnr0 = _train(tiny, 300)
-    _, _, _, psnr_none, _ = _train(C.apply_overrides(tiny, ["sampling.skip=none"]), 300)
+    _, _, _, psnr_none, _ = _train(_without_skipping(tiny), 300)
     print(f"\ntiny init: {psnr0:.1f} -> {psnr_skip:.1f} dB with the grid, {psnr_none:.1f} without")
     assert psnr_skip > psnr0 + 3.0
     assert psnr_skip > psnr_none - 2.0

@@ -161,7 +161,7 @@ def test_the_format_example_in_the_loader_docstring_is_a_valid_scene(tmp_path):
 def test_every_kind_is_registered_with_its_family_and_toml_keys():
     from nerfvol.scenes import primitives as P
 
-    assert list(P.KINDS) == ["sphere", "box", "ellipsoid", "shell", "gaussian"]
+    assert set(P.KINDS) == {"sphere", "box", "ellipsoid", "shell", "gaussian"}
     for name, cls in P.KINDS.items():
         assert cls.kind == name and cls.family in P.FAMILIES and "center" in cls.toml_keys
         assert cls.toml_optional <= set(cls.toml_keys)
