@@ -468,7 +468,7 @@ def _fit(t, kind, n, k):
     if t.shape[-1] <= k + 1:
         return t, kind, n, jnp.zeros(n.shape, bool)
     over = n > k
-    even = jnp.round(jnp.arange(k + 1) / k * n[:, None]).astype(jnp.int32)
+    even = jnp.round(jnp.arange(k + 1)[None, :] / k * n[:, None]).astype(jnp.int32)
     idx = jnp.where(over[:, None], even, jnp.arange(k + 1, dtype=jnp.int32)[None, :])
     t, kind = jnp.take_along_axis(t, idx, -1), jnp.take_along_axis(kind, idx, -1)
     return t, kind, jnp.minimum(n, k), over

@@ -55,13 +55,39 @@ def build_parser() -> argparse.ArgumentParser:
         type=float,
         help="render every pixel to this quadrature tolerance (absolute, per colour channel; "
         "nerfvol.adaptive) instead of the training sample count; the reference is the trained "
-        "field's own converged integral",
+        "field's own converged integral. The first partition follows the field's finest scale "
+        "(grid cell or encoding half-period), restricted to the run's occupied cells",
     )
     p.add_argument(
-        "--max-samples", type=int, default=1025, help="with --tol: field evaluations per ray cap"
+        "--max-samples",
+        type=int,
+        help="with --tol: field evaluations per ray cap (default: 1025, or more where the "
+        "field's own start needs it)",
     )
     p.add_argument("--no-progress", action="store_true")
     return p
+
+
+def render_view_to_tolerance(loaded, camera, pose, tol, max_samples=None, chunk=1024):
+    """One view of a loaded run rendered to ``tol`` (what ``--tol`` does): the first partition
+    is the field's own (``adaptive.field_start``: its finest scale, restricted to the run's
+    occupied cells when it has an occupancy grid), ``renderer.num_samples`` the floor."""
+    from nerfvol.adaptive import field_start, render_image_to_tolerance
+
+    su = loaded.setup
+    start = field_start(su.field_fn, loaded.params, loaded.grid)
+    return render_image_to_tolerance(
+        su.field_fn,
+        loaded.params,
+        su.renderer,
+        camera,
+        pose,
+        tol,
+        start=start,
+        grid=loaded.grid,
+        max_samples=max_samples,
+        chunk=chunk,
+    )
 
 
 def render_path(loaded, args, progress: bool = True):
@@ -91,17 +117,8 @@ def render_path(loaded, args, progress: bool = True):
                 su.field_fn, loaded.params, su.renderer, camera, pose, args.chunk, loaded.grid
             )
         else:
-            from nerfvol.adaptive import render_image_to_tolerance
-
-            out = render_image_to_tolerance(
-                su.field_fn,
-                loaded.params,
-                su.renderer,
-                camera,
-                pose,
-                args.tol,
-                max_samples=args.max_samples,
-                chunk=min(args.chunk, 1024),
+            out = render_view_to_tolerance(
+                loaded, camera, pose, args.tol, args.max_samples, min(args.chunk, 1024)
             )
             stats.append((float(np.mean(out.samples_used)), float(np.mean(out.flagged))))
         outs.append(out)
@@ -109,7 +126,8 @@ def render_path(loaded, args, progress: bool = True):
         mean_samples, flagged = np.mean(stats, axis=0)
         print(
             f"--tol {args.tol:g}: {mean_samples:.0f} field evaluations per ray on average, "
-            f"{100 * flagged:.2f} % of pixels flagged (hit --max-samples before meeting tol)"
+            f"{100 * flagged:.2f} % of pixels flagged (not promised: the capacity or the "
+            f"rounds ran out first, or the field's own start did not fit)"
         )
     depth_range = (0.0, 1.0)
     if args.depth:  # one range for the whole path, so the grey levels do not flicker

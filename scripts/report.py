@@ -280,36 +280,90 @@ def solver_speed() -> str:
     return "\n".join(_table(head, rows) + ["", _src("solver.json")])
 
 
-def adaptive() -> str:
-    a = _load("adaptive.json")
-    rows = []
+def _saving(ratio, lower) -> str:
+    return f"{ratio:.1f}x" if ratio is not None else (f"> {lower:.0f}x" if lower else "—")
+
+
+def _uniform(r, key) -> str:
+    n = r.get("uniform_n" + key)
+    return str(n) if n is not None else "not reached"
+
+
+def adaptive_tables(a: dict) -> str:
+    """The adaptive benchmark's tables (README block and benchmarks/adaptive.md)."""
+    rows, sweep = [], {}
     for r in a["results"]:
-        if r.get("tol") != 1e-3:
+        if "tol" not in r:
             continue
-        lb = r.get("ratio_lower_bound")
-        ratio = r.get("ratio")
-        saving = f"{ratio:.1f}x" if ratio is not None else (f"> {lb:.1f}x" if lb else "—")
+        if r.get("sweep") == "floor":
+            sweep.setdefault(r["scene"], {})[r["floor"]] = r
+            continue
         rows.append(
             [
                 r["scene"],
-                r["rule"],
-                f"{r['adaptive_evaluations']:.0f}",
+                f"{r['tol']:.0e}",
+                f"{100 * r['within_tol']:.2f} %",
+                f"{100 * r['wrong_unflagged']:.2f} %",
+                f"{r['adaptive_evaluations']:.1f} ({r['adaptive_max_evaluations']})",
                 f"{r['adaptive_p99']:.1e}",
-                f"{100 * r['within_tol']:.1f} %",
-                _s(r.get("uniform_evaluations"), "{:.0f}"),
-                saving,
+                _uniform(r, ""),
+                _saving(r["ratio"], r["ratio_lower_bound"]),
+                _uniform(r, "_for_tol"),
+                _saving(r["ratio_for_tol"], r["ratio_for_tol_lower_bound"]),
             ]
         )
     head = [
         "scene",
-        "rule",
-        "evals/ray (tol 1e-3)",
-        "p99 error",
+        "tol",
         "rays within tol",
-        "uniform evals, same p99",
+        "wrong, not flagged",
+        "evals/ray (max)",
+        "p99 error",
+        "uniform n, same p99",
+        "saving",
+        "uniform n, p99 <= tol",
         "saving",
     ]
-    return "\n".join(_table(head, rows) + ["", _src("adaptive.json")])
+    floors = sorted({f for v in sweep.values() for f in v})
+    head2 = ["scene (tol 1e-3)"] + [
+        f"floor {f}: within / wrong, not flagged / evals" for f in floors
+    ]
+    rows2 = [
+        [name]
+        + [
+            f"{100 * v[f]['within_tol']:.2f} % / {100 * v[f]['wrong_unflagged']:.2f} % / "
+            f"{v[f]['adaptive_evaluations']:.0f}"
+            for f in floors
+        ]
+        for name, v in sorted(sweep.items())
+    ]
+    out = _table(head, rows) + [""] + _table(head2, rows2)
+    t = a.get("trained")
+    if t:
+        head3 = ["trained run (render.py --tol)", "pixels within tol", "within tol or flagged",
+                 "flagged", "evals/ray (max)", "p99 error", "start spacing"]  # fmt: skip
+        out += [""] + _table(
+            head3,
+            [
+                [
+                    f"step {t['step']}, {t['views']} test views {t['resolution'][0]}x"
+                    f"{t['resolution'][1]}, tol {t['tol']:.0e}",
+                    f"{100 * t['within_tol']:.2f} %",
+                    f"{100 * t['within_tol_or_flagged']:.2f} %",
+                    f"{100 * t['flagged']:.2f} %",
+                    f"{t['evaluations']:.0f} ({t['max_evaluations']})",
+                    f"{t['p99']:.1e}",
+                    f"{t['finest_scale']:.4f}"
+                    + (" (occupied cells)" if t["occupancy_grid"] else ""),
+                ]
+            ],
+        )
+    return "\n".join(out) + "\n"
+
+
+def adaptive() -> str:
+    a = _load("adaptive.json")
+    return adaptive_tables(a) + "\n" + _src("adaptive.json")
 
 
 def mesh() -> str:
