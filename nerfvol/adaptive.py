@@ -82,8 +82,9 @@ nothing is known about the field (``start=None``: every ray that meets the box).
 start's statement about the field, not on a count: for an exact scene field (breakpoints)
 the medium is constant between consecutive breakpoints of hard primitives and smooth on
 the breakpoints' scale for blobs, so the premise holds for every ray up to float32
-rounding of the breakpoints (chords a few ulps long: measured on random rays,
-``benchmarks/adaptive.json``); for a learned field it holds when the field has no feature
+rounding: a float32 ray is ~1 ulp off the caller's float64 one, which moves a chord's ends
+by ~ulp x radius / half-chord (on grazing chords ~1e-5: above tol 1e-4 on about 0.3 % of
+random rays, measured in ``benchmarks/adaptive.json``); for a learned field it holds when the field has no feature
 thinner than its finest grid cell (or encoding half-period) that the points miss, and, with
 ``skip_empty``, no density the occupancy grid missed (``nerfvol.occupancy`` bounds what
 its skipped cells may hold).

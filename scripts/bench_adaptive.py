@@ -13,7 +13,7 @@ render (``render_view_to_tolerance``: the field's start, no max-samples) of test
 the same field's 4096-sample uniform render. Writes benchmarks/adaptive.{json,md,png}.
 
     python scripts/bench_adaptive.py --run /tmp/adaptive_run   # 2048 rays per scene
-    python scripts/bench_adaptive.py --quick                    # shell scene, 48 rays (a test)
+    python scripts/bench_adaptive.py --quick                    # shell, 48 rays, seconds (a test)
 """
 
 from __future__ import annotations
@@ -34,7 +34,7 @@ sys.path.insert(0, str(ROOT / "scripts"))
 TOLS = (1e-2, 1e-3, 1e-4)
 FLOORS = (1, 8, 32, 64)
 BOX = ((-1.5, -1.5, -1.5), (1.5, 1.5, 1.5))
-UNIFORM_N = sorted({int(round(b * 2**k)) for k in range(3, 15) for b in (1.0, 1.5)})
+UNIFORM_N = sorted({int(round(b * 2**k)) for k in range(3, 16) for b in (1.0, 1.5)})
 CELLS = 1 << 22  # rays x samples per uniform render call
 
 
@@ -121,7 +121,11 @@ def scene_rows(scene, params, args, o, d) -> list:
 
     gt = solve(scene, o, d).color
     rows = [adaptive_row(scene, params, args.floor, tol, o, d, gt) for tol in args.tols]
-    floors = [adaptive_row(scene, params, f, 1e-3, o, d, gt) for f in args.floors]
+    same = {r["tol"]: r for r in rows}.get(1e-3)  # the table's own floor: no second render
+    floors = [
+        dict(same) if same and f == args.floor else adaptive_row(scene, params, f, 1e-3, o, d, gt)
+        for f in args.floors
+    ]
     target = min([r["adaptive_p99"] for r in rows] + list(args.tols))
     bg = scene.background
     curve = []
@@ -188,17 +192,19 @@ def trained_rows(run_dir: str, views: int, tol: float) -> dict:
 
 def parse(argv=None):
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
-    ap.add_argument("--quick", action="store_true", help="shell scene, 48 rays, tol 1e-3")
+    ap.add_argument("--quick", action="store_true", help="shell scene, 48 rays, tol 1e-3, floor 1")
     ap.add_argument("--rays", type=int, default=2048, help="random rays per scene")
     ap.add_argument("--floor", type=int, default=8, help="renderer.num_samples of the table")
     ap.add_argument("--run", help="a trained run folder: also check render.py --tol on it")
     ap.add_argument("--views", type=int, default=2, help="with --run: test views")
+    ap.add_argument("--max-n", type=int, default=16384, help="largest uniform n tried")
     ap.add_argument("--out", default=str(ROOT / "benchmarks"))
     args = ap.parse_args(argv)
-    args.tols, args.floors, args.uniform_n = TOLS, FLOORS, UNIFORM_N
-    if args.quick:
-        args.rays, args.tols, args.floors = 48, (1e-3,), (1, 8)
-        args.uniform_n = [n for n in UNIFORM_N if n <= 256]
+    args.tols, args.floors = TOLS, FLOORS
+    args.uniform_n = [n for n in UNIFORM_N if n <= args.max_n]
+    if args.quick:  # one compilation of each kernel, on one device
+        args.rays, args.tols, args.floors, args.floor = 48, (1e-3,), (1,), 1
+        args.uniform_n = [8, 32]
     return args
 
 
@@ -206,7 +212,7 @@ def main(argv=None):
     args = parse(argv)
     from nerfvol import devices
 
-    devices.configure()
+    devices.configure(1 if args.quick else None)
     import jax
 
     from nerfvol import quadrature as Q
@@ -254,7 +260,17 @@ def markdown(data) -> str:
         f"{meta['seconds']:.0f} s on {meta['machine']}, jax {meta['jax']}; {meta['dtype']}; "
         f"{meta['rays_per_scene']} random rays per scene ({meta['rays']}); load average "
         f"{meta['load_average_before'][0]:.1f} before, {meta['load_average_after'][0]:.1f} "
-        "after.\n\n" + report.adaptive_tables(data) + "\n"
+        "after.\n\n"
+        "Adaptive: `render_to_tolerance(exact field, Renderer(num_samples=floor), tol, "
+        "start=Start(breakpoints=scenes.packed_breakpoints))`, floor "
+        f"{meta['floor']} in the first table; its cost is the mean field evaluations per ray "
+        "(max in brackets). *Wrong, not flagged*: error > tol and `flagged` False. Uniform: "
+        "the constant rule with midpoint samples, the smallest n on the grid "
+        f"{meta['uniform_n_grid'][0]}..{meta['uniform_n_grid'][-1]} whose 99th-percentile "
+        "error on the same rays is at most the adaptive one's (or tol); *not reached*: the "
+        "saving is a lower bound against the largest n. The second table sweeps the floor "
+        "at tol 1e-3; the last is `scripts/render.py --tol 1e-3` on a trained run against "
+        "the same field's 4096-sample uniform render.\n\n" + report.adaptive_tables(data) + "\n"
     )
 
 

@@ -281,7 +281,7 @@ def solver_speed() -> str:
 
 
 def _saving(ratio, lower) -> str:
-    return f"{ratio:.1f}x" if ratio is not None else (f"> {lower:.0f}x" if lower else "—")
+    return f"{ratio:.1f}x" if ratio is not None else (f"> {lower:.1f}x" if lower else "—")
 
 
 def _uniform(r, key) -> str:
