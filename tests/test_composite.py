@@ -1,4 +1,9 @@
-"""Tests of nerfvol.composite against closed forms and a float64 brute-force reference."""
+"""Tests of nerfvol.composite against closed forms and a float64 brute-force reference.
+
+The closed forms of the medium (homogeneous, piecewise-constant / -linear, empty, opaque far
+plane, the float64 loop) run through ``nerfvol.testing.check_composite``, the check users run
+on their own kernels; the depth's closed forms, the options, errors and transformations are
+nerfvol's own and stay here."""
 
 import jax
 import jax.numpy as jnp
@@ -8,6 +13,7 @@ from hypothesis import given, settings
 from hypothesis import strategies as st
 from jax.test_util import check_grads
 
+from nerfvol import testing as NT
 from nerfvol.composite import Composited
 from nerfvol.composite import composite as composite_eager
 
@@ -16,24 +22,6 @@ from nerfvol.composite import composite as composite_eager
 composite = jax.jit(
     composite_eager, static_argnames=("rule", "opaque_far", "depth_when_empty", "validate")
 )
-
-
-def brute_force_constant(t, sigma, color, background=0.0):
-    """Float64 loop over intervals: T *= exp(-sigma delta), independent of the kernel."""
-    t, sigma, color = (np.asarray(a, np.float64) for a in (t, sigma, color))
-    batch = t.shape[:-1]
-    out_c = np.zeros(batch + color.shape[-1:])
-    out_w = np.zeros(sigma.shape)
-    for idx in np.ndindex(*batch):
-        trans = 1.0
-        for i in range(sigma.shape[-1]):
-            d = t[idx + (i + 1,)] - t[idx + (i,)]
-            a = 1.0 - np.exp(-sigma[idx + (i,)] * d)
-            out_w[idx + (i,)] = trans * a
-            out_c[idx] += trans * a * color[idx + (i,)]
-            trans *= 1.0 - a
-        out_c[idx] += trans * np.broadcast_to(background, color.shape[-1:])
-    return out_c, out_w
 
 
 def random_inputs(key, batch, n, channels=3, rule="constant", dtype=jnp.float32):
@@ -49,55 +37,40 @@ def random_inputs(key, batch, n, channels=3, rule="constant", dtype=jnp.float32)
 # --- exactness -------------------------------------------------------------------------
 
 
-@pytest.mark.parametrize("rule", ["constant", "linear"])
-@pytest.mark.parametrize("n", [1, 2, 7, 64])
-def test_homogeneous_medium_is_exact(n, rule):
-    sig, length, near = 1.3, 2.0, 0.25
-    t = near + jnp.linspace(0.0, length, n + 1)
-    m = n if rule == "constant" else n + 1
-    c = jnp.array([0.2, 0.5, 0.9])
-    bg = jnp.array([1.0, 0.0, 0.25])
-    out = composite(t, jnp.full((m,), sig), jnp.broadcast_to(c, (m, 3)), rule=rule, background=bg)
-    trans = np.exp(-sig * length)
-    np.testing.assert_allclose(out.opacity, 1 - trans, rtol=2e-6)
-    np.testing.assert_allclose(out.transmittance, trans, rtol=2e-6)
-    np.testing.assert_allclose(out.color, c * (1 - trans) + bg * trans, rtol=2e-6, atol=1e-7)
+CLOSED_FORMS = ("homogeneous", "piecewise", "opaque_far", "brute_force")
 
 
-def test_piecewise_constant_jumps_on_fenceposts_are_exact():
-    t = jnp.array([0.0, 0.5, 0.7, 1.5, 3.0])
-    sigma = jnp.array([0.0, 4.0, 0.5, 2.0])
-    out = composite(t, sigma, jnp.ones((4, 1)))
-    tau = float(np.sum(np.array(sigma) * np.diff(np.array(t))))
-    np.testing.assert_allclose(out.transmittance, np.exp(-tau), rtol=2e-6)
-    np.testing.assert_allclose(out.color[0], 1 - np.exp(-tau), rtol=2e-6)
+@pytest.mark.parametrize(
+    "case, rule, dtype",
+    [
+        pytest.param(c, r, d, id=f"{c}-{r}-{d}")
+        for c in CLOSED_FORMS
+        for r in NT.CASES[c].rules
+        for d in NT.DTYPES
+    ],
+)
+def test_closed_forms(case, rule, dtype):
+    """nerfvol.testing's closed forms: a homogeneous medium (n = 1, 2, 7, 64), jumps on
+    fenceposts (constant rule) and sigma = a + b t (linear rule, n = 1, 3, 50) exact, an
+    opaque far plane, random media against a float64 loop; outputs and gradients."""
+    report = NT.check_composite(composite_eager, cases=[case], rules=[rule], dtypes=[dtype])
+    assert report.findings and report.passed, report
 
 
-@pytest.mark.parametrize("n", [1, 3, 50])
-def test_linear_rule_is_exact_for_linear_sigma(n):
-    # sigma(t) = a + b t on non-uniform fenceposts; int_near^far sigma = closed form.
+@pytest.mark.parametrize("n", [1, 3])
+def test_constant_rule_is_not_exact_for_linear_sigma(n):
+    """The linear rule is exact for sigma = a + b t (the "piecewise" closed form); the
+    constant rule with the same samples (left ends) is not."""
     a, b = 0.3, 1.7
     u = np.sort(np.random.default_rng(n).uniform(0.5, 2.5, n - 1)) if n > 1 else np.zeros(0)
     t = np.concatenate([[0.5], u, [2.5]])
-    sigma = a + b * t
     integral = a * (2.5 - 0.5) + b * (2.5**2 - 0.5**2) / 2
-    c = np.array([0.1, 0.6, 0.8])
-    out = composite(
-        jnp.asarray(t, jnp.float32),
-        jnp.asarray(sigma, jnp.float32),
-        jnp.asarray(np.broadcast_to(c, (n + 1, 3)), jnp.float32),
-        rule="linear",
-    )
-    np.testing.assert_allclose(out.opacity, 1 - np.exp(-integral), rtol=3e-6)
-    np.testing.assert_allclose(out.color, c * (1 - np.exp(-integral)), rtol=3e-6)
-    # The constant rule with the same samples (left ends) is not exact.
     const = composite(
         jnp.asarray(t, jnp.float32),
-        jnp.asarray(sigma[:-1], jnp.float32),
+        jnp.asarray((a + b * t)[:-1], jnp.float32),
         jnp.ones((n, 3)),
     )
-    if n < 50:
-        assert abs(float(const.opacity) - (1 - np.exp(-integral))) > 1e-3
+    assert abs(float(const.opacity) - (1 - np.exp(-integral))) > 1e-3
 
 
 def conditional_mean_offset(tau):
@@ -217,46 +190,6 @@ def test_linear_rule_depth_error_falls_like_delta_to_the_fourth():
         assert errors[-1] < 2e-6
 
 
-@pytest.mark.parametrize("batch", [(), (5,), (2, 3)])
-def test_against_float64_brute_force(batch):
-    t, sigma, color = random_inputs(jax.random.key(1), batch, 17)
-    bg = jnp.array([0.3, 0.2, 0.1])
-    out = composite(t, sigma, color, background=bg)
-    ref_c, ref_w = brute_force_constant(t, sigma, color, np.asarray(bg))
-    np.testing.assert_allclose(out.color, ref_c, rtol=1e-5, atol=1e-6)
-    np.testing.assert_allclose(out.weights, ref_w, rtol=1e-5, atol=1e-7)
-    np.testing.assert_allclose(out.opacity, ref_w.sum(-1), rtol=1e-5, atol=1e-7)
-
-
-@pytest.mark.parametrize("rule", ["constant", "linear"])
-def test_opacity_and_transmittance_from_faint_to_opaque(rule):
-    """opacity = 1 - T_final from the prefix sum's total, against float64 on rays from
-    sigma = 1e-30 (opacity ~1e-30, where 1 - exp(-x) would round to 0) to 1e30 (opaque):
-    relative error ~eps on both, and opacity = sum(weights) up to rounding."""
-    n = 64
-    rng = np.random.default_rng(0)
-    scales = 10.0 ** np.arange(-30, 31, 5)
-    m = n if rule == "constant" else n + 1
-    t = np.concatenate([[0.0], np.cumsum(rng.uniform(0.5, 1.5, n) / n)])
-    sigma = scales[:, None] * rng.uniform(0.5, 2.0, (scales.size, m))
-    if rule == "constant":
-        tau = sigma * np.diff(t)
-    else:
-        tau = 0.5 * (sigma[:, :-1] + sigma[:, 1:]) * np.diff(t)
-    total = tau.sum(-1)
-    color = np.ones((scales.size, m, 3))
-    out = composite(
-        jnp.asarray(np.broadcast_to(t, (scales.size, n + 1)), jnp.float32),
-        jnp.asarray(sigma, jnp.float32),
-        jnp.asarray(color, jnp.float32),
-        rule=rule,
-    )
-    np.testing.assert_allclose(out.opacity, -np.expm1(-total), rtol=2e-6)
-    np.testing.assert_allclose(out.transmittance, np.exp(-total), rtol=2e-6, atol=1e-37)
-    np.testing.assert_allclose(out.opacity, np.sum(out.weights, -1), rtol=2e-6)
-    assert float(out.opacity[0]) > 0  # 1e-30 scale: not rounded away
-
-
 def test_depth_modes():
     t = jnp.array([1.0, 2.0, 3.0])
     sigma = jnp.array([0.0, 0.7])
@@ -288,29 +221,6 @@ def test_background_scalar_channel_and_per_ray():
     np.testing.assert_allclose(r, base + trans[:, None] * per_ray, rtol=1e-6)
     with pytest.raises(ValueError, match=r"background has shape \(2, 3\)"):
         composite(t, sigma, color, background=jnp.zeros((2, 3)))
-
-
-@pytest.mark.parametrize("rule", ["constant", "linear"])
-def test_opaque_far(rule):
-    t, sigma, color = random_inputs(jax.random.key(3), (6,), 4, rule=rule)
-    sigma = sigma * 0.1
-    plain = composite(t, sigma, color, rule=rule)
-    out = composite(t, sigma, color, rule=rule, opaque_far=True, background=7.0)
-    np.testing.assert_allclose(out.weights.sum(-1), 1.0, rtol=1e-6)
-    np.testing.assert_allclose(out.opacity, 1.0, rtol=1e-6)
-    np.testing.assert_array_equal(out.transmittance, 0.0)
-    far_c = color[:, -1]
-    np.testing.assert_allclose(
-        out.color, plain.color + plain.transmittance[:, None] * far_c, rtol=1e-5
-    )
-    np.testing.assert_allclose(
-        out.depth, plain.depth, rtol=1e-5
-    )  # leftover mass at t_far: same as "far"
-    # Empty medium: all weight on the far plane.
-    empty = composite(t, jnp.zeros_like(sigma), color, rule=rule, opaque_far=True)
-    np.testing.assert_allclose(empty.depth, t[:, -1], rtol=1e-6)
-    np.testing.assert_allclose(empty.color, far_c, rtol=1e-6)
-    np.testing.assert_allclose(empty.weights[:, -1], 1.0)
 
 
 # --- errors ------------------------------------------------------------------------------

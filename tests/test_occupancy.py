@@ -7,7 +7,6 @@ numpy, and the renderer without skipping at the same candidate spacing in float6
 
 import dataclasses
 import math
-import types
 from pathlib import Path
 
 import jax
@@ -17,6 +16,7 @@ import pytest
 
 from nerfvol import config as C
 from nerfvol import occupancy as O
+from nerfvol import testing as NT
 from nerfvol import train as T
 from nerfvol.rays import camera_rays
 from nerfvol.render import Renderer, render_rays, render_rays_jit
@@ -455,15 +455,8 @@ TINY = C.apply_overrides(
 
 
 def _split(scene, which="train"):
-    cam = scene.rig.camera()
-    poses = scene.rig.poses(which)
-    cols = []
-    for p in poses:
-        r = camera_rays(cam, jnp.asarray(p))
-        o, d = np.asarray(r.origins).reshape(-1, 3), np.asarray(r.directions).reshape(-1, 3)
-        cols.append(solve(scene, o, d).color)
-    color = np.stack(cols).reshape(len(poses), cam.height, cam.width, 3)
-    return types.SimpleNamespace(camera=cam, poses=poses, color=color, depth=None, opacity=None)
+    """The exact views of one split (``nerfvol.testing.exact_views``, memoised)."""
+    return NT.exact_views(scene, which)
 
 
 def test_skip_config_resolves_and_refuses_what_it_cannot_do():

@@ -2,7 +2,8 @@
 
 Rays from a test-rig view are rendered with the TRUE field at n = 32, 128, 512 uniform
 intervals (float64, so that rounding is ~1e-15 and every error below is quadrature error) and
-compared with the exact solver; the order is the least-squares slope of log(colour RMSE) against
+compared with the exact solver (``nerfvol.testing.quadrature_errors``: the check users run on
+their own renderers, with ``quadrature_order``); the order is the least-squares slope of log(colour RMSE) against
 log(n) over those 16x in n.
 
 Expected orders and the bands asserted (why):
@@ -44,8 +45,8 @@ import numpy as np
 import pytest
 
 from nerfvol import quadrature as Q
-from nerfvol.rays import camera_rays
-from nerfvol.scenes import Box, GaussianBlob, Scene, Sphere, packed_field, solve
+from nerfvol import testing as NT
+from nerfvol.scenes import Box, GaussianBlob, Scene, Sphere, packed_field
 
 ROOT = Path(__file__).resolve().parents[1]
 NS = (32, 128, 512)
@@ -94,39 +95,23 @@ def jump_scene():
 field = packed_field  # the exact field, parameters = the packed scene
 
 
-def ray_set(scene, n_rays=N_RAYS, seed=0):
-    """``n_rays`` fixed rays of test view 0 that hit the bounds box (float64 numpy)."""
-    r = camera_rays(scene.rig.camera(), scene.rig.poses("test")[0])
-    o = np.array(r.origins, np.float64).reshape(-1, 3)
-    d = np.array(r.directions, np.float64).reshape(-1, 3)
-    d /= np.linalg.norm(d, axis=-1, keepdims=True)
-    near, far, hit = (np.asarray(a) for a in scene.ray_bounds(o, d))
-    idx = np.sort(np.random.default_rng(seed).choice(np.nonzero(hit)[0], n_rays, replace=False))
-    return o[idx], d[idx], near[idx], far[idx]
+ray_set = NT.ray_set  # n fixed rays of test view 0 that hit the bounds box (float64)
 
 
 def measure(scenes, configs, ns):
-    """Colour/opacity/depth errors ``{scene: {config: [errors at each n]}}`` in float64."""
+    """Colour/opacity/depth errors ``{scene: {config: [errors at each n]}}`` in float64:
+    ``nerfvol.testing.quadrature_errors`` (one compile per n serves both scenes)."""
     out = {s.name: {} for s in scenes}
-    params = Q.pad_leading([s.packed for s in scenes])  # one compile serves both scenes
-    with jax.enable_x64(True):
-        data = []
-        for s, p in zip(scenes, params, strict=True):
-            o, d, near, far = ray_set(s)
-            gt = solve(s, o, d, near, far)
-            args = (p, *(jnp.asarray(a) for a in (o, d, near, far)))
-            data.append((s, args + (jnp.asarray(s.background, jnp.float64),), gt))
-        for name, cfg in configs.items():
-            for n in ns:
-                fn = Q.make_renderer(field, n, cfg)
-                for s, args, gt in data:
-                    if cfg.random:
-                        outs = [fn(jax.random.key(k), *args) for k in range(N_KEYS)]
-                        pred = jax.tree_util.tree_map(lambda *a: jnp.stack(a), *outs)
-                    else:
-                        pred = fn(None, *args)
-                    err = Q.errors(pred, gt.color, gt.opacity, gt.depth)
-                    out[s.name].setdefault(name, []).append(err)
+    for name, cfg in configs.items():
+        errs = NT.quadrature_errors(
+            lambda n, cfg=cfg: Q.make_renderer(field, n, cfg),
+            scenes,
+            ns,
+            n_rays=N_RAYS,
+            n_keys=N_KEYS if cfg.random else 1,
+        )
+        for s in scenes:
+            out[s.name][name] = errs[s.name]
     return out
 
 

@@ -9,7 +9,7 @@ import pytest
 
 from nerfvol import field
 from nerfvol import quadrature as Q
-from nerfvol.rays import camera_rays
+from nerfvol import testing as NT
 from nerfvol.render import Renderer, render_rays, render_rays_jit
 from nerfvol.sampling import jitter_fenceposts
 from nerfvol.scenes import exact_field, load_scene, packed_field, solve
@@ -17,14 +17,7 @@ from nerfvol.scenes import exact_field, load_scene, packed_field, solve
 ROOT = Path(__file__).resolve().parents[1]
 
 
-def _rays(scene, n=256, seed=0):
-    r = camera_rays(scene.rig.camera(), scene.rig.poses("test")[0])
-    o = np.array(r.origins, np.float64).reshape(-1, 3)
-    d = np.array(r.directions, np.float64).reshape(-1, 3)
-    d /= np.linalg.norm(d, axis=-1, keepdims=True)
-    near, far, hit = (np.asarray(a) for a in scene.ray_bounds(o, d))
-    idx = np.sort(np.random.default_rng(seed).choice(np.nonzero(hit)[0], n, replace=False))
-    return o[idx], d[idx], near[idx], far[idx]
+_rays = NT.ray_set  # n fixed rays of test view 0 that hit the bounds box (float64)
 
 
 @pytest.fixture(scope="module")

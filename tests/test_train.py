@@ -1,7 +1,6 @@
 """Training machinery: derived defaults, determinism, resume, atomic checkpoints, NaN stop."""
 
 import dataclasses
-import types
 
 import jax
 import jax.numpy as jnp
@@ -10,9 +9,9 @@ import pytest
 
 from nerfvol import checkpoint as ckpt
 from nerfvol import config as C
+from nerfvol import testing as NT
 from nerfvol import train as T
-from nerfvol.rays import camera_rays
-from nerfvol.scenes import Requirements, Rig, Scene, Sphere, solve
+from nerfvol.scenes import Requirements, Rig, Scene, Sphere
 
 SCENE = Scene(
     primitives=[Sphere((0.0, 0.0, 0.0), 0.6, 5.0, (0.8, 0.3, 0.2))],
@@ -34,18 +33,8 @@ TINY = C.apply_overrides(
 
 
 def _data(scene=SCENE, renderer=None):
-    cam = scene.rig.camera()
-    poses = scene.rig.poses("train")
-    cols = []
-    for p in poses:
-        r = camera_rays(cam, jnp.asarray(p))
-        cols.append(
-            solve(
-                scene, np.asarray(r.origins).reshape(-1, 3), np.asarray(r.directions).reshape(-1, 3)
-            ).color
-        )
-    images = np.stack(cols).reshape(len(poses), cam.height, cam.width, 3)
-    return T.rays_from_views(cam, poses, images, renderer)
+    v = _split(scene)
+    return T.rays_from_views(v.camera, v.poses, v.color, renderer)
 
 
 def _setup(cfg=TINY, steps=20):
@@ -56,14 +45,8 @@ def _setup(cfg=TINY, steps=20):
 
 
 def _split(scene=SCENE):
-    cam = scene.rig.camera()
-    poses = scene.rig.poses("train")
-    data = _data(scene)
-    return types.SimpleNamespace(
-        camera=cam,
-        poses=poses,
-        color=np.asarray(data.colors).reshape(len(poses), cam.height, cam.width, 3),
-    )
+    """The exact training views of ``scene`` (``nerfvol.testing.exact_views``, memoised)."""
+    return NT.exact_views(scene, "train")
 
 
 def _leaves_equal(a, b):
