@@ -106,17 +106,20 @@ def test_inclusive_transmittance_fails_with_a_clear_report():
 
 
 def test_a_correct_kernel_in_the_common_form_passes():
-    report = NT.check_composite(NT.from_weights(exclusive_transmittance), max_n=64)
-    assert report.passed and {"homogeneous", "sigma_by_delta", "brute_force"} <= set(report.cases)
+    cases = ["homogeneous", "piecewise", "empty", "opaque_far", "brute_force", "sigma_by_delta"]
+    report = NT.check_composite(NT.from_weights(exclusive_transmittance), cases=cases)
+    assert report.passed, report
     assert "opaque_far" not in report.cases  # the common form has no opaque far plane
 
 
-def test_nerfvol_pure_jax_kernel_passes_closed_forms_and_extremes():
-    """The fused kernel runs the full matrix in test_extremes / test_composite; the pure-JAX
-    one here, up to n = 64 (test_native holds the two together at n = 4096)."""
-    report = NT.check_composite(composite_pure_jax, max_n=64)
+def test_nerfvol_pure_jax_kernel_passes_the_closed_forms():
+    """The fused kernel runs every case in test_extremes / test_composite; the pure-JAX one
+    (every other platform) the closed forms and the sigma x delta sweep here (test_native
+    holds the two kernels together at every scale of the matrix)."""
+    cases = [*NT.CLOSED_FORMS, "sigma_by_delta"]
+    report = NT.check_composite(composite_pure_jax, cases=cases)
     assert report.passed, report
-    assert set(report.cases) == set(NT.CASES) - {"thin_intervals"}
+    assert set(report.cases) == set(cases)
 
 
 def test_a_raising_kernel_is_a_failure_not_a_crash():

@@ -17,6 +17,7 @@ module-level function (or a frozen dataclass), not a fresh lambda.
 
 from __future__ import annotations
 
+import dataclasses
 from dataclasses import dataclass
 
 import jax
@@ -135,7 +136,7 @@ def converges(
         )
     ts = tiny_scene(scene) if isinstance(scene, str) else scene
     renderer = _renderer(ts, num_samples, rule)
-    eval_renderer = renderer.__class__(**{**renderer.__dict__, "placement": "midpoint"})
+    eval_renderer = dataclasses.replace(renderer, placement="midpoint")
     optimizer = optax.adam(optax.exponential_decay(lr, steps, 0.1))
     k_init, k_train = jax.random.split(jax.random.PRNGKey(seed))
     params = init(k_init)
