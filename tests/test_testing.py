@@ -238,6 +238,10 @@ def test_tiny_scene_renders_are_cached_on_disk(tmp_path, monkeypatch):
     )
     S._load_or_render(moved)  # another scene: another key
     assert len(list((tmp_path / "testing").glob("cached-*.npz"))) == 2
+    ts = S.as_tiny_scene(scene)  # any Scene converges() is given: its own rig's views
+    assert ts.test_color.shape == (1, 8, 8, 3) and np.array_equal(
+        ts.colors, np.float32(first["colors"])
+    )
 
 
 @pytest.mark.parametrize("nerfvol_scene", ["spheres"], indirect=True)

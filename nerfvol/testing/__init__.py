@@ -56,7 +56,7 @@ from nerfvol.testing.convergence import (
 from nerfvol.testing.kernel import Kernel, Outputs, as_kernel, evaluate, from_weights, precision
 from nerfvol.testing.report import CheckError, Finding, Report
 from nerfvol.testing.sampler import check_sampler
-from nerfvol.testing.scenes import TinyScene, exact_views, scene_names, tiny_scene
+from nerfvol.testing.scenes import TinyScene, as_tiny_scene, exact_views, scene_names, tiny_scene
 
 __all__ = [
     "CASES",
@@ -73,6 +73,7 @@ __all__ = [
     "Report",
     "TinyScene",
     "as_kernel",
+    "as_tiny_scene",
     "assert_finite",
     "check_composite",
     "check_sampler",

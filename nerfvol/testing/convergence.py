@@ -26,7 +26,7 @@ import numpy as np
 import optax
 
 from nerfvol.render import Renderer, render_flat
-from nerfvol.testing.scenes import TinyScene, tiny_scene
+from nerfvol.testing.scenes import TinyScene, as_tiny_scene, tiny_scene
 
 __all__ = [
     "ConvergenceError",
@@ -103,7 +103,7 @@ def converges(
     field_fn,
     init,
     *,
-    scene: str | TinyScene = "spheres",
+    scene="spheres",
     steps: int = 300,
     eval_every: int = 50,
     lr: float = 1e-2,
@@ -118,7 +118,9 @@ def converges(
     Adam (learning rate ``lr``, decayed exponentially to ``lr / 10`` over ``steps``), batches
     of ``batch_rays`` training rays, ``num_samples`` jittered samples per ray composited by
     ``rule``; evaluated (deterministic midpoint samples, all test pixels) before training and
-    every ``eval_every`` steps and at the end. ``target_db``: raise :class:`ConvergenceError`
+    every ``eval_every`` steps and at the end. ``scene``: a built-in tiny scene's name, a
+    :class:`~nerfvol.testing.scenes.TinyScene`, or a :class:`nerfvol.scenes.Scene` (its own
+    rig's views, rendered exactly). ``target_db``: raise :class:`ConvergenceError`
     (with the curve and what to look at) if the final PSNR is below it.
 
     Example (a test)::
@@ -134,7 +136,7 @@ def converges(
         raise ValueError(
             f"converges: steps and eval_every must be ints >= 1, got {steps}, {eval_every}"
         )
-    ts = tiny_scene(scene) if isinstance(scene, str) else scene
+    ts = as_tiny_scene(scene)
     renderer = _renderer(ts, num_samples, rule)
     eval_renderer = dataclasses.replace(renderer, placement="midpoint")
     optimizer = optax.adam(optax.exponential_decay(lr, steps, 0.1))

@@ -12,8 +12,8 @@ parameters, its rig and the solver's source, so a changed solver never serves a 
 
 On each, the example field of ``examples/test_my_field.py`` (a 32^3 trilinear voxel grid,
 Adam 0.05 -> 0.005, 512 rays x 32 samples a step) trains past 30 dB in a few hundred steps
-(measured, test-view PSNR at 200 / 300 steps: spheres 32.2 / 33.2 dB, blobs 30.3 / 31.3,
-mixed 33.7 / 34.1); its first 50 steps already reach 26-29 dB.
+(measured, test-view PSNR after 200 / 300 steps: spheres 32.2 / 33.2 dB, blobs 30.3 / 31.3,
+mixed 33.0 / 34.1); its first 50 steps already reach 26-29 dB.
 
 ``TinyScene`` holds the scene, the training rays (``origins, directions, colors [N, 3]``,
 rays that miss the box dropped) and the test views (``color [V, H, W, 3]``, ``opacity``,
@@ -33,7 +33,15 @@ import numpy as np
 
 from nerfvol.scenes import Box, GaussianBlob, Rig, Scene, Sphere
 
-__all__ = ["SCENES", "TinyScene", "cache_dir", "exact_views", "scene_names", "tiny_scene"]
+__all__ = [
+    "SCENES",
+    "TinyScene",
+    "as_tiny_scene",
+    "cache_dir",
+    "exact_views",
+    "scene_names",
+    "tiny_scene",
+]
 
 _RIG = Rig(train=8, val=0, test=2, width=32, height=32, fov_x_deg=45.0, radius=3.2)
 _BOUNDS = ((-1.0, -1.0, -1.0), (1.0, 1.0, 1.0))
@@ -184,13 +192,29 @@ def _load_or_render(scene: Scene) -> dict:
     return arrays
 
 
+def as_tiny_scene(scene) -> TinyScene:
+    """``scene`` as a :class:`TinyScene`: a built-in name, a TinyScene, or any
+    :class:`nerfvol.scenes.Scene` (rendered exactly from its own rig, memoised, not cached on
+    disk; keep its rig small)."""
+    if isinstance(scene, TinyScene):
+        return scene
+    if isinstance(scene, str):
+        return tiny_scene(scene)
+    if isinstance(scene, Scene):
+        return _tiny(scene, _render(scene))
+    raise TypeError(f"expected a tiny scene's name, a TinyScene or a Scene, got {type(scene)}")
+
+
 @functools.cache
 def tiny_scene(name: str = "spheres") -> TinyScene:
     """The built-in scene ``name`` (see :func:`scene_names`) with its exact renders."""
     if name not in SCENES:
         raise ValueError(f"unknown tiny scene {name!r}; allowed: {', '.join(SCENES)}")
     scene = SCENES[name]()
-    a = _load_or_render(scene)
+    return _tiny(scene, _load_or_render(scene))
+
+
+def _tiny(scene: Scene, a: dict) -> TinyScene:
     f32 = {k: np.asarray(a[k], np.float32) for k in ("origins", "directions", "colors")}
     return TinyScene(
         scene,
