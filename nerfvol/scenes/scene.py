@@ -75,7 +75,7 @@ class Rig:
 
 class GroundTruthKind(NamedTuple):
     """How a scene's ground truth is computed: ``"exact"`` (closed form, float64 rounding) or
-    ``"numerical"`` (adaptive Gauss-Legendre, absolute error below ``bound`` per ray)."""
+    ``"numerical"`` (adaptive Gauss-Kronrod panels, absolute error below ``bound`` per ray)."""
 
     color: str
     depth: str
@@ -120,7 +120,8 @@ class Scene:
     # ------------------------------------------------------------------ properties
     @property
     def has_blobs(self) -> bool:
-        return self.packed.n_gauss > 0
+        """Whether any primitive is soft (a Gaussian blob): the solver's numerical path."""
+        return self.packed.n_soft > 0
 
     @property
     def single_color(self) -> bool:
@@ -168,7 +169,7 @@ def packed_breakpoints(params: P.PackedScene, origins: Array, directions: Array)
     and ``tc + u s`` for ``u`` in ``BLOB_BREAKS`` (``s`` its along-ray standard deviation: the
     blob is smooth on that scale); ``jump`` is True for the former. Missed primitives,
     primitives of density 0 (padding) and non-finite values give ``t = inf``. Unsorted;
-    ``B = 2 * n_hard_intervals + len(BLOB_BREAKS) * n_gauss``. Dtype follows ``origins``.
+    ``B = 2 * n_hard_intervals + len(BLOB_BREAKS) * G`` (``G`` blobs). Dtype follows ``origins``.
 
     >>> t, jump = packed_breakpoints(scene.packed, o, d)       # doctest: +SKIP
     """
@@ -182,12 +183,13 @@ def packed_breakpoints(params: P.PackedScene, origins: Array, directions: Array)
         ok = hit & (sigma > 0)
         ts += [jnp.where(ok, enter, jnp.inf), jnp.where(ok, exit_, jnp.inf)]
         jumps += [True, True]
-    if p.n_gauss:
+    n_gauss = len(p.gauss.sigma)
+    if n_gauss:
         g = P.gauss_on_ray(p, of, df)  # [R, G]
         s, live = 1.0 / (np.sqrt(2.0) * g.k), g.peak > 0
         for u in BLOB_BREAKS:
             ts += list(jnp.where(live, g.tc + u * s, jnp.inf).T)
-            jumps += [False] * p.n_gauss
+            jumps += [False] * n_gauss
     if not ts:
         return jnp.zeros(shape + (0,), o.dtype), jnp.zeros(shape + (0,), bool)
     t = jnp.stack(ts, axis=-1)
