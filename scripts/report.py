@@ -984,11 +984,17 @@ def write_markdown(name: str, data: dict, out_dir: Path) -> Path | None:
     return path
 
 
+def measured() -> list[str]:
+    """The ``MARKDOWN`` names whose json is committed (a new benchmark's waits for its run)."""
+    return [n for n in MARKDOWN if (BENCH / f"{n}.json").is_file()]
+
+
 def stale_markdown() -> list[str]:
     """The committed benchmarks/*.md that differ from what their json makes."""
     return [
-        n for n, fn in MARKDOWN.items()
-        if (BENCH / f"{n}.md").read_text() != fn(_load(f"{n}.json"))
+        n for n in measured()
+        if not (BENCH / f"{n}.md").is_file()
+        or (BENCH / f"{n}.md").read_text() != MARKDOWN[n](_load(f"{n}.json"))
     ]  # fmt: skip
 
 
@@ -1023,7 +1029,7 @@ def main(argv=None) -> int:
             return 1
         return 0
     README.write_text(new)
-    for name in MARKDOWN:
+    for name in measured():
         write_markdown(name, _load(f"{name}.json"), BENCH)
     print(f"rewrote {len(changed)} block(s): {changed}; benchmarks/{{{','.join(MARKDOWN)}}}.md")
     return 0

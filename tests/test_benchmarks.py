@@ -13,8 +13,9 @@ import pytest
 
 ROOT = Path(__file__).resolve().parents[1]
 SCRIPTS = ROOT / "scripts"
-# Rewritten elsewhere (issues 27 and 26): they adopt the harness there, then leave this set.
-PENDING = {"adaptive", "mesh"}
+# Not yet on the harness (bench_adaptive: issue 27, its quick mode runs in test_adaptive.py;
+# bench_mesh: issue 26; bench_scale): each leaves this set when it adopts the harness.
+PENDING = {"adaptive", "mesh", "scale"}
 BENCHES = sorted(p.stem.removeprefix("bench_") for p in SCRIPTS.glob("bench_*.py"))
 
 
@@ -53,8 +54,8 @@ def test_quick_mode_writes_the_metadata_block_and_its_markdown(name, tmp_path):
 
 
 def test_pending_benchmarks_still_exist():
-    # When bench_adaptive / bench_mesh adopt the harness, drop them from PENDING (their quick
-    # modes are then run above).
+    # When a pending script adopts the harness, drop it from PENDING (its quick mode is then
+    # run above).
     assert PENDING <= set(BENCHES)
 
 
