@@ -262,32 +262,10 @@ def _placement(renderer: Renderer, key) -> str:
     return "midpoint" if key is None and renderer.placement == "jitter" else renderer.placement
 
 
-def render_rays(
-    field_fn: Field,
-    params,
-    renderer: Renderer,
-    origins,
-    directions,
-    key=None,
-    *,
-    near=None,
-    far=None,
-    background=None,
-    grid: occupancy.Grid | None = None,
-) -> RenderOutput:
-    """Render rays ``origins, directions [..., 3]`` (unit directions) through ``field_fn``.
-
-    ``key`` jitters the samples (training; see the module docstring); ``key=None`` renders
-    deterministically. ``near, far [...]`` override the renderer's bounds per ray (e.g. a
-    caller that knows each ray's segment); ``background [3]`` or ``[..., 3]`` overrides the
-    renderer's background. Dtype follows ``origins``. ``grid`` (an ``occupancy.Grid``) is
-    required by, and only accepted by, a renderer with ``skip_candidates > 0``.
-
-    A kernel, meant to run under ``jax.jit``: :data:`render_rays_jit` is it compiled (field and
-    renderer static), and :func:`render_flat` and :func:`render_image` compile it for you.
-    Called eagerly, every operation of the field and the sampler dispatches on its own,
-    several times slower.
-    """
+def _rays_in(renderer: Renderer, origins, directions, near, far, background, grid):
+    """``render_rays``' inputs checked (a ValueError naming the shapes) and completed: arrays
+    of the origins' dtype, per-ray ``near, far`` (the renderer's bounds unless given) and the
+    background broadcast to ``[..., 3]``."""
     origins = jnp.asarray(origins)
     directions = jnp.asarray(directions, origins.dtype)
     if origins.shape[-1:] != (3,) or directions.shape != origins.shape:
@@ -314,6 +292,38 @@ def render_rays(
             )
     bg = renderer.background if background is None else background
     bg = jnp.broadcast_to(jnp.asarray(bg, origins.dtype), origins.shape)
+    return origins, directions, near, far, bg
+
+
+def render_rays(
+    field_fn: Field,
+    params,
+    renderer: Renderer,
+    origins,
+    directions,
+    key=None,
+    *,
+    near=None,
+    far=None,
+    background=None,
+    grid: occupancy.Grid | None = None,
+) -> RenderOutput:
+    """Render rays ``origins, directions [..., 3]`` (unit directions) through ``field_fn``.
+
+    ``key`` jitters the samples (training; see the module docstring); ``key=None`` renders
+    deterministically. ``near, far [...]`` override the renderer's bounds per ray (e.g. a
+    caller that knows each ray's segment); ``background [3]`` or ``[..., 3]`` overrides the
+    renderer's background. Dtype follows ``origins``. ``grid`` (an ``occupancy.Grid``) is
+    required by, and only accepted by, a renderer with ``skip_candidates > 0``.
+
+    A kernel, meant to run under ``jax.jit``: :data:`render_rays_jit` is it compiled (field and
+    renderer static), and :func:`render_flat` and :func:`render_image` compile it for you.
+    Called eagerly, every operation of the field and the sampler dispatches on its own,
+    several times slower.
+    """
+    origins, directions, near, far, bg = _rays_in(
+        renderer, origins, directions, near, far, background, grid
+    )
     placement = _placement(renderer, key)
     k_coarse = k_fine = None
     if key is not None and placement == "jitter":

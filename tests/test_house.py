@@ -21,7 +21,6 @@ LIMIT = 60
 KNOWN_LONG = {
     "data.py:open_folder": 83,
     "experiment.py:report": 65,
-    "render.py:render_rays": 63,
     "train.py:make_step": 62,
 }
 
