@@ -254,9 +254,11 @@ class Config:
 def unused_keys(cfg: Config, skipping_possible: bool) -> list[str]:
     """Every key of ``cfg`` set away from its default that has no effect on this run, one line
     each saying why (``FieldConfig.unused_keys``, ``SamplingConfig.unused_keys``). A value
-    equal to its default (``Config()``'s) is never reported, so a config read back from a run folder (every
-    key written out) passes. ``nerfvol.resolve`` raises a ``ConfigError`` on any (with the
-    field's resolved ``viewdirs``). No key acts only with ``num_fine > 0`` today."""
+    equal to a default (``Config()``'s, or the section dataclass's own: ``field.grid_levels``
+    is 0 in the main job, 4 in ``FieldConfig()``) is never reported, so a config read back
+    from a run folder (every key written out, by this version or an earlier one) passes.
+    ``nerfvol.resolve`` raises a ``ConfigError`` on any (with the field's resolved
+    ``viewdirs``). No key acts only with ``num_fine > 0`` today."""
     defaults = Config()
     return cfg.field.unused_keys(defaults.field) + cfg.sampling.unused_keys(
         skipping_possible, defaults.sampling

@@ -111,25 +111,30 @@ class FieldConfig:
         1e-15, range=(0.0, 1.0), doc="hashgrid: Adam epsilon of the tables (sparse gradients)"
     )
 
-    def unused_keys(self, defaults: FieldConfig | None = None) -> list[str]:
-        """One line for each key set away from its default (``defaults``; ``FieldConfig()``'s
-        by default) that has no effect on this field: another encoding's keys
-        (``Encoding.keys``), ``num_dir_freqs`` without a view branch."""
+    def unused_keys(self, *defaults: FieldConfig) -> list[str]:
+        """One line for each key set away from its defaults (``FieldConfig()``'s and those of
+        ``defaults``: a value equal to any of them is never reported) that has no effect on
+        this field: another encoding's keys (``Encoding.keys``), ``num_dir_freqs`` without a
+        view branch."""
         if self.encoding not in ENCODINGS:
             return []
-        defaults = dataclasses.asdict(defaults or FieldConfig())
+        refs = [dataclasses.asdict(d) for d in (FieldConfig(), *defaults)]
         mine = set(ENCODINGS[self.encoding].keys)
         readers = {}  # key -> the encodings that read it
         for name, enc in ENCODINGS.items():
             for k in enc.keys:
                 readers.setdefault(k, []).append(repr(name))
+
+        def changed(k):
+            return all(getattr(self, k) != ref[k] for ref in refs)
+
         out = [
             f"field.{k} = {getattr(self, k)!r} has no effect with field.encoding = "
             f"{self.encoding!r} (only {' and '.join(readers[k])} reads it); remove it"
-            for k in defaults  # in the dataclass's order
-            if k in readers and k not in mine and getattr(self, k) != defaults[k]
+            for k in refs[0]  # in the dataclass's order
+            if k in readers and k not in mine and changed(k)
         ]
-        if self.viewdirs is False and self.num_dir_freqs != defaults["num_dir_freqs"]:
+        if self.viewdirs is False and changed("num_dir_freqs"):
             out.append(
                 f"field.num_dir_freqs = {self.num_dir_freqs} has no effect: the field has no "
                 "view-direction branch (viewdirs = false, or auto on an isotropic scene); "

@@ -143,3 +143,16 @@ def test_a_run_folders_config_with_every_key_written_resolves(tmp_path):
         path = tmp_path / name
         path.write_text(C.to_toml(dataclasses.replace(cfg, field=fcfg)))
         resolve(C.load(path), scene)
+
+
+def test_a_run_folder_of_an_earlier_version_resolves(tmp_path):
+    # Before the main job's grid was sized by the data, a frequency run wrote grid_levels = 4
+    # and grid_max_res = 64 (FieldConfig's own defaults) into its config.toml: still no error.
+    from nerfvol.resolve import resolve
+
+    cfg = C.apply_overrides(
+        C.load(ROOT / "configs/accurate.toml"), ["field.grid_levels=4", "field.grid_max_res=64"]
+    )
+    resolve(cfg, _default_scene())
+    with pytest.raises(C.ConfigError, match="grid_levels = 5"):
+        resolve(C.apply_overrides(cfg, ["field.grid_levels=5"]), _default_scene())
