@@ -13,7 +13,9 @@ build fails the suite) and is ``auto`` otherwise: the kernel tests compare the f
 the pure-JAX one, so an inherited ``0`` (or a value that is not valid) must not turn them into
 comparisons of the pure-JAX kernel with itself.
 
-Silent rank promotion is an error everywhere in the suite.
+Silent rank promotion is an error everywhere in the suite. The fixtures of nerfvol.testing's
+pytest plugin are loaded here (also an installed ``pytest11`` entry point of the same name,
+which pytest then loads only once).
 """
 
 import os
@@ -32,5 +34,7 @@ def scrub(env) -> None:
 scrub(os.environ)
 
 import jax  # noqa: E402  (after the scrub: jax reads JAX_* and XLA_FLAGS when it starts)
+
+pytest_plugins = ["nerfvol.testing.plugin"]
 
 jax.config.update("jax_numpy_rank_promotion", "raise")
