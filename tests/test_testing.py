@@ -52,8 +52,16 @@ def inclusive_transmittance(sigma, delta, color):
 def exclusive_transmittance(sigma, delta, color):
     """The README's kernel: the same as inclusive_transmittance but for T_0 = 1."""
     tau = sigma * delta
-    trans = jnp.exp(-(jnp.cumsum(tau, -1) - tau))
+    before = jnp.cumsum(tau[..., :-1], -1)
+    trans = jnp.exp(-jnp.concatenate([jnp.zeros_like(tau[..., :1]), before], -1))
     w = trans * -jnp.expm1(-tau)
+    return jnp.sum(w[..., None] * color, -2), w
+
+
+def exclusive_by_subtraction(sigma, delta, color):
+    """T_i = exp(-(cumsum(tau)_i - tau_i)): right on paper, inf - inf = NaN at tau = inf."""
+    tau = sigma * delta
+    w = jnp.exp(-(jnp.cumsum(tau, -1) - tau)) * -jnp.expm1(-tau)
     return jnp.sum(w[..., None] * color, -2), w
 
 
@@ -103,6 +111,16 @@ def test_inclusive_transmittance_fails_with_a_clear_report():
     assert "T_i must be exclusive" in str(err.value)
     worst = max(err.value.report.failures, key=lambda f: f.ratio)
     assert worst.where and worst.detail  # where, and the values there
+
+
+def test_an_exclusive_sum_by_subtraction_fails_at_infinite_optical_depth():
+    """sigma = 1e30 times delta = 1e10 is inf in float32; cumsum - tau is then NaN. (The
+    check found this in the first draft of the README's kernel.)"""
+    with pytest.raises(NT.CheckError, match="sigma = 1e\\+30, delta = 1e\\+10") as err:
+        NT.check_composite(
+            NT.from_weights(exclusive_by_subtraction), cases=["sigma_by_delta"], dtypes=["float32"]
+        )
+    assert "weights finite" in str(err.value) and "inf * 0" in str(err.value)
 
 
 def test_a_correct_kernel_in_the_common_form_passes():

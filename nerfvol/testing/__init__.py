@@ -29,7 +29,8 @@ Example::
 
     def my_composite(sigma, delta, color):
         tau = sigma * delta
-        trans = jnp.exp(-(jnp.cumsum(tau, -1) - tau))  # exclusive
+        before = jnp.cumsum(tau[..., :-1], -1)  # exclusive: T_0 = 1
+        trans = jnp.exp(-jnp.concatenate([jnp.zeros_like(tau[..., :1]), before], -1))
         w = trans * -jnp.expm1(-tau)
         return jnp.sum(w[..., None] * color, -2), w
 
