@@ -31,7 +31,7 @@ import numpy as np
 import optax
 from jax.sharding import Mesh, NamedSharding, PartitionSpec
 
-from nerfvol import compile_cache, footprint, losses, metrics, native, occupancy
+from nerfvol import compile_cache, footprint, geometry, losses, metrics, native, occupancy
 from nerfvol import field as field_lib
 from nerfvol.config import Config, ConfigError, LossConfig
 from nerfvol.field import FieldConfig
@@ -60,6 +60,7 @@ class RayData(NamedTuple):
     origins: jax.Array
     directions: jax.Array
     colors: jax.Array
+    alphas: jax.Array | None = None  # [N]: the pixels' exact opacity, where a loss term reads it
 
     @property
     def num_rays(self) -> int:
@@ -90,13 +91,15 @@ class PixelData:
     poses: jax.Array
     count: jax.Array
     camera: Camera
+    alphas: jax.Array | None = None  # [N]: the pixels' exact opacity, where a loss term reads it
 
     def tree_flatten(self):
-        return (self.pixels, self.colors, self.poses, self.count), self.camera
+        return (self.pixels, self.colors, self.poses, self.count, self.alphas), self.camera
 
     @classmethod
     def tree_unflatten(cls, camera, leaves):
-        return cls(*leaves, camera)
+        pixels, colors, poses, count, alphas = leaves
+        return cls(pixels, colors, poses, count, camera, alphas)
 
     @property
     def num_rays(self) -> int:
@@ -131,9 +134,11 @@ def _check_poses(poses) -> np.ndarray:
     return poses
 
 
-def pixels_from_views(camera, poses, images, renderer: Renderer | None = None) -> PixelData:
+def pixels_from_views(
+    camera, poses, images, renderer: Renderer | None = None, alphas=None
+) -> PixelData:
     """Training pixels of views ``images [V, H, W, 3]`` seen from ``poses [V, 4, 4]`` (host
-    numpy, one copy). With box bounds, pixels whose rays miss the box are dropped: they render
+    numpy, one copy; ``alphas [V, H, W]``: the pixels' exact opacity, optional). With box bounds, pixels whose rays miss the box are dropped: they render
     the background exactly whatever the parameters, so they carry no gradient. The box test
     runs one view at a time (memory of one view's rays)."""
     poses = _check_poses(poses)
@@ -159,14 +164,18 @@ def pixels_from_views(camera, poses, images, renderer: Renderer | None = None) -
     if v * h * w >= 2**31:
         raise TrainingError(f"{v} views of {w} x {h} pixels exceed int32 pixel indices")
     colors = np.ascontiguousarray(flat[pixels], dtype=np.float32)
-    return PixelData(pixels.astype(np.int32), colors, poses, np.int32(pixels.size), camera)
+    a = None if alphas is None else np.asarray(alphas, np.float32).reshape(-1)[pixels]
+    return PixelData(pixels.astype(np.int32), colors, poses, np.int32(pixels.size), camera, a)
 
 
-def rays_from_views(camera, poses, images, renderer: Renderer | None = None) -> RayData:
+def rays_from_views(
+    camera, poses, images, renderer: Renderer | None = None, alphas=None
+) -> RayData:
     """Explicit rays of every kept pixel (see :func:`pixels_from_views`): ``[N, 3]`` each."""
-    px = pixels_from_views(camera, poses, images, renderer)
+    px = pixels_from_views(camera, poses, images, renderer, alphas)
     o, d = pixel_rays(camera, jnp.asarray(px.poses), jnp.asarray(px.pixels))
-    return RayData(o, d, jnp.asarray(px.colors))
+    a = None if px.alphas is None else jnp.asarray(px.alphas)
+    return RayData(o, d, jnp.asarray(px.colors), a)
 
 
 def place_data(data, mesh: Mesh):
@@ -188,10 +197,15 @@ def place_data(data, mesh: Mesh):
         def grow(x):
             return np.concatenate([x, np.repeat(x[-1:], pad, axis=0)])
 
-        data = dataclasses.replace(data, pixels=grow(data.pixels), colors=grow(data.colors))
+        alphas = None if data.alphas is None else grow(data.alphas)
+        data = dataclasses.replace(
+            data, pixels=grow(data.pixels), colors=grow(data.colors), alphas=alphas
+        )
     elif pad:
         raise ValueError(f"place_data: {n} placed pixels do not split over {n_dev} devices")
-    lay = PixelData(split, split, replicated, replicated, data.camera)
+    lay = PixelData(
+        split, split, replicated, replicated, data.camera, None if data.alphas is None else split
+    )
     return jax.device_put(data, lay)
 
 
@@ -335,6 +349,7 @@ def make_step(
         count = data.origins.shape[0] if isinstance(data, RayData) else data.count
         idx = jax.random.randint(k_batch, (batch_rays,), 0, count)
         o, d, c = (jax.lax.with_sharding_constraint(x, split) for x in _draw(data, idx))
+        target = _target(loss, renderer, data, idx, key, split, c)
         grid = state.grid
         if renderer.skip:
             k_grid = jax.random.fold_in(key, 0x6F63)  # leaves the batch/render keys unchanged
@@ -346,7 +361,7 @@ def make_step(
 
         def objective(params):
             out = render_rays(field_fn, params, renderer, o, d, k_render, grid=grid)
-            return loss(out, losses.Target(c))
+            return loss(out, target)
 
         (total, terms), grads = jax.value_and_grad(objective, has_aux=True)(state.params)
         updates, opt_state = optimizer.update(grads, state.opt_state, state.params)
@@ -392,6 +407,22 @@ def make_step(
     return placed_step
 
 
+def _target(loss: losses.Loss, renderer: Renderer, data, idx, key, split, c):
+    """The batch's ``losses.Target``: colours, plus the alphas and a random background per
+    ray only where an active term reads them (``loss.needs``: nothing else is drawn)."""
+    alpha = bg = None
+    if "alpha" in loss.needs:
+        if data.alphas is None:
+            raise ValueError(
+                f"the loss {sorted(loss.needs)} needs the pixels' alphas; the data has none"
+            )
+        alpha = jax.lax.with_sharding_constraint(data.alphas[idx], split)
+    if "random_background" in loss.needs:
+        k_bg = jax.random.fold_in(key, 0x6267)  # leaves the batch/render keys unchanged
+        bg = jax.lax.with_sharding_constraint(jax.random.uniform(k_bg, c.shape, c.dtype), split)
+    return losses.Target(c, alpha, bg, jnp.asarray(renderer.background, c.dtype))
+
+
 def shard_training_rays(local: RayData, mesh: Mesh) -> RayData:
     """Global training rays from each host's share (multi-host data parallelism).
 
@@ -410,7 +441,12 @@ def shard_training_rays(local: RayData, mesh: Mesh) -> RayData:
         x = np.asarray(x)
         return np.concatenate([x, np.repeat(x[-1:], per_host - x.shape[0], axis=0)])
 
-    return RayData(*(jax.make_array_from_process_local_data(split, pad(x)) for x in local))
+    return RayData(
+        *(
+            None if x is None else jax.make_array_from_process_local_data(split, pad(x))
+            for x in local
+        )
+    )
 
 
 # ----------------------------------------------------------------------------- evaluation
@@ -463,7 +499,7 @@ def evaluate(
     chunk = eval_chunk(camera, chunk)
     keep = len(poses) if keep_images is True else int(keep_images)
     h, w = camera.height, camera.width
-    psnrs, ssims, d_err, a_err, images = [], [], [], [], []
+    psnrs, ssims, d_err, a_err, images, depths = [], [], [], [], [], []
     for i, pose in enumerate(poses):
         rays = camera_rays(camera, jnp.asarray(pose, jnp.float32))
         o, d = rays.origins.reshape(-1, 3), rays.directions.reshape(-1, 3)
@@ -479,6 +515,7 @@ def evaluate(
         ssims.append(metrics.ssim(np.clip(out.color, 0, 1), np.clip(gt, 0, 1)))
         if truth.get("depth") is not None:
             d_err.append(metrics.mse(out.depth, truth["depth"][i]))
+            depths.append(out.depth)
         if truth.get("opacity") is not None:
             a_err.append(metrics.mse(out.opacity, truth["opacity"][i]))
         if i < keep:
@@ -490,6 +527,9 @@ def evaluate(
     }
     result["depth_rmse"] = float(np.sqrt(np.mean(d_err))) if d_err else None
     result["opacity_rmse"] = float(np.sqrt(np.mean(a_err))) if a_err else None
+    if depths and truth.get("opacity") is not None:  # depth RMSE split at exact opacity 0.5
+        n = len(depths)
+        result.update(geometry.depth_split(depths, truth["depth"][:n], truth["opacity"][:n]))
     if keep:
         result["images"] = images
     return result
@@ -766,6 +806,22 @@ class Setup:
         return evaluate(*args, self.cfg.eval.chunk, keep_images=keep_images, grid=grid)
 
 
+def _training_loss(cfg: Config, renderer: Renderer, train_split) -> losses.Loss:
+    """``losses.from_config(cfg.loss)``; on data without alpha the terms that need it are
+    left out with a warning (such data keeps its fixed background)."""
+    loss_cfg = cfg.loss
+    if getattr(train_split, "opacity", None) is None:
+        off = {k: 0.0 for k in ("random_background", "opacity") if getattr(loss_cfg, k)}
+        if off:
+            warnings.warn(
+                f"[loss] {', '.join(off)}: the training data has no alpha (exact opacity); "
+                "these terms are off and the fixed background is kept",
+                stacklevel=3,
+            )
+            loss_cfg = dataclasses.replace(loss_cfg, **off)
+    return losses.from_config(loss_cfg, hierarchical=renderer.num_fine > 0)
+
+
 def setup(cfg: Config, scene, train_split, test_split=None, *, mesh: Mesh | None = None) -> Setup:
     """Resolve ``cfg`` on ``scene`` and build the renderer, field, optimiser, initial state,
     step and training rays from ``train_split`` (``camera``, ``poses``, ``color``).
@@ -785,6 +841,8 @@ def setup(cfg: Config, scene, train_split, test_split=None, *, mesh: Mesh | None
         field_cfg, train_split.camera, train_split.poses, renderer.box_min, renderer.box_max
     )
     field_fn = field_lib.NeuralField(renderer.box_min, renderer.box_max)
+    loss = _training_loss(cfg, renderer, train_split)
+    alphas = train_split.opacity if "alpha" in loss.needs else None
     n_proc, proc = jax.process_count(), jax.process_index()
     if mesh is None:
         # One process: as many of the host's devices as divide the batch (the step's result
@@ -794,11 +852,17 @@ def setup(cfg: Config, scene, train_split, test_split=None, *, mesh: Mesh | None
     if n_proc > 1:
         share = slice(proc, None, n_proc)
         local = rays_from_views(
-            train_split.camera, train_split.poses[share], train_split.color[share], renderer
+            train_split.camera,
+            train_split.poses[share],
+            train_split.color[share],
+            renderer,
+            None if alphas is None else alphas[share],
         )
         data = shard_training_rays(local, mesh)
     else:
-        data = pixels_from_views(train_split.camera, train_split.poses, train_split.color, renderer)
+        data = pixels_from_views(
+            train_split.camera, train_split.poses, train_split.color, renderer, alphas
+        )
     optimizer = make_optimizer(cfg.optim, cfg.train.steps, field_cfg)
     state = init_state(cfg.train.seed, field_cfg, optimizer)
     rule = grid_rule(cfg, renderer)
@@ -813,7 +877,7 @@ def setup(cfg: Config, scene, train_split, test_split=None, *, mesh: Mesh | None
         cfg.train.batch_rays,
         mesh,
         grid_rule=rule,
-        loss=losses.from_config(cfg.loss, hierarchical=renderer.num_fine > 0),
+        loss=loss,
     )
     data = step.place(data)  # on the mesh once: split across its devices
     return Setup(
