@@ -206,6 +206,55 @@ def devices() -> str:
     return "\n".join(_table(head, rows) + ["", f"{cores} cores. " + _src("training.json")])
 
 
+def scale() -> str:
+    """Real-size scenes (benchmarks/scale.json, scripts/bench_scale.py)."""
+    t = _load("scale.json")
+
+    def ttp(r, th):
+        v = r["time_to_psnr"].get(th)
+        return "—" if v is None else f"{v:.0f} s"
+
+    def row(r):
+        return [
+            f"{r['scene']} {r['size']} px",
+            f"{r['training_rays'] / 1e6:.2f} M",
+            f"{r['grid']['grid_max_res']} / {r['grid']['grid_levels']}",
+            f"{r['peak_rss_MB'] / 1024:.2f} GB",
+            f"{r['dataset_seconds']:.0f} s",
+            f"{r['steps_per_s']:.1f}",
+            ttp(r, "25"),
+            ttp(r, "30"),
+            f"{r['final_psnr']:.2f} dB",
+            f"{r['final_eval_seconds']:.0f} s / {r['views']['test']} views",
+            _s(r["periodic_eval_seconds"], "{:.2f} s"),
+        ]
+
+    head = [
+        "scene, images",
+        "training rays",
+        "grid finest / levels",
+        "peak memory",
+        "dataset",
+        "steps/s",
+        "to 25 dB",
+        "to 30 dB",
+        f"PSNR at {t['budget_s']:g} s",
+        "final evaluation",
+        "periodic evaluation",
+    ]
+    rows = [row(r) for r in t["rows"]]
+    dev = [
+        row(dict(r, scene=f"{r['scene']} ({r['mesh_devices']} device(s))")) for r in t["devices"]
+    ]
+    v = t["views"]
+    lb, la = t["load_before"][0], t["load_after"][0]
+    note = (
+        f"{v['train']} training / {v['test']} test views per row; load average {lb:.1f} before, "
+        f"{la:.1f} after (2 cores, shared). "
+    )
+    return "\n".join(_table(head, rows + dev) + ["", note + _src("scale.json")])
+
+
 def throughput() -> str:
     tp = _load("training.json")["throughput"]
     rows = [
@@ -289,36 +338,90 @@ def solver_speed() -> str:
     return "\n".join(_table(head, rows) + ["", _src("solver.json")])
 
 
-def adaptive() -> str:
-    a = _load("adaptive.json")
-    rows = []
+def _saving(ratio, lower) -> str:
+    return f"{ratio:.1f}x" if ratio is not None else (f"> {lower:.1f}x" if lower else "—")
+
+
+def _uniform(r, key) -> str:
+    n = r.get("uniform_n" + key)
+    return str(n) if n is not None else "not reached"
+
+
+def adaptive_tables(a: dict) -> str:
+    """The adaptive benchmark's tables (README block and benchmarks/adaptive.md)."""
+    rows, sweep = [], {}
     for r in a["results"]:
-        if r.get("tol") != 1e-3:
+        if "tol" not in r:
             continue
-        lb = r.get("ratio_lower_bound")
-        ratio = r.get("ratio")
-        saving = f"{ratio:.1f}x" if ratio is not None else (f"> {lb:.1f}x" if lb else "—")
+        if r.get("sweep") == "floor":
+            sweep.setdefault(r["scene"], {})[r["floor"]] = r
+            continue
         rows.append(
             [
                 r["scene"],
-                r["rule"],
-                f"{r['adaptive_evaluations']:.0f}",
+                f"{r['tol']:.0e}",
+                f"{100 * r['within_tol']:.2f} %",
+                f"{100 * r['wrong_unflagged']:.2f} %",
+                f"{r['adaptive_evaluations']:.1f} ({r['adaptive_max_evaluations']})",
                 f"{r['adaptive_p99']:.1e}",
-                f"{100 * r['within_tol']:.1f} %",
-                _s(r.get("uniform_evaluations"), "{:.0f}"),
-                saving,
+                _uniform(r, ""),
+                _saving(r["ratio"], r["ratio_lower_bound"]),
+                _uniform(r, "_for_tol"),
+                _saving(r["ratio_for_tol"], r["ratio_for_tol_lower_bound"]),
             ]
         )
     head = [
         "scene",
-        "rule",
-        "evals/ray (tol 1e-3)",
-        "p99 error",
+        "tol",
         "rays within tol",
-        "uniform evals, same p99",
+        "wrong, not flagged",
+        "evals/ray (max)",
+        "p99 error",
+        "uniform n, same p99",
+        "saving",
+        "uniform n, p99 <= tol",
         "saving",
     ]
-    return "\n".join(_table(head, rows) + ["", _src("adaptive.json")])
+    floors = sorted({f for v in sweep.values() for f in v})
+    head2 = ["scene (tol 1e-3)"] + [
+        f"floor {f}: within / wrong, not flagged / evals" for f in floors
+    ]
+    rows2 = [
+        [name]
+        + [
+            f"{100 * v[f]['within_tol']:.2f} % / {100 * v[f]['wrong_unflagged']:.2f} % / "
+            f"{v[f]['adaptive_evaluations']:.0f}"
+            for f in floors
+        ]
+        for name, v in sorted(sweep.items())
+    ]
+    out = _table(head, rows) + [""] + _table(head2, rows2)
+    t = a.get("trained")
+    if t:
+        head3 = ["trained run (render.py --tol)", "pixels within tol", "within tol or flagged",
+                 "flagged", "evals/ray (max)", "p99 error", "start spacing"]  # fmt: skip
+        out += [""] + _table(
+            head3,
+            [
+                [
+                    f"step {t['step']}, {t['views']} test views {t['resolution'][0]}x"
+                    f"{t['resolution'][1]}, tol {t['tol']:.0e}",
+                    f"{100 * t['within_tol']:.2f} %",
+                    f"{100 * t['within_tol_or_flagged']:.2f} %",
+                    f"{100 * t['flagged']:.2f} %",
+                    f"{t['evaluations']:.0f} ({t['max_evaluations']})",
+                    f"{t['p99']:.1e}",
+                    f"{t['finest_scale']:.4f}"
+                    + (" (occupied cells)" if t["occupancy_grid"] else ""),
+                ]
+            ],
+        )
+    return "\n".join(out) + "\n"
+
+
+def adaptive() -> str:
+    a = _load("adaptive.json")
+    return adaptive_tables(a) + "\n" + _src("adaptive.json")
 
 
 def mesh() -> str:
@@ -339,6 +442,41 @@ def mesh() -> str:
     head = ["scene / field", "density level", "vertex → surface mean / p95", "surface → mesh"]
     note = f"Distances in grid cells ({m['resolution']}^3 grid, cell {m['spacing']:.3f})."
     return "\n".join(_table(head, rows) + ["", note + " " + _src("mesh.json")])
+
+
+def floaters() -> str:
+    m = _load("floaters.json")
+
+    def f(x, fmt="{:.3f}"):
+        return "—" if x is None else fmt.format(x)
+
+    rows = []
+    for r in m["rows"]:
+        fl = r["floater_opacity"] or {}
+        v = r["mesh"].get("vertex_to_surface")
+        rows.append(
+            [
+                f"{r['scene']} / {r['variant']}",
+                f"{r['test_psnr']:.2f} dB",
+                f"{f(r['depth_rmse'])} ({f(r['depth_rmse_opaque'])} / {f(r['depth_rmse_clear'])})",
+                f"{f(fl.get('p99'), '{:.1e}')} / {f(fl.get('mean'), '{:.1e}')}",
+                f(r["empty_space_mass"]),
+                f"{v['mean']:.2f} / {v['p95']:.2f}" if v else "no surface",
+                f"{r['steps_per_s']:.1f}",
+            ]
+        )
+    head = [
+        "scene / variant",
+        "test PSNR",
+        "depth RMSE (opaque / clear)",
+        "floater opacity p99 / mean",
+        "empty-space mass",
+        "mesh vertex → surface mean / p95 (cells)",
+        "steps/s",
+    ]
+    lo, hi = m["load_average_before"][0], m["load_average_after"][0]
+    note = f"Load average {lo:.1f} before, {hi:.1f} after."
+    return "\n".join(_table(head, rows) + ["", note + " " + _src("floaters.json")])
 
 
 def depth() -> str:
@@ -420,24 +558,29 @@ def hashgrid_profile() -> str:
     return "\n".join(_table(head, rows) + ["", _src("hashgrid.json")])
 
 
+def _quadrature_best(configs, eps, metric="color_rmse"):
+    """The (config, row) of least time per ray with ``metric <= eps`` (classic excluded)."""
+    best = None
+    for name, c in configs.items():
+        if c["classic_1e10"]:  # biased by construction; shown as a counter-example only
+            continue
+        for r in c["results"]:
+            if r[metric] <= eps and (
+                best is None or r["time_per_ray_s"] < best[1]["time_per_ray_s"]
+            ):
+                best = (name, r)
+    return best
+
+
 def quadrature_picks() -> str:
     """Per scene and colour-RMSE target: the measured configuration of least time per ray
     that meets it (classic 1e10 excluded: biased by construction)."""
     q = _load("quadrature.json")
-    eps_list = (1e-2, 1e-3)
     rows = []
     for name, sc in q["scenes"].items():
         row = [name]
-        for eps in eps_list:
-            best = None
-            for cname, c in sc["configs"].items():
-                if c["classic_1e10"]:
-                    continue
-                for r in c["results"]:
-                    if r["color_rmse"] <= eps and (
-                        best is None or r["time_per_ray_s"] < best[1]["time_per_ray_s"]
-                    ):
-                        best = (cname, r)
+        for eps in (1e-2, 1e-3):
+            best = _quadrature_best(sc["configs"], eps)
             row.append("not reached" if best is None else f"{best[0]}, n = {best[1]['n']}")
         rows.append(row)
     head = ["scene", "colour RMSE <= 1e-2", "colour RMSE <= 1e-3"]
@@ -504,6 +647,7 @@ TABLES = {
     "training-scenes": training_scenes,
     "presets": presets,
     "devices": devices,
+    "scale": scale,
     "throughput": throughput,
     "quadrature-slopes": quadrature_slopes,
     "depth": depth,
@@ -515,6 +659,7 @@ TABLES = {
     "adaptive": adaptive,
     "mesh": mesh,
     "compile": compile_costs,
+    "floaters": floaters,
 }
 
 
@@ -741,20 +886,6 @@ def skipping_md(k: dict) -> str:
     )
 
 
-def _quadrature_best(configs, eps, metric="color_rmse"):
-    """The (config, row) of least time per ray with ``metric <= eps`` (classic excluded)."""
-    best = None
-    for name, c in configs.items():
-        if c["classic_1e10"]:  # biased by construction; shown as a counter-example only
-            continue
-        for r in c["results"]:
-            if r[metric] <= eps and (
-                best is None or r["time_per_ray_s"] < best[1]["time_per_ray_s"]
-            ):
-                best = (name, r)
-    return best
-
-
 def _quadrature_scene_md(sname: str, sc: dict, n_show, n_max) -> list[str]:
     gt = sc["ground_truth"]
     lines = [f"## {sname}", "", *([sc["description"], ""] if sc["description"] else [])]
@@ -889,11 +1020,17 @@ def write_markdown(name: str, data: dict, out_dir: Path) -> Path | None:
     return path
 
 
+def measured() -> list[str]:
+    """The ``MARKDOWN`` names whose json is committed (a new benchmark's waits for its run)."""
+    return [n for n in MARKDOWN if (BENCH / f"{n}.json").is_file()]
+
+
 def stale_markdown() -> list[str]:
     """The committed benchmarks/*.md that differ from what their json makes."""
     return [
-        n for n, fn in MARKDOWN.items()
-        if (BENCH / f"{n}.md").read_text() != fn(_load(f"{n}.json"))
+        n for n in measured()
+        if not (BENCH / f"{n}.md").is_file()
+        or (BENCH / f"{n}.md").read_text() != MARKDOWN[n](_load(f"{n}.json"))
     ]  # fmt: skip
 
 
@@ -928,7 +1065,7 @@ def main(argv=None) -> int:
             return 1
         return 0
     README.write_text(new)
-    for name in MARKDOWN:
+    for name in measured():
         write_markdown(name, _load(f"{name}.json"), BENCH)
     print(f"rewrote {len(changed)} block(s): {changed}; benchmarks/{{{','.join(MARKDOWN)}}}.md")
     return 0
