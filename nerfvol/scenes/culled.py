@@ -6,8 +6,10 @@ unrolled over the intervals, so it compiles slowly beyond a dozen (measured on t
 under load: 8 primitives 38 s, 12 67 s, 16 190 s; 48 held 12 GB and was stopped). A ray,
 though, meets few of a detailed scene's primitives. Here each ray keeps only the primitives
 whose bounding box its segment ``[near, far]`` meets (conservative: a dropped primitive has no
-chord there, so its interval is empty and adds nothing); rays are grouped by how many of each
-kind they keep (rounded up to ``SLOTS``: few compiled shapes, one per group shape), and each
+chord there, so its interval is empty and adds nothing; each hard family gives its items'
+boxes, ``Family.boxes``, and a far-away empty item, ``Family.empty``); rays are grouped by how
+many of each family they keep (rounded up to ``SLOTS``: few compiled shapes, one per group
+shape), and each
 group runs the solver's own interval, sorting-network and closed-form code
 (``primitives.hard_intervals_soa``, ``solver._sort_columns``, ``solver._closed_form``) on
 per-ray primitive parameters (a ray axis last; empty slots hold a primitive no ray reaches,
@@ -45,36 +47,25 @@ def box_hits(lo, hi, o, d, near, far) -> np.ndarray:
     return tmin <= tmax
 
 
-def _kind_boxes(p: P.PackedScene):
-    """Bounding boxes ``(lo, hi) [K, 3]`` of the ellipsoids, boxes and shells of ``p``."""
-    ext = np.linalg.norm(np.linalg.inv(p.ell_W), axis=-1) if len(p.ell_W) else np.zeros((0, 3))
-    r = np.asarray(p.shell_r_out)[:, None]
-    return (
-        (p.ell_center - ext, p.ell_center + ext),
-        (np.asarray(p.box_lo), np.asarray(p.box_hi)),
-        (p.shell_center - r, p.shell_center + r),
-    )
+def _hard() -> list[P.Family]:
+    """The hard families, in packing order (the solver's interval order)."""
+    return [f for f in P.FAMILIES.values() if f.hard]
 
 
 def _padded(p: P.PackedScene) -> P.PackedScene:
-    """``p`` with one more primitive of each hard kind, far away, of density 0 (empty slots)."""
-    far = np.full((1, 3), FAR_AWAY)
-    z, z3 = np.zeros(1), np.zeros((1, 3))
-    return p._replace(
-        ell_center=np.concatenate([p.ell_center, far]),
-        ell_W=np.concatenate([p.ell_W, np.eye(3)[None]]),
-        ell_sigma=np.concatenate([p.ell_sigma, z]),
-        ell_color=np.concatenate([p.ell_color, z3]),
-        box_lo=np.concatenate([p.box_lo, far]),
-        box_hi=np.concatenate([p.box_hi, far]),
-        box_sigma=np.concatenate([p.box_sigma, z]),
-        box_color=np.concatenate([p.box_color, z3]),
-        shell_center=np.concatenate([p.shell_center, far]),
-        shell_r_in=np.concatenate([p.shell_r_in, np.full(1, 0.5)]),
-        shell_r_out=np.concatenate([p.shell_r_out, np.ones(1)]),
-        shell_sigma=np.concatenate([p.shell_sigma, z]),
-        shell_color=np.concatenate([p.shell_color, z3]),
-    )
+    """``p`` with one more primitive of each hard family, far away, of density 0 (empty slots:
+    ``Family.empty``)."""
+    groups = dict(p.groups)
+    for f in _hard():
+        row = f.empty(FAR_AWAY)
+        cols = groups[f.name]
+        groups[f.name] = f.arrays(
+            *(
+                np.concatenate([np.asarray(c), np.asarray(r, np.float64)[None]])
+                for c, r in zip(cols, row, strict=True)
+            )
+        )
+    return P.PackedScene(groups)
 
 
 def _first(hits: np.ndarray, slots: int, empty: int) -> np.ndarray:
@@ -85,28 +76,17 @@ def _first(hits: np.ndarray, slots: int, empty: int) -> np.ndarray:
     return np.where(have, order, empty)
 
 
-def _per_ray(p: P.PackedScene, ie, ib, is_) -> P.PackedScene:
-    """Per-ray parameters (ray axis last) of the primitives ``ie, ib, is_ [R, slots]``."""
+def _per_ray(p: P.PackedScene, idx) -> P.PackedScene:
+    """Per-ray parameters (ray axis last) of the primitives ``idx`` (one ``[R, slots]`` per
+    hard family)."""
 
-    def last(a, idx):  # a[idx] : [R, S, ...] -> [S, ..., R]
-        x = np.asarray(a)[idx]
-        return np.moveaxis(x, 0, -1)
+    def last(a, i):  # a[i] : [R, S, ...] -> [S, ..., R]
+        return np.moveaxis(np.asarray(a)[i], 0, -1)
 
-    return p._replace(
-        ell_center=last(p.ell_center, ie),
-        ell_W=last(p.ell_W, ie),
-        ell_sigma=last(p.ell_sigma, ie),
-        ell_color=last(p.ell_color, ie),
-        box_lo=last(p.box_lo, ib),
-        box_hi=last(p.box_hi, ib),
-        box_sigma=last(p.box_sigma, ib),
-        box_color=last(p.box_color, ib),
-        shell_center=last(p.shell_center, is_),
-        shell_r_in=last(p.shell_r_in, is_),
-        shell_r_out=last(p.shell_r_out, is_),
-        shell_sigma=last(p.shell_sigma, is_),
-        shell_color=last(p.shell_color, is_),
-    )
+    groups = dict(p.groups)
+    for f, i in zip(_hard(), idx, strict=True):
+        groups[f.name] = f.arrays(*(last(c, i) for c in groups[f.name]))
+    return P.PackedScene(groups)
 
 
 @jax.jit
@@ -143,12 +123,15 @@ def _slot(n: int) -> int:
     return 0 if n == 0 else 1 << (int(n) - 1).bit_length()
 
 
-def _merge_keys(keys: np.ndarray, min_rays: int) -> np.ndarray:
-    """Map each ray's slot key ``[R, 3]`` to a group key: a key shared by fewer than
-    ``min_rays`` rays moves to the smallest (by intervals) frequent key that holds it, else to
-    the largest slots of all, so that few programs are compiled."""
+def _merge_keys(keys: np.ndarray, min_rays: int, weights=None) -> np.ndarray:
+    """Map each ray's slot key ``[R, F]`` (slots per hard family) to a group key: a key shared
+    by fewer than ``min_rays`` rays moves to the smallest (by intervals: ``weights``, each
+    family's ``intervals_per_item``) frequent key that holds it, else to the largest slots of
+    all, so that few programs are compiled."""
+    if weights is None:
+        weights = [f.intervals_per_item for f in _hard()]
     uniq, inverse, counts = np.unique(keys, axis=0, return_inverse=True, return_counts=True)
-    cost = uniq[:, 0] + uniq[:, 1] + 2 * uniq[:, 2]
+    cost = uniq @ np.asarray(weights)
     top = np.max(uniq, axis=0)  # holds every key: where the rest go
     big = np.flatnonzero(counts >= min_rays)
     groups = np.array(uniq)
@@ -173,12 +156,14 @@ def solve_culled(scene, origins, directions, progress=None) -> S.GroundTruth:
         near, far, _ = (np.asarray(x) for x in scene.ray_bounds(o, d))
         p = scene.packed
         pp = _padded(p)
-        empty = (len(p.ell_sigma), len(p.box_sigma), len(p.shell_sigma))
+        hard = _hard()
+        empty = [len(p.groups[f.name].sigma) for f in hard]  # the padded slot's index
         hits = [np.zeros((n, k), bool) for k in empty]
         for i in range(0, n, S.CHUNK):  # bounded memory: [CHUNK, K, 3] temporaries
             sl = slice(i, i + S.CHUNK)
-            for h, (lo, hi) in zip(hits, _kind_boxes(p), strict=True):
+            for h, f in zip(hits, hard, strict=True):
                 if h.shape[1]:
+                    lo, hi = f.boxes(p.groups[f.name])
                     h[sl] = box_hits(lo, hi, o[sl], d[sl], near[sl], far[sl])
         keys = np.stack([np.vectorize(_slot)(h.sum(axis=1)) for h in hits], axis=-1)
         keys = _merge_keys(keys, S.CHUNK)
@@ -190,22 +175,19 @@ def solve_culled(scene, origins, directions, progress=None) -> S.GroundTruth:
         bg = jnp.asarray(scene.background, jnp.float64)
 
         def work(item):
-            (se, sb, ss), rows = item
+            slots, rows = item
             m = len(rows)
             rows_p = (
                 np.concatenate([rows, np.repeat(rows[:1], S.CHUNK - m)]) if m < S.CHUNK else rows
             )
-            if se + sb + ss == 0:
+            if sum(slots) == 0:
                 out[rows] = [*scene.background, 0.0, 0.0]
             else:
-                idx = [
-                    _first(h[rows_p], s, e)
-                    for h, s, e in zip(hits, (se, sb, ss), empty, strict=True)
-                ]
+                idx = [_first(h[rows_p], k, e) for h, k, e in zip(hits, slots, empty, strict=True)]
                 # Per-ray sigma [R] times colour [3, R] inside hard_intervals_soa: a rank
                 # promotion by design here (tests raise on implicit ones elsewhere).
                 with jax.enable_x64(True), jax.numpy_rank_promotion("allow"):
-                    pr = P.cast(_per_ray(pp, *idx), jnp.float64)
+                    pr = P.cast(_per_ray(pp, idx), jnp.float64)
                     res = _solve_rays(
                         pr, list(o[rows_p].T), list(d[rows_p].T), near[rows_p], far[rows_p], bg
                     )

@@ -165,6 +165,9 @@ class Family:
       list of ``Interval``; the solver takes rank 0 of every family, then rank 1, ... (the
       order only affects rounding: it is fixed so results are reproducible bit for bit).
       ``intervals_per_item`` counts them.
+    - ``boxes(a) -> (lo, hi) [K, 3]`` (hard families): each item's bounding box;
+      ``empty(far) -> row``: an item at ``far`` (a coordinate outside every scene) of density 0,
+      which no ray reaches (``culled.py`` fills its empty slots with it).
     """
 
     name: str
@@ -174,6 +177,8 @@ class Family:
     cell_terms: Callable
     intervals: Callable | None = None
     intervals_per_item: int = 0
+    boxes: Callable | None = None
+    empty: Callable | None = None
 
     @property
     def hard(self) -> bool:
@@ -280,6 +285,13 @@ def _ell_cells(a: EllArrays, c_lo, c_hi) -> Iterator[np.ndarray]:
         yield np.where(hit, s, 0.0)
 
 
+def _ell_boxes(a: EllArrays):
+    if not len(a.W):
+        return np.zeros((0, 3)), np.zeros((0, 3))
+    ext = np.linalg.norm(np.linalg.inv(a.W), axis=-1)  # half-extents along the world axes
+    return a.center - ext, a.center + ext
+
+
 _register_family(
     Family(
         "ell",
@@ -289,6 +301,8 @@ _register_family(
         _ell_cells,
         _ell_intervals,
         intervals_per_item=1,
+        boxes=_ell_boxes,
+        empty=lambda far: (np.full(3, far), np.eye(3), 0.0, np.zeros(3)),
     )
 )
 
@@ -471,6 +485,8 @@ _register_family(
         _box_cells,
         _box_intervals,
         intervals_per_item=1,
+        boxes=lambda a: (np.asarray(a.lo), np.asarray(a.hi)),
+        empty=lambda far: (np.full(3, far), np.full(3, far), 0.0, np.zeros(3)),
     )
 )
 
@@ -592,6 +608,11 @@ _register_family(
         _shell_cells,
         _shell_intervals,
         intervals_per_item=2,
+        boxes=lambda a: (
+            a.center - np.asarray(a.r_out)[:, None],
+            a.center + np.asarray(a.r_out)[:, None],
+        ),
+        empty=lambda far: (np.full(3, far), 0.5, 1.0, 0.0, np.zeros(3)),
     )
 )
 
