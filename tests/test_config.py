@@ -156,3 +156,19 @@ def test_a_run_folder_of_an_earlier_version_resolves(tmp_path):
     resolve(cfg, _default_scene())
     with pytest.raises(C.ConfigError, match="grid_levels = 5"):
         resolve(C.apply_overrides(cfg, ["field.grid_levels=5"]), _default_scene())
+
+
+def test_presets_state_only_what_differs_from_the_main_job():
+    # Every key a file in configs/ sets changes the main job's value; hashgrid.toml spells its
+    # [field] out on purpose (its comment says so).
+    import tomllib
+
+    spelled_out = {("hashgrid.toml", "field")}
+    base = C.to_dict(C.Config())
+    for p in sorted((ROOT / "configs").glob("*.toml")):
+        loaded = C.to_dict(C.load(p))
+        for section, values in tomllib.loads(p.read_text()).items():
+            if (p.name, section) in spelled_out:
+                continue
+            same = [k for k in values if loaded[section][k] == base[section][k]]
+            assert not same, f"{p.name} [{section}] repeats the main job's {same}"
