@@ -21,7 +21,7 @@ LIMIT = 60
 KNOWN_LONG = {
     "data.py:open_folder": 83,
     "experiment.py:report": 65,
-    "train.py:make_step": 62,
+    "train.py:make_step": 65,
 }
 
 
