@@ -220,8 +220,14 @@ SHARDED = textwrap.dedent(
             "hlo": su.step.lower(su.state, su.data).compile().as_text(),
         }
         log = T.Logger(1)
-        T.fit(su.state, su.step, su.data, 5, callbacks=[log], progress=False)
+        res = T.fit(su.state, su.step, su.data, 5, callbacks=[log], progress=False)
         out[n]["loss"] = [h["loss"] for h in log.history]
+        # No transfer on a step: the data stays where setup put it (before issue 24 the
+        # rays sat on device 0 and jit copied them to every device on every call).
+        with jax.transfer_guard_device_to_device("disallow"):
+            with jax.transfer_guard_host_to_device("disallow"):
+                state, m = su.step(res.state, su.data)
+                jax.block_until_ready(m)
     print("RESULT" + json.dumps(out))
     """
 )
