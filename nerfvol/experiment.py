@@ -8,7 +8,9 @@ config or the cameras (``nerfvol.data.open_folder``).
 
 - ``config.toml``: the resolved config (every key, "auto" values decided),
 - ``metrics.jsonl``: one line per log step and per periodic evaluation,
-- ``metrics.json``: final ``test_psnr``, ``test_ssim``, ``depth_rmse``, ``opacity_rmse``,
+- ``metrics.json``: final ``test_psnr``, ``test_ssim``, ``depth_rmse`` (and its split at
+  exact opacity 0.5, ``depth_rmse_opaque`` / ``_clear``), ``opacity_rmse``, for a scene file
+  ``floater_opacity`` (mean, p99, max) and ``empty_space_mass`` (``nerfvol.geometry``),
   ``train_seconds``, ``steps`` (+ the derived model choices and time-to-PSNR);
   ``ground_truth`` says what each metric is measured against (``exact``: true / false /
   null = not measured) and, for a folder, ``data`` records its path, views, bounds and how
@@ -19,6 +21,8 @@ config or the cameras (``nerfvol.data.open_folder``).
   (view, PSNR), ``orbit.gif``,
 - ``checkpoints/step_XXXXXXXXX.npz`` (atomic; the newest two are kept; a fresh run in a used
   folder starts with an empty ``checkpoints/``).
+- ``.lock``: held (``flock``) by the one process writing the folder, which it names
+  (``nerfvol.runlock``); a second writer is refused before anything in the folder changes.
 
 ``load_run(run_dir, step=None)`` rebuilds a finished run (its ``Setup`` and a checkpoint's
 parameters) for ``scripts/render.py``, ``eval.py`` and ``export_mesh.py``.
@@ -26,6 +30,7 @@ parameters) for ``scripts/render.py``, ``eval.py`` and ``export_mesh.py``.
 
 from __future__ import annotations
 
+import contextlib
 import json
 import shutil
 import time
@@ -37,9 +42,9 @@ import jax
 import numpy as np
 
 from nerfvol import checkpoint as ckpt
+from nerfvol import compile_cache, devices, geometry, native, runlock
 from nerfvol import config as config_lib
 from nerfvol import data as data_lib
-from nerfvol import devices, native
 from nerfvol import field as field_lib
 from nerfvol import train as T
 from nerfvol.rays import look_at
@@ -53,6 +58,7 @@ INPUT_ERRORS = (
     SceneError,
     data_lib.DatasetError,
     ckpt.CheckpointError,
+    runlock.RunFolderBusy,  # a second writer on one run folder
     OSError,  # a missing file, a folder that cannot be created, a full disk
 )
 
@@ -355,7 +361,12 @@ def fit_run(su: T.Setup, run_dir: Path, *, resume: bool, progress: bool, writer:
 
 
 def report(
-    su: T.Setup, scene, result: T.FitResult, evals: list, run_dir: Path, write_images: bool
+    su: T.Setup,
+    scene,
+    result: T.FitResult,
+    evals: list,
+    run_dir: Path,
+    write_images: bool,
 ) -> dict:
     """Final evaluation on the test views, images, and the ``metrics.json`` summary."""
     cfg = su.cfg
@@ -371,16 +382,19 @@ def report(
         "test_ssim": final["test_ssim"],
         "depth_rmse": final["depth_rmse"],
         "opacity_rmse": final["opacity_rmse"],
+        **geometry_metrics(su, scene, result.state.params, final, grid),
         "train_seconds": result.train_seconds,
         "steps": int(result.state.step),
         "per_view_psnr": final["per_view_psnr"],
         "time_to_psnr": time_to_psnr(curve),
+        **fixed_costs(su, result, curve),
         "timing": {
             "train_seconds": "wall time of the training steps only (evaluation, logging and "
-            "checkpoints excluded)",
+            "checkpoints excluded; the first step's compile included, the kernel build not)",
             "time_to_psnr": "train_seconds at the first periodic evaluation (on "
             f"{periodic_what(cfg)}, every {cfg.train.eval_every} steps and "
             f"every {cfg.train.eval_every_seconds} s of training) at or above each PSNR",
+            **FIXED_COST_DOCS,
         },
         "evaluation": {
             "final_seconds": final_seconds,
@@ -415,6 +429,20 @@ def report(
     return summary
 
 
+def geometry_metrics(su: T.Setup, scene, params, final: dict, grid=None) -> dict:
+    """The depth RMSE split at exact opacity 0.5 (from ``final``, an evaluation) and, for a
+    scene file, the floater metrics of ``nerfvol.geometry`` on the evaluated test views
+    (``{}`` for a folder: no exact empty space to measure against)."""
+    out = {k: final.get(k) for k in ("depth_rmse_opaque", "depth_rmse_clear")}
+    if isinstance(scene, data_lib.FolderScene):
+        return out
+    n = len(final["per_view_psnr"])
+    fl = geometry.run_metrics(
+        scene, su.field_fn, params, su.renderer, su.test.camera, su.test.poses[:n], grid=grid
+    )
+    return {**out, **fl, "geometry": geometry.GEOMETRY_DOC}
+
+
 def periodic_what(cfg: config_lib.Config) -> str:
     """What periodic evaluation measures, in words (for ``metrics.json``)."""
     if cfg.eval.periodic_pixels:
@@ -423,6 +451,38 @@ def periodic_what(cfg: config_lib.Config) -> str:
             "pooled MSE)"
         )
     return f"the first {cfg.eval.periodic_views} test views (mean of per-view PSNRs)"
+
+
+FIXED_COST_DOCS = {
+    "build_seconds": "building the fused compositing kernel (once per machine; at set-up, "
+    "before training starts; 0 when a build was loaded)",
+    "compile_seconds": "per compiled program, its first call's wall time minus a later "
+    "call's (step: the first training step minus the median of the next ten; evaluation: "
+    "the first periodic evaluation minus the fastest later one): compiling it, or loading "
+    "it from the persistent compilation cache",
+    "time_to_psnr_compiled": "time_to_psnr counted from the end of the first training step",
+    "compile_cache": "the persistent compilation cache (nerfvol.compile_cache): its folder, "
+    "and over the whole process the programs that asked it, its hits and misses, and the "
+    "seconds spent tracing, lowering and compiling (or loading) every program",
+}
+
+
+def fixed_costs(su: T.Setup, result: T.FitResult, curve: list) -> dict:
+    """What a run pays once, beside ``train_seconds`` (see ``FIXED_COST_DOCS``; ``curve``:
+    the periodic evaluations, each with its ``eval_seconds``, then the final one)."""
+    first = result.first_step_seconds or 0.0
+    ev = [e["eval_seconds"] for e in curve if "eval_seconds" in e]
+    compiled = [{**e, "train_seconds": e["train_seconds"] - first} for e in curve]
+    return {
+        "build_seconds": su.build_seconds,
+        "first_step_seconds": result.first_step_seconds,
+        "compile_seconds": {
+            "step": result.compile_seconds,
+            "evaluation": max(ev[0] - min(ev[1:]), 0.0) if len(ev) > 1 else None,
+        },
+        "time_to_psnr_compiled": time_to_psnr(compiled),
+        "compile_cache": compile_cache.describe(),
+    }
 
 
 def metric_sources(scene, test) -> dict:
@@ -557,6 +617,7 @@ def load_run(run_dir: str | Path, step: int | None = None) -> LoadedRun:
                 f"{', '.join(map(str, have)) or 'none'}"
             )
     cfg = config_lib.load(run_dir / "config.toml")
+    compile_cache.enable(cfg.train.compile_cache)  # before loading the data compiles
     scene, train_split, test_split = load_data(cfg, progress=False)
     su = T.setup(cfg, scene, train_split, test_split)
     state, _ = ckpt.load(path, su.state)
@@ -578,6 +639,7 @@ def run(
     name with the config file's name), else ``train.out_dir / <scene name>``.
     """
     wall0 = time.perf_counter()
+    compile_cache.enable(cfg.train.compile_cache)  # before loading the data compiles
     scene, train_split, test_split = load_data(cfg, progress)
     run_dir = (
         Path(run_dir)
@@ -585,6 +647,27 @@ def run(
         else Path(cfg.train.out_dir) / (cfg.train.name or scene.name)
     )
     writer = jax.process_index() == 0  # one process writes the run folder
+    # ... and one writer at a time (nerfvol.runlock): a second is refused before any change.
+    with runlock.hold(run_dir) if writer else contextlib.nullcontext():
+        return _run_in(
+            cfg,
+            scene,
+            train_split,
+            test_split,
+            run_dir,
+            resume,
+            progress,
+            write_images,
+            log,
+            writer,
+            wall0,
+        )
+
+
+def _run_in(
+    cfg, scene, train_split, test_split, run_dir, resume, progress, write_images, log, writer, wall0
+) -> dict:
+    """``run``'s work in ``run_dir`` (owned by this process if ``writer``)."""
     if writer or resume:
         prepare_run_dir(cfg, run_dir, resume) if writer else check_resumable(run_dir, cfg)
     su = T.setup(cfg, scene, train_split, test_split)

@@ -10,7 +10,9 @@ the light crossing it, ``-log(0.9) / l`` (``--surface-opacity`` changes the tent
 grid spacing or, for a trained run, the spacing of its training samples where that is coarser
 (box edge / samples per ray): the scale at which the model's surfaces are defined (see
 ``nerfvol.export``). Matter more transparent than that needs an explicit ``--level``. Vertex colours are what a short ray along the inward normal sees through each
-vertex. ``--accuracy`` also prints the distances from the mesh to the scene's true surfaces.
+vertex. A run trained with empty-space skipping is meshed through its occupancy grid
+(density in the cells it skips, which no render shows, is culled; ``--no-cull`` keeps it).
+``--accuracy`` also prints the distances from the mesh to the scene's true surfaces.
 Bad input is one line on stderr and exit status 2.
 """
 
@@ -18,6 +20,7 @@ from __future__ import annotations
 
 import argparse
 import json
+import math
 import sys
 from pathlib import Path
 
@@ -25,9 +28,9 @@ sys.path.insert(0, str(Path(__file__).resolve().parents[1]))  # run from a clone
 
 
 def build_parser() -> argparse.ArgumentParser:
-    p = argparse.ArgumentParser(
-        description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter
-    )
+    from nerfvol.cli import ArgumentParser
+
+    p = ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     p.add_argument("run_dir", nargs="?", help="run folder (config.toml, checkpoints/)")
     p.add_argument("--exact", metavar="SCENE.toml", help="mesh the scene's exact field instead")
     p.add_argument("--step", type=int, help="checkpoint step (default: the newest)")
@@ -41,6 +44,12 @@ def build_parser() -> argparse.ArgumentParser:
         help="opacity one cell must reach to count as surface (sets the default level)",
     )
     p.add_argument("--no-colors", action="store_true", help="skip the vertex colours")
+    p.add_argument(
+        "--no-cull",
+        action="store_true",
+        help="keep density in cells the run's occupancy grid skips (a skipping run's renderer "
+        "never draws it; by default it is culled, so the mesh is what the renders show)",
+    )
     p.add_argument(
         "--accuracy",
         action="store_true",
@@ -59,12 +68,16 @@ def export(args) -> dict:
         raise ValueError(f"--resolution must be in 2..1024, got {args.resolution}")
     if Path(args.out).suffix.lower() not in (".ply", ".obj"):
         raise ValueError(f"--out must end in .ply or .obj, got {args.out!r}")
+    if args.level is not None and not (math.isfinite(args.level) and args.level > 0):
+        raise ValueError(f"--level must be a finite density > 0, got {args.level}")
+    if not 0.0 < args.surface_opacity < 1.0:
+        raise ValueError(f"--surface-opacity must be in (0, 1), got {args.surface_opacity}")
     if args.exact:
         from nerfvol.scenes import exact_field, load_scene
 
         scene = load_scene(args.exact)
         field_fn, params, (lo, hi), source = exact_field(scene), None, scene.bounds, "exact"
-        spacing = None
+        spacing = cull = None
     else:
         from nerfvol.experiment import load_run
 
@@ -74,6 +87,7 @@ def export(args) -> dict:
         lo, hi = su.renderer.box_min, su.renderer.box_max
         source = f"{loaded.checkpoint}"
         spacing = E.sample_spacing(su.renderer)
+        cull = None if args.no_cull else loaded.grid
     mesh, info = E.field_mesh(
         field_fn,
         params,
@@ -84,6 +98,7 @@ def export(args) -> dict:
         opacity=args.surface_opacity,
         colors=not args.no_colors,
         spacing=spacing,
+        cull=cull,
     )
     E.write_mesh(args.out, mesh)
     info.update(
@@ -102,16 +117,19 @@ def export(args) -> dict:
 
 def main(argv=None) -> int:
     args = build_parser().parse_args(argv)
-    from nerfvol import devices  # before jax starts
+    from nerfvol import cli
 
-    devices.configure()
+    try:
+        cli.prepare()  # before jax starts
+        cli.start_jax()
+    except cli.StartError as e:
+        return cli.fail(e)
     from nerfvol.experiment import INPUT_ERRORS
 
     try:
         info = export(args)
     except (ValueError, *INPUT_ERRORS) as e:
-        print(f"error: {e}", file=sys.stderr)
-        return 2
+        return cli.fail(e)
     print(
         f"{info['num_vertices']} vertices, {info['num_faces']} faces at density level "
         f"{info['level']:.4g} (grid {info['resolution']}^3, spacing {info['spacing']:.4g}) "

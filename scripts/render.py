@@ -34,9 +34,9 @@ def parse_resolution(text: str) -> tuple[int, int]:
 
 
 def build_parser() -> argparse.ArgumentParser:
-    p = argparse.ArgumentParser(
-        description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter
-    )
+    from nerfvol.cli import ArgumentParser
+
+    p = ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     p.add_argument("run_dir", help="run folder (config.toml, checkpoints/)")
     p.add_argument("--step", type=int, help="checkpoint step (default: the newest)")
     p.add_argument("--path", default="orbit", choices=("orbit", "spiral", "test"))
@@ -55,13 +55,57 @@ def build_parser() -> argparse.ArgumentParser:
         type=float,
         help="render every pixel to this quadrature tolerance (absolute, per colour channel; "
         "nerfvol.adaptive) instead of the training sample count; the reference is the trained "
-        "field's own converged integral",
+        "field's own converged integral. The first partition follows the field's finest scale "
+        "(grid cell or encoding half-period), restricted to the run's occupied cells",
     )
     p.add_argument(
-        "--max-samples", type=int, default=1025, help="with --tol: field evaluations per ray cap"
+        "--max-samples",
+        type=int,
+        help="with --tol: field evaluations per ray cap (default: 1025, or more where the "
+        "field's own start needs it)",
     )
     p.add_argument("--no-progress", action="store_true")
     return p
+
+
+def check_arguments(args) -> None:
+    """``ValueError`` (one line) for a number no rendering can use; before any work."""
+    import math
+
+    if args.frames < 1:
+        raise ValueError(f"--frames must be >= 1, got {args.frames}")
+    if args.chunk < 1:
+        raise ValueError(f"--chunk must be >= 1 rays, got {args.chunk}")
+    if not (math.isfinite(args.fps) and args.fps > 0):
+        raise ValueError(f"--fps must be a finite number > 0, got {args.fps}")
+    if args.tol is not None and not (math.isfinite(args.tol) and args.tol > 0):
+        raise ValueError(f"--tol must be a finite number > 0, got {args.tol}")
+    for name in ("fov", "elevation", "radius"):
+        value = getattr(args, name)
+        if value is not None and not math.isfinite(value):
+            raise ValueError(f"--{name} must be a finite number, got {value}")
+
+
+def render_view_to_tolerance(loaded, camera, pose, tol, max_samples=None, chunk=1024):
+    """One view of a loaded run rendered to ``tol`` (what ``--tol`` does): the first partition
+    is the field's own (``adaptive.field_start``: its finest scale, restricted to the run's
+    occupied cells when it has an occupancy grid), ``renderer.num_samples`` the floor."""
+    from nerfvol.adaptive import field_start, render_image_to_tolerance
+
+    su = loaded.setup
+    start = field_start(su.field_fn, loaded.params, loaded.grid)
+    return render_image_to_tolerance(
+        su.field_fn,
+        loaded.params,
+        su.renderer,
+        camera,
+        pose,
+        tol,
+        start=start,
+        grid=loaded.grid,
+        max_samples=max_samples,
+        chunk=chunk,
+    )
 
 
 def render_path(loaded, args, progress: bool = True):
@@ -83,6 +127,12 @@ def render_path(loaded, args, progress: bool = True):
     poses = camera_path(
         args.path, scene.rig, args.frames, args.elevation, args.radius, su.test.poses
     )
+    need = 2 * su.renderer.num_samples + 1
+    if args.tol is not None and args.max_samples < need:
+        raise ValueError(
+            f"--max-samples must be >= {need} (2 x the run's {su.renderer.num_samples} samples "
+            f"per ray + 1: the first partition's evaluations), got {args.max_samples}"
+        )
     layers = ("color",) + ("depth",) * args.depth + ("opacity",) * args.opacity
     outs, stats = [], []
     for pose in tqdm(poses, desc="render", unit="frame", disable=not progress, dynamic_ncols=True):
@@ -91,17 +141,8 @@ def render_path(loaded, args, progress: bool = True):
                 su.field_fn, loaded.params, su.renderer, camera, pose, args.chunk, loaded.grid
             )
         else:
-            from nerfvol.adaptive import render_image_to_tolerance
-
-            out = render_image_to_tolerance(
-                su.field_fn,
-                loaded.params,
-                su.renderer,
-                camera,
-                pose,
-                args.tol,
-                max_samples=args.max_samples,
-                chunk=min(args.chunk, 1024),
+            out = render_view_to_tolerance(
+                loaded, camera, pose, args.tol, args.max_samples, min(args.chunk, 1024)
             )
             stats.append((float(np.mean(out.samples_used)), float(np.mean(out.flagged))))
         outs.append(out)
@@ -109,7 +150,8 @@ def render_path(loaded, args, progress: bool = True):
         mean_samples, flagged = np.mean(stats, axis=0)
         print(
             f"--tol {args.tol:g}: {mean_samples:.0f} field evaluations per ray on average, "
-            f"{100 * flagged:.2f} % of pixels flagged (hit --max-samples before meeting tol)"
+            f"{100 * flagged:.2f} % of pixels flagged (not promised: the capacity or the "
+            f"rounds ran out first, or the field's own start did not fit)"
         )
     depth_range = (0.0, 1.0)
     if args.depth:  # one range for the whole path, so the grey levels do not flicker
@@ -121,23 +163,25 @@ def render_path(loaded, args, progress: bool = True):
 
 def main(argv=None) -> int:
     args = build_parser().parse_args(argv)
-    from nerfvol import devices  # before jax starts
+    from nerfvol import cli
 
-    devices.configure()
+    try:
+        cli.prepare()  # before jax starts
+        cli.start_jax()
+    except cli.StartError as e:
+        return cli.fail(e)
     from nerfvol.experiment import INPUT_ERRORS, load_run
     from nerfvol.video import VideoError, check_writable, write_frames
 
     out = args.out or str(Path(args.run_dir) / f"{args.path}_render.gif")
     try:
-        if args.frames < 1:
-            raise ValueError(f"--frames must be >= 1, got {args.frames}")
+        check_arguments(args)
         check_writable(out)  # before any rendering: a missing plugin is found in a second
         loaded = load_run(args.run_dir, args.step)
         frames = render_path(loaded, args, progress=not args.no_progress)
         path = write_frames(out, frames, args.fps)
     except (ValueError, VideoError, *INPUT_ERRORS) as e:
-        print(f"error: {e}", file=sys.stderr)
-        return 2
+        return cli.fail(e)
     print(
         f"{len(frames)} frames {frames.shape[2]}x{frames.shape[1]} of step {loaded.step} "
         f"({args.path}) -> {path}"
