@@ -396,13 +396,7 @@ def report(
             f"every {cfg.train.eval_every_seconds} s of training) at or above each PSNR",
             **FIXED_COST_DOCS,
         },
-        "evaluation": {
-            "final_seconds": final_seconds,
-            "final_views": len(final["per_view_psnr"]),
-            "periodic": periodic_what(cfg),
-            "periodic_count": len(evals),
-            "periodic_seconds": sum(e.get("eval_seconds", 0.0) for e in evals),
-        },
+        "evaluation": evaluation_record(cfg, final, final_seconds, evals),
         "depth": "expected termination distance of the medium, int t sigma T dt, with the "
         "exact in-interval termination point (composite's closed form)",
         "samples_per_ray": su.renderer.samples_per_ray,
@@ -441,6 +435,18 @@ def geometry_metrics(su: T.Setup, scene, params, final: dict, grid=None) -> dict
         scene, su.field_fn, params, su.renderer, su.test.camera, su.test.poses[:n], grid=grid
     )
     return {**out, **fl, "geometry": geometry.GEOMETRY_DOC}
+
+
+def evaluation_record(cfg, final: dict, final_seconds: float, evals: list) -> dict:
+    """What evaluation cost: the final one's seconds and views, the periodic ones' count and
+    total seconds (excluded from ``train_seconds``), and what they measured."""
+    return {
+        "final_seconds": final_seconds,
+        "final_views": len(final["per_view_psnr"]),
+        "periodic": periodic_what(cfg),
+        "periodic_count": len(evals),
+        "periodic_seconds": sum(e.get("eval_seconds", 0.0) for e in evals),
+    }
 
 
 def periodic_what(cfg: config_lib.Config) -> str:

@@ -209,6 +209,21 @@ def place_data(data, mesh: Mesh):
     return jax.device_put(data, lay)
 
 
+def _placer(mesh: Mesh) -> Callable:
+    """``place(data)``: ``place_data(data, mesh)`` once per data object (a placed one passes
+    through unchanged), so the step never copies its training data. (Before, the rays sat on
+    device 0 and the step's replicated ``in_shardings`` made jit copy them to every device on
+    every call: 6x slower on 4 devices than on 1 at 256 x 256, issue 24.)"""
+    placed = {"in": None, "out": None}
+
+    def place(data):
+        if data is not placed["in"] and data is not placed["out"]:
+            placed["in"], placed["out"] = data, place_data(data, mesh)
+        return placed["out"]
+
+    return place
+
+
 def _draw(data, idx):
     """``origins, directions, colors [B, 3]`` of the training entries ``idx [B]``."""
     if isinstance(data, RayData):
@@ -380,15 +395,7 @@ def make_step(
 
     del sharded_data  # the data is always split across the mesh now (place_data)
     jitted = jax.jit(step_on_mesh, out_shardings=(replicated, replicated), donate_argnums=(0,))
-    placed = {"in": None, "out": None}
-
-    def place(data):
-        # Laid out once per data object (a placed one is passed through unchanged): the step
-        # never copies the training data (a jit input with another layout would be copied to
-        # every device on every call: 6x slower at 256 px on 4 devices, see benchmarks/scale).
-        if data is not placed["in"] and data is not placed["out"]:
-            placed["in"], placed["out"] = data, place_data(data, mesh)
-        return placed["out"]
+    place = _placer(mesh)
 
     def placed_step(state: TrainState, data):
         # A fresh (or restored) state is not yet laid out on the mesh; placing it here keeps

@@ -77,30 +77,7 @@ def probe(args) -> dict:
     rss_data = _rss_mb()
     su = T.setup(cfg, scene, train, test)
     rate, _ = step_rate(su.step, T.setup(cfg, scene, train, test).state, su.data, n=20, warmup=2)
-    px, k = cfg.eval.periodic_pixels, cfg.eval.periodic_views
-    periodic = []
-
-    def eval_fn(state):
-        t = time.perf_counter()
-        ev = su.evaluate(state.params, views=k, grid=state.grid, pixels=px)
-        periodic.append(time.perf_counter() - t)
-        return {"test_psnr": ev["test_psnr"]}
-
-    sched = T.EvalSchedule(eval_fn, cfg.train.eval_every, cfg.train.eval_every_seconds)
-    steps = max(cfg.train.steps, int(rate * args.budget * 2))
-    res = T.fit(
-        su.state,
-        su.step,
-        su.data,
-        steps,
-        callbacks=[sched],
-        progress=False,
-        max_seconds=args.budget,
-    )
-    t = time.perf_counter()
-    final = su.evaluate(res.state.params, grid=res.state.grid)
-    final_s = time.perf_counter() - t
-    curve = [*sched.evals, {"test_psnr": final["test_psnr"], "train_seconds": res.train_seconds}]
+    res, final, final_s, periodic, curve = train_and_evaluate(su, rate, args.budget)
     derived = derived_choices(su)
     return {
         "scene": args.scene,
@@ -127,6 +104,34 @@ def probe(args) -> dict:
         "load_after": os.getloadavg(),
         "jax_devices": len(jax.devices()),
     }
+
+
+def train_and_evaluate(su, rate: float, budget: float):
+    """Train ``su`` for ``budget`` seconds with its config's periodic evaluation, then the
+    final one on every test view: ``(fit result, final, its seconds, periodic seconds each,
+    the (train_seconds, PSNR) curve)``."""
+    from nerfvol import train as T
+
+    cfg = su.cfg
+    px, k = cfg.eval.periodic_pixels, cfg.eval.periodic_views
+    periodic = []
+
+    def eval_fn(state):
+        t = time.perf_counter()
+        ev = su.evaluate(state.params, views=k, grid=state.grid, pixels=px)
+        periodic.append(time.perf_counter() - t)
+        return {"test_psnr": ev["test_psnr"]}
+
+    sched = T.EvalSchedule(eval_fn, cfg.train.eval_every, cfg.train.eval_every_seconds)
+    steps = max(cfg.train.steps, int(rate * budget * 2))
+    res = T.fit(
+        su.state, su.step, su.data, steps, callbacks=[sched], progress=False, max_seconds=budget
+    )
+    t = time.perf_counter()
+    final = su.evaluate(res.state.params, grid=res.state.grid)
+    final_s = time.perf_counter() - t
+    curve = [*sched.evals, {"test_psnr": final["test_psnr"], "train_seconds": res.train_seconds}]
+    return res, final, final_s, periodic, curve
 
 
 def data_dir(cfg) -> Path:

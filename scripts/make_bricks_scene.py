@@ -60,11 +60,18 @@ def _v(x) -> str:
 
 
 def primitives() -> list[dict]:
+    """The scene's primitives, in file order, as TOML tables (dicts)."""
     out = []
 
     def add(kind, name, sigma, color, **geo):
         out.append({"kind": kind, "name": name, **geo, "sigma": sigma, "color": color})
 
+    for part in (_plate_and_core, _frame, _wall, _small):
+        part(add)
+    return out
+
+
+def _plate_and_core(add) -> None:
     add("box", "base plate", 60.0, (0.55, 0.57, 0.6), center=(0, 0, -1.0), size=(2.4, 2.4, 0.16))
     for i in range(5):
         for j in range(5):
@@ -88,6 +95,9 @@ def primitives() -> list[dict]:
         outer_radius=0.48,
     )
     add("box", "glass pane", 8.0, (0.6, 0.8, 1.0), center=(0.1, 0.95, -0.35), size=(1.5, 0.06, 1.1))
+
+
+def _frame(add) -> None:
     corners = [(-0.95, -0.95), (0.95, -0.95), (0.95, 0.95), (-0.95, 0.95)]
     for k, (x, y) in enumerate(corners):
         add("box", f"pillar {k}", 40.0, PALETTE[k], center=(x, y, -0.2), size=(0.12, 0.12, 1.45))
@@ -114,6 +124,9 @@ def primitives() -> list[dict]:
             center=(x, y, 0.3),
             size=(0.016, 0.016, 0.55),
         )
+
+
+def _wall(add) -> None:
     for row in range(2):
         for k in range(8):
             x = -0.85 + 0.31 * k + 0.15 * row
@@ -136,6 +149,9 @@ def primitives() -> list[dict]:
                 center=(x, -0.62, c[2] + 0.085),
                 radius=0.028,
             )
+
+
+def _small(add) -> None:
     for k, (c, r, rot) in enumerate(
         [
             ((0.6, 0.3, 0.1), (0.25, 0.1, 0.06), (20.0, 10.0, 30.0)),
@@ -175,7 +191,6 @@ def primitives() -> list[dict]:
     for k in range(6):
         c = (-0.5 + 0.2 * k, -0.1 + 0.04 * k, 1.0)
         add("sphere", f"light {k}", 60.0, PALETTE[k], center=c, radius=0.02 + 0.004 * k)
-    return out
 
 
 def to_toml(prims: list[dict]) -> str:

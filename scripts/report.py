@@ -207,7 +207,8 @@ def devices() -> str:
 
 
 def scale() -> str:
-    """Real-size scenes (benchmarks/scale.json, scripts/bench_scale.py)."""
+    """Real-size scenes (benchmarks/scale.json, scripts/bench_scale.py). Not yet in TABLES:
+    register it (and add its README block) with the first measured full run."""
     t = _load("scale.json")
 
     def ttp(r, th):
@@ -647,7 +648,6 @@ TABLES = {
     "training-scenes": training_scenes,
     "presets": presets,
     "devices": devices,
-    "scale": scale,
     "throughput": throughput,
     "quadrature-slopes": quadrature_slopes,
     "depth": depth,
