@@ -31,6 +31,7 @@ SCENE = Scene(
 TINY = C.apply_overrides(
     C.Config(),
     [
+        "field.encoding=frequency",
         "field.width=16",
         "field.depth=2",
         "field.num_freqs=2",
@@ -208,7 +209,7 @@ SHARDED = textwrap.dedent(
     poses = orbit_poses(6, 3.0, (10.0, 50.0), (0.0, 0.0, 0.0))
     color = np.random.default_rng(0).uniform(0, 1, (6, 16, 16, 3)).astype(np.float32)
     split = types.SimpleNamespace(camera=cam, poses=poses, color=color)
-    cfg = C.apply_overrides(C.Config(), ["field.width=16", "field.depth=2",
+    cfg = C.apply_overrides(C.Config(), ["field.encoding=frequency", "field.width=16", "field.depth=2",
         "field.num_freqs=2", "sampling.num_samples=8", "train.batch_rays=64"])
     out = {}
     for n in (1, 4):
