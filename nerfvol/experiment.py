@@ -388,21 +388,8 @@ def report(
         "per_view_psnr": final["per_view_psnr"],
         "time_to_psnr": time_to_psnr(curve),
         **fixed_costs(su, result, curve),
-        "timing": {
-            "train_seconds": "wall time of the training steps only (evaluation, logging and "
-            "checkpoints excluded; the first step's compile included, the kernel build not)",
-            "time_to_psnr": "train_seconds at the first periodic evaluation (on "
-            f"{periodic_what(cfg)}, every {cfg.train.eval_every} steps and "
-            f"every {cfg.train.eval_every_seconds} s of training) at or above each PSNR",
-            **FIXED_COST_DOCS,
-        },
-        "evaluation": {
-            "final_seconds": final_seconds,
-            "final_views": len(final["per_view_psnr"]),
-            "periodic": periodic_what(cfg),
-            "periodic_count": len(evals),
-            "periodic_seconds": sum(e.get("eval_seconds", 0.0) for e in evals),
-        },
+        "timing": timing_docs(cfg),
+        "evaluation": evaluation_record(cfg, final, final_seconds, evals),
         "depth": "expected termination distance of the medium, int t sigma T dt, with the "
         "exact in-interval termination point (composite's closed form)",
         "samples_per_ray": su.renderer.samples_per_ray,
@@ -429,6 +416,18 @@ def report(
     return summary
 
 
+def timing_docs(cfg: config_lib.Config) -> dict:
+    """What each time in ``metrics.json`` measures, in words."""
+    return {
+        "train_seconds": "wall time of the training steps only (evaluation, logging and "
+        "checkpoints excluded; the first step's compile included, the kernel build not)",
+        "time_to_psnr": "train_seconds at the first periodic evaluation (on "
+        f"{periodic_what(cfg)}, every {cfg.train.eval_every} steps and "
+        f"every {cfg.train.eval_every_seconds} s of training) at or above each PSNR",
+        **FIXED_COST_DOCS,
+    }
+
+
 def geometry_metrics(su: T.Setup, scene, params, final: dict, grid=None) -> dict:
     """The depth RMSE split at exact opacity 0.5 (from ``final``, an evaluation) and, for a
     scene file, the floater metrics of ``nerfvol.geometry`` on the evaluated test views
@@ -441,6 +440,18 @@ def geometry_metrics(su: T.Setup, scene, params, final: dict, grid=None) -> dict
         scene, su.field_fn, params, su.renderer, su.test.camera, su.test.poses[:n], grid=grid
     )
     return {**out, **fl, "geometry": geometry.GEOMETRY_DOC}
+
+
+def evaluation_record(cfg, final: dict, final_seconds: float, evals: list) -> dict:
+    """What evaluation cost: the final one's seconds and views, the periodic ones' count and
+    total seconds (excluded from ``train_seconds``), and what they measured."""
+    return {
+        "final_seconds": final_seconds,
+        "final_views": len(final["per_view_psnr"]),
+        "periodic": periodic_what(cfg),
+        "periodic_count": len(evals),
+        "periodic_seconds": sum(e.get("eval_seconds", 0.0) for e in evals),
+    }
 
 
 def periodic_what(cfg: config_lib.Config) -> str:

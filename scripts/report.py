@@ -206,6 +206,56 @@ def devices() -> str:
     return "\n".join(_table(head, rows) + ["", f"{cores} cores. " + _src("training.json")])
 
 
+def scale() -> str:
+    """Real-size scenes (benchmarks/scale.json, scripts/bench_scale.py). Not yet in TABLES:
+    register it (and add its README block) with the first measured full run."""
+    t = _load("scale.json")
+
+    def ttp(r, th):
+        v = r["time_to_psnr"].get(th)
+        return "—" if v is None else f"{v:.0f} s"
+
+    def row(r):
+        return [
+            f"{r['scene']} {r['size']} px",
+            f"{r['training_rays'] / 1e6:.2f} M",
+            f"{r['grid']['grid_max_res']} / {r['grid']['grid_levels']}",
+            f"{r['peak_rss_MB'] / 1024:.2f} GB",
+            f"{r['dataset_seconds']:.0f} s",
+            f"{r['steps_per_s']:.1f}",
+            ttp(r, "25"),
+            ttp(r, "30"),
+            f"{r['final_psnr']:.2f} dB",
+            f"{r['final_eval_seconds']:.0f} s / {r['views']['test']} views",
+            _s(r["periodic_eval_seconds"], "{:.2f} s"),
+        ]
+
+    head = [
+        "scene, images",
+        "training rays",
+        "grid finest / levels",
+        "peak memory",
+        "dataset",
+        "steps/s",
+        "to 25 dB",
+        "to 30 dB",
+        f"PSNR at {t['budget_s']:g} s",
+        "final evaluation",
+        "periodic evaluation",
+    ]
+    rows = [row(r) for r in t["rows"]]
+    dev = [
+        row(dict(r, scene=f"{r['scene']} ({r['mesh_devices']} device(s))")) for r in t["devices"]
+    ]
+    v = t["views"]
+    lb, la = t["load_before"][0], t["load_after"][0]
+    note = (
+        f"{v['train']} training / {v['test']} test views per row; load average {lb:.1f} before, "
+        f"{la:.1f} after (2 cores, shared). "
+    )
+    return "\n".join(_table(head, rows + dev) + ["", note + _src("scale.json")])
+
+
 def throughput() -> str:
     tp = _load("training.json")["throughput"]
     rows = [
@@ -289,36 +339,90 @@ def solver_speed() -> str:
     return "\n".join(_table(head, rows) + ["", _src("solver.json")])
 
 
-def adaptive() -> str:
-    a = _load("adaptive.json")
-    rows = []
+def _saving(ratio, lower) -> str:
+    return f"{ratio:.1f}x" if ratio is not None else (f"> {lower:.1f}x" if lower else "—")
+
+
+def _uniform(r, key) -> str:
+    n = r.get("uniform_n" + key)
+    return str(n) if n is not None else "not reached"
+
+
+def adaptive_tables(a: dict) -> str:
+    """The adaptive benchmark's tables (README block and benchmarks/adaptive.md)."""
+    rows, sweep = [], {}
     for r in a["results"]:
-        if r.get("tol") != 1e-3:
+        if "tol" not in r:
             continue
-        lb = r.get("ratio_lower_bound")
-        ratio = r.get("ratio")
-        saving = f"{ratio:.1f}x" if ratio is not None else (f"> {lb:.1f}x" if lb else "—")
+        if r.get("sweep") == "floor":
+            sweep.setdefault(r["scene"], {})[r["floor"]] = r
+            continue
         rows.append(
             [
                 r["scene"],
-                r["rule"],
-                f"{r['adaptive_evaluations']:.0f}",
+                f"{r['tol']:.0e}",
+                f"{100 * r['within_tol']:.2f} %",
+                f"{100 * r['wrong_unflagged']:.2f} %",
+                f"{r['adaptive_evaluations']:.1f} ({r['adaptive_max_evaluations']})",
                 f"{r['adaptive_p99']:.1e}",
-                f"{100 * r['within_tol']:.1f} %",
-                _s(r.get("uniform_evaluations"), "{:.0f}"),
-                saving,
+                _uniform(r, ""),
+                _saving(r["ratio"], r["ratio_lower_bound"]),
+                _uniform(r, "_for_tol"),
+                _saving(r["ratio_for_tol"], r["ratio_for_tol_lower_bound"]),
             ]
         )
     head = [
         "scene",
-        "rule",
-        "evals/ray (tol 1e-3)",
-        "p99 error",
+        "tol",
         "rays within tol",
-        "uniform evals, same p99",
+        "wrong, not flagged",
+        "evals/ray (max)",
+        "p99 error",
+        "uniform n, same p99",
+        "saving",
+        "uniform n, p99 <= tol",
         "saving",
     ]
-    return "\n".join(_table(head, rows) + ["", _src("adaptive.json")])
+    floors = sorted({f for v in sweep.values() for f in v})
+    head2 = ["scene (tol 1e-3)"] + [
+        f"floor {f}: within / wrong, not flagged / evals" for f in floors
+    ]
+    rows2 = [
+        [name]
+        + [
+            f"{100 * v[f]['within_tol']:.2f} % / {100 * v[f]['wrong_unflagged']:.2f} % / "
+            f"{v[f]['adaptive_evaluations']:.0f}"
+            for f in floors
+        ]
+        for name, v in sorted(sweep.items())
+    ]
+    out = _table(head, rows) + [""] + _table(head2, rows2)
+    t = a.get("trained")
+    if t:
+        head3 = ["trained run (render.py --tol)", "pixels within tol", "within tol or flagged",
+                 "flagged", "evals/ray (max)", "p99 error", "start spacing"]  # fmt: skip
+        out += [""] + _table(
+            head3,
+            [
+                [
+                    f"step {t['step']}, {t['views']} test views {t['resolution'][0]}x"
+                    f"{t['resolution'][1]}, tol {t['tol']:.0e}",
+                    f"{100 * t['within_tol']:.2f} %",
+                    f"{100 * t['within_tol_or_flagged']:.2f} %",
+                    f"{100 * t['flagged']:.2f} %",
+                    f"{t['evaluations']:.0f} ({t['max_evaluations']})",
+                    f"{t['p99']:.1e}",
+                    f"{t['finest_scale']:.4f}"
+                    + (" (occupied cells)" if t["occupancy_grid"] else ""),
+                ]
+            ],
+        )
+    return "\n".join(out) + "\n"
+
+
+def adaptive() -> str:
+    a = _load("adaptive.json")
+    return adaptive_tables(a) + "\n" + _src("adaptive.json")
 
 
 def mesh() -> str:
@@ -486,6 +590,60 @@ def quadrature_picks() -> str:
     return "\n".join(_table(head, rows) + ["", _src("quadrature.json")])
 
 
+def _stages(p: dict | None) -> str:
+    """``trace / lower / compile`` seconds of one staged program ("—" if absent)."""
+    if not p:
+        return "—"
+    return " / ".join(_f(p[k], "{:.2f}") for k in ("trace", "lower", "compile"))
+
+
+def _run_cell(r: dict | None, key: str, fmt="{:.1f} s") -> str:
+    if not r:
+        return "—"
+    v = r.get(key)
+    if isinstance(v, dict):  # time_to_psnr
+        v = v.get("30")
+    return _f(v, fmt)
+
+
+def _compile_rows(c: dict) -> list:
+    runs, prog = c.get("runs", {}), c["programs"]
+    job = [runs.get("main_job_cold"), runs.get("main_job_warm")]
+    sixty = [runs.get("steps_60_cold"), runs.get("steps_60_warm")]
+    rows = [
+        ["main job: kernel build (`build_seconds`, not training time)",
+         *(_run_cell(r, "build_seconds") for r in job)],
+        ["main job: first training step", *(_run_cell(r, "first_step_seconds") for r in job)],
+        ["main job: `time_to_psnr[\"30\"]` (from the first step)",
+         *(_run_cell(r, "time_to_psnr") for r in job)],
+        ["main job: `time_to_psnr_compiled[\"30\"]` (from the end of the first step)",
+         *(_run_cell(r, "time_to_psnr_compiled") for r in job)],
+        ["60-step run: wall time, command to metrics.json",
+         *(_run_cell(r, "wall_seconds_to_metrics") for r in sixty)],
+        ["60-step run: programs compiled (cache misses of requests)",
+         *("—" if not r else f"{r['compile_cache']['misses']} of {r['compile_cache']['requests']}"
+           for r in sixty)],
+    ]  # fmt: skip
+    names = {"step": "training step", "grid_update": "grid update (inside the step)",
+             "evaluation_render": "evaluation / GIF render"}  # fmt: skip
+    for k, label in names.items():
+        cold, warm = prog["cold"].get(k), prog["warm"].get(k)
+        if cold:
+            dev = f" (one program, {cold['devices']} devices)" if cold.get("devices") else ""
+            rows.append([f"{label}{dev}: trace / lower / compile s", _stages(cold), _stages(warm)])
+    return rows
+
+
+def compile_costs() -> str:
+    c = _load("compile.json")
+    head = ["what (configs/default.toml)", "cold: first run", "warm: second run"]
+    lines = _table(head, _compile_rows(c))
+    m = c["meta"]
+    lines += ["", f"Load average (1/5/15 min) before {_la(m['load_average_before'])}, after "
+              f"{_la(m['load_average_after'])}. " + _src("compile.json", "compile.md")]  # fmt: skip
+    return "\n".join(lines)
+
+
 TABLES = {
     "main-job": main_job,
     "training": training,
@@ -502,6 +660,7 @@ TABLES = {
     "solver": solver_speed,
     "adaptive": adaptive,
     "mesh": mesh,
+    "compile": compile_costs,
     "floaters": floaters,
 }
 
@@ -804,7 +963,46 @@ def quadrature_md(q: dict) -> str:
     )  # fmt: skip
 
 
+def compile_md(c: dict) -> str:
+    phases = []
+    for name in (c.get("phases") or {}).get("cold", {}):
+        cold, warm = c["phases"]["cold"][name], c["phases"]["warm"].get(name)
+        if not isinstance(cold, dict):
+            continue
+        cell = lambda p: (
+            "—"
+            if not p
+            # noqa: E731
+            else (
+                f"{_f(p['wall_seconds'])} s; {p['requests'] - p['hits']} of {p['requests']} "
+                f"compiled; {_f(p['trace_seconds'])} / {_f(p['lower_seconds'])} / "
+                f"{_f(p['compile_seconds'])} s"
+            )
+        )
+        phases.append([name.replace("_", " "), cell(cold), cell(warm)])
+    intro = (
+        f"Config `{c['config']['config']}` {' '.join(c['config']['set'])}. Cold: a fresh "
+        "process with an empty persistent compilation cache; warm: a fresh process with the "
+        "cache the cold one filled (see scripts/bench_compile.py)."
+    )
+    secs = [[intro], ["## Summary", "", *_table(["what", "cold", "warm"], _compile_rows(c))]]
+    if phases:
+        head = ["phase", "cold: wall; compiled; trace / lower / compile", "warm: the same"]
+        secs.append(["## The job's calls, one process", "", *_table(head, phases)])
+    for name, r in (c.get("runs") or {}).items():
+        cc = r.get("compile_cache") or {}
+        secs.append([f"- `{name}` ({' '.join(r['args'])}): wall to metrics.json "
+                     f"{_f(r['wall_seconds_to_metrics'])} s, build {_f(r['build_seconds'])} s, "
+                     f"first step {_f(r['first_step_seconds'])} s, compile {r['compile_seconds']}, "
+                     f"train {_f(r['train_seconds'])} s for {r['steps']} steps, time_to_psnr "
+                     f"{r['time_to_psnr']}, compiled {r['time_to_psnr_compiled']}, PSNR "
+                     f"{_f(r['test_psnr'])} dB, cache {cc.get('misses')} misses of "
+                     f"{cc.get('requests')}"])  # fmt: skip
+    return _doc("Compile and build costs, cold and warm", c["meta"], *secs)
+
+
 MARKDOWN = {  # benchmarks/<name>.md from <name>.json, one function each
+    "compile": compile_md,
     "composite": composite_md,
     "hashgrid": hashgrid_md,
     "presets": presets_md,
@@ -824,11 +1022,17 @@ def write_markdown(name: str, data: dict, out_dir: Path) -> Path | None:
     return path
 
 
+def measured() -> list[str]:
+    """The ``MARKDOWN`` names whose json is committed (a new benchmark's waits for its run)."""
+    return [n for n in MARKDOWN if (BENCH / f"{n}.json").is_file()]
+
+
 def stale_markdown() -> list[str]:
     """The committed benchmarks/*.md that differ from what their json makes."""
     return [
-        n for n, fn in MARKDOWN.items()
-        if (BENCH / f"{n}.md").read_text() != fn(_load(f"{n}.json"))
+        n for n in measured()
+        if not (BENCH / f"{n}.md").is_file()
+        or (BENCH / f"{n}.md").read_text() != MARKDOWN[n](_load(f"{n}.json"))
     ]  # fmt: skip
 
 
@@ -863,7 +1067,7 @@ def main(argv=None) -> int:
             return 1
         return 0
     README.write_text(new)
-    for name in MARKDOWN:
+    for name in measured():
         write_markdown(name, _load(f"{name}.json"), BENCH)
     print(f"rewrote {len(changed)} block(s): {changed}; benchmarks/{{{','.join(MARKDOWN)}}}.md")
     return 0

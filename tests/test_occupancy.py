@@ -7,7 +7,6 @@ numpy, and the renderer without skipping at the same candidate spacing in float6
 
 import dataclasses
 import math
-import types
 from pathlib import Path
 
 import jax
@@ -17,6 +16,7 @@ import pytest
 
 from nerfvol import config as C
 from nerfvol import occupancy as O
+from nerfvol import testing as NT
 from nerfvol import train as T
 from nerfvol.rays import camera_rays
 from nerfvol.render import Renderer, render_rays, render_rays_jit
@@ -457,15 +457,8 @@ TINY = C.apply_overrides(
 
 
 def _split(scene, which="train"):
-    cam = scene.rig.camera()
-    poses = scene.rig.poses(which)
-    cols = []
-    for p in poses:
-        r = camera_rays(cam, jnp.asarray(p))
-        o, d = np.asarray(r.origins).reshape(-1, 3), np.asarray(r.directions).reshape(-1, 3)
-        cols.append(solve(scene, o, d).color)
-    color = np.stack(cols).reshape(len(poses), cam.height, cam.width, 3)
-    return types.SimpleNamespace(camera=cam, poses=poses, color=color, depth=None, opacity=None)
+    """The exact views of one split (``nerfvol.testing.exact_views``, memoised)."""
+    return NT.exact_views(scene, which)
 
 
 def test_skip_config_resolves_and_refuses_what_it_cannot_do():
@@ -545,12 +538,20 @@ def test_training_with_a_learned_grid_converges_and_never_starts_empty():
     assert su.evaluate(state.params, grid=state.grid)["test_psnr"] > 24.0
 
 
+def _without_skipping(cfg):
+    """``cfg`` with ``skip = "none"`` and its skipping keys back at their defaults (set, they
+    would have no effect: a ConfigError)."""
+    base = C.Config().sampling
+    keys = {k: getattr(base, k) for k in C.SamplingConfig.SKIP_KEYS}
+    return dataclasses.replace(cfg, sampling=dataclasses.replace(cfg.sampling, skip="none", **keys))
+
+
 def test_tiny_initial_densities_still_converge_with_skipping():
     """density_bias -12 (initial sigma ~ 6e-6): the run with the grid keeps learning, close
     to the same run without skipping (the grid counts every cell until the field commits)."""
     tiny = C.apply_overrides(TINY, ["field.density_bias=-12.0"])
     _, _, state, psnr_skip, psnr0 = _train(tiny, 300)
-    _, _, _, psnr_none, _ = _train(C.apply_overrides(tiny, ["sampling.skip=none"]), 300)
+    _, _, _, psnr_none, _ = _train(_without_skipping(tiny), 300)
     print(f"\ntiny init: {psnr0:.1f} -> {psnr_skip:.1f} dB with the grid, {psnr_none:.1f} without")
     assert psnr_skip > psnr0 + 3.0
     assert psnr_skip > psnr_none - 2.0

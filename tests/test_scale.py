@@ -9,6 +9,7 @@ import subprocess
 import sys
 import textwrap
 import types
+from pathlib import Path
 
 import jax.numpy as jnp
 import numpy as np
@@ -30,6 +31,7 @@ SCENE = Scene(
 TINY = C.apply_overrides(
     C.Config(),
     [
+        "field.encoding=frequency",
         "field.width=16",
         "field.depth=2",
         "field.num_freqs=2",
@@ -207,7 +209,7 @@ SHARDED = textwrap.dedent(
     poses = orbit_poses(6, 3.0, (10.0, 50.0), (0.0, 0.0, 0.0))
     color = np.random.default_rng(0).uniform(0, 1, (6, 16, 16, 3)).astype(np.float32)
     split = types.SimpleNamespace(camera=cam, poses=poses, color=color)
-    cfg = C.apply_overrides(C.Config(), ["field.width=16", "field.depth=2",
+    cfg = C.apply_overrides(C.Config(), ["field.encoding=frequency", "field.width=16", "field.depth=2",
         "field.num_freqs=2", "sampling.num_samples=8", "train.batch_rays=64"])
     out = {}
     for n in (1, 4):
@@ -219,8 +221,14 @@ SHARDED = textwrap.dedent(
             "hlo": su.step.lower(su.state, su.data).compile().as_text(),
         }
         log = T.Logger(1)
-        T.fit(su.state, su.step, su.data, 5, callbacks=[log], progress=False)
+        res = T.fit(su.state, su.step, su.data, 5, callbacks=[log], progress=False)
         out[n]["loss"] = [h["loss"] for h in log.history]
+        # No transfer on a step: the data stays where setup put it (before issue 24 the
+        # rays sat on device 0 and jit copied them to every device on every call).
+        with jax.transfer_guard_device_to_device("disallow"):
+            with jax.transfer_guard_host_to_device("disallow"):
+                state, m = su.step(res.state, su.data)
+                jax.block_until_ready(m)
     print("RESULT" + json.dumps(out))
     """
 )
@@ -252,3 +260,16 @@ def test_training_pixels_are_split_not_replicated_across_devices():
     ]
     assert not big, big[:2]
     assert one["loss"] == pytest.approx(four["loss"], rel=1e-4)  # same batches
+
+
+def test_bench_scale_scene_variant(tmp_path):
+    sys.path.insert(0, str(Path(__file__).resolve().parents[1] / "scripts"))
+    import bench_scale
+
+    from nerfvol.scenes.loader import load_scene
+
+    for name in ("default", "bricks"):
+        path = bench_scale.scene_variant(f"synthetic_scenes/{name}.toml", 7, 3, tmp_path)
+        s, ref = load_scene(path), load_scene(f"synthetic_scenes/{name}.toml")
+        assert (s.rig.train, s.rig.val, s.rig.test) == (7, 0, 3)
+        assert s.primitives == ref.primitives and s.rig.width == ref.rig.width
