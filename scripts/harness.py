@@ -20,8 +20,8 @@ their script. ``--quick`` is a smoke run of seconds that writes to a fresh tempo
 
 **Metadata** (``META_FIELDS``, one schema for every json, checked by ``check_meta``): CPU model
 and core count, platform, python / jax / jaxlib versions, devices, the compositing kernel in
-use (``nerfvol.native``), the 1/5/15-minute load average before and after, git commit, date,
-wall seconds, the command and how times were taken. A field a run did not record is null and
+use (``nerfvol.native``), the persistent compilation cache's hits, the 1/5/15-minute load
+average before and after, git commit, date, wall seconds, the command and how times were taken. A field a run did not record is null and
 named in ``not_recorded`` (only files migrated from before this schema have any).
 
 **Timing** (``time_variants``): every variant is warmed up (compiled) first, then timed in
@@ -31,13 +31,13 @@ rounds**: on a shared machine other work only ever adds time, so the minimum is 
 least moved by load (the median still moves with it), and interleaving makes a change of load
 during the run hit every variant alike, so ratios between variants measured in the same call
 are what to quote. Variants are zero-argument callables; jit them yourself
-(``functools.partial(jax.jit(f), *args)``); a stateful one (a training step that donates its
-state) carries its state in a closure.
+(``functools.partial(jax.jit(f), *args)``); a training step that donates its state is wrapped
+by ``stepper(step, state, data)``, which carries the state on from call to call.
 
 **Training curves** (``train_curve``): one configuration trained through ``train.setup`` (the
 main job's path) for a budget in steps or in seconds, evaluated every ``eval_every_s`` seconds
-of training on the config's periodic views and finally on ``eval.num_views`` (0: all). Times (time to a
-PSNR, PSNR at a time) are training seconds counted from the first step, compilation included
+of training on the config's periodic views and finally on ``eval.num_views`` (0: all); a
+quick run adds ``quick_data_overrides()`` (16 x 16 views). Times (time to a PSNR, PSNR at a time) are training seconds counted from the first step, compilation included
 (what a user waits); ``compile_seconds`` beside them is ``train.fit``'s (the first step's time
 less a warm step's), evaluation time is excluded. ``train.setup`` turns the persistent
 compilation cache on (``nerfvol.compile_cache``; off with ``NERFVOL_COMPILE_CACHE=0``), so a
