@@ -8,7 +8,9 @@ config or the cameras (``nerfvol.data.open_folder``).
 
 - ``config.toml``: the resolved config (every key, "auto" values decided),
 - ``metrics.jsonl``: one line per log step and per periodic evaluation,
-- ``metrics.json``: final ``test_psnr``, ``test_ssim``, ``depth_rmse``, ``opacity_rmse``,
+- ``metrics.json``: final ``test_psnr``, ``test_ssim``, ``depth_rmse`` (and its split at
+  exact opacity 0.5, ``depth_rmse_opaque`` / ``_clear``), ``opacity_rmse``, for a scene file
+  ``floater_opacity`` (mean, p99, max) and ``empty_space_mass`` (``nerfvol.geometry``),
   ``train_seconds``, ``steps`` (+ the derived model choices and time-to-PSNR);
   ``ground_truth`` says what each metric is measured against (``exact``: true / false /
   null = not measured) and, for a folder, ``data`` records its path, views, bounds and how
@@ -40,7 +42,7 @@ import jax
 import numpy as np
 
 from nerfvol import checkpoint as ckpt
-from nerfvol import compile_cache, devices, native, runlock
+from nerfvol import compile_cache, devices, geometry, native, runlock
 from nerfvol import config as config_lib
 from nerfvol import data as data_lib
 from nerfvol import field as field_lib
@@ -380,26 +382,14 @@ def report(
         "test_ssim": final["test_ssim"],
         "depth_rmse": final["depth_rmse"],
         "opacity_rmse": final["opacity_rmse"],
+        **geometry_metrics(su, scene, result.state.params, final, grid),
         "train_seconds": result.train_seconds,
         "steps": int(result.state.step),
         "per_view_psnr": final["per_view_psnr"],
         "time_to_psnr": time_to_psnr(curve),
         **fixed_costs(su, result, curve),
-        "timing": {
-            "train_seconds": "wall time of the training steps only (evaluation, logging and "
-            "checkpoints excluded; the first step's compile included, the kernel build not)",
-            "time_to_psnr": "train_seconds at the first periodic evaluation (on "
-            f"{periodic_what(cfg)}, every {cfg.train.eval_every} steps and "
-            f"every {cfg.train.eval_every_seconds} s of training) at or above each PSNR",
-            **FIXED_COST_DOCS,
-        },
-        "evaluation": {
-            "final_seconds": final_seconds,
-            "final_views": len(final["per_view_psnr"]),
-            "periodic": periodic_what(cfg),
-            "periodic_count": len(evals),
-            "periodic_seconds": sum(e.get("eval_seconds", 0.0) for e in evals),
-        },
+        "timing": timing_docs(cfg),
+        "evaluation": evaluation_record(cfg, final, final_seconds, evals),
         "depth": "expected termination distance of the medium, int t sigma T dt, with the "
         "exact in-interval termination point (composite's closed form)",
         "samples_per_ray": su.renderer.samples_per_ray,
@@ -424,6 +414,44 @@ def report(
             su, scene, images, run_dir, result.state.params, final["per_view_psnr"], grid=grid
         )
     return summary
+
+
+def timing_docs(cfg: config_lib.Config) -> dict:
+    """What each time in ``metrics.json`` measures, in words."""
+    return {
+        "train_seconds": "wall time of the training steps only (evaluation, logging and "
+        "checkpoints excluded; the first step's compile included, the kernel build not)",
+        "time_to_psnr": "train_seconds at the first periodic evaluation (on "
+        f"{periodic_what(cfg)}, every {cfg.train.eval_every} steps and "
+        f"every {cfg.train.eval_every_seconds} s of training) at or above each PSNR",
+        **FIXED_COST_DOCS,
+    }
+
+
+def geometry_metrics(su: T.Setup, scene, params, final: dict, grid=None) -> dict:
+    """The depth RMSE split at exact opacity 0.5 (from ``final``, an evaluation) and, for a
+    scene file, the floater metrics of ``nerfvol.geometry`` on the evaluated test views
+    (``{}`` for a folder: no exact empty space to measure against)."""
+    out = {k: final.get(k) for k in ("depth_rmse_opaque", "depth_rmse_clear")}
+    if isinstance(scene, data_lib.FolderScene):
+        return out
+    n = len(final["per_view_psnr"])
+    fl = geometry.run_metrics(
+        scene, su.field_fn, params, su.renderer, su.test.camera, su.test.poses[:n], grid=grid
+    )
+    return {**out, **fl, "geometry": geometry.GEOMETRY_DOC}
+
+
+def evaluation_record(cfg, final: dict, final_seconds: float, evals: list) -> dict:
+    """What evaluation cost: the final one's seconds and views, the periodic ones' count and
+    total seconds (excluded from ``train_seconds``), and what they measured."""
+    return {
+        "final_seconds": final_seconds,
+        "final_views": len(final["per_view_psnr"]),
+        "periodic": periodic_what(cfg),
+        "periodic_count": len(evals),
+        "periodic_seconds": sum(e.get("eval_seconds", 0.0) for e in evals),
+    }
 
 
 def periodic_what(cfg: config_lib.Config) -> str:

@@ -55,8 +55,9 @@ from typing import NamedTuple
 import jax
 import jax.numpy as jnp
 import numpy as np
+from jax.sharding import Mesh, NamedSharding, PartitionSpec
 
-from nerfvol import occupancy
+from nerfvol import native, occupancy
 from nerfvol.composite import RULES, composite
 from nerfvol.rays import Camera, camera_rays, intersect_box
 from nerfvol.sampling import (
@@ -262,32 +263,10 @@ def _placement(renderer: Renderer, key) -> str:
     return "midpoint" if key is None and renderer.placement == "jitter" else renderer.placement
 
 
-def render_rays(
-    field_fn: Field,
-    params,
-    renderer: Renderer,
-    origins,
-    directions,
-    key=None,
-    *,
-    near=None,
-    far=None,
-    background=None,
-    grid: occupancy.Grid | None = None,
-) -> RenderOutput:
-    """Render rays ``origins, directions [..., 3]`` (unit directions) through ``field_fn``.
-
-    ``key`` jitters the samples (training; see the module docstring); ``key=None`` renders
-    deterministically. ``near, far [...]`` override the renderer's bounds per ray (e.g. a
-    caller that knows each ray's segment); ``background [3]`` or ``[..., 3]`` overrides the
-    renderer's background. Dtype follows ``origins``. ``grid`` (an ``occupancy.Grid``) is
-    required by, and only accepted by, a renderer with ``skip_candidates > 0``.
-
-    A kernel, meant to run under ``jax.jit``: :data:`render_rays_jit` is it compiled (field and
-    renderer static), and :func:`render_flat` and :func:`render_image` compile it for you.
-    Called eagerly, every operation of the field and the sampler dispatches on its own,
-    several times slower.
-    """
+def _rays_in(renderer: Renderer, origins, directions, near, far, background, grid):
+    """``render_rays``' inputs checked (a ValueError naming the shapes) and completed: arrays
+    of the origins' dtype, per-ray ``near, far`` (the renderer's bounds unless given) and the
+    background broadcast to ``[..., 3]``."""
     origins = jnp.asarray(origins)
     directions = jnp.asarray(directions, origins.dtype)
     if origins.shape[-1:] != (3,) or directions.shape != origins.shape:
@@ -314,6 +293,38 @@ def render_rays(
             )
     bg = renderer.background if background is None else background
     bg = jnp.broadcast_to(jnp.asarray(bg, origins.dtype), origins.shape)
+    return origins, directions, near, far, bg
+
+
+def render_rays(
+    field_fn: Field,
+    params,
+    renderer: Renderer,
+    origins,
+    directions,
+    key=None,
+    *,
+    near=None,
+    far=None,
+    background=None,
+    grid: occupancy.Grid | None = None,
+) -> RenderOutput:
+    """Render rays ``origins, directions [..., 3]`` (unit directions) through ``field_fn``.
+
+    ``key`` jitters the samples (training; see the module docstring); ``key=None`` renders
+    deterministically. ``near, far [...]`` override the renderer's bounds per ray (e.g. a
+    caller that knows each ray's segment); ``background [3]`` or ``[..., 3]`` overrides the
+    renderer's background. Dtype follows ``origins``. ``grid`` (an ``occupancy.Grid``) is
+    required by, and only accepted by, a renderer with ``skip_candidates > 0``.
+
+    A kernel, meant to run under ``jax.jit``: :data:`render_rays_jit` is it compiled (field and
+    renderer static), and :func:`render_flat` and :func:`render_image` compile it for you.
+    Called eagerly, every operation of the field and the sampler dispatches on its own,
+    several times slower.
+    """
+    origins, directions, near, far, bg = _rays_in(
+        renderer, origins, directions, near, far, background, grid
+    )
     placement = _placement(renderer, key)
     k_coarse = k_fine = None
     if key is not None and placement == "jitter":
@@ -363,6 +374,26 @@ def _local_copy(tree, device):
     return jax.tree_util.tree_map(one, tree)
 
 
+@functools.cache
+def _render_chunks(field_fn, renderer, devices: tuple):
+    """:func:`_render_chunk` as one program over ``devices`` (compiled once, not once per
+    device): the rays split across them, one chunk each, parameters and grid replicated; the
+    fused compositing kernel runs on each device's rays (``native.shard_rays``).  Returns
+    the jitted function and the rays' and the replicated shardings."""
+    mesh = Mesh(np.asarray(devices), ("rays",))
+    rays, replicated = (
+        NamedSharding(mesh, PartitionSpec("rays")),
+        NamedSharding(mesh, PartitionSpec()),
+    )
+
+    def render_chunks(params, origins, directions, grid):
+        with native.shard_rays(mesh, "rays"):
+            out = render_rays(field_fn, params, renderer, origins, directions, None, grid=grid)
+        return out._replace(weights=None, t=None)
+
+    return jax.jit(render_chunks, out_shardings=rays), rays, replicated
+
+
 def render_flat(
     field_fn: Field,
     params,
@@ -372,30 +403,32 @@ def render_flat(
     chunk: int = 4096,
     grid: occupancy.Grid | None = None,
 ) -> RenderOutput:
-    """Deterministic render of many rays ``[N, 3]`` in fixed chunks (one compilation per
-    device); ``grid``: the occupancy grid of a skipping renderer.
+    """Deterministic render of many rays ``[N, 3]`` in fixed chunks; ``grid``: the occupancy
+    grid of a skipping renderer.
 
-    With several local devices (see ``nerfvol.devices``) the chunks go round-robin to all of
-    them (at most ``ceil(N / devices)`` rays each), so that every core renders; each ray's
-    result does not depend on the chunk it lands in. Returns numpy arrays."""
+    With several local devices (see ``nerfvol.devices``) each call renders one chunk on each
+    of them (at most ``ceil(N / devices)`` rays each), so that every core renders, in one
+    program compiled once for them all; the last call is padded to a whole number of chunks
+    (by repeating the first ray). Each ray's result does not depend on the chunk it lands
+    in. Returns numpy arrays."""
     n = origins.shape[0]
     devs = jax.local_devices()
     chunk = int(min(chunk, max(-(-n // len(devs)), 1)))
-    pad = (-n) % chunk
+    used = tuple(devs[: min(len(devs), -(-n // chunk))])
+    group = chunk * len(used)
+    pad = (-n) % group
 
     def padded(a):
         a = np.asarray(a)
         return np.concatenate([a, np.broadcast_to(a[:1], (pad, 3))]) if pad else a
 
     o, d = padded(origins), padded(directions)
-    n_chunks = (n + pad) // chunk
-    used = devs[: min(len(devs), n_chunks)]
-    on = [_local_copy((params, grid), dev) for dev in used]
+    fn, rays, replicated = _render_chunks(field_fn, renderer, used)
+    p, g = jax.device_put(_local_copy((params, grid), used[0]), replicated)
     outs = []
-    for k, i in enumerate(range(0, n + pad, chunk)):
-        j = k % len(used)
-        oi, di = (jax.device_put(a[i : i + chunk], used[j]) for a in (o, d))
-        outs.append(_render_chunk(field_fn, on[j][0], renderer, oi, di, on[j][1]))
+    for i in range(0, n + pad, group):
+        oi, di = (jax.device_put(a[i : i + group], rays) for a in (o, d))
+        outs.append(fn(p, oi, di, g))
     return jax.tree_util.tree_map(
         lambda *xs: np.concatenate([np.asarray(x) for x in xs])[:n], *outs
     )

@@ -207,7 +207,8 @@ def devices() -> str:
 
 
 def scale() -> str:
-    """Real-size scenes (benchmarks/scale.json, scripts/bench_scale.py)."""
+    """Real-size scenes (benchmarks/scale.json, scripts/bench_scale.py). Not yet in TABLES:
+    register it (and add its README block) with the first measured full run."""
     t = _load("scale.json")
 
     def ttp(r, th):
@@ -444,6 +445,41 @@ def mesh() -> str:
     return "\n".join(_table(head, rows) + ["", note + " " + _src("mesh.json")])
 
 
+def floaters() -> str:
+    m = _load("floaters.json")
+
+    def f(x, fmt="{:.3f}"):
+        return "—" if x is None else fmt.format(x)
+
+    rows = []
+    for r in m["rows"]:
+        fl = r["floater_opacity"] or {}
+        v = r["mesh"].get("vertex_to_surface")
+        rows.append(
+            [
+                f"{r['scene']} / {r['variant']}",
+                f"{r['test_psnr']:.2f} dB",
+                f"{f(r['depth_rmse'])} ({f(r['depth_rmse_opaque'])} / {f(r['depth_rmse_clear'])})",
+                f"{f(fl.get('p99'), '{:.1e}')} / {f(fl.get('mean'), '{:.1e}')}",
+                f(r["empty_space_mass"]),
+                f"{v['mean']:.2f} / {v['p95']:.2f}" if v else "no surface",
+                f"{r['steps_per_s']:.1f}",
+            ]
+        )
+    head = [
+        "scene / variant",
+        "test PSNR",
+        "depth RMSE (opaque / clear)",
+        "floater opacity p99 / mean",
+        "empty-space mass",
+        "mesh vertex → surface mean / p95 (cells)",
+        "steps/s",
+    ]
+    lo, hi = m["load_average_before"][0], m["load_average_after"][0]
+    note = f"Load average {lo:.1f} before, {hi:.1f} after."
+    return "\n".join(_table(head, rows) + ["", note + " " + _src("floaters.json")])
+
+
 def depth() -> str:
     q = _load("quadrature.json")
     rows = []
@@ -587,11 +623,11 @@ def _compile_rows(c: dict) -> list:
            for r in sixty)],
     ]  # fmt: skip
     names = {"step": "training step", "grid_update": "grid update (inside the step)",
-             "evaluation_render": "evaluation / GIF render, one chunk"}  # fmt: skip
+             "evaluation_render": "evaluation / GIF render"}  # fmt: skip
     for k, label in names.items():
         cold, warm = prog["cold"].get(k), prog["warm"].get(k)
         if cold:
-            dev = f" (x {cold['devices']} devices)" if cold.get("devices", 1) > 1 else ""
+            dev = f" (one program, {cold['devices']} devices)" if cold.get("devices") else ""
             rows.append([f"{label}{dev}: trace / lower / compile s", _stages(cold), _stages(warm)])
     return rows
 
@@ -612,7 +648,6 @@ TABLES = {
     "training-scenes": training_scenes,
     "presets": presets,
     "devices": devices,
-    "scale": scale,
     "throughput": throughput,
     "quadrature-slopes": quadrature_slopes,
     "depth": depth,
@@ -624,6 +659,7 @@ TABLES = {
     "adaptive": adaptive,
     "mesh": mesh,
     "compile": compile_costs,
+    "floaters": floaters,
 }
 
 
