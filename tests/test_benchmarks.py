@@ -14,8 +14,9 @@ import pytest
 ROOT = Path(__file__).resolve().parents[1]
 SCRIPTS = ROOT / "scripts"
 # Not yet on the harness (bench_adaptive: issue 27, its quick mode runs in test_adaptive.py;
-# bench_mesh: issue 26; bench_scale): each leaves this set when it adopts the harness.
-PENDING = {"adaptive", "mesh", "scale"}
+# bench_floaters: its quick mode runs in test_bench_floaters.py; bench_mesh: issue 26;
+# bench_scale): each leaves this set when it adopts the harness.
+PENDING = {"adaptive", "floaters", "mesh", "scale"}
 BENCHES = sorted(p.stem.removeprefix("bench_") for p in SCRIPTS.glob("bench_*.py"))
 
 
