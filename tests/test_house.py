@@ -20,8 +20,6 @@ LIMIT = 60
 # that has come under the limit fails the test too, so that the list stays true.
 KNOWN_LONG = {
     "data.py:open_folder": 83,
-    "experiment.py:report": 65,
-    "train.py:make_step": 65,
 }
 
 
