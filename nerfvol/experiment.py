@@ -224,8 +224,13 @@ def load_data(cfg: config_lib.Config, progress: bool = True):
     splits = [
         data_lib.read_split(dataset_dir, name, scene.background) for name in ("train", "test")
     ]
-    # Train and evaluate on the exact float radiance where it exists, else on the images.
-    splits = [s if s.color is not None else s._replace(color=s.images) for s in splits]
+    # Train and evaluate on the exact float radiance where it exists, else on the images;
+    # the images read from the PNGs are then dropped: one float32 copy a split instead of two
+    # (192 MB less for 100 views of 400 x 400; the training pixels are gathered from it once).
+    splits = [
+        s._replace(images=None) if s.color is not None else s._replace(color=s.images)
+        for s in splits
+    ]
     return scene, *splits
 
 
