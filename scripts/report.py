@@ -458,16 +458,18 @@ def floaters() -> str:
         rows.append(
             [
                 f"{r['scene']} / {r['variant']}",
+                r["steps"],
                 f"{r['test_psnr']:.2f} dB",
                 f"{f(r['depth_rmse'])} ({f(r['depth_rmse_opaque'])} / {f(r['depth_rmse_clear'])})",
                 f"{f(fl.get('p99'), '{:.1e}')} / {f(fl.get('mean'), '{:.1e}')}",
-                f(r["empty_space_mass"]),
+                f(r["empty_space_mass"], "{:.1e}"),
                 f"{v['mean']:.2f} / {v['p95']:.2f}" if v else "no surface",
                 f"{r['steps_per_s']:.1f}",
             ]
         )
     head = [
         "scene / variant",
+        "steps",
         "test PSNR",
         "depth RMSE (opaque / clear)",
         "floater opacity p99 / mean",
@@ -623,11 +625,11 @@ def _compile_rows(c: dict) -> list:
            for r in sixty)],
     ]  # fmt: skip
     names = {"step": "training step", "grid_update": "grid update (inside the step)",
-             "evaluation_render": "evaluation / GIF render, one chunk"}  # fmt: skip
+             "evaluation_render": "evaluation / GIF render"}  # fmt: skip
     for k, label in names.items():
         cold, warm = prog["cold"].get(k), prog["warm"].get(k)
         if cold:
-            dev = f" (x {cold['devices']} devices)" if cold.get("devices", 1) > 1 else ""
+            dev = f" (one program, {cold['devices']} devices)" if cold.get("devices") else ""
             rows.append([f"{label}{dev}: trace / lower / compile s", _stages(cold), _stages(warm)])
     return rows
 
