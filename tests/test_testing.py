@@ -130,11 +130,12 @@ def test_a_correct_kernel_in_the_common_form_passes():
     assert "opaque_far" not in report.cases  # the common form has no opaque far plane
 
 
-def test_nerfvol_pure_jax_kernel_passes_the_closed_forms():
+def test_nerfvol_pure_jax_kernel_passes_the_sweep_and_the_opaque_far_plane():
     """The fused kernel runs every case in test_extremes / test_composite; the pure-JAX one
-    (every other platform) the closed forms and the sigma x delta sweep here (test_native
-    holds the two kernels together at every scale of the matrix)."""
-    cases = [*NT.CLOSED_FORMS, "sigma_by_delta"]
+    (every other platform) two here, both rules and dtypes: its compiles are the suite's
+    slowest, and test_native holds the two kernels together, values and gradients, at every
+    scale of the matrix."""
+    cases = ["sigma_by_delta", "opaque_far"]
     report = NT.check_composite(composite_pure_jax, cases=cases)
     assert report.passed, report
     assert set(report.cases) == set(cases)
