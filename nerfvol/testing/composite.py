@@ -140,6 +140,12 @@ def _arrays(dt, *arrays):
     return tuple(jnp.asarray(a, dt) for a in arrays)
 
 
+def _t_atol(kernel: Kernel, dt, n: int) -> float:
+    """The absolute accuracy of a transmittance derived as ``1 - sum(w)`` (the common form:
+    ``4 n eps``); 0 for a kernel that returns its own."""
+    return 4 * n * float(jnp.finfo(dt).eps) if kernel.form == "weights" else 0.0
+
+
 def _opacity(out):
     """The kernel's opacity, or sum(w) where its form gives none."""
     return out.opacity if out.opacity is not None else jnp.sum(out.weights, -1)
@@ -178,9 +184,10 @@ def _homogeneous(kernel, rec, dt, rule):
         out, grads = evaluate(kernel, t, *args, rule=rule)
         trans = np.exp(-sig * length)
         where = lambda i, n=n: f"n = {n}, sigma = {sig}, length = {length}"
-        rec.close("transmittance", out.transmittance, trans, tol, labels=where)
+        ta = _t_atol(kernel, dt, n)
+        rec.close("transmittance", out.transmittance, trans, tol, ta, labels=where)
         rec.close("opacity", _opacity(out), 1 - trans, tol, labels=where)
-        rec.close("color", out.color, c * (1 - trans) + bg * trans, tol, tol / 20, where)
+        rec.close("color", out.color, c * (1 - trans) + bg * trans, tol, tol / 20 + ta, where)
         tn = np.asarray(t, np.float64)  # the reference from the fenceposts as rounded
         w = np.exp(-sig * (tn[:-1] - tn[0])) * -np.expm1(-sig * np.diff(tn))
         rec.close("weights", out.weights, w, _tol(dt.name, 1e-5, 1e-12), 1e-7, where)
@@ -215,7 +222,8 @@ def _piecewise(kernel, rec, dt, rule):
     for t, sigma, col, total, color, label in cases:
         out, grads = evaluate(kernel, *_arrays(dt, t, sigma, col, np.zeros(3)), rule=rule)
         where = lambda i, label=label: label
-        rec.close("transmittance", out.transmittance, np.exp(-total), tol, labels=where)
+        ta = _t_atol(kernel, dt, len(t))
+        rec.close("transmittance", out.transmittance, np.exp(-total), tol, ta, labels=where)
         rec.close("opacity", _opacity(out), -np.expm1(-total), tol, labels=where)
         rec.close("color", out.color, color, tol, labels=where)
         if rule == "constant":
@@ -326,7 +334,8 @@ def _sigma_by_delta(kernel, rec, dt, rule):
     delta = np.diff(np.asarray(t, np.float64), axis=-1)
     tau = _flush(np.asarray(sigma, np.float64)[:, :n] * delta, dt)
     want = np.exp(-tau.sum(-1))
-    rec.close("transmittance", out.transmittance, want, 1e-5, 1e-30, where, HINT_T)
+    ta = max(1e-30, _t_atol(kernel, dt, n))
+    rec.close("transmittance", out.transmittance, want, 1e-5, ta, where, HINT_T)
 
 
 def _tiny_optical_depth(kernel, rec, dt, rule):
@@ -365,9 +374,8 @@ def _thin_intervals(kernel, rec, dt, rule):
     sigma = jnp.stack([jnp.full((n,), 1e-3, dt), jnp.ones((n,), dt)])
     out, grads = evaluate(kernel, t, sigma, jnp.ones((2, n, 3), dt), jnp.zeros(3, dt))
     where = _rays(["integer fenceposts, sigma = 1e-3", "linspace(0, 4.096), sigma = 1"])
-    rec.close(
-        "transmittance", out.transmittance, np.exp(-4.096), 1e-5, labels=where, hint=HINT_DRIFT
-    )
+    ta = _t_atol(kernel, dt, n)
+    rec.close("transmittance", out.transmittance, np.exp(-4.096), 1e-5, ta, where, HINT_DRIFT)
     rec.close("opacity", _opacity(out), -np.expm1(-4.096), 1e-5, labels=where, hint=HINT_DRIFT)
     check_conservation(rec, out, _tol(dt.name, 1e-5, 1e-12), where)
     check_finite(rec, out, grads, where)
@@ -421,7 +429,8 @@ def _faint_to_opaque(kernel, rec, dt, rule):
     where = _rays([f"sigma ~ {s:g}" for s in scales])
     opacity = _opacity(out)
     rec.close("opacity", opacity, -np.expm1(-total), 2e-6, labels=where, hint=HINT_ALPHA)
-    rec.close("transmittance", out.transmittance, np.exp(-total), 2e-6, 1e-37, where)
+    ta = max(1e-37, _t_atol(kernel, dt, n))
+    rec.close("transmittance", out.transmittance, np.exp(-total), 2e-6, ta, where)
     rec.close("opacity = sum(weights)", opacity, np.sum(out.weights, -1), 2e-6, labels=where)
     rec.true("opacity > 0 at sigma ~ 1e-30", np.asarray(opacity)[0] > 0, hint=HINT_ALPHA)
     check_finite(rec, out, grads, where)

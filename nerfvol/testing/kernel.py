@@ -10,7 +10,8 @@ Two forms are accepted:
   weights [..., n])`` (jaxnerf / nerfstudio style, constant rule, no background): wrap it
   with :func:`from_weights`. Its transmittance is taken as ``1 - sum(w)`` (so
   ``sum(w) + T = 1`` holds by construction and the closed forms check the weights and the
-  colour instead), and the background is added as ``rgb + (1 - sum(w)) background``.
+  colour instead; that subtraction is checked to its own accuracy, ``4 n eps`` absolute),
+  and the background is added as ``rgb + (1 - sum(w)) background``.
 """
 
 from __future__ import annotations
