@@ -28,7 +28,7 @@ def grid_field(params, x, d=None):
     u = (jnp.clip(x, -1.0, 1.0) + 1.0) * 0.5 * (RES - 1)  # [-1, 1] -> [0, RES - 1]
     lo = jnp.clip(jnp.floor(u), 0, RES - 2)
     f = (u - lo)[..., None, :]
-    c = jnp.asarray(CORNERS, x.dtype)
+    c = jnp.broadcast_to(jnp.asarray(CORNERS, x.dtype), lo.shape[:-1] + (8, 3))
     w = jnp.prod(jnp.where(c == 1, f, 1 - f), axis=-1)  # [..., 8] trilinear weights
     idx = (lo[..., None, :] + c).astype(jnp.int32) @ jnp.array([RES * RES, RES, 1], jnp.int32)
     v = jnp.sum(w[..., None] * params["grid"].reshape(-1, 4)[idx], axis=-2)
