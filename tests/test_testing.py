@@ -160,7 +160,7 @@ def nerfvol_sampler(key, t, weights, n):
 
 def sampler_ignoring_weights(key, t, weights, n):
     """A classic slip: uniform positions whatever the weights."""
-    u = jnp.linspace(0.0, 1.0, n + 1, dtype=t.dtype)
+    u = jnp.broadcast_to(jnp.linspace(0.0, 1.0, n + 1, dtype=t.dtype), t.shape[:-1] + (n + 1,))
     if key is not None:
         u = jnp.sort(jax.random.uniform(key, t.shape[:-1] + (n + 1,), t.dtype), -1)
     return t[..., :1] + (t[..., -1:] - t[..., :1]) * u
@@ -216,8 +216,9 @@ def test_readme_example_runs_under_pytest_with_the_plugin():
 def test_readme_example_fails_on_a_planted_bug(nerfvol_scene):
     with pytest.raises(NT.ConvergenceError, match="below the target") as err:
         NT.converges(field_with_planted_bug, _EXAMPLE.init, scene=nerfvol_scene, **_EXAMPLE.BUDGET)
-    curve = [float(x) for x in re.findall(r"\d+: (-?[\d.]+)", str(err.value))]
+    curve = err.value.result.psnr
     assert len(curve) >= 3 and max(curve) < _EXAMPLE.BUDGET["target_db"] - 5, str(err.value)
+    assert "box normalisation" in str(err.value)  # what to look at
 
 
 def test_readme_holds_the_example_file():

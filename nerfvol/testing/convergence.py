@@ -40,7 +40,12 @@ __all__ = [
 
 
 class ConvergenceError(AssertionError):
-    """A field did not reach its target PSNR in its step budget (the message has the curve)."""
+    """A field did not reach its target PSNR in its step budget: the message has the curve,
+    ``.result`` the :class:`ConvergenceResult`."""
+
+    def __init__(self, message: str, result: ConvergenceResult):
+        super().__init__(message)
+        self.result = result
 
 
 @dataclass(frozen=True)
@@ -160,7 +165,8 @@ def converges(
             f"{target_db:.2f} dB. {result.summary()}. A curve that stays flat from step 0 "
             "points at the field's inputs (box normalisation, which coordinates it reads) or a "
             "dead density (an activation with zero slope); one that rises then stalls, at its "
-            "capacity or the learning rate; NaN, at the field's numerics."
+            "capacity or the learning rate; NaN, at the field's numerics.",
+            result,
         )
     return result
 
