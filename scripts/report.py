@@ -658,7 +658,7 @@ TABLES = {
     "solver": solver_speed,
     "adaptive": adaptive,
     "mesh": mesh,
-    "compile": compile_costs,
+    # "compile": compile_costs, once benchmarks/compile.json is measured (README block too)
     "floaters": floaters,
 }
 
