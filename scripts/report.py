@@ -207,7 +207,8 @@ def devices() -> str:
 
 
 def scale() -> str:
-    """Real-size scenes (benchmarks/scale.json, scripts/bench_scale.py)."""
+    """Real-size scenes (benchmarks/scale.json, scripts/bench_scale.py). Not yet in TABLES:
+    register it (and add its README block) with the first measured full run."""
     t = _load("scale.json")
 
     def ttp(r, th):
@@ -457,16 +458,18 @@ def floaters() -> str:
         rows.append(
             [
                 f"{r['scene']} / {r['variant']}",
+                r["steps"],
                 f"{r['test_psnr']:.2f} dB",
                 f"{f(r['depth_rmse'])} ({f(r['depth_rmse_opaque'])} / {f(r['depth_rmse_clear'])})",
                 f"{f(fl.get('p99'), '{:.1e}')} / {f(fl.get('mean'), '{:.1e}')}",
-                f(r["empty_space_mass"]),
+                f(r["empty_space_mass"], "{:.1e}"),
                 f"{v['mean']:.2f} / {v['p95']:.2f}" if v else "no surface",
                 f"{r['steps_per_s']:.1f}",
             ]
         )
     head = [
         "scene / variant",
+        "steps",
         "test PSNR",
         "depth RMSE (opaque / clear)",
         "floater opacity p99 / mean",
@@ -647,7 +650,6 @@ TABLES = {
     "training-scenes": training_scenes,
     "presets": presets,
     "devices": devices,
-    "scale": scale,
     "throughput": throughput,
     "quadrature-slopes": quadrature_slopes,
     "depth": depth,
