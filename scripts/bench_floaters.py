@@ -19,14 +19,14 @@ from __future__ import annotations
 
 import argparse
 import json
-import os
-import platform
 import sys
 import time
 from pathlib import Path
 
 sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
 ROOT = Path(__file__).resolve().parents[1]
+
+import harness
 
 from nerfvol import devices  # before jax starts
 
@@ -159,50 +159,15 @@ def plot(meshes: list, path: Path) -> None:
     plt.close(fig)
 
 
-def write_md(result: dict, path: Path) -> None:
-    def f(x, fmt="{:.4f}"):
-        return "—" if x is None else fmt.format(x)
-
-    lines = [
-        "# Floater remedies against the exact empty space",
-        "",
-        f"`{result['command']}`; load average {result['load_average_before'][0]:.1f} before, "
-        f"{result['load_average_after'][0]:.1f} after.",
-        "",
-        "| scene | variant | PSNR | depth RMSE | opaque / clear | floater p99 | mean | "
-        "empty mass | vertex → surface mean / p95 | steps/s |",
-        "|---|---|---|---|---|---|---|---|---|---|",
-    ]
-    for r in result["rows"]:
-        fl = r["floater_opacity"] or {}
-        v = r["mesh"].get("vertex_to_surface")
-        lines.append(
-            f"| {r['scene']} | {r['variant']} | {r['test_psnr']:.2f} | {f(r['depth_rmse'])} | "
-            f"{f(r['depth_rmse_opaque'])} / {f(r['depth_rmse_clear'])} | "
-            f"{f(fl.get('p99'), '{:.2e}')} | {f(fl.get('mean'), '{:.2e}')} | "
-            f"{f(r['empty_space_mass'], '{:.3f}')} | "
-            + (f"{v['mean']:.2f} / {v['p95']:.2f}" if v else "no surface")
-            + f" | {r['steps_per_s']:.1f} |"
-        )
-    path.write_text("\n".join(lines) + "\n")
-
-
-def write_outputs(args, argv, rows, variants, before, out: Path, earlier=()) -> None:
+def write_outputs(run, rows, variants, earlier=()) -> None:
     result = {
-        "command": "python scripts/bench_floaters.py "
-        + " ".join(sys.argv[1:] if argv is None else argv),
-        "quick": args.quick,
         "rows": rows,
         "variants": {v: VARIANTS[v] for v in variants},
-        "load_average_before": list(before),
-        "load_average_after": list(os.getloadavg()),
-        "machine": {"cpus": os.cpu_count(), "platform": platform.platform()},
         "earlier": list(earlier),
         "mesh": "export_mesh.py's default level, culled by the run's occupancy grid; distances "
         "in grid cells of the mesh grid (nerfvol.surface.mesh_accuracy, 20 000 surface samples)",
     }
-    (out / "floaters.json").write_text(json.dumps(result, indent=2))
-    write_md(result, out / "floaters.md")
+    harness.write(run, result)
 
 
 def main(argv=None) -> int:
@@ -213,7 +178,7 @@ def main(argv=None) -> int:
     p.add_argument("--scenes", nargs="*", choices=SCENES, help="default: all (quick: default)")
     p.add_argument("--variants", nargs="*", choices=list(VARIANTS), help="default: all")
     p.add_argument("--steps", type=int, help="training steps (default: the config's)")
-    p.add_argument("--out", default=str(ROOT / "benchmarks"))
+    p.add_argument("--out", help="output folder (default: benchmarks/; --quick: a temporary one)")
     p.add_argument("--runs", default=str(ROOT / "runs" / "floaters_bench"))
     p.add_argument("--cache-dir", help="dataset cache (default: the config's)")
     p.add_argument(
@@ -225,8 +190,8 @@ def main(argv=None) -> int:
     args = p.parse_args(argv)
     scenes = args.scenes or (["default"] if args.quick else list(SCENES))
     variants = args.variants or (["baseline", "combined"] if args.quick else list(VARIANTS))
-    before = os.getloadavg()
-    out = Path(args.out)
+    run = harness.begin("floaters", args)
+    out = run.out
     out.mkdir(parents=True, exist_ok=True)
     rows, pictures, earlier = [], [], []
     if args.append and (out / "floaters.json").is_file():
@@ -234,7 +199,7 @@ def main(argv=None) -> int:
         rows = prev["rows"]
         earlier = [
             *prev.get("earlier", []),
-            {k: prev[k] for k in ("command", "load_average_before", "load_average_after")},
+            {k: prev["meta"][k] for k in ("command", "load_average_before", "load_average_after")},
         ]
         variants = [*prev["variants"], *(v for v in variants if v not in prev["variants"])]
     for scene in scenes:
@@ -243,7 +208,7 @@ def main(argv=None) -> int:
             rows.append(row)
             if scene == "default" and variant in ("baseline", variants[-1]):
                 pictures.append((f"default scene, {variant}", mesh))
-            write_outputs(args, argv, rows, variants, before, out, earlier)  # after every row
+            write_outputs(run, rows, variants, earlier)  # after every row
     if pictures:
         plot(pictures, out / "floaters.png")
     print((out / "floaters.md").read_text())

@@ -446,7 +446,14 @@ def mesh() -> str:
 
 
 def floaters() -> str:
-    m = _load("floaters.json")
+    return floaters_table(_load("floaters.json"))
+
+
+def floaters_md(m: dict) -> str:
+    return "# Floater remedies against the exact empty space\n\n" + floaters_table(m) + "\n"
+
+
+def floaters_table(m: dict) -> str:
 
     def f(x, fmt="{:.3f}"):
         return "—" if x is None else fmt.format(x)
@@ -477,7 +484,7 @@ def floaters() -> str:
         "mesh vertex → surface mean / p95 (cells)",
         "steps/s",
     ]
-    lo, hi = m["load_average_before"][0], m["load_average_after"][0]
+    lo, hi = m["meta"]["load_average_before"][0], m["meta"]["load_average_after"][0]
     note = f"Load average {lo:.1f} before, {hi:.1f} after."
     return "\n".join(_table(head, rows) + ["", note + " " + _src("floaters.json")])
 
@@ -1004,6 +1011,7 @@ def compile_md(c: dict) -> str:
 MARKDOWN = {  # benchmarks/<name>.md from <name>.json, one function each
     "compile": compile_md,
     "composite": composite_md,
+    "floaters": floaters_md,
     "hashgrid": hashgrid_md,
     "presets": presets_md,
     "quadrature": quadrature_md,

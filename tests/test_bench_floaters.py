@@ -21,6 +21,11 @@ def test_bench_floaters_quick_writes_every_metric(tmp_path):
     ]  # fmt: skip
     subprocess.run(cmd, check=True, capture_output=True, cwd=ROOT, timeout=1800)
     result = json.loads((out / "floaters.json").read_text())
+    sys.path.insert(0, str(ROOT / "scripts"))
+    import harness
+
+    assert harness.check_meta(result["meta"], fresh=True) == []
+    assert result["meta"]["benchmark"] == "floaters" and result["meta"]["quick"] is True
     rows = {r["variant"]: r for r in result["rows"]}
     assert set(rows) == {"baseline", "combined"}
     for r in rows.values():

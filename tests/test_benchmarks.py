@@ -13,9 +13,10 @@ import pytest
 
 ROOT = Path(__file__).resolve().parents[1]
 SCRIPTS = ROOT / "scripts"
-# Not yet on the harness (bench_adaptive: issue 27, its quick mode runs in test_adaptive.py;
-# bench_floaters: its quick mode runs in test_bench_floaters.py; bench_mesh: issue 26;
-# bench_scale): each leaves this set when it adopts the harness.
+# Run elsewhere or not yet on the harness (bench_adaptive: its quick mode runs in
+# test_adaptive.py; bench_floaters: on the harness, its quick mode runs in
+# test_bench_floaters.py, which checks its metrics; bench_mesh; bench_scale): each leaves
+# this set when its quick mode runs here.
 PENDING = {"adaptive", "floaters", "mesh", "scale"}
 BENCHES = sorted(p.stem.removeprefix("bench_") for p in SCRIPTS.glob("bench_*.py"))
 
