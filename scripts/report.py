@@ -660,7 +660,7 @@ TABLES = {
     "solver": solver_speed,
     "adaptive": adaptive,
     "mesh": mesh,
-    # "compile": compile_costs, once benchmarks/compile.json is measured (README block too)
+    "compile": compile_costs,
     "floaters": floaters,
 }
 
