@@ -20,11 +20,7 @@ from __future__ import annotations
 
 import argparse
 import dataclasses
-import json
-import os
-import platform
 import sys
-import time
 from pathlib import Path
 
 ROOT = Path(__file__).resolve().parents[1]
@@ -198,7 +194,7 @@ def parse(argv=None):
     ap.add_argument("--run", help="a trained run folder: also check render.py --tol on it")
     ap.add_argument("--views", type=int, default=2, help="with --run: test views")
     ap.add_argument("--max-n", type=int, default=16384, help="largest uniform n tried")
-    ap.add_argument("--out", default=str(ROOT / "benchmarks"))
+    ap.add_argument("--out", help="output folder (default: benchmarks/; --quick: a temporary one)")
     args = ap.parse_args(argv)
     args.tols, args.floors = TOLS, FLOORS
     args.uniform_n = [n for n in UNIFORM_N if n <= args.max_n]
@@ -213,13 +209,13 @@ def main(argv=None):
     from nerfvol import devices
 
     devices.configure(1 if args.quick else None)
-    import jax
+
+    import harness
 
     from nerfvol import quadrature as Q
     from nerfvol.scenes import load_scene, scene_files
 
-    load_before = os.getloadavg()
-    t_start = time.time()
+    run = harness.begin("adaptive", args)
     files = [p for p in scene_files() if not args.quick or p.stem == "shell"]
     scenes = [load_scene(p) for p in files]
     params_all = Q.pad_leading([s.packed for s in scenes])  # one compilation for all scenes
@@ -228,50 +224,17 @@ def main(argv=None):
     for scene, params in zip(scenes, params_all, strict=True):
         results += scene_rows(scene, params, args, o, d)
     trained = trained_rows(args.run, args.views, 1e-3) if args.run else None
-    meta = {
-        "machine": f"{platform.machine()} ({jax.default_backend()}, {os.cpu_count()} cores)",
-        "jax": jax.__version__,
+    settings = {
         "dtype": "float32 renders, float64 exact solver",
         "rays_per_scene": args.rays,
         "rays": "origins uniform on the sphere r = 3.2, aimed at 0.8 N(0, I), seed 0",
         "floor": args.floor,
-        "quick": args.quick,
         "uniform_n_grid": list(args.uniform_n),
-        "load_average_before": load_before,
-        "load_average_after": os.getloadavg(),
-        "seconds": time.time() - t_start,
     }
-    out_dir = Path(args.out)
-    out_dir.mkdir(exist_ok=True)
-    data = {"meta": meta, "results": results, "trained": trained}
-    (out_dir / "adaptive.json").write_text(json.dumps(data, indent=1))
-    (out_dir / "adaptive.md").write_text(markdown(data))
-    plot(results, out_dir / "adaptive.png")
-    print(f"wrote {out_dir}/adaptive.{{json,md,png}} in {meta['seconds']:.0f} s")
-
-
-def markdown(data) -> str:
-    import report  # scripts/report.py: the one formatter
-
-    meta = data["meta"]
-    return (
-        "# Rendering to a tolerance\n\n"
-        f"Written by `scripts/bench_adaptive.py{' --quick' if meta['quick'] else ''}` in "
-        f"{meta['seconds']:.0f} s on {meta['machine']}, jax {meta['jax']}; {meta['dtype']}; "
-        f"{meta['rays_per_scene']} random rays per scene ({meta['rays']}); load average "
-        f"{meta['load_average_before'][0]:.1f} before, {meta['load_average_after'][0]:.1f} "
-        "after.\n\n"
-        "Adaptive: `render_to_tolerance(exact field, Renderer(num_samples=floor), tol, "
-        "start=Start(breakpoints=scenes.packed_breakpoints))`, floor "
-        f"{meta['floor']} in the first table; its cost is the mean field evaluations per ray "
-        "(max in brackets). *Wrong, not flagged*: error > tol and `flagged` False. Uniform: "
-        "the constant rule with midpoint samples, the smallest n on the grid "
-        f"{meta['uniform_n_grid'][0]}..{meta['uniform_n_grid'][-1]} whose 99th-percentile "
-        "error on the same rays is at most the adaptive one's (or tol); *not reached*: the "
-        "saving is a lower bound against the largest n. The second table sweeps the floor "
-        "at tol 1e-3; the last is `scripts/render.py --tol 1e-3` on a trained run against "
-        "the same field's 4096-sample uniform render.\n\n" + report.adaptive_tables(data) + "\n"
-    )
+    run.out.mkdir(parents=True, exist_ok=True)
+    path = harness.write(run, {"settings": settings, "results": results, "trained": trained})
+    plot(results, run.out / "adaptive.png")
+    print(f"wrote {path} (and .md, .png)")
 
 
 def plot(results, path):

@@ -1008,7 +1008,30 @@ def compile_md(c: dict) -> str:
     return _doc("Compile and build costs, cold and warm", c["meta"], *secs)
 
 
+def adaptive_md(data: dict) -> str:
+    meta, st = data["meta"], data["settings"]
+    return (
+        "# Rendering to a tolerance\n\n"
+        f"Written by `scripts/bench_adaptive.py{' --quick' if meta['quick'] else ''}` in "
+        f"{meta['wall_seconds']:.0f} s on {meta['cpu_count']} cores, jax {meta['jax']}; {st['dtype']}; "
+        f"{st['rays_per_scene']} random rays per scene ({st['rays']}); load average "
+        f"{meta['load_average_before'][0]:.1f} before, {meta['load_average_after'][0]:.1f} "
+        "after.\n\n"
+        "Adaptive: `render_to_tolerance(exact field, Renderer(num_samples=floor), tol, "
+        "start=Start(breakpoints=scenes.packed_breakpoints))`, floor "
+        f"{st['floor']} in the first table; its cost is the mean field evaluations per ray "
+        "(max in brackets). *Wrong, not flagged*: error > tol and `flagged` False. Uniform: "
+        "the constant rule with midpoint samples, the smallest n on the grid "
+        f"{st['uniform_n_grid'][0]}..{st['uniform_n_grid'][-1]} whose 99th-percentile "
+        "error on the same rays is at most the adaptive one's (or tol); *not reached*: the "
+        "saving is a lower bound against the largest n. The second table sweeps the floor "
+        "at tol 1e-3; the last is `scripts/render.py --tol 1e-3` on a trained run against "
+        "the same field's 4096-sample uniform render.\n\n" + adaptive_tables(data) + "\n"
+    )
+
+
 MARKDOWN = {  # benchmarks/<name>.md from <name>.json, one function each
+    "adaptive": adaptive_md,
     "compile": compile_md,
     "composite": composite_md,
     "floaters": floaters_md,
