@@ -99,7 +99,7 @@ def enable(enabled: bool = True) -> dict:
     """Turn the persistent compilation cache on in nerfvol's folder (or off: ``enabled``
     False or ``NERFVOL_COMPILE_CACHE=0``) for the programs this process compiles from now
     on; returns :func:`describe`. Idempotent and cheap; call it before the first compile."""
-    with _lock:
+    with _lock:  # not held by describe(): stats() takes it again
         if not _state:
             jax.monitoring.register_event_listener(_count)
             jax.monitoring.register_event_duration_secs_listener(_time)
@@ -107,22 +107,25 @@ def enable(enabled: bool = True) -> dict:
             _state["user_off"] = not jax.config.jax_enable_compilation_cache
         if _state["user_off"]:
             _state.update(dir=None, source="off: the user's jax_enable_compilation_cache")
-            return describe()
-        if _state["user_dir"]:
+        elif _state["user_dir"]:
             _state.update(dir=_state["user_dir"], source="the user's jax_compilation_cache_dir")
-            return describe()
-        path, source = _choose(enabled)
-        if "applied" not in _state or path != _state["dir"]:
-            if path is not None:
-                Path(path).mkdir(parents=True, exist_ok=True)
-            # Off is off: no cache key is computed (and no request counted) either.
-            jax.config.update("jax_enable_compilation_cache", path is not None)
-            jax.config.update("jax_compilation_cache_dir", path)
-            if "JAX_PERSISTENT_CACHE_MIN_COMPILE_TIME_SECS" not in os.environ:
-                jax.config.update("jax_persistent_cache_min_compile_time_secs", 0.0)
-            cc.reset_cache()  # jax reads the folder once, at its first compile
-        _state.update(dir=path, source=source, applied=True)
+        else:
+            _apply(*_choose(enabled))
     return describe()
+
+
+def _apply(path: str | None, source: str) -> None:
+    """Point jax's cache at ``path`` (None: off); the caller holds ``_lock``."""
+    if "applied" not in _state or path != _state["dir"]:
+        if path is not None:
+            Path(path).mkdir(parents=True, exist_ok=True)
+        # Off is off: no cache key is computed (and no request counted) either.
+        jax.config.update("jax_enable_compilation_cache", path is not None)
+        jax.config.update("jax_compilation_cache_dir", path)
+        if "JAX_PERSISTENT_CACHE_MIN_COMPILE_TIME_SECS" not in os.environ:
+            jax.config.update("jax_persistent_cache_min_compile_time_secs", 0.0)
+        cc.reset_cache()  # jax reads the folder once, at its first compile
+    _state.update(dir=path, source=source, applied=True)
 
 
 def stats() -> dict:

@@ -106,3 +106,22 @@ def test_folder_choice(monkeypatch, tmp_path):
         assert compile_cache._choose(False)[0] is None
     monkeypatch.setenv(compile_cache.ENV, str(tmp_path / "mine"))
     assert compile_cache._choose(True) == (str(tmp_path / "mine"), f"{compile_cache.ENV}={tmp_path / 'mine'}")  # fmt: skip
+
+
+@pytest.mark.parametrize(
+    "setting",
+    [{"JAX_COMPILATION_CACHE_DIR": "{tmp}/jax"}, {"JAX_ENABLE_COMPILATION_CACHE": "false"}],
+)
+def test_enable_defers_to_the_users_own_cache_setting(tmp_path, setting):
+    """A cache folder (or off) chosen in the user's environment wins over nerfvol's, and
+    ``enable`` returns at once (it once waited on its own lock here, forever)."""
+    env = {**os.environ, **{k: v.format(tmp=tmp_path) for k, v in setting.items()}}
+    code = "from nerfvol import compile_cache as c; import json; print(json.dumps(c.enable()))"
+    p = subprocess.run([sys.executable, "-c", code], cwd=ROOT, env=env, capture_output=True,
+                       text=True, timeout=120)  # fmt: skip
+    assert p.returncode == 0, p.stderr[-2000:]
+    got = json.loads(p.stdout)
+    if "JAX_COMPILATION_CACHE_DIR" in setting:
+        assert got["dir"] == f"{tmp_path}/jax" and got["source"].startswith("the user's")
+    else:
+        assert got["dir"] is None and "jax_enable_compilation_cache" in got["source"]
