@@ -390,15 +390,23 @@ def _start(cwd: Path, args: list[str], fault: str = "") -> subprocess.Popen:
     )
 
 
+JOB_TIMEOUT = 300
+
+
 def _wait(*procs: subprocess.Popen, watch=None) -> list[tuple[int, str]]:
     """Wait for every job; ``watch(procs)`` is called every 5 ms meanwhile (it may kill one).
 
-    Returns ``(returncode, stderr)`` per job."""
-    if watch is not None:
-        while any(p.poll() is None for p in procs):
-            watch(procs)
-            time.sleep(0.005)
-    return [(p.returncode, p.communicate(timeout=300)[1]) for p in procs]
+    Returns ``(returncode, stderr)`` per job; a job still running after ``JOB_TIMEOUT``
+    seconds is killed and fails the test (a hang must not hold the suite)."""
+    t0 = time.monotonic()
+    while watch is not None and any(p.poll() is None for p in procs):
+        watch(procs)
+        time.sleep(0.005)
+        if time.monotonic() - t0 > JOB_TIMEOUT:
+            for p in procs:
+                p.kill()
+            pytest.fail(f"a job ran past {JOB_TIMEOUT} s: {[p.args for p in procs]}")
+    return [(p.returncode, p.communicate(timeout=JOB_TIMEOUT)[1]) for p in procs]
 
 
 class _Readers:
@@ -711,7 +719,7 @@ def test_quick_config_trains_on_a_data_folder(tmp_path):
 def test_damaged_kernel_cache_is_rebuilt(tmp_path):
     """A truncated build in the kernel cache (dlopen would die on it with SIGBUS): the
     command warns in one line, removes it and rebuilds it."""
-    from nerfvol import cli, native
+    from nerfvol import native
 
     if not native.enabled():
         pytest.skip("no fused kernel on this machine (CI builds it: NERFVOL_NATIVE=1)")
@@ -719,7 +727,7 @@ def test_damaged_kernel_cache_is_rebuilt(tmp_path):
     cache = tmp_path / "cache"
     cache.mkdir()
     (cache / good.name).write_bytes(good.read_bytes()[:4096])
-    assert "truncated" in cli.elf_damage(cache / good.name)
+    assert "truncated" in native.elf_damage(cache / good.name)
     (tmp_path / "scene.toml").write_text(TINY_SCENE)
     args = ["--exact", "scene.toml", "--resolution", "8", "--no-colors", "--out", "m.ply"]
     p = _cli("export_mesh.py", args, tmp_path, NERFVOL_CACHE=str(cache), NERFVOL_NATIVE="1")
@@ -728,7 +736,7 @@ def test_damaged_kernel_cache_is_rebuilt(tmp_path):
         f"warning: the cached fused kernel {cache / good.name} is damaged (truncated: 4096 "
         f"bytes of {good.stat().st_size}); rebuilding it"
     ) in p.stderr.splitlines(), p.stderr[-2000:]
-    assert cli.elf_damage(cache / good.name) is None
+    assert native.elf_damage(cache / good.name) is None
 
 
 # The settings a user's shell may hold that used to change what the suite tests.
