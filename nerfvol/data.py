@@ -112,12 +112,8 @@ def render_views(scene, camera: Camera, poses, progress=None):
     """Exact ground truth of views ``poses [N, 4, 4]``: a ``GroundTruth`` with ``[N, H, W]``
     leading shape (float64). ``progress``: optional callable ``(n_views_done)``."""
     from nerfvol.scenes import solve
-    from nerfvol.scenes.culled import solve_culled
-    from nerfvol.scenes.solver import CHUNK, MAX_MASK_INTERVALS, solver_threads
+    from nerfvol.scenes.solver import CHUNK, solver_threads
 
-    # Many primitives: each ray keeps those it can meet (the same exact result, see culled).
-    culled = not scene.has_blobs and scene.packed.n_hard_intervals > MAX_MASK_INTERVALS
-    solve = solve_culled if culled else solve
     poses = np.asarray(poses, dtype=np.float64)
     # The solver runs one chunk per core in parallel: hand it enough rays for all of them.
     per_batch = max(1, CHUNK * solver_threads() // (camera.width * camera.height))

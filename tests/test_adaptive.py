@@ -45,13 +45,20 @@ ROOT = Path(__file__).resolve().parents[1]
 BOX = ((-1.5, -1.5, -1.5), (1.5, 1.5, 1.5))
 EXACT = Start(breakpoints=packed_breakpoints)
 DECLARED = Start()  # the caller's word that the floor resolves the field (the slab tests)
-NAMES = sorted(p.stem for p in scene_files())
+# The detailed scene (bricks, ~100 primitives) evaluates every primitive at each of up to 1025
+# samples a ray: 700 rays of it would hold several GB. It has its own test, on fewer rays.
+NAMES = sorted(p.stem for p in scene_files() if p.stem != "bricks")
 
 
 @functools.cache
 def _scenes():
-    scenes = [load_scene(p) for p in scene_files()]
-    return {s.name: (s, p) for s, p in zip(scenes, Q.pad_leading([s.packed for s in scenes]))}
+    """Every shipped scene with its packed parameters; the small scenes are padded to one
+    shape (one compilation for all), the detailed one keeps its own (padding the others to its
+    ~100 primitives would make each of them cost as much)."""
+    small = [load_scene(p) for p in scene_files() if p.stem in NAMES]
+    out = {s.name: (s, p) for s, p in zip(small, Q.pad_leading([s.packed for s in small]))}
+    bricks = load_scene(next(p for p in scene_files() if p.stem == "bricks"))
+    return {**out, "bricks": (bricks, bricks.packed)}
 
 
 def _random_rays(n, seed=0):
@@ -95,6 +102,16 @@ def test_exact_start_meets_tol_on_random_rays_whatever_the_floor(n0):
         assert bad.sum() <= 0.001 * n_rays, (name, n0, err[bad])
         assert np.all(np.asarray(out.error_estimate)[~flagged] <= tol)
         assert used.min() >= 3 and used.max() <= 1025, (name, used.min(), used.max())
+
+
+def test_exact_start_meets_tol_on_the_detailed_scene():
+    """The detailed scene (thin rods, studs, a pane: many jumps a ray) at tol 1e-3 from one
+    sample: as for the small scenes, >= 99 % within tol and no wrong ray unflagged."""
+    out, err = _exact_render("bricks", 1, 1e-3, 96, 5)
+    bad = (err > 1e-3) & ~np.asarray(out.flagged)
+    assert np.mean(err <= 1e-3) >= 0.99, np.sort(err)[-5:]
+    assert bad.sum() == 0, err[bad]
+    assert np.all(np.asarray(out.error_estimate)[~np.asarray(out.flagged)] <= 1e-3)
 
 
 @pytest.mark.parametrize("tol", [1e-2, 1e-4])

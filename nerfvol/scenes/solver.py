@@ -711,7 +711,17 @@ def solve(
     renormalised in float64, so ``t`` is exactly a distance and ``depth`` does not move with the
     rounding of ``|d|``. A longer or shorter direction is a ``ValueError`` (it would make ``t``
     a non-distance), as is ``far < near``.
+
+    A scene of many hard primitives (more than ``MAX_MASK_INTERVALS`` intervals a ray), over
+    its bounds box, goes to ``culled.solve_culled``: the same result, each ray solved with
+    only the primitives it can meet.
     """
+    if near is None and far is None and not scene.has_blobs:
+        if scene.packed.n_hard_intervals > MAX_MASK_INTERVALS:
+            # Many primitives: each ray keeps those it can meet (the same result; see culled).
+            from nerfvol.scenes.culled import solve_culled
+
+            return solve_culled(scene, origins, directions)
     with jax.enable_x64(True):
         o, d, near, far, shape = _rays(scene, origins, directions, near, far)
         packed = P.cast(scene.packed, jnp.float64)
