@@ -152,8 +152,8 @@ def _bin_probabilities(t: Array, weights: Array) -> Array:
     - ``+inf`` weights: if any bin of positive width on a ray has weight ``+inf``, those bins
       share the whole mass equally and every finite bin gets 0 (the limit of one weight
       growing without bound; equal shares because inf / inf has no better answer).
-    - Finite weights are divided by their maximum first, so that a sum of huge weights
-      (e.g. 3 x 3e38 in float32) cannot overflow to inf.
+    - Finite weights are divided by their maximum first (twice by its square root, see
+      below), so that a sum of huge weights (e.g. 3 x 3e38 in float32) cannot overflow.
     - If no weight is left, fall back to a PDF uniform in length; if the ray has zero
       length, uniform over bins.
     """
@@ -161,8 +161,12 @@ def _bin_probabilities(t: Array, weights: Array) -> Array:
     wide = delta > 0
     is_inf = wide & jnp.isposinf(weights)
     w = jnp.where(wide & jnp.isfinite(weights), jnp.maximum(weights, 0.0), 0.0)
+    # w / max(w) in two halves: XLA may compute a division as a multiply by the reciprocal,
+    # and 1 / max(w) is subnormal (flushed to 0 on the CPU) once max(w) > 1 / finfo.tiny;
+    # 1 / sqrt(max(w)) never is, and (w / r) / r <= 1 cannot overflow.
     w_max = jnp.max(w, axis=-1, keepdims=True)
-    w = w / jnp.where(w_max > 0, w_max, 1.0)
+    r = jnp.sqrt(jnp.where(w_max > 0, w_max, 1.0))
+    w = (w / r) / r
     w = jnp.where(jnp.any(is_inf, axis=-1, keepdims=True), is_inf.astype(w.dtype), w)
     total_w = jnp.sum(w, axis=-1, keepdims=True)
     uniform_len = jnp.maximum(delta, 0.0)

@@ -168,11 +168,9 @@ def sampler_ignoring_weights(key, t, weights, n):
 
 def test_check_sampler_passes_hierarchical_and_fails_a_wrong_sampler():
     report = NT.check_sampler(nerfvol_sampler, raise_on_failure=False)
-    # Known, reported to the sampler's owners: weights near finfo.max (the "huge" case,
-    # 1.5e308 / 2.3e38) come out uniform in length, empty bin included. w / max(w) is
-    # computed as w * (1 / max(w)), a denormal that the CPU flushes to 0, so every weight
-    # is 0 and _bin_probabilities falls back to uniform. Everything else passes.
-    assert {f.quantity for f in report.failures} <= {"huge weights (KS)"}, report
+    # Every case passes, the "huge" one included (weights near finfo.max: w / max(w) once came
+    # out as w * (1 / max(w)), a denormal the CPU flushes to 0, so all weights fell to 0).
+    assert report.failures == [], report
     assert {"ks", "quantiles", "zero_weights", "inf_weights"} <= set(report.cases)
     with pytest.raises(NT.CheckError, match="KS test") as err:
         NT.check_sampler(sampler_ignoring_weights, dtypes=["float32"])
