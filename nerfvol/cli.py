@@ -18,10 +18,8 @@ Nothing here imports jax at module level (``prepare`` must run before jax starts
 from __future__ import annotations
 
 import argparse
-import struct
 import sys
 import warnings
-from pathlib import Path
 
 from nerfvol import devices, native
 
@@ -65,8 +63,6 @@ def start_jax() -> None:
         mode = native.mode()
     except ValueError as e:
         raise StartError(str(e)) from None
-    if mode != "off":
-        drop_damaged_kernel()
     if mode == "require":
         try:
             native.enabled()
@@ -80,41 +76,6 @@ def start_jax() -> None:
             raise StartError(
                 f"{lines[0]}{more}; NERFVOL_NATIVE=auto falls back to the pure-JAX kernel"
             ) from None
-
-
-def elf_damage(path: Path) -> str | None:
-    """Why the shared library ``path`` cannot be a complete ELF file (None: it can be): not
-    ELF, or shorter than its own section or segment tables say (a truncated copy, which
-    ``dlopen`` maps and then dies on with SIGBUS instead of raising)."""
-    data = path.read_bytes()
-    if data[:4] != b"\x7fELF" or data[4] != 2 or len(data) < 64:
-        return "not a 64-bit ELF file"
-    end = "<" if data[5] == 1 else ">"
-    phoff, shoff = struct.unpack_from(end + "QQ", data, 0x20)
-    phsize, phnum, shsize, shnum = struct.unpack_from(end + "HHHH", data, 0x36)
-    need = shoff + shsize * shnum
-    for i in range(phnum):
-        off = phoff + i * phsize
-        if off + 40 > len(data):
-            return f"truncated: {len(data)} bytes, the program headers need more"
-        p_offset, _, _, p_filesz = struct.unpack_from(end + "QQQQ", data, off + 8)
-        need = max(need, p_offset + p_filesz)
-    return f"truncated: {len(data)} bytes of {need}" if need > len(data) else None
-
-
-def drop_damaged_kernel() -> None:
-    """Remove a damaged build of the fused kernel from the cache (with a warning) so that
-    ``native.enabled`` rebuilds it instead of crashing the process or never using it."""
-    try:
-        path = native.library_path()
-        why = elf_damage(path) if path.is_file() else None
-        if why:
-            path.unlink(missing_ok=True)
-            warnings.warn(
-                f"the cached fused kernel {path} is damaged ({why}); rebuilding it", stacklevel=2
-            )
-    except OSError as e:
-        raise StartError(f"cannot check the fused kernel's cache: {e}") from None
 
 
 def fail(error: BaseException) -> int:

@@ -46,6 +46,7 @@ import math
 import os
 import platform
 import shlex
+import struct
 import subprocess
 import sys
 import tempfile
@@ -177,10 +178,38 @@ def _build(path: Path) -> None:
             os.unlink(tmp)
 
 
+def elf_damage(path: Path) -> str | None:
+    """Why the shared library ``path`` cannot be a complete ELF file (None: it can be): not
+    ELF, or shorter than its own section or segment tables say (a truncated copy, which
+    ``dlopen`` maps and then dies on with SIGBUS instead of raising)."""
+    data = path.read_bytes()
+    if data[:4] != b"\x7fELF" or data[4] != 2 or len(data) < 64:
+        return "not a 64-bit ELF file"
+    end = "<" if data[5] == 1 else ">"
+    phoff, shoff = struct.unpack_from(end + "QQ", data, 0x20)
+    phsize, phnum, shsize, shnum = struct.unpack_from(end + "HHHH", data, 0x36)
+    need = shoff + shsize * shnum
+    for i in range(phnum):
+        off = phoff + i * phsize
+        if off + 40 > len(data):
+            return f"truncated: {len(data)} bytes, the program headers need more"
+        p_offset, _, _, p_filesz = struct.unpack_from(end + "QQQQ", data, off + 8)
+        need = max(need, p_offset + p_filesz)
+    return f"truncated: {len(data)} bytes of {need}" if need > len(data) else None
+
+
 def _load() -> None:
     import jax.ffi
 
     path = library_path()
+    why = elf_damage(path) if path.is_file() else None
+    if why:  # dlopen maps a truncated copy and dies on it with SIGBUS instead of raising
+        warnings.warn(
+            f"the cached fused kernel {path} is damaged ({why}); rebuilding it",
+            RuntimeWarning,
+            stacklevel=4,
+        )
+        path.unlink(missing_ok=True)
     if not path.exists():
         t0 = time.perf_counter()
         print(
