@@ -128,7 +128,7 @@ def render_path(loaded, args, progress: bool = True):
         args.path, scene.rig, args.frames, args.elevation, args.radius, su.test.poses
     )
     need = 2 * su.renderer.num_samples + 1
-    if args.tol is not None and args.max_samples < need:
+    if args.tol is not None and args.max_samples is not None and args.max_samples < need:
         raise ValueError(
             f"--max-samples must be >= {need} (2 x the run's {su.renderer.num_samples} samples "
             f"per ray + 1: the first partition's evaluations), got {args.max_samples}"

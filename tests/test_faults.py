@@ -111,10 +111,10 @@ def _mutate(text: str, data) -> str:
     lines = text.splitlines()
     kind = data.draw(st.sampled_from(["value", "value", "value", "drop", "dup", "chars"]))
     i = data.draw(st.integers(0, len(lines) - 1))
-    if kind == "value":
-        assignments = [
-            j for j, line in enumerate(lines) if "=" in line and not line.startswith("#")
-        ]
+    assignments = [j for j, line in enumerate(lines) if "=" in line and not line.startswith("#")]
+    if kind == "value" and not assignments:  # a file of comments (configs/default.toml)
+        lines.append(f"{data.draw(st.sampled_from(CONFIG_KEYS))} = {_toml_value(data.draw(NASTY))}")
+    elif kind == "value":
         j = data.draw(st.sampled_from(assignments))
         key = lines[j].split("=", 1)[0]
         lines[j] = f"{key}= {_toml_value(data.draw(NASTY))}"
@@ -520,8 +520,12 @@ def _cli(script: str, args: list[str], cwd: Path, **env_extra) -> subprocess.Com
 
 
 def _one_line(p: subprocess.CompletedProcess, message: str) -> str:
-    """The process failed as bad input: status 2, one line on stderr containing ``message``."""
-    err = p.stderr.strip()
+    """The process failed as bad input: status 2, one line on stderr containing ``message``
+    (after the kernel build's one-line notice, where the command started a build)."""
+    lines = p.stderr.strip().splitlines()
+    if lines and lines[0].startswith("nerfvol: building the fused compositing kernel, once"):
+        lines = lines[1:]
+    err = "\n".join(lines)
     assert p.returncode == 2, (p.returncode, p.stderr[-2000:])
     assert "\n" not in err and "Traceback" not in err, err[-2000:]
     assert err.startswith("error: ") and message in err, err
