@@ -104,6 +104,7 @@ def test_exact_start_meets_tol_on_random_rays_whatever_the_floor(n0):
         assert used.min() >= 3 and used.max() <= 1025, (name, used.min(), used.max())
 
 
+@pytest.mark.slow
 def test_exact_start_meets_tol_on_the_detailed_scene():
     """The detailed scene (thin rods, studs, a pane: many jumps a ray) at tol 1e-3 from one
     sample: as for the small scenes, >= 99 % within tol and no wrong ray unflagged."""

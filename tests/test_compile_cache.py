@@ -77,17 +77,22 @@ def test_second_run_compiles_nothing(tmp_path):
 
 
 @pytest.mark.slow
-@pytest.mark.parametrize("how", ["environment", "config"])
-def test_opt_out(tmp_path, how):
+def test_opt_out_by_config_wins_over_a_folder(tmp_path):
+    """``train.compile_cache = false`` turns the cache off for the run even where the
+    environment names a folder: nothing is asked of it, nothing written. (The environment's
+    own off values are :func:`test_folder_choice`'s: the same ``_choose`` this run goes
+    through.)"""
     folder = tmp_path / "xla"
     env = dict(os.environ, NERFVOL_COMPILE_CACHE=str(folder))
-    extra = ["train.steps=1", "train.eval_every=0", "eval.gif_frames=0"]
-    if how == "environment":
-        env["NERFVOL_COMPILE_CACHE"] = "0"
-    else:
-        extra.append("train.compile_cache=false")
+    extra = [
+        "train.steps=1",
+        "train.eval_every=0",
+        "eval.gif_frames=0",
+        "train.compile_cache=false",
+    ]
     m = _train(tmp_path, "run", env, extra)
     assert m["compile_cache"]["dir"] is None and m["compile_cache"]["requests"] == 0
+    assert m["compile_cache"]["source"] == "off: train.compile_cache = false"
     assert not folder.exists() or not _entries(folder)
 
 

@@ -378,11 +378,8 @@ num_views = 1
 def _start(cwd: Path, args: list[str], fault: str = "") -> subprocess.Popen:
     """Start the main job through the fault driver (``fault`` as in tests/fault_driver.py)."""
     env = dict(os.environ, JAX_PLATFORMS="cpu", NERFVOL_TEST_FAULT=fault)
-    # A compilation cache shared by the jobs of one test halves each later job's start-up
-    # (XLA compiles deterministically, so cached and fresh executables are the same program).
-    env["JAX_COMPILATION_CACHE_DIR"] = str(cwd / "jax-cache")
-    env["JAX_PERSISTENT_CACHE_MIN_COMPILE_TIME_SECS"] = "0"
-    env["JAX_PERSISTENT_CACHE_MIN_ENTRY_SIZE_BYTES"] = "0"
+    # nerfvol's compilation cache (on by default, one folder for the whole suite) serves each
+    # later job's programs (XLA compiles deterministically: cached or fresh, the same program).
     env["PYTHONPATH"] = os.pathsep.join([str(ROOT), env.get("PYTHONPATH", "")])
     cmd = [sys.executable, str(ROOT / "tests" / "fault_driver.py"), *args, "--no-progress"]
     return subprocess.Popen(
@@ -509,11 +506,8 @@ def test_killed_mid_run_resumes_bit_for_bit(tmp_path):
 
 
 def _cli(script: str, args: list[str], cwd: Path, **env_extra) -> subprocess.CompletedProcess:
-    """``scripts/<script> args`` in ``cwd`` (sharing ``_start``'s compilation cache there)."""
-    env = dict(os.environ, JAX_COMPILATION_CACHE_DIR=str(cwd / "jax-cache"))
-    env["JAX_PERSISTENT_CACHE_MIN_COMPILE_TIME_SECS"] = "0"
-    env["JAX_PERSISTENT_CACHE_MIN_ENTRY_SIZE_BYTES"] = "0"
-    env.update(env_extra)
+    """``scripts/<script> args`` in ``cwd`` (with nerfvol's compilation cache, as ``_start``)."""
+    env = dict(os.environ, **env_extra)
     env["PYTHONPATH"] = os.pathsep.join([str(ROOT), env.get("PYTHONPATH", "")])
     cmd = [sys.executable, str(ROOT / "scripts" / script), *args]
     return subprocess.run(cmd, cwd=cwd, env=env, capture_output=True, text=True, timeout=600)

@@ -94,11 +94,8 @@ def _start(cwd: Path, args: list[str]) -> subprocess.Popen:
     env = dict(os.environ, JAX_PLATFORMS="cpu", JAX_CPU_COLLECTIVES_IMPLEMENTATION="gloo")
     env.pop("XLA_FLAGS", None)  # one CPU device per process
     env["NERFVOL_HOST_DEVICES"] = "1"
-    # The single run fills a compilation cache that the pair reuses for what they share
-    # (parameter init, ray generation, rendering): a shorter test, the same programs.
-    env["JAX_COMPILATION_CACHE_DIR"] = str(cwd / "jax-cache")
-    env["JAX_PERSISTENT_CACHE_MIN_COMPILE_TIME_SECS"] = "0"
-    env["JAX_PERSISTENT_CACHE_MIN_ENTRY_SIZE_BYTES"] = "0"
+    # nerfvol's compilation cache (on by default, shared by the suite): the single run fills it
+    # and the pair reuses what they share (init, rays, rendering): the same programs.
     for k in ("JAX_COORDINATOR_ADDRESS", "JAX_NUM_PROCESSES", "JAX_PROCESS_ID"):
         env.pop(k, None)
     env["PYTHONPATH"] = os.pathsep.join([str(ROOT), env.get("PYTHONPATH", "")])
