@@ -32,9 +32,33 @@ def scrub(env) -> None:
 
 
 scrub(os.environ)
+# Most of the suite's time is XLA compiling small programs once. With LLVM's expensive passes
+# off (and for the jobs it starts: they inherit the variable) a compile takes about half as
+# long; the programs compute the same HLO. The modules in FULLY_OPTIMISED (the numerics at
+# the extremes and the kernels' equality) run at full optimisation, as users run them.
+os.environ["JAX_DISABLE_MOST_OPTIMIZATIONS"] = "1"
+FULLY_OPTIMISED = {
+    "test_extremes",
+    "test_numerics",
+    "test_composite",
+    "test_native",
+    "test_sampling",
+}
 
 import jax  # noqa: E402  (after the scrub: jax reads JAX_* and XLA_FLAGS when it starts)
+import pytest  # noqa: E402
 
 pytest_plugins = ["nerfvol.testing.plugin"]
 
 jax.config.update("jax_numpy_rank_promotion", "raise")
+
+
+@pytest.fixture(autouse=True)
+def _xla_optimisation(request):
+    """Full optimisation for the modules in FULLY_OPTIMISED, the fast compile elsewhere; on a
+    switch the in-memory compiled programs are dropped (they were built the other way)."""
+    full = request.module.__name__.rsplit(".", 1)[-1] in FULLY_OPTIMISED
+    if jax.config.read("jax_disable_most_optimizations") == full:
+        jax.clear_caches()
+        jax.config.update("jax_disable_most_optimizations", not full)
+    yield
