@@ -178,6 +178,9 @@ def _build(path: Path) -> None:
             os.unlink(tmp)
 
 
+BUILD_NOTICE = "nerfvol: building the fused compositing kernel"  # its stderr line starts so
+
+
 def elf_damage(path: Path) -> str | None:
     """Why the shared library ``path`` cannot be a complete ELF file (None: it can be): not
     ELF, or shorter than its own section or segment tables say (a truncated copy, which
@@ -213,7 +216,7 @@ def _load() -> None:
     if not path.exists():
         t0 = time.perf_counter()
         print(
-            f"nerfvol: building the fused compositing kernel, once (about 10 s; cached in "
+            f"{BUILD_NOTICE}, once (about 10 s; cached in "
             f"{path.parent}; `python -m nerfvol.native` builds it ahead)",
             file=sys.stderr,
             flush=True,

@@ -88,6 +88,7 @@ def _exact_render(name, n0, tol, n, seed):
     return out, np.abs(np.asarray(out.color, np.float64) - gt).max(-1)
 
 
+@pytest.mark.slow
 @pytest.mark.parametrize("n0", [1, 13, 64])
 def test_exact_start_meets_tol_on_random_rays_whatever_the_floor(n0):
     """The acceptance criterion: every shipped scene's exact field, random (grazing) rays,
@@ -115,6 +116,7 @@ def test_exact_start_meets_tol_on_the_detailed_scene():
     assert np.all(np.asarray(out.error_estimate)[~np.asarray(out.flagged)] <= 1e-3)
 
 
+@pytest.mark.slow
 @pytest.mark.parametrize("tol", [1e-2, 1e-4])
 def test_exact_start_other_tolerances(tol):
     """At 1e-4 float32 rays reach their limit on grazing chords: the float32 ray is not the
@@ -146,6 +148,7 @@ def _density_jumps(scene, o, d, near, far, m=400_001):
     return 0.5 * (ts[1:] + ts[:-1])[jump], (far - near) / (m - 1)
 
 
+@pytest.mark.slow
 @pytest.mark.parametrize("name", ["default", "shell", "mixed"])
 def test_breakpoints_are_every_jump_and_nothing_else(name):
     """``packed_breakpoints`` against float64 brute-force sampling of the density: every
@@ -185,6 +188,7 @@ def test_blob_breakpoints_bracket_each_blob():
             np.testing.assert_allclose(np.dot(np.linalg.solve(p.covariance(), x - p.center), d[i]), 0.0, atol=1e-5)  # fmt: skip
 
 
+@pytest.mark.slow
 def test_without_a_start_every_ray_that_meets_the_box_is_flagged():
     scene, params = _scenes()["default"]
     o, d = _random_rays(64, seed=5)
@@ -200,6 +204,7 @@ def test_without_a_start_every_ray_that_meets_the_box_is_flagged():
     np.testing.assert_array_equal(out.color[-1], np.zeros(3, np.float32))
 
 
+@pytest.mark.slow
 def test_occupied_cells_restrict_the_spacing_start():
     """``Start(spacing=h, skip_empty=True)`` with the scene's exact occupancy grid (no
     breakpoints): against the solver, within tol as the full spacing start, for fewer
@@ -233,6 +238,7 @@ def _rough_grid_field(seed=0):
     return NeuralField(BOX[0], BOX[1]), params
 
 
+@pytest.mark.slow
 def test_learned_start_resolves_a_field_at_its_finest_scale():
     """``field_start`` (spacing = the finest grid cell) against the same field's 4096-sample
     uniform render: >= 99 % of rays within tol or flagged, with num_samples = 1; and the
@@ -255,6 +261,7 @@ def test_learned_start_resolves_a_field_at_its_finest_scale():
     assert np.all(np.asarray(first.samples_used) >= 2 * np.ceil((far - near) / h) + 1)
 
 
+@pytest.mark.slow
 def test_finest_scale_of_the_encodings():
     f = NeuralField((-1.0, -2.0, -1.0), (1.0, 2.0, 3.0))  # shortest axis: 2
     pe = init(jax.random.PRNGKey(0), FieldConfig(num_freqs=6))
@@ -266,6 +273,7 @@ def test_finest_scale_of_the_encodings():
         field_start(packed_field, None)
 
 
+@pytest.mark.slow
 def test_a_start_larger_than_the_capacity_is_thinned_and_flagged():
     r, o, d = _slab_setup()
     p = slab(0.2, 0.7, 5.0)
@@ -287,6 +295,7 @@ def slab_breakpoints(params, origins, directions):
     return t, jnp.ones(t.shape, bool)
 
 
+@pytest.mark.slow
 def test_one_sided_values_at_breakpoints_make_a_slab_exact():
     """Breakpoints at the faces: each fencepost at a jump carries both one-sided values, so
     the piecewise-constant slab is rendered exactly (float64) without refinement, for 2 n + 1
@@ -306,6 +315,7 @@ def test_one_sided_values_at_breakpoints_make_a_slab_exact():
                 assert not np.any(out.flagged)
 
 
+@pytest.mark.slow
 def test_bench_quick_writes_json_with_load_average(tmp_path):
     env = dict(os.environ, PYTHONPATH=str(ROOT) + os.pathsep + os.environ.get("PYTHONPATH", ""))
     subprocess.run(
@@ -355,6 +365,7 @@ def _slab_setup(rule="constant", dtype=jnp.float32):
     return r, o, jnp.array([[0.0, 0.0, 1.0], [0.0, 0.0, 1.0]], dtype)
 
 
+@pytest.mark.slow
 @pytest.mark.parametrize("rule", ["constant", "linear"])
 def test_estimate_bounds_slab_error_float64(rule):
     """A slab whose faces fall anywhere inside intervals: before any refinement the estimate
@@ -379,6 +390,7 @@ def test_estimate_bounds_slab_error_float64(rule):
             assert int(out.samples_used[1]) == 3 and float(out.error_estimate[1]) == 0.0
 
 
+@pytest.mark.slow
 def test_linear_rule_without_refinement_is_the_uniform_grid():
     """With nothing to refine, the linear rule's answer is ``render_rays`` with 2 n intervals
     (the fenceposts and midpoints are that grid). Float64, sharing the bound test's program."""
@@ -394,6 +406,7 @@ def test_linear_rule_without_refinement_is_the_uniform_grid():
         np.testing.assert_allclose(out.opacity, ref.opacity, atol=1e-12)
 
 
+@pytest.mark.slow
 def test_homogeneous_and_empty_rays_need_no_refinement():
     r, o, d = _slab_setup()
     p = slab(-10.0, 10.0, 0.7)  # fills the box: exact for both rules
@@ -405,6 +418,7 @@ def test_homogeneous_and_empty_rays_need_no_refinement():
     assert np.all(np.asarray(out.error_estimate) <= 1e-6) and not np.any(out.flagged)
 
 
+@pytest.mark.slow
 def test_flags_rays_that_hit_max_samples_or_run_out_of_rounds():
     r, o, d = _slab_setup()
     p = slab(0.1234, 0.4567, 3.0)  # semi-transparent: the faces move the colour
@@ -441,6 +455,7 @@ def test_extreme_densities_finite(dtype):
                 assert err <= 1e-3, (sigma, err)
 
 
+@pytest.mark.slow
 def test_render_image_to_tolerance_shapes():
     r, _, _ = _slab_setup()
     cam = Camera.from_fov(5, 3, 0.6)

@@ -35,6 +35,7 @@ harness = _module("harness")
 report = _module("report")
 
 
+@pytest.mark.slow
 @pytest.mark.parametrize("name", [b for b in BENCHES if b not in PENDING])
 def test_quick_mode_writes_the_metadata_block_and_its_markdown(name, tmp_path):
     p = subprocess.run(

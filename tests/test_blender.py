@@ -28,7 +28,7 @@ import numpy as np
 import pytest
 
 from nerfvol import config as C
-from nerfvol import data
+from nerfvol import data, native
 from nerfvol.data import DatasetError, open_folder, read_split
 from nerfvol.experiment import check_resumable, load_folder, run
 from nerfvol.rays import camera_rays, look_at, rays_through
@@ -202,7 +202,8 @@ def test_bad_folder_is_a_one_line_error(tmp_path, how):
     with contextlib.redirect_stderr(err):
         code = _train_script().main(["--data", str(root), "--no-progress", "--out", str(tmp_path)])
     assert code == 2
-    line = err.getvalue().strip()
+    lines = err.getvalue().strip().splitlines()  # after the kernel build's notice, if it ran
+    line = "\n".join(lines[1:] if lines[0].startswith(native.BUILD_NOTICE) else lines)
     assert line.count("\n") == 0 and line.startswith("error: "), line
     assert not (tmp_path / "config.toml").exists()  # nothing written for a bad folder
 
@@ -222,6 +223,7 @@ def test_more_bad_inputs(tmp_path):
         open_folder(tmp_path / "nope")
 
 
+@pytest.mark.slow
 def test_cli_exit_status_for_a_bad_folder(tmp_path):
     p = subprocess.run(
         [sys.executable, str(ROOT / "scripts/train.py"), "--no-progress", "--data", str(tmp_path)],
@@ -314,6 +316,7 @@ def _strip_to_external(src: Path, dst: Path) -> None:
         j.write_text(json.dumps(doc))
 
 
+@pytest.mark.slow
 @pytest.mark.convergence
 def test_external_folder_trains_like_the_scene_file(tmp_path):
     """One render of synthetic_scenes/default.toml at 16 x 16 (32 train / 8 test views),
@@ -362,6 +365,7 @@ def test_external_folder_trains_like_the_scene_file(tmp_path):
     assert a["ground_truth"]["depth_rmse"]["exact"] is True and a["depth_rmse"] is not None
 
 
+@pytest.mark.slow
 def test_cli_data_flag_trains_the_fixture(tmp_path):
     """``--data DIR`` end to end on the 8 x 8 fixture (a few steps): the run is named after the
     folder, every choice is derived from the folder and the config defaults, metrics.json

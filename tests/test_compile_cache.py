@@ -117,6 +117,7 @@ def test_folder_choice(monkeypatch, tmp_path):
     "setting",
     [{"JAX_COMPILATION_CACHE_DIR": "{tmp}/jax"}, {"JAX_ENABLE_COMPILATION_CACHE": "false"}],
 )
+@pytest.mark.slow
 def test_enable_defers_to_the_users_own_cache_setting(tmp_path, setting):
     """A cache folder (or off) chosen in the user's environment wins over nerfvol's, and
     ``enable`` returns at once (it once waited on its own lock here, forever)."""

@@ -49,6 +49,7 @@ CLOSED_FORMS = ("homogeneous", "piecewise", "opaque_far", "brute_force")
         for d in NT.DTYPES
     ],
 )
+@pytest.mark.slow
 def test_closed_forms(case, rule, dtype):
     """nerfvol.testing's closed forms: a homogeneous medium (n = 1, 2, 7, 64), jumps on
     fenceposts (constant rule) and sigma = a + b t (linear rule, n = 1, 3, 50) exact, an
@@ -207,6 +208,7 @@ def test_depth_modes():
 # --- options -----------------------------------------------------------------------------
 
 
+@pytest.mark.slow
 def test_background_scalar_channel_and_per_ray():
     t, sigma, color = random_inputs(jax.random.key(2), (4,), 5)
     trans = np.asarray(composite(t, sigma, color).transmittance)
@@ -269,6 +271,7 @@ def test_validate_unsorted_and_negative_sigma():
 # --- transformations ---------------------------------------------------------------------
 
 
+@pytest.mark.slow
 @pytest.mark.parametrize("rule", ["constant", "linear"])
 @pytest.mark.parametrize("opaque_far", [False, True])
 def test_check_grads(rule, opaque_far):
@@ -287,6 +290,7 @@ def test_check_grads(rule, opaque_far):
         check_grads(f, (t, sigma, color, bg), order=1, modes=("rev", "fwd"))
 
 
+@pytest.mark.slow
 @pytest.mark.parametrize("rule", ["constant", "linear"])
 def test_jit_and_vmap_agree(rule):
     t, sigma, color = random_inputs(jax.random.key(5), (6,), 9, rule=rule)

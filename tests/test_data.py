@@ -52,6 +52,7 @@ def tiny(tmp_path_factory):
     return scene_file, path
 
 
+@pytest.mark.slow
 def test_round_trip_blender_layout(tiny):
     scene_file, path = tiny
     ds = read_dataset(path)
@@ -325,6 +326,7 @@ def test_camera_bounds_closed_form():
     np.testing.assert_allclose(lo, [-a * r - 0.3] * 3, atol=1e-7)
 
 
+@pytest.mark.slow
 def test_camera_bounds_against_brute_force_projection():
     """The default scene's 32 orbit cameras: points sampled in a big box and kept when every
     camera projects them inside its image (``rays.project``, not the half-spaces) all lie in the

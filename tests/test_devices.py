@@ -37,6 +37,7 @@ def test_choose_follows_the_cores():
     assert devices.choose(16) == 16 * devices.DEVICES_PER_CORE
 
 
+@pytest.mark.slow
 def test_auto_user_flag_and_off_switch():
     cores = devices.usable_cores()
     n, source = _probe({})
@@ -71,6 +72,7 @@ def test_bad_request_is_a_clear_error(monkeypatch):
         devices.configure("auto")
 
 
+@pytest.mark.slow
 def test_resume_on_another_device_count_is_refused(tmp_path):
     cfg = C.load(
         ROOT / "configs/quick.toml",

@@ -187,6 +187,7 @@ def test_corner_rows_are_in_range_for_any_input():
     np.testing.assert_allclose(np.asarray(w[:3]).sum(-1), 1.0, rtol=1e-6)
 
 
+@pytest.mark.slow
 @pytest.mark.parametrize("dtype", DTYPES)
 def test_jit_vmap_grad_and_finite_gradients_at_and_outside_the_box(dtype):
     with jax.enable_x64(dtype == "float64"):

@@ -24,6 +24,7 @@ def _quick(tmp_path, *overrides):
     return C.apply_overrides(cfg, [f"scene.file={scene}"])
 
 
+@pytest.mark.slow
 @pytest.mark.convergence
 def test_quick_config_converges_on_default_scene(tmp_path):
     """configs/quick.toml: 32 x 32 render of the default scene, fixed seed, 400 steps.
@@ -56,6 +57,7 @@ def test_quick_config_converges_on_default_scene(tmp_path):
     assert C.load(tmp_path / "run" / "config.toml") == cfg  # the resolved config round-trips
 
 
+@pytest.mark.slow
 def test_reusing_a_run_folder_and_resume_checks(tmp_path):
     base = _quick(tmp_path, "train.steps=12", "train.checkpoint_every=4", "eval.gif_frames=0")
     quiet = {"progress": False, "write_images": False, "log": lambda *_: None}
@@ -95,12 +97,14 @@ def _cli(*args):
     )
 
 
+@pytest.mark.slow
 def test_cli_bad_key_is_one_line_error():
     p = _cli("--set", "sampling.num_fien=3")
     assert p.returncode == 2
     assert p.stderr.strip().count("\n") == 0 and "did you mean 'num_fine'" in p.stderr
 
 
+@pytest.mark.slow
 def test_cli_missing_scene_and_config(tmp_path):
     p = _cli("--set", 'scene.file="nope/missing.toml"')
     assert p.returncode == 2 and "missing.toml" in p.stderr and p.stderr.strip().count("\n") == 0

@@ -43,6 +43,7 @@ def cases(names):
 
 
 # 1.-7., 10. ---------------------------------------------------------------------------
+@pytest.mark.slow
 @pytest.mark.parametrize("case, rule, dtype", cases(["empty", *NT.EXTREMES]))
 def test_extremes_matrix(case, rule, dtype):
     report = NT.check_composite(composite, cases=[case], rules=[rule], dtypes=[dtype])
@@ -50,6 +51,7 @@ def test_extremes_matrix(case, rule, dtype):
 
 
 # 8. --------------------------------------------------------------------------------------
+@pytest.mark.slow
 @pytest.mark.parametrize("mode, expected", [("far", 3.0), ("zero", 0.0), ("normalized", 3.0)])
 @pytest.mark.parametrize("dtype", DTYPES)
 def test_empty_ray_depth(dtype, mode, expected):
@@ -67,6 +69,7 @@ def test_empty_ray_depth(dtype, mode, expected):
 RAW = [-1e30, -1e10, -1.0, 0.0, 1.0, 1e10, 1e30]
 
 
+@pytest.mark.slow
 @pytest.mark.parametrize("dtype", DTYPES)
 def test_activations_extreme_inputs(dtype):
     with precision(dtype) as dt:
@@ -97,6 +100,7 @@ def test_activations_extreme_inputs(dtype):
 
 
 # 11. -------------------------------------------------------------------------------------
+@pytest.mark.slow
 @pytest.mark.parametrize("rule", ["constant", "linear"])
 @pytest.mark.parametrize("dtype", DTYPES)
 def test_normalized_depth_gradient_at_tiny_density(dtype, rule):
@@ -127,6 +131,7 @@ def test_normalized_depth_gradient_at_tiny_density(dtype, rule):
 
 
 # 12. -------------------------------------------------------------------------------------
+@pytest.mark.slow
 @pytest.mark.parametrize("far", [np.inf, np.nan])
 @pytest.mark.parametrize("rule", ["constant", "linear"])
 @pytest.mark.parametrize("dtype", DTYPES)
@@ -152,6 +157,7 @@ def test_non_finite_far_plane(dtype, rule, far):
         np.testing.assert_allclose(out.color, bg)  # the empty ray shows the background
 
 
+@pytest.mark.slow
 @pytest.mark.parametrize("rule", ["constant", "linear"])
 @pytest.mark.parametrize("dtype", DTYPES)
 def test_finite_fenceposts_whose_sum_overflows(dtype, rule):

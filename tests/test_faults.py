@@ -34,7 +34,7 @@ from hypothesis import strategies as st
 
 from nerfvol import checkpoint as ckpt
 from nerfvol import config as config_lib
-from nerfvol import runlock
+from nerfvol import native, runlock
 from nerfvol.scenes.loader import SceneError, load_scene
 
 ROOT = Path(__file__).resolve().parents[1]
@@ -161,6 +161,7 @@ def _check_scene_error(path: Path, text: str | bytes):
     return None
 
 
+@pytest.mark.slow
 @FUZZ
 @given(data=st.data())
 def test_fuzzed_scene_files_give_scene_errors_naming_the_file(tmp_path, data):
@@ -433,6 +434,7 @@ def _metric_lines(run_dir: Path) -> int:
         return 0
 
 
+@pytest.mark.slow
 def test_killed_mid_run_resumes_bit_for_bit(tmp_path):
     (tmp_path / "scene.toml").write_text(TINY_SCENE)
     cfg = tmp_path / "tiny.toml"
@@ -517,7 +519,7 @@ def _one_line(p: subprocess.CompletedProcess, message: str) -> str:
     """The process failed as bad input: status 2, one line on stderr containing ``message``
     (after the kernel build's one-line notice, where the command started a build)."""
     lines = p.stderr.strip().splitlines()
-    if lines and lines[0].startswith("nerfvol: building the fused compositing kernel, once"):
+    if lines and lines[0].startswith(native.BUILD_NOTICE):
         lines = lines[1:]
     err = "\n".join(lines)
     assert p.returncode == 2, (p.returncode, p.stderr[-2000:])
@@ -550,6 +552,7 @@ FLAG4 = "--xla_force_host_platform_device_count=4"
         ("train.py", ["--frobnicate"], {}, "unrecognized arguments: --frobnicate (see train.py"),
     ],
 )  # fmt: skip
+@pytest.mark.slow
 def test_bad_environment_and_arguments_are_one_line(tmp_path, script, args, env, message):
     out = tmp_path / "run"
     extra = ["--out", str(out), "--no-progress"] if script == "train.py" else []
@@ -633,6 +636,7 @@ def _wait_for(path: Path, proc: subprocess.Popen, timeout: float = 600) -> None:
         time.sleep(0.02)
 
 
+@pytest.mark.slow
 def test_two_writers_one_run_folder_and_a_damaged_checkpoint(tmp_path):
     """A first run held mid-run (its 2nd checkpoint write) owns its folder: a second
     ``--out`` and a ``--resume`` on it are refused with one line naming the first, which then
@@ -695,6 +699,7 @@ def test_two_writers_one_run_folder_and_a_damaged_checkpoint(tmp_path):
     assert not (copy / "eval.json").exists()
 
 
+@pytest.mark.slow
 def test_quick_config_trains_on_a_data_folder(tmp_path):
     """configs/quick.toml with --data: its scene.resolution (a scene file's render size) is
     not used; an explicit --set scene.resolution with a data folder is still refused."""
@@ -714,11 +719,10 @@ def test_quick_config_trains_on_a_data_folder(tmp_path):
     _one_line(p, "scene.resolution = 16 renders a scene file; with data.path use data.downscale")
 
 
+@pytest.mark.slow
 def test_damaged_kernel_cache_is_rebuilt(tmp_path):
     """A truncated build in the kernel cache (dlopen would die on it with SIGBUS): the
     command warns in one line, removes it and rebuilds it."""
-    from nerfvol import native
-
     if not native.enabled():
         pytest.skip("no fused kernel on this machine (CI builds it: NERFVOL_NATIVE=1)")
     good = Path(native.status()["path"])
@@ -752,6 +756,7 @@ HOSTILE = {
 }
 
 
+@pytest.mark.slow
 def test_suite_runs_the_same_under_a_hostile_environment(tmp_path):
     """A few representative tests (devices, the fused kernel, the command line, the run lock)
     in a subprocess whose environment holds every setting above: tests/conftest.py scrubs them."""

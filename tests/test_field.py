@@ -23,6 +23,7 @@ def test_encoding_layout_and_size():
     assert encode(x, 0) is x
 
 
+@pytest.mark.slow
 @pytest.mark.parametrize("viewdirs", [False, True])
 def test_field_shapes_ranges_and_structure(viewdirs):
     cfg = field.FieldConfig(width=32, depth=3, num_freqs=4, viewdirs=viewdirs, num_dir_freqs=2)
@@ -46,6 +47,7 @@ def test_isotropic_field_is_smaller():
     assert iso < view
 
 
+@pytest.mark.slow
 def test_field_gradients_finite_at_extreme_inputs():
     params = field.init(jax.random.PRNGKey(0), field.FieldConfig(width=16, depth=2))
     x = jnp.array([[0.0, 0.0, 0.0], [1e6, -1e6, 3.0]])
@@ -62,6 +64,7 @@ def _renderer(**kw):
 BOX_FIELD = field.NeuralField((-1.0, -1.0, -1.0), (1.0, 1.0, 1.0))
 
 
+@pytest.mark.slow
 def test_rays_missing_the_box_return_background_exactly():
     params = field.init(
         jax.random.PRNGKey(0), field.FieldConfig(width=16, depth=2, density_bias=5.0)
@@ -90,6 +93,7 @@ def test_samples_stay_inside_the_box():
     assert float(jnp.max(jnp.abs(seen[0]))) <= 1.0 + 1e-5
 
 
+@pytest.mark.slow
 def test_render_flat_chunking_matches_direct():
     params = field.init(jax.random.PRNGKey(0), field.FieldConfig(width=16, depth=2))
     r = _renderer(num_samples=8, num_fine=4)
@@ -112,6 +116,7 @@ def test_global_bounds_need_valid_range():
 GRID = dict(encoding="hashgrid", grid_levels=4, grid_min_res=4, grid_max_res=32, grid_log2_size=10)
 
 
+@pytest.mark.slow
 @pytest.mark.parametrize("viewdirs", [False, True])
 def test_hashgrid_field_shapes_ranges_and_view_branch(viewdirs):
     cfg = field.FieldConfig(width=16, viewdirs=viewdirs, num_dir_freqs=2, **GRID)
@@ -142,6 +147,7 @@ def test_hashgrid_field_gradients_finite_at_faces_and_outside():
     assert float(jnp.abs(g["grid"].table).max()) > 0
 
 
+@pytest.mark.slow
 def test_grid_tables_get_their_own_adam_epsilon():
     # A table row's gradient is small and sparse; with eps = 1e-8 Adam's step for a gradient of
     # 1e-12 is ~1e-4 of the learning rate, with the tables' eps = 1e-15 it is the full rate.
@@ -220,6 +226,7 @@ def test_apply_dispatches_on_the_encoding_tag(name):
 GRID_SMALL = dict(grid_levels=2, grid_min_res=2, grid_max_res=4, grid_log2_size=6)
 
 
+@pytest.mark.slow
 @pytest.mark.parametrize("name", ["frequency", "hashgrid"])
 def test_checkpoint_from_before_the_tag_loads_and_gives_the_same_field(tmp_path, name):
     from nerfvol import checkpoint
@@ -234,6 +241,7 @@ def test_checkpoint_from_before_the_tag_loads_and_gives_the_same_field(tmp_path,
         np.testing.assert_array_equal(a, b)
 
 
+@pytest.mark.slow
 def test_a_new_encoding_is_one_registry_entry(monkeypatch):
     # An encoding registered only in nerfvol.encoding.ENCODINGS (here: x squared, with a
     # trainable per-axis scale that asks for the tables' own Adam) is built, applied and

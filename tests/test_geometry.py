@@ -24,6 +24,7 @@ def _axis_rays(offsets):
     return o, d
 
 
+@pytest.mark.slow
 def test_exact_field_scores_zero():
     scene = load_scene("synthetic_scenes/default.toml")
     cam = scene.rig.camera()
@@ -110,6 +111,7 @@ def test_depth_split():
         geometry.depth_split(depth, true, np.zeros(3))
 
 
+@pytest.mark.slow
 def test_mesh_culling_by_an_occupancy_grid_removes_a_floater():
     """A sphere plus a floater box: culled by the scene's exact occupancy grid (the floater's
     cells are empty there) only the sphere is meshed, each vertex within a cell of it; without

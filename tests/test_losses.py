@@ -36,6 +36,7 @@ def _random_ray(rng, n, t0=0.0, scale=1.0):
     return t
 
 
+@pytest.mark.slow
 @pytest.mark.parametrize("rule", ["constant", "linear"])
 def test_distortion_equals_double_sum_on_composited_weights(rule):
     """The O(n) prefix-sum form against the float64 double sum, on the weights ``composite``
@@ -65,6 +66,7 @@ def test_distortion_closed_forms():
     assert float(_distortion(jnp.zeros(4), jnp.array([0.2, 0.3, 0.1]))) == 0.0
 
 
+@pytest.mark.slow
 def test_distortion_gradient_equals_double_sum_gradient():
     rng = np.random.default_rng(1)
     t = _random_ray(rng, 24, 1.0, 3.0)
@@ -85,6 +87,7 @@ def test_distortion_gradient_equals_double_sum_gradient():
     np.testing.assert_allclose(np.asarray(got), want, rtol=1e-5, atol=1e-6)
 
 
+@pytest.mark.slow
 @pytest.mark.parametrize("rule", ["constant", "linear"])
 def test_distortion_finite_value_and_gradient_at_the_extremes(rule):
     """sigma from 0 to 1e30 and interval lengths from 0 to 1e30 (offsets up to 1e4): finite
@@ -126,6 +129,7 @@ def _view_rays(scene=SCENE):
     return np.asarray(r.origins).reshape(-1, 3), np.asarray(r.directions).reshape(-1, 3)
 
 
+@pytest.mark.slow
 def test_random_background_recomposites_exactly():
     """The exact target on the fixed background, moved onto per-ray backgrounds b, equals the
     solver's colour rendered on b (float64); and the exact field rendered through the
@@ -148,6 +152,7 @@ def test_random_background_recomposites_exactly():
     assert float(losses.random_background_mse(fixed, target)) < 1e-12
 
 
+@pytest.mark.slow
 def test_random_background_and_opacity_terms_against_brute_force():
     """Both terms equal a per-pixel numpy evaluation, alpha and opacity at 0 and 1 included,
     with finite gradients; a batch whose colour matches on the fixed background but whose
@@ -236,6 +241,7 @@ def _train(cfg, split, steps=4):
     return su, state, ms
 
 
+@pytest.mark.slow
 def test_every_new_weight_at_zero_trains_bit_for_bit_as_the_colour_loss():
     """Setup with the [loss] section at its defaults (every new weight 0, data with alpha)
     gives bitwise the parameters of the hard-wired colour MSE the step had before."""
@@ -254,6 +260,7 @@ def test_every_new_weight_at_zero_trains_bit_for_bit_as_the_colour_loss():
     assert all(np.array_equal(np.asarray(x), np.asarray(y)) for x, y in zip(la, lb, strict=True))
 
 
+@pytest.mark.slow
 def test_new_terms_train_and_report_by_name():
     cfg = C.apply_overrides(
         TINY, ["loss.random_background=1.0", "loss.opacity=0.5", "loss.distortion=0.01"]

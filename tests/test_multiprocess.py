@@ -131,6 +131,7 @@ def _final(run: Path) -> dict:
         return {k: z[k] for k in z.files if k != "meta"}
 
 
+@pytest.mark.slow
 def test_two_processes_match_one_process(tmp_path):
     (tmp_path / "scene.toml").write_text(SCENE)
     cfg = tmp_path / "cfg.toml"

@@ -77,6 +77,7 @@ def _compare(monkeypatch, args, rule, rtol, **kw):
         np.testing.assert_allclose(a / scale, b / scale, rtol=0, atol=rtol, err_msg=f"d/d{name}")
 
 
+@pytest.mark.slow
 def test_kernel_is_built_and_used():
     """The build works on this machine and a jitted composite on the CPU calls it."""
     assert native.enabled(), native.status()
@@ -98,6 +99,7 @@ def test_pure_jax_switch(monkeypatch):
         assert "Nerfvol" not in hlo
 
 
+@pytest.mark.slow
 @pytest.mark.parametrize("dtype", ["float32", "float64"])
 @pytest.mark.parametrize("rule", ["constant", "linear"])
 @pytest.mark.parametrize("rays,n", [(7, 1), (9, 3), (33, 64)])
@@ -117,16 +119,19 @@ def test_matches_pure_jax(monkeypatch, rule, dtype, rays, n):
         ("linear", dict(depth_when_empty="normalized")),
     ],
 )
+@pytest.mark.slow
 def test_options_match_pure_jax(monkeypatch, rule, options):
     _compare(monkeypatch, _inputs(11, 16, rule, jnp.float32, seed=3), rule, 2e-5, **options)
 
 
+@pytest.mark.slow
 @pytest.mark.parametrize("channels", [1, 5])
 def test_any_channel_count(monkeypatch, channels):
     args = _inputs(6, 10, "linear", jnp.float32, channels=channels)
     _compare(monkeypatch, args, "linear", 2e-5, background=0.3)
 
 
+@pytest.mark.slow
 @pytest.mark.parametrize("dtype", ["float32", "float64"])
 @pytest.mark.parametrize("rule", ["constant", "linear"])
 def test_extreme_densities_and_intervals_match(monkeypatch, rule, dtype):
@@ -147,6 +152,7 @@ def test_extreme_densities_and_intervals_match(monkeypatch, rule, dtype):
         _compare(monkeypatch, args, rule, 2e-5 if dtype == "float32" else 1e-10)
 
 
+@pytest.mark.slow
 @pytest.mark.parametrize("rule", ["constant", "linear"])
 def test_nonfinite_fenceposts_match(monkeypatch, rule):
     """The kernel repairs inf / NaN fenceposts ray by ray as the pure-JAX kernel does (the
@@ -181,6 +187,7 @@ def test_nonfinite_fenceposts_match(monkeypatch, rule):
         np.testing.assert_allclose(a, b, rtol=2e-5, atol=1e-5)
 
 
+@pytest.mark.slow
 def test_vmap_and_forward_mode(monkeypatch):
     t, sigma, color = _inputs(12, 9, "linear", jnp.float32)
     f = lambda t, s, c: composite(t, s, c, rule="linear", validate=False).depth  # noqa: E731
@@ -209,6 +216,7 @@ def _run(code, env):
                           capture_output=True, text=True, timeout=300)  # fmt: skip
 
 
+@pytest.mark.slow
 def test_failed_build_falls_back_or_raises(tmp_path):
     """No working compiler: ``auto`` warns once and composite still works (pure JAX);
     ``require`` raises with the compiler's message."""
@@ -232,6 +240,7 @@ def test_failed_build_falls_back_or_raises(tmp_path):
     assert proc.returncode != 0 and "allowed values are auto, 0 (off), 1 (require)" in proc.stderr
 
 
+@pytest.mark.slow
 def test_second_order_and_remat(monkeypatch):
     """A Hessian (forward over the fused reverse pass: the pure-JAX kernel's second
     derivative) and a rematerialised gradient both match the pure-JAX kernel."""

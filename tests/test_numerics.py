@@ -23,6 +23,7 @@ from nerfvol.numerics import (
 )
 
 
+@pytest.mark.slow
 @pytest.mark.parametrize("shape, axis", [((7,), -1), ((3, 5), -1), ((3, 5), 0), ((2, 3, 4), 1)])
 def test_exclusive_cumsum_matches_numpy(shape, axis):
     x = np.random.default_rng(0).normal(size=shape).astype(np.float32)
@@ -43,6 +44,7 @@ def test_exclusive_cumsum_no_cancellation():
     )
 
 
+@pytest.mark.slow
 @pytest.mark.parametrize("method", ["xla", "pairwise", "blocked"])
 def test_cumsum_variants_match_numpy(method):
     rng = np.random.default_rng(1)
@@ -61,6 +63,7 @@ def test_cumsum_variants_match_numpy(method):
                 np.testing.assert_allclose(y, ref, rtol=1e-12, atol=1e-12)
 
 
+@pytest.mark.slow
 @pytest.mark.parametrize("n", [16, 64, 100, 256])
 def test_blocked_cumsum_is_as_accurate_as_the_tree(n):
     # Positive terms over 8 decades, float32 against float64: the blocked matmul scan must
@@ -127,6 +130,7 @@ def test_safe_normalize_values():
     np.testing.assert_allclose(u, [[0.6, 0.8, 0], [0, 0, 0], [r, 0, r], [r, r, 0]], rtol=1e-6)
 
 
+@pytest.mark.slow
 def test_safe_normalize_gradient():
     f = lambda v: jnp.sum(safe_normalize(v) * jnp.array([1.0, 2.0, 3.0]))
     g0 = jax.grad(f)(jnp.zeros(3))
@@ -176,6 +180,7 @@ TAUS = [0.0, 1e-30, 1e-12, 1e-6, 1e-3, 0.1, 0.2499, 0.25, 0.2501, 0.5, 0.999, 1.
 TAUS += [2.0, 3.0, 17.0, 40.0, 105.0, 1e6, 1e30]
 
 
+@pytest.mark.slow
 @pytest.mark.parametrize("dtype, rtol", [("float32", 1.5e-6), ("float64", 4e-15)])
 def test_depth_factors_match_decimal(dtype, rtol):
     with jax.enable_x64(dtype == "float64"):
@@ -195,6 +200,7 @@ def grad_at(fn, x, dtype):
     return float(jax.jit(jax.grad(fn))(jnp.asarray(x, dtype)))
 
 
+@pytest.mark.slow
 @pytest.mark.parametrize("dtype", ["float32", "float64"])
 def test_depth_factors_finite_gradients_at_extremes(dtype):
     with jax.enable_x64(dtype == "float64"):
@@ -225,6 +231,7 @@ def test_depth_factor_is_the_conditional_mean():
         assert math.isclose(g[-1] * 1e8, 1.0, rel_tol=1e-12)
 
 
+@pytest.mark.slow
 @pytest.mark.parametrize("n", [1, 2, 5, 64, 65, 257])
 def test_folds_match_numpy(n):
     """fold_reduce (sum, max, min) and weighted_sum against numpy, odd lengths included."""
@@ -244,6 +251,7 @@ def test_folds_match_numpy(n):
         )
 
 
+@pytest.mark.slow
 def test_fold_sum_is_pairwise_accurate():
     """float32 sums of 4096 positive terms: the fold's error stays at the tree's ~log2(n) eps
     level, where a sequential running sum (numpy's cumsum) drifts ~100x further."""

@@ -45,6 +45,7 @@ BLOB_THRESHOLD = 0.02  # density threshold of the blob scenes' exact grids (1/le
 # ----------------------------------------------------------------------------- the state
 
 
+@pytest.mark.slow
 def test_fresh_grid_is_full_and_outside_is_empty():
     g = O.init((-1.0, -1.0, -1.0), (1.0, 1.0, 1.0), 8)
     assert g.occupied.shape == (8, 8, 8) and bool(jnp.all(g.occupied))
@@ -85,6 +86,7 @@ def _ball_field(center, radius, inside, outside=0.0):
     return Ball()
 
 
+@pytest.mark.slow
 def test_update_learns_the_ball_after_warmup_and_not_before():
     field = _ball_field((0.2, -0.1, 0.0), 0.5, 50.0)
     rule = O.UpdateRule(step_size=0.05, threshold=0.01, warmup=10)
@@ -103,6 +105,7 @@ def test_update_learns_the_ball_after_warmup_and_not_before():
     assert 0.02 < occ.mean() < 0.2
 
 
+@pytest.mark.slow
 def test_update_decays_and_samples_a_subset():
     field = _ball_field((0.0, 0.0, 0.0), 10.0, 4.0)  # density 4 everywhere
     g = O.init((-1.0, -1.0, -1.0), (1.0, 1.0, 1.0), 8)
@@ -117,6 +120,7 @@ def test_update_decays_and_samples_a_subset():
     assert np.all((d == 0.0) | (d == 4.0)) and 0 < n_hit <= math.ceil(0.1 * 512)
 
 
+@pytest.mark.slow
 def test_grid_is_never_empty_even_for_tiny_densities():
     """While no cell exceeds sigma_th the field has not committed anywhere: every cell counts."""
     rule = O.UpdateRule(step_size=0.05, warmup=0)
@@ -210,6 +214,7 @@ TRICKY = Scene(
 )
 
 
+@pytest.mark.slow
 @pytest.mark.parametrize("resolution", [8, 64])
 def test_exact_grid_has_no_false_negatives_on_tricky_primitives(resolution):
     scene = TRICKY
@@ -227,6 +232,7 @@ def test_exact_grid_has_no_false_negatives_on_tricky_primitives(resolution):
     assert occ.mean() < (0.2 if resolution == 64 else 0.7)
 
 
+@pytest.mark.slow
 @pytest.mark.parametrize("path", SCENE_FILES, ids=lambda p: p.stem)
 def test_exact_grid_of_every_shipped_scene_has_no_false_negatives(path):
     scene = load_scene(path)
@@ -262,6 +268,7 @@ def _rays(scene, n, seed=0):
     return o[idx], d[idx], far[idx] - near[idx]
 
 
+@pytest.mark.slow
 @pytest.mark.parametrize("path", SCENE_FILES, ids=lambda p: p.stem)
 def test_exact_grid_renders_the_same_colour_with_fewer_evaluations(path):
     """Same candidates (M = 256), float64: piecewise-constant scenes to 1e-6, blob scenes
@@ -307,6 +314,7 @@ def test_exact_grid_renders_the_same_colour_with_fewer_evaluations(path):
         assert fraction < expected_small[scene.name]
 
 
+@pytest.mark.slow
 def test_exact_grid_with_true_field_matches_the_exact_solver_on_grazing_rays():
     """Rays tangent to the tiny sphere and along the thin shell: skipping loses nothing
     (the skipped render equals the unskipped one to 1e-12), and both are near the solver."""
@@ -331,6 +339,7 @@ def test_exact_grid_with_true_field_matches_the_exact_solver_on_grazing_rays():
 # ----------------------------------------------------------------------------- thinning
 
 
+@pytest.mark.slow
 def test_thinning_covers_every_occupied_candidate_with_the_budget():
     mask = jax.random.uniform(jax.random.key(0), (64, 200)) < jnp.linspace(0.0, 1.0, 64)[:, None]
     for k in (1, 7, 50, 200):
@@ -356,6 +365,7 @@ def test_thinning_covers_every_occupied_candidate_with_the_budget():
                     assert n.max() <= math.ceil(1.5 * c[i] / k) + 1
 
 
+@pytest.mark.slow
 def test_thinned_budget_converges_to_the_denserender_rays_jit():
     """More occupied candidates than the budget: the colour approaches the unthinned one as
     the budget grows (it never drops matter), per ray and with the batch budget."""
@@ -399,6 +409,7 @@ def test_renderer_checks_the_grid_and_the_options():
         Renderer(**box, num_samples=8, skip_candidates=32, skip_packing="segments")
 
 
+@pytest.mark.slow
 @pytest.mark.parametrize("dtype", [jnp.float32, jnp.float64])
 def test_skipping_gradients_are_finite_at_extreme_densities(dtype):
     """Densities 0 .. 1e30 in occupied cells, a skipped neighbourhood, empty rays."""
@@ -513,6 +524,7 @@ def _train(cfg, steps, test_split=None):
     return su, first, state, -10 * np.log10(np.mean(losses[-20:])), -10 * np.log10(losses[0])
 
 
+@pytest.mark.slow
 def test_training_with_a_learned_grid_converges_and_never_starts_empty():
     """A fresh run starts from a full grid and learns the sphere; the learned grid then skips
     most of the box, its false negatives (cells the sphere barely touches, where a jittered
@@ -546,6 +558,7 @@ def _without_skipping(cfg):
     return dataclasses.replace(cfg, sampling=dataclasses.replace(cfg.sampling, skip="none", **keys))
 
 
+@pytest.mark.slow
 def test_tiny_initial_densities_still_converge_with_skipping():
     """density_bias -12 (initial sigma ~ 6e-6): the run with the grid keeps learning, close
     to the same run without skipping (the grid counts every cell until the field commits)."""
@@ -558,6 +571,7 @@ def test_tiny_initial_densities_still_converge_with_skipping():
     assert 0 < int(jnp.sum(state.grid.occupied)) < state.grid.occupied.size
 
 
+@pytest.mark.slow
 def test_skipping_step_does_not_recompile():
     cfg = dataclasses.replace(TINY, train=dataclasses.replace(TINY.train, steps=40))
     su = T.setup(cfg, TRAIN_SCENE, _split(TRAIN_SCENE))

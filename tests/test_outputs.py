@@ -67,6 +67,7 @@ def loaded(run_dir):
 # ----------------------------------------------------------------------------- eval
 
 
+@pytest.mark.slow
 def test_eval_reproduces_the_training_runs_metrics(run_dir, tmp_path, capsys):
     assert eval_script.main([str(run_dir), "--images-dir", str(tmp_path / "img")]) == 0
     trained = json.loads((run_dir / "metrics.json").read_text())
@@ -118,6 +119,7 @@ def test_run_images_are_enlarged_blocks_under_a_caption(run_dir, loaded):
 # ----------------------------------------------------------------------------- render
 
 
+@pytest.mark.slow
 def test_render_test_path_panels_are_the_renderers_output(run_dir, loaded, tmp_path):
     out_dir = tmp_path / "frames"
     argv = [str(run_dir), "--path", "test", "--resolution", "24x20", "--depth", "--opacity"]
@@ -137,6 +139,7 @@ def test_render_test_path_panels_are_the_renderers_output(run_dir, loaded, tmp_p
     assert np.all(f0[:, 24:48][empty] == 0)  # no medium: black depth
 
 
+@pytest.mark.slow
 def test_render_to_a_tolerance_matches_the_fields_converged_integral(loaded, capsys):
     """--tol renders the trained field to a quadrature tolerance: against the same field
     marched with 4096 uniform midpoint samples (its converged integral), every pixel is within
@@ -160,6 +163,7 @@ def test_render_to_a_tolerance_matches_the_fields_converged_integral(loaded, cap
         assert err.max() <= tol + 1 / 255, err.max()
 
 
+@pytest.mark.slow
 def test_orbit_above_training_resolution_to_gif(loaded, tmp_path):
     args = render_script.build_parser().parse_args(
         ["x", "--frames", "3", "--resolution", "40", "--fov", "50"]
@@ -340,6 +344,7 @@ def test_ply_and_obj_files(tmp_path):
         E.write_mesh(tmp_path / "m.stl", mesh)
 
 
+@pytest.mark.slow
 def test_export_mesh_exact_scene_and_trained_run(run_dir, loaded, tmp_path, capsys):
     out = tmp_path / "solid.ply"
     argv = ["--exact", str(ROOT / "synthetic_scenes/solid.toml"), "--out", str(out)]

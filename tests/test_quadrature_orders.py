@@ -133,6 +133,7 @@ def slope(errs, metric="color_rmse"):
     return Q.loglog_slope(NS, [e[metric] for e in errs])
 
 
+@pytest.mark.slow
 @pytest.mark.parametrize("name", list(ORDER_CONFIGS))
 def test_smooth_orders(results, scenes, name):
     errs = results[scenes[0].name][name]

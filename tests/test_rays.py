@@ -36,6 +36,7 @@ def test_centre_ray_is_minus_z_of_camera():
     np.testing.assert_allclose(rays.origins[2, 2], c2w[:3, 3], atol=1e-6)
 
 
+@pytest.mark.slow
 def test_identity_pose_convention():
     rays = camera_rays(CAM, jnp.eye(4))
     d = rays.directions
@@ -56,6 +57,7 @@ def test_corner_rays_match_field_of_view():
     assert angle == pytest.approx(2 * np.arctan(24.0 / cam.focal), rel=1e-5)
 
 
+@pytest.mark.slow
 def test_projection_roundtrip_lands_on_pixel_centre():
     cam = Camera.from_fov(16, 12, 0.9)
     with jax.enable_x64(True):
@@ -68,6 +70,7 @@ def test_projection_roundtrip_lands_on_pixel_centre():
         np.testing.assert_allclose(uv[..., 1], j + 0.5, atol=1e-9)
 
 
+@pytest.mark.slow
 def test_rays_differentiable_wrt_pose_and_jittable():
     c2w = jnp.asarray(look_at([2.0, 0.0, 1.0]), jnp.float32)
 
@@ -127,6 +130,7 @@ def test_intersect_box_cases(o, d, expect):
     np.testing.assert_allclose([near, far], expect[:2], atol=1e-6)
 
 
+@pytest.mark.slow
 def test_intersect_box_random_against_sampling():
     rng = np.random.default_rng(0)
     o = rng.uniform(-3, 3, (500, 3))
@@ -162,6 +166,7 @@ def test_intersect_sphere_far_away_is_stable():
     np.testing.assert_allclose(far - near, 2 * np.sqrt(0.75), rtol=2e-3)
 
 
+@pytest.mark.slow
 def test_intersections_gradient_finite():
     def f(o):
         n1, f1, _ = intersect_box(o, jnp.array([1.0, 0.0, 0.0]), *BOX)

@@ -36,6 +36,7 @@ def default_scene():
     ],
     ids=lambda c: c.name,
 )
+@pytest.mark.slow
 def test_study_is_render_rays_bit_for_bit(default_scene, cfg):
     """The quadrature study measures the code training runs: same colour, bit for bit."""
     s = default_scene
@@ -72,6 +73,7 @@ def _spy_positions(renderer, key):
     return np.asarray(seen[0])
 
 
+@pytest.mark.slow
 def test_linear_rule_queries_new_depths_with_each_key():
     r = Renderer((-1.0,) * 3, (1.0,) * 3, num_samples=8, rule="linear", placement="jitter")
     a = _spy_positions(r, jax.random.key(0))
@@ -103,6 +105,7 @@ def test_jittered_fenceposts_are_sorted_and_unbiased():
     np.testing.assert_allclose(tj[:, 1:-1].std(axis=0), delta / np.sqrt(12), rtol=0.08)
 
 
+@pytest.mark.slow
 def test_exact_field_through_the_renderer_converges_to_solve(default_scene):
     """render_rays on the exact field approaches the exact solver as n grows (first order at
     the scene's jumps), in float64."""
@@ -125,6 +128,7 @@ def test_exact_field_through_the_renderer_converges_to_solve(default_scene):
     assert errs[2] < 0.25 * errs[0], errs
 
 
+@pytest.mark.slow
 def test_neural_field_maps_the_box_onto_the_unit_cube():
     seen = {}
     orig = field.apply

@@ -18,6 +18,7 @@ def test_stratified_deterministic_midpoints():
     np.testing.assert_allclose(s[1], [2.5, 3.5, 4.5, 5.5])
 
 
+@pytest.mark.slow
 @pytest.mark.parametrize("shape", [(), (7,), (3, 5)])
 def test_stratified_jitter_inside_own_interval(shape):
     key = jax.random.PRNGKey(0)
@@ -62,6 +63,7 @@ def _reference_cdf(t, w, x):
     return np.interp(x, t, c)
 
 
+@pytest.mark.slow
 def test_hierarchical_matches_pdf_ks():
     t = jnp.array([0.0, 0.5, 1.0, 2.0, 2.2, 4.0])
     w = jnp.array([0.1, 0.0, 0.5, 0.3, 0.1])
@@ -86,6 +88,7 @@ def test_hierarchical_matches_pdf_ks():
     assert np.max(np.abs(ecdf - wrong)) > 5 * 1.95 / np.sqrt(x.size)
 
 
+@pytest.mark.slow
 def test_hierarchical_outputs_sorted_and_in_bounds():
     key = jax.random.PRNGKey(1)
     t, _ = stratified(None, jnp.full((3, 5), 2.0), jnp.full((3, 5), 6.0), 16)
@@ -119,6 +122,7 @@ def test_hierarchical_one_hot_puts_every_sample_in_that_bin():
     assert bool(jnp.all((s >= 0.6 - 1e-6) & (s <= 0.7 + 1e-6)))
 
 
+@pytest.mark.slow
 def test_zero_width_bins_never_chosen():
     t = jnp.array([0.0, 1.0, 1.0, 1.0, 2.0])  # bins 1 and 2 have zero width, positive weight
     w = jnp.array([0.2, 0.5, 0.5, 0.2])
@@ -133,6 +137,7 @@ def test_zero_width_bins_never_chosen():
     assert np.all(np.diff(x) >= 0)
 
 
+@pytest.mark.slow
 def test_trailing_zero_bins_never_chosen():
     t = jnp.linspace(0.0, 1.0, 6)
     w = jnp.array([0.3, 0.7, 0.0, 0.0, 0.0])
@@ -168,6 +173,7 @@ def _numpy_inverse_cdf(t, w, u):
     return np.interp(np.asarray(u, np.float64), c, t)
 
 
+@pytest.mark.slow
 def test_hierarchical_jit_vmap():
     """jit(vmap(hierarchical)) over rays == a Python loop over rays, each ray on its own."""
     n_rays, n_c, n = 5, 8, 12
@@ -232,6 +238,7 @@ def test_stratified_disparity_rejects_nonpositive_near_eagerly():
     np.testing.assert_allclose(t, [0.0, 1.0, 2.0, 3.0, 4.0])
 
 
+@pytest.mark.slow
 @pytest.mark.parametrize("dtype", [jnp.float32, jnp.float64])
 def test_stratified_disparity_near_zero_under_jit_is_finite_and_documented(dtype):
     from nerfvol.sampling import DISPARITY_NEAR_FRACTION
@@ -260,6 +267,7 @@ def test_stratified_disparity_near_zero_under_jit_is_finite_and_documented(dtype
         np.testing.assert_array_equal(t[3], 0.0)
 
 
+@pytest.mark.slow
 def test_cdf_ends_exactly_at_one_for_awkward_totals():
     # Totals whose reciprocal is inexact: c / total can round to 1 - ulp.
     key = jax.random.PRNGKey(7)

@@ -53,6 +53,7 @@ def _split(scene=SCENE, split="train"):
     )
 
 
+@pytest.mark.slow
 def test_pixel_rays_are_the_camera_rays():
     cam = Camera.from_fov(7, 5, 0.9)
     poses = orbit_poses(3, 3.0, (10.0, 50.0), (0.1, -0.2, 0.3))
@@ -65,6 +66,7 @@ def test_pixel_rays_are_the_camera_rays():
     np.testing.assert_allclose(np.asarray(d), d_ref, atol=2e-7)
 
 
+@pytest.mark.slow
 def test_pixel_data_drops_missed_rays_and_trains_like_explicit_rays():
     split = _split()
     renderer, _ = T.resolve(TINY, SCENE)
@@ -85,6 +87,7 @@ def test_pixel_data_drops_missed_rays_and_trains_like_explicit_rays():
     assert losses["pixels"] == pytest.approx(losses["rays"], rel=1e-5)
 
 
+@pytest.mark.slow
 def test_data_is_placed_once_not_per_step(monkeypatch):
     split = _split()
     cfg = dataclasses.replace(TINY, train=dataclasses.replace(TINY.train, steps=4))
@@ -104,6 +107,7 @@ def test_data_is_placed_once_not_per_step(monkeypatch):
     assert placed.pixels.sharding == su.data.pixels.sharding  # setup's was on the mesh
 
 
+@pytest.mark.slow
 def test_evaluation_renders_blocks_of_one_shape(monkeypatch):
     test = _split(split="test")
     renderer, _ = T.resolve(C.apply_overrides(TINY, ["sampling.skip=none"]), SCENE)
@@ -167,6 +171,7 @@ def _many_primitive_scene():
     return Scene(prims, background=(0.1, 0.2, 0.3), bounds=((-1.2,) * 3, (1.2,) * 3))
 
 
+@pytest.mark.slow
 def test_culled_solver_equals_the_solver():
     scene = _many_primitive_scene()  # 11 intervals: solve's own subset-table path
     rng = np.random.default_rng(4)
@@ -234,6 +239,7 @@ SHARDED = textwrap.dedent(
 )
 
 
+@pytest.mark.slow
 def test_training_pixels_are_split_not_replicated_across_devices():
     env = dict(
         os.environ, XLA_FLAGS="--xla_force_host_platform_device_count=4", JAX_PLATFORMS="cpu"

@@ -98,6 +98,7 @@ HARD = Scene(
 )
 
 
+@pytest.mark.slow
 def test_hard_scene_matches_brute_force():
     rng = np.random.default_rng(1)
     o = np.concatenate([rng.normal(size=(6, 3)) * 0.2 + [0.0, 0.0, 4.0], [[0.05, 0.3, 0.1]]])
@@ -160,6 +161,7 @@ def slab_reference(edges, sigmas, colors, bg, t0=0.0):
     return np.array([float(c) for c in col]), float(1 - T), float(depth)
 
 
+@pytest.mark.slow
 def test_sigma_from_1e_minus_6_to_1e6_in_one_scene():
     # Touching boxes along x (coincident faces), densities over 12 decades.
     edges = [-1.2, -0.6, -0.2, 0.1, 0.35, 0.5, 0.9]
@@ -193,6 +195,7 @@ def test_sigma_from_1e_minus_6_to_1e6_in_one_scene():
     assert gt.depth[0] == pytest.approx(depth, rel=1e-12)
 
 
+@pytest.mark.slow
 def test_coincident_and_nested_primitives():
     # Two coincident spheres == one sphere with summed density and density-weighted colour.
     a = Sphere((0, 0, 0), 0.7, 2.0, (1.0, 0.0, 0.0))
@@ -219,6 +222,7 @@ def test_coincident_and_nested_primitives():
         assert gt.depth[i] == pytest.approx(depth, rel=1e-13)
 
 
+@pytest.mark.slow
 def test_shell_seen_through_its_cavity():
     scene = Scene(
         [Shell((0, 0, 0), 0.5, 0.8, 4.0, (0.2, 0.9, 0.3))], background=(0, 0, 0.1), bounds=BOUNDS
@@ -236,6 +240,7 @@ def test_shell_seen_through_its_cavity():
 # ----------------------------------------------------------------------------- Gaussian blobs
 
 
+@pytest.mark.slow
 def test_gaussian_optical_depth_closed_form_including_far_tails():
     blob = GaussianBlob(
         (0.0, 0.0, 0.0), (0.1, 0.2, 0.15), 7.0, (1, 1, 1), P.as_matrix3(euler_xyz((10, 50, -20)))
@@ -276,6 +281,7 @@ BLOBS = Scene(
 )
 
 
+@pytest.mark.slow
 def test_single_colour_blobs_exact_colour_numerical_depth():
     rng = np.random.default_rng(3)
     o = rng.normal(size=(6, 3)) * 0.3 + [0.0, -4.0, 0.5]
@@ -293,6 +299,7 @@ def test_single_colour_blobs_exact_colour_numerical_depth():
     assert float(BLOBS.density(jnp.array([1.5, 0.0, 0.0]))) > 0.1
 
 
+@pytest.mark.slow
 def test_mixed_colours_blobs_and_hard_primitives_numerical():
     scene = Scene(
         [
@@ -314,6 +321,7 @@ def test_mixed_colours_blobs_and_hard_primitives_numerical():
     assert scene.ground_truth_kind().color == "numerical"
 
 
+@pytest.mark.slow
 def test_field_queries_jit_vmap_float32():
     f = jax.jit(jax.vmap(lambda x: (HARD.density(x), HARD.emission(x))))
     x = jnp.array([[0.0, 0.0, 0.0], [1.4, 1.4, 1.4], [0.3, 0.1, 0.0]], dtype=jnp.float32)
@@ -426,6 +434,7 @@ CASES = {
 }
 
 
+@pytest.mark.slow
 @pytest.mark.parametrize("case", list(CASES))
 def test_narrow_blobs_within_error_bound_of_graded_brute_force(case):
     scene, o, d = CASES[case]()

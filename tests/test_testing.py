@@ -75,6 +75,7 @@ def _failed(report):
     return {(f.case, f.dtype) for f in report.failures}
 
 
+@pytest.mark.slow
 def test_jaxnerf_classic_fails_where_it_is_wrong():
     cases = ["homogeneous", "empty", "tiny_optical_depth", "one_hot", "opaque_1e4"]
     with pytest.raises(NT.CheckError) as err:
@@ -99,6 +100,7 @@ def test_jaxnerf_classic_fails_where_it_is_wrong():
     print(message)
 
 
+@pytest.mark.slow
 def test_inclusive_transmittance_fails_with_a_clear_report():
     with pytest.raises(NT.CheckError) as err:
         NT.check_composite(
@@ -123,6 +125,7 @@ def test_an_exclusive_sum_by_subtraction_fails_at_infinite_optical_depth():
     assert "weights finite" in str(err.value) and "inf * 0" in str(err.value)
 
 
+@pytest.mark.slow
 def test_a_correct_kernel_in_the_common_form_passes():
     cases = ["homogeneous", "piecewise", "empty", "opaque_far", "brute_force", "sigma_by_delta"]
     report = NT.check_composite(NT.from_weights(exclusive_transmittance), cases=cases)
@@ -130,6 +133,7 @@ def test_a_correct_kernel_in_the_common_form_passes():
     assert "opaque_far" not in report.cases  # the common form has no opaque far plane
 
 
+@pytest.mark.slow
 def test_nerfvol_pure_jax_kernel_passes_the_sweep_and_the_opaque_far_plane():
     """The fused kernel runs every case in test_extremes / test_composite; the pure-JAX one
     (every other platform) two here, both rules and dtypes: its compiles are the suite's
@@ -166,6 +170,7 @@ def sampler_ignoring_weights(key, t, weights, n):
     return t[..., :1] + (t[..., -1:] - t[..., :1]) * u
 
 
+@pytest.mark.slow
 def test_check_sampler_passes_hierarchical_and_fails_a_wrong_sampler():
     report = NT.check_sampler(nerfvol_sampler, raise_on_failure=False)
     # Every case passes, the "huge" one included (weights near finfo.max: w / max(w) once came
@@ -197,6 +202,7 @@ def field_with_planted_bug(params, x, d=None):
 _EXAMPLE = _example()
 
 
+@pytest.mark.slow
 @pytest.mark.convergence
 def test_readme_example_runs_under_pytest_with_the_plugin():
     """As a user runs it: pytest on the file, the fixture from the plugin (named with -p
@@ -210,6 +216,7 @@ def test_readme_example_runs_under_pytest_with_the_plugin():
     print(p.stdout[-400:])
 
 
+@pytest.mark.slow
 @pytest.mark.convergence
 def test_readme_example_fails_on_a_planted_bug(nerfvol_scene):
     with pytest.raises(NT.ConvergenceError, match="below the target") as err:
@@ -225,6 +232,7 @@ def test_readme_holds_the_example_file():
     assert m and m.group(1) == EXAMPLE.read_text()
 
 
+@pytest.mark.slow
 def test_quadrature_order_of_midpoint_and_left_rules():
     """On the tiny blob scene (smooth, density at the box faces): midpoint ~ -2, left ~ -1."""
     for placement, expected in (("midpoint", -2.0), ("left", -1.0)):
@@ -236,6 +244,7 @@ def test_quadrature_order_of_midpoint_and_left_rules():
         assert all(b < a for a, b in zip(q.curve(), q.curve()[1:], strict=False))
 
 
+@pytest.mark.slow
 def test_tiny_scene_renders_are_cached_on_disk(tmp_path, monkeypatch):
     from nerfvol.testing import scenes as S
 

@@ -72,6 +72,7 @@ def test_derived_defaults_follow_the_scene():
     assert r2.near == pytest.approx(3.0 - half_diag) and r2.far == pytest.approx(3.0 + half_diag)
 
 
+@pytest.mark.slow
 def test_missed_rays_are_dropped_from_training_data():
     renderer, _ = resolve(C.Config(), SCENE)
     all_rays = _data()
@@ -81,6 +82,7 @@ def test_missed_rays_are_dropped_from_training_data():
     assert _data(renderer=global_r).origins.shape[0] == all_rays.origins.shape[0]
 
 
+@pytest.mark.slow
 def test_loss_falls_and_same_seed_same_result():
     _, _, state, step, data = _setup()
     log = T.Logger(5)
@@ -94,6 +96,7 @@ def test_loss_falls_and_same_seed_same_result():
     assert [h["loss"] for h in log2.history] == losses
 
 
+@pytest.mark.slow
 def test_resume_is_bit_for_bit(tmp_path):
     _, _, state, step, data = _setup()
     straight = T.fit(state, step, data, 20, progress=False).state
