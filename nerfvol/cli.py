@@ -7,9 +7,8 @@
 - :func:`start_jax` (after ``jax.distributed.initialize``, if any): jax imported and its
   backend started, and with ``NERFVOL_NATIVE=1`` the fused kernel built or loaded, so that
   a bad ``JAX_*`` setting or a kernel that cannot load is a clear error here instead of a
-  traceback from inside the first traced function; a damaged build in the kernel cache (a
-  truncated copy, on which ``dlopen`` dies with SIGBUS) is removed, with a warning, and
-  rebuilt.
+  traceback from inside the first traced function (a damaged build in the kernel cache is
+  ``native``'s to find: it is removed, with a warning, and rebuilt, for every caller).
 
 Both raise ``StartError`` with the line to print; :func:`fail` prints it and returns 2.
 Nothing here imports jax at module level (``prepare`` must run before jax starts).
