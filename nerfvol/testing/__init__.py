@@ -37,27 +37,41 @@ Example::
     report = check_composite(from_weights(my_composite))  # raises with a report if wrong
 """
 
-from nerfvol.testing.composite import (
-    CASES,
-    CLOSED_FORMS,
-    DTYPES,
-    EXTREMES,
-    assert_finite,
-    check_composite,
-)
-from nerfvol.testing.convergence import (
-    ConvergenceError,
-    ConvergenceResult,
-    QuadratureOrder,
-    converges,
-    quadrature_errors,
-    quadrature_order,
-    ray_set,
-)
-from nerfvol.testing.kernel import Kernel, Outputs, as_kernel, evaluate, from_weights, precision
-from nerfvol.testing.report import CheckError, Finding, Report
-from nerfvol.testing.sampler import check_sampler
-from nerfvol.testing.scenes import TinyScene, as_tiny_scene, exact_views, scene_names, tiny_scene
+import importlib
+
+# Loaded on first use (as nerfvol's own re-exports): pytest loads this package's plugin
+# (entry point pytest11) before any conftest runs, so importing it must not start jax.
+_EXPORTS = {
+    "CASES": "nerfvol.testing.composite",
+    "CLOSED_FORMS": "nerfvol.testing.composite",
+    "CheckError": "nerfvol.testing.report",
+    "ConvergenceError": "nerfvol.testing.convergence",
+    "ConvergenceResult": "nerfvol.testing.convergence",
+    "DTYPES": "nerfvol.testing.composite",
+    "EXTREMES": "nerfvol.testing.composite",
+    "Finding": "nerfvol.testing.report",
+    "Kernel": "nerfvol.testing.kernel",
+    "Outputs": "nerfvol.testing.kernel",
+    "QuadratureOrder": "nerfvol.testing.convergence",
+    "Report": "nerfvol.testing.report",
+    "TinyScene": "nerfvol.testing.scenes",
+    "as_kernel": "nerfvol.testing.kernel",
+    "as_tiny_scene": "nerfvol.testing.scenes",
+    "assert_finite": "nerfvol.testing.composite",
+    "check_composite": "nerfvol.testing.composite",
+    "check_sampler": "nerfvol.testing.sampler",
+    "converges": "nerfvol.testing.convergence",
+    "evaluate": "nerfvol.testing.kernel",
+    "exact_views": "nerfvol.testing.scenes",
+    "from_weights": "nerfvol.testing.kernel",
+    "precision": "nerfvol.testing.kernel",
+    "quadrature_errors": "nerfvol.testing.convergence",
+    "quadrature_order": "nerfvol.testing.convergence",
+    "ray_set": "nerfvol.testing.convergence",
+    "scene_names": "nerfvol.testing.scenes",
+    "tiny_scene": "nerfvol.testing.scenes",
+}
+
 
 __all__ = [
     "CASES",
@@ -89,3 +103,11 @@ __all__ = [
     "scene_names",
     "tiny_scene",
 ]
+
+
+def __getattr__(name):
+    if name in _EXPORTS:
+        value = getattr(importlib.import_module(_EXPORTS[name]), name)
+        globals()[name] = value
+        return value
+    raise AttributeError(f"module 'nerfvol.testing' has no attribute {name!r}")

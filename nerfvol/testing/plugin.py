@@ -13,8 +13,7 @@ Fixtures:
 
 from __future__ import annotations
 
-import jax
-import pytest
+import pytest  # nothing here imports jax before a fixture runs (a conftest may set it up first)
 
 
 @pytest.fixture(scope="session")
@@ -26,6 +25,8 @@ def nerfvol_scene(request):
 
 @pytest.fixture
 def nerfvol_x64():
+    import jax
+
     with jax.enable_x64(True):
         yield
 
