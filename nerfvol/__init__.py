@@ -8,7 +8,7 @@ The re-exports below are loaded on first use, so ``import nerfvol.devices`` (whi
 before jax starts) does not import jax.
 """
 
-import importlib
+from nerfvol._lazy import getattr_for
 
 _EXPORTS = {
     "Camera": "nerfvol.rays",
@@ -29,9 +29,4 @@ __all__ = sorted(_EXPORTS)
 __version__ = "0.1.0"
 
 
-def __getattr__(name):
-    if name in _EXPORTS:
-        value = getattr(importlib.import_module(_EXPORTS[name]), name)
-        globals()[name] = value
-        return value
-    raise AttributeError(f"module 'nerfvol' has no attribute {name!r}")
+__getattr__ = getattr_for(__name__, globals(), _EXPORTS)

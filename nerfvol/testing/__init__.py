@@ -37,7 +37,7 @@ Example::
     report = check_composite(from_weights(my_composite))  # raises with a report if wrong
 """
 
-import importlib
+from nerfvol._lazy import getattr_for
 
 # Loaded on first use (as nerfvol's own re-exports): pytest loads this package's plugin
 # (entry point pytest11) before any conftest runs, so importing it must not start jax.
@@ -105,9 +105,4 @@ __all__ = [
 ]
 
 
-def __getattr__(name):
-    if name in _EXPORTS:
-        value = getattr(importlib.import_module(_EXPORTS[name]), name)
-        globals()[name] = value
-        return value
-    raise AttributeError(f"module 'nerfvol.testing' has no attribute {name!r}")
+__getattr__ = getattr_for(__name__, globals(), _EXPORTS)
