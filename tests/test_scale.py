@@ -194,11 +194,16 @@ def test_culling_is_conservative():
     assert culled.box_hits(lo, hi, o, d, near, far)[:, 0].tolist() == [True, False, False, True]
 
 
-def test_merged_groups_hold_their_rays():
-    keys = np.array([[1, 2, 0]] * 10 + [[1, 1, 0]] * 2 + [[4, 0, 1]] * 1)
-    merged = culled._merge_keys(keys, 5)
-    assert np.all(merged >= keys)  # every ray keeps slots for all its primitives
-    assert merged[10].tolist() == [1, 2, 0] and merged[12].tolist() == [4, 2, 1]
+def test_chunks_hold_their_rays():
+    rng = np.random.default_rng(0)
+    keys = culled._slot(rng.poisson([0.3, 1.0, 0.2], size=(1000, 3)))  # mostly 0 or 1
+    chunks = culled._chunk_keys(keys, 64)
+    rows = np.concatenate([r for _, r in chunks])
+    assert sorted(rows.tolist()) == list(range(1000))  # every ray once
+    for slots, r in chunks:
+        assert len(r) <= 64 and np.all(keys[r] <= np.asarray(slots))  # room for all its primitives
+    # sorted by key first: far fewer slots than the worst ray's in every chunk
+    assert np.mean([sum(s) for s, _ in chunks]) < 0.5 * keys.max(axis=0).sum()
 
 
 SHARDED = textwrap.dedent(

@@ -7,15 +7,17 @@ under load: 8 primitives 38 s, 12 67 s, 16 190 s; 48 held 12 GB and was stopped)
 though, meets few of a detailed scene's primitives. Here each ray keeps only the primitives
 whose bounding box its segment ``[near, far]`` meets (conservative: a dropped primitive has no
 chord there, so its interval is empty and adds nothing; each hard family gives its items'
-boxes, ``Family.boxes``, and a far-away empty item, ``Family.empty``); rays are grouped by how
-many of each family they keep (rounded up to ``SLOTS``: few compiled shapes, one per group
-shape), and each
-group runs the solver's own interval, sorting-network and closed-form code
-(``primitives.hard_intervals_soa``, ``solver._sort_columns``, ``solver._closed_form``) on
-per-ray primitive parameters (a ray axis last; empty slots hold a primitive no ray reaches,
-of density 0). Every segment's density is a plain sum over the intervals that contain it,
-as in ``solve``'s many-interval path; the results equal ``solve``'s to float64 rounding
-(``tests/test_scale.py``). Hard primitives only: a scene with Gaussian blobs goes to ``solve``.
+boxes, ``Family.boxes``, and a far-away empty item, ``Family.empty``). Rays are sorted by how
+many of each family they keep (rounded up to a power of two) and solved in chunks of
+``solver.CHUNK``, each with the slots its rays need (a few compiled shapes; in three of the
+bricks scene's 400 px views a ray kept at most 9 boxes, 3 ellipsoids, 1 shell). Each chunk runs
+the solver's own interval code (``primitives.hard_intervals_soa``) on per-ray primitive
+parameters (a ray axis last; empty slots hold a primitive no ray reaches, of density 0), then
+sorts the events along an interval axis (a program not unrolled over the intervals, unlike
+``solve``'s). Every segment's density is a plain sum over the intervals that contain it and the
+optical depth before it a sum of non-negative terms, as in ``solve``; the results equal
+``solve``'s to float64 rounding (``tests/test_scale.py``). Hard primitives only: a scene with
+Gaussian blobs goes to ``solve``.
 """
 
 from __future__ import annotations
@@ -24,26 +26,29 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
+from nerfvol.numerics import depth_factor, exclusive_cumsum
 from nerfvol.scenes import primitives as P
 from nerfvol.scenes import solver as S
 
-SLOTS = (1, 2, 4, 6, 8, 12, 16, 24, 32, 48, 64, 96, 128, 192, 256)
 FAR_AWAY = 1e6  # where empty slots' primitives sit: outside every scene's bounds
-
-
-def _slots(n: int) -> int:
-    return next((s for s in SLOTS if s >= n), n)
 
 
 def box_hits(lo, hi, o, d, near, far) -> np.ndarray:
     """``[R, K]`` bool: does the segment ``[near, far] [R]`` of ray ``o, d [R, 3]`` meet the box
     ``lo, hi [K, 3]`` (grown by 1e-9 of the scene's scale: conservative)?"""
     pad = 1e-9 * max(1.0, float(np.max(np.abs(np.concatenate([lo, hi])))))
-    inv = 1.0 / np.where(d == 0.0, 1e-300, d)
+    with jax.enable_x64(True):
+        f64 = [np.asarray(x, np.float64) for x in (lo, hi, o, d, near, far)]
+        return np.asarray(_box_hits(*f64, pad))
+
+
+@jax.jit
+def _box_hits(lo, hi, o, d, near, far, pad):
+    inv = 1.0 / jnp.where(d == 0.0, 1e-300, d)
     t0 = (lo[None] - pad - o[:, None]) * inv[:, None]
     t1 = (hi[None] + pad - o[:, None]) * inv[:, None]
-    tmin = np.maximum(np.max(np.minimum(t0, t1), axis=-1), near[:, None])
-    tmax = np.minimum(np.min(np.maximum(t0, t1), axis=-1), far[:, None])
+    tmin = jnp.maximum(jnp.max(jnp.minimum(t0, t1), axis=-1), near[:, None])
+    tmax = jnp.minimum(jnp.min(jnp.maximum(t0, t1), axis=-1), far[:, None])
     return tmin <= tmax
 
 
@@ -91,54 +96,56 @@ def _per_ray(p: P.PackedScene, idx) -> P.PackedScene:
 
 @jax.jit
 def _solve_rays(p, o, d, near, far, background):
-    """``solve``'s many-interval path on per-ray primitives: 5 ``[R]`` arrays (colour x3,
-    opacity, depth)."""
+    """``solve``'s many-interval path on per-ray primitives, on arrays with an interval axis
+    (not unrolled over the intervals: one small program per slot shape, compiled in about a
+    second): 5 ``[R]`` arrays (colour x3, opacity, depth).
+
+    The events are sorted along their axis; a segment's density is the plain sum of the
+    intervals that contain it (a masked reduction, no running sum of signed deltas), and the
+    optical depth before it a sum of non-negative terms."""
     intervals = P.hard_intervals_soa(p, o, d)
-    zero = jnp.zeros_like(near)
-    lo, hi = [], []
-    for enter, exit_, hit, _, _ in intervals:
+    lo, hi, sig, sigc = [], [], [], []
+    for enter, exit_, hit, s, sc in intervals:
         lj, hj = jnp.clip(enter, near, far), jnp.clip(exit_, near, far)
         ok = hit & (hj > lj)
         lo.append(jnp.where(ok, lj, near))
         hi.append(jnp.where(ok, hj, near))
-    ev = S._sort_columns(lo + hi)
-    a, b = ev[:-1], ev[1:]
-    s_seg, sc_seg = [], []
-    for ai, bi in zip(a, b, strict=True):
-        s, sc = zero, [zero] * 3
-        for j, (_, _, _, sig, sigc) in enumerate(intervals):
-            m = jnp.where((lo[j] <= ai) & (bi <= hi[j]), 1.0, 0.0)
-            s = s + m * sig
-            sc = [sc[c] + m * sigc[c] for c in range(3)]
-        s_seg.append(s)
-        sc_seg.append(sc)
-    color, opacity, depth = S._fenced(
-        S._closed_form, near[0] == near[0], a, b, s_seg, sc_seg, background
-    )
-    return (*color, opacity, depth)
+        sig.append(jnp.broadcast_to(s, near.shape))
+        sigc.append(jnp.broadcast_to(jnp.asarray(sc).reshape(3, -1), (3, *near.shape)))
+    lo, hi, sig, sigc = jnp.stack(lo), jnp.stack(hi), jnp.stack(sig), jnp.stack(sigc)  # [J, ..]
+    ev = jnp.sort(jnp.concatenate([lo, hi]), axis=0)  # [2J, R]
+    a, b = ev[:-1], ev[1:]  # [S, R]
+    inside = (lo[None] <= a[:, None]) & (b[:, None] <= hi[None])  # [S, J, R]
+    s_seg = jnp.sum(jnp.where(inside, sig[None], 0.0), axis=1)
+    sc_seg = jnp.sum(jnp.where(inside[:, :, None], sigc[None], 0.0), axis=1)  # [S, 3, R]
+    D = b - a
+    tau = s_seg * D
+    T = jnp.exp(-exclusive_cumsum(tau, axis=0))
+    alpha = -jnp.expm1(-tau)
+    w = T * alpha / jnp.where(s_seg > 0, s_seg, 1.0)  # T alpha c = (T alpha / sigma) sigma c
+    cum = jnp.sum(tau, axis=0)
+    color = jnp.sum(w[:, None] * sc_seg, axis=0) + jnp.exp(-cum) * background[:, None]
+    depth = jnp.sum(T * (a * alpha + D * depth_factor(tau, alpha)), axis=0)
+    return (*color, -jnp.expm1(-cum), depth)
 
 
-def _slot(n: int) -> int:
-    """Slots for ``n`` primitives of a kind: 0, or the next power of two."""
-    return 0 if n == 0 else 1 << (int(n) - 1).bit_length()
+def _slot(n: np.ndarray) -> np.ndarray:
+    """Slots for ``n`` primitives of a kind (elementwise): 0, or the next power of two."""
+    n = np.asarray(n, np.int64)
+    return np.where(n > 0, 1 << np.ceil(np.log2(np.maximum(n, 1))).astype(np.int64), 0)
 
 
-def _merge_keys(keys: np.ndarray, min_rays: int, weights=None) -> np.ndarray:
-    """Map each ray's slot key ``[R, F]`` (slots per hard family) to a group key: a key shared
-    by fewer than ``min_rays`` rays moves to the smallest (by intervals: ``weights``, each
-    family's ``intervals_per_item``) frequent key that holds it, else to the largest slots of
-    all, so that few programs are compiled."""
-    if weights is None:
-        weights = [f.intervals_per_item for f in _hard()]
-    uniq, inverse, counts = np.unique(keys, axis=0, return_inverse=True, return_counts=True)
-    cost = uniq @ np.asarray(weights)
-    top = np.max(uniq, axis=0)  # holds every key: where the rest go
-    big = np.flatnonzero(counts >= min_rays)
-    groups = np.array(uniq)
-    for i in np.flatnonzero(counts < min_rays):
-        fits = [j for j in big if np.all(uniq[j] >= uniq[i])]
-        groups[i] = uniq[min(fits, key=lambda j: cost[j])] if fits else top
-    return groups[inverse.reshape(-1)]
+def _chunk_keys(keys: np.ndarray, size: int) -> list[tuple[tuple, np.ndarray]]:
+    """Rays grouped for the compiled calls: ``(slots, rows)`` pairs, ``rows`` at most ``size``
+    rays, ``slots`` per hard family at least every one of its rays' ``keys [R, F]``. Rays are
+    sorted by key first, so that a chunk's rays need about the same slots (few distinct
+    shapes, little padding)."""
+    order = np.lexsort(keys.T[::-1])
+    out = []
+    for i in range(0, len(order), size):
+        rows = order[i : i + size]
+        out.append((tuple(int(k) for k in keys[rows].max(axis=0)), rows))
+    return out
 
 
 def solve_culled(scene, origins, directions, progress=None) -> S.GroundTruth:
@@ -165,13 +172,9 @@ def solve_culled(scene, origins, directions, progress=None) -> S.GroundTruth:
                 if h.shape[1]:
                     lo, hi = f.boxes(p.groups[f.name])
                     h[sl] = box_hits(lo, hi, o[sl], d[sl], near[sl], far[sl])
-        keys = np.stack([np.vectorize(_slot)(h.sum(axis=1)) for h in hits], axis=-1)
-        keys = _merge_keys(keys, S.CHUNK)
+        keys = np.stack([_slot(h.sum(axis=1)) for h in hits], axis=-1)
         out = np.zeros((n, 5))
-        items = []
-        for key in np.unique(keys, axis=0):
-            rows = np.flatnonzero(np.all(keys == key, axis=1))
-            items += [(tuple(key), rows[j : j + S.CHUNK]) for j in range(0, len(rows), S.CHUNK)]
+        items = _chunk_keys(keys, S.CHUNK)
         bg = jnp.asarray(scene.background, jnp.float64)
 
         def work(item):
