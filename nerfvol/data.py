@@ -410,6 +410,7 @@ def read_split(
     background=(1.0, 1.0, 1.0),
     downscale: int = 1,
     exact: bool = True,
+    images: bool = True,
 ) -> Split:
     """Read ``transforms_<split>.json`` and its images from ``root``.
 
@@ -420,17 +421,19 @@ def read_split(
       the camera is the same field of view at ``W / k x H / k``;
     - poses lose any per-axis scale of their rotation (``normalize_pose``);
     - ``camera_angle_x`` is required; ``w`` / ``h`` (optional) must match the images;
-    - ``exact``: load the exact ``.npz`` ground truth when every frame has one.
+    - ``exact``: load the exact ``.npz`` ground truth when every frame has one;
+    - ``images=False``: where the exact arrays are loaded, the images are checked but not kept
+      (``Split.images`` None: one float32 copy of the split in memory instead of two).
 
-    Every problem is a one-line ``DatasetError`` naming the file.
+    Every array is filled in place (no per-view list stacked at the end): the split's peak
+    memory is the split itself. Every problem is a one-line ``DatasetError`` naming the file.
     """
     root = Path(root)
     jpath = root / f"transforms_{split}.json"
     doc = _load_json(jpath)
     frames = _frames(jpath, doc)
     bg = np.asarray(background, dtype=np.float32).reshape(3)
-    images, poses, paths, npzs = [], [], [], []
-    size = None
+    poses, paths, pngs, npzs = [], [], [], []
     for i, fr in enumerate(frames):
         where = f"{jpath}: frames[{i}]"
         if not isinstance(fr, dict) or "file_path" not in fr or "transform_matrix" not in fr:
@@ -439,47 +442,62 @@ def read_split(
             raise DatasetError(f"{where}.file_path must be a non-empty string")
         poses.append(normalize_pose(fr["transform_matrix"], f"{where}.transform_matrix"))
         rel = fr["file_path"]
-        png = image_path(root, rel, f"file_path {rel!r} of {where}")
+        pngs.append(image_path(root, rel, f"file_path {rel!r} of {where}"))
+        paths.append(rel)
+        base = root / rel
+        has_ext = base.suffix.lower() in IMAGE_EXTENSIONS
+        npz = base.with_suffix(".npz") if has_ext else base.with_name(base.name + ".npz")
+        npzs.append(npz if exact and npz.is_file() else None)
+    with_exact = all(e is not None for e in npzs)
+    imgs, size = None, None
+    for i, png in enumerate(pngs):
         img = _read_image(png, bg)
         if size is None:
             size = img.shape[:2]
-            for key, n in (("w", size[1]), ("h", size[0])):
-                if key in doc and doc[key] != n:
-                    raise DatasetError(
-                        f"{png}: image is {size[1]} x {size[0]} but {jpath.name} says {key} = {doc[key]}"
-                    )
-            if size[0] % downscale or size[1] % downscale:
-                raise DatasetError(
-                    f"{png}: downscale {downscale} does not divide the image size "
-                    f"{size[1]} x {size[0]}; allowed: {_divisors(np.gcd(*size))}"
+            _check_size(png, jpath, doc, size, downscale)
+            if images or not with_exact:
+                imgs = np.empty(
+                    (len(pngs), size[0] // downscale, size[1] // downscale, 3), np.float32
                 )
         elif img.shape[:2] != size:
             raise DatasetError(
                 f"{png}: image is {img.shape[1]} x {img.shape[0]}, the split's first image is "
                 f"{size[1]} x {size[0]}; all images of a split must have one size"
             )
-        images.append(area_downscale(img, downscale))
-        paths.append(rel)
-        base = root / rel
-        has_ext = base.suffix.lower() in IMAGE_EXTENSIONS
-        npz = base.with_suffix(".npz") if has_ext else base.with_name(base.name + ".npz")
-        npzs.append(npz if exact and npz.is_file() else None)
+        if imgs is not None:
+            imgs[i] = area_downscale(img, downscale)
     try:
         fov = float(doc["camera_angle_x"])
         camera = Camera.from_fov(size[1] // downscale, size[0] // downscale, fov)
     except (TypeError, ValueError) as e:
         raise DatasetError(f"{jpath}: bad camera_angle_x: {_first_line(e)}") from None
-    gt = _read_exact(npzs, size, downscale) if all(e is not None for e in npzs) else {}
-    return Split(np.stack(images), np.stack(poses).astype(np.float32), camera, tuple(paths), **gt)
+    gt = _read_exact(npzs, size, downscale) if with_exact else {}
+    return Split(imgs, np.stack(poses).astype(np.float32), camera, tuple(paths), **gt)
+
+
+def _check_size(png: Path, jpath: Path, doc: dict, size, downscale: int) -> None:
+    """The first image's ``size`` (height, width) against the json's ``w`` / ``h`` and the
+    downscale factor."""
+    for key, n in (("w", size[1]), ("h", size[0])):
+        if key in doc and doc[key] != n:
+            raise DatasetError(
+                f"{png}: image is {size[1]} x {size[0]} but {jpath.name} says {key} = {doc[key]}"
+            )
+    if size[0] % downscale or size[1] % downscale:
+        raise DatasetError(
+            f"{png}: downscale {downscale} does not divide the image size "
+            f"{size[1]} x {size[0]}; allowed: {_divisors(np.gcd(*size))}"
+        )
 
 
 def _read_exact(npzs: list[Path], size, downscale: int) -> dict:
     """The exact arrays of every frame, checked against the image size and downscaled like the
     images (``depth`` is unnormalised, so its block mean is the block's expected depth;
-    ``depth_normalized`` is recomputed from the means)."""
+    ``depth_normalized`` is recomputed from the means), float32, filled in place."""
     keys = ("color", "opacity", "depth")
-    loaded = {k: [] for k in keys}
-    for e in npzs:
+    h, w = size[0] // downscale, size[1] // downscale
+    gt = {}
+    for i, e in enumerate(npzs):
         with np.load(e) as z:  # closes the file (npz loads lazily)
             missing = [k for k in keys if k not in z.files]
             if missing:
@@ -490,11 +508,14 @@ def _read_exact(npzs: list[Path], size, downscale: int) -> dict:
                     raise DatasetError(
                         f"{e}: '{k}' is {a.shape[:2]}, its image is {tuple(size)} (height, width)"
                     )
-                loaded[k].append(area_downscale(a.astype(np.float32), downscale))
-    gt = {k: np.stack(v) for k, v in loaded.items()}
+                if k not in gt:
+                    gt[k] = np.empty((len(npzs), h, w, *a.shape[2:]), np.float32)
+                gt[k][i] = area_downscale(a.astype(np.float32, copy=False), downscale)
     op = gt["opacity"]
-    gt["depth_normalized"] = np.where(op > 0, gt["depth"] / np.where(op > 0, op, 1.0), 0.0)
-    return {k: v.astype(np.float32) for k, v in gt.items()}
+    dn = np.zeros_like(op)
+    np.divide(gt["depth"], op, out=dn, where=op > 0)
+    gt["depth_normalized"] = dn
+    return gt
 
 
 def read_dataset(root: str | Path, background=(1.0, 1.0, 1.0), downscale: int = 1) -> Dataset:

@@ -221,16 +221,14 @@ def load_data(cfg: config_lib.Config, progress: bool = True):
         resolution=cfg.scene.resolution or None,
         progress=progress,
     )
+    # Train and evaluate on the exact float radiance where it exists, else on the images: one
+    # float32 copy a split instead of two (the PNGs are checked, not kept; 192 MB less for 100
+    # views of 400 x 400; the training pixels are gathered from it once).
     splits = [
-        data_lib.read_split(dataset_dir, name, scene.background) for name in ("train", "test")
+        data_lib.read_split(dataset_dir, name, scene.background, images=False)
+        for name in ("train", "test")
     ]
-    # Train and evaluate on the exact float radiance where it exists, else on the images;
-    # the images read from the PNGs are then dropped: one float32 copy a split instead of two
-    # (192 MB less for 100 views of 400 x 400; the training pixels are gathered from it once).
-    splits = [
-        s._replace(images=None) if s.color is not None else s._replace(color=s.images)
-        for s in splits
-    ]
+    splits = [s if s.color is not None else s._replace(color=s.images) for s in splits]
     return scene, *splits
 
 
