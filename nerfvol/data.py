@@ -634,6 +634,84 @@ def _json_background(jpath: Path):
     return tuple(v.tolist())
 
 
+def _check_folder(root: Path) -> None:
+    """Raise :class:`DatasetError` unless ``root`` is a folder with the required splits."""
+    if not root.is_dir():
+        raise DatasetError(f"{root}: dataset directory not found")
+    for s in REQUIRED_SPLITS:
+        if not (root / f"transforms_{s}.json").is_file():
+            raise DatasetError(
+                f"{root / f'transforms_{s}.json'}: file not found (a dataset folder needs "
+                "transforms_train.json and transforms_test.json; transforms_val.json is optional)"
+            )
+
+
+def _resolve_background(background, jtrain: Path) -> tuple[tuple[float, ...], str]:
+    """``open_folder``'s ``background`` as ``(r, g, b)`` and where it came from."""
+    if not isinstance(background, str):
+        return tuple(float(v) for v in background), "config"
+    if background != "auto":
+        raise ValueError(f"background must be [r, g, b] or 'auto', got {background!r}")
+    found = _json_background(jtrain)
+    if found is None:
+        return (1.0, 1.0, 1.0), "white"
+    return tuple(float(v) for v in found), "dataset (transforms_train.json 'background')"
+
+
+def _resolve_bounds(bounds, jtrain: Path, train: Split, pad: float):
+    """``open_folder``'s ``bounds`` as ``((min), (max))`` floats and where they came from."""
+    if isinstance(bounds, str):
+        if bounds not in ("auto", "cameras"):
+            raise ValueError(f"bounds must be a box, 'auto' or 'cameras', got {bounds!r}")
+        found = _json_bounds(jtrain) if bounds == "auto" else None
+        if found is not None:
+            bounds, source = found, "dataset (transforms_train.json 'bounds')"
+        else:
+            bounds = camera_bounds(train.camera, train.poses, pad, where=str(jtrain))
+            source = (
+                f"cameras: the region all {len(train.poses)} training cameras see, each side "
+                f"moved out by {pad:g} x its extent"
+            )
+    else:
+        source = "config"
+    lo, hi = (tuple(float(v) for v in b) for b in bounds)
+    return (lo, hi), source
+
+
+def _resolve_isotropic(isotropic, meta: dict) -> tuple[bool, str]:
+    """``open_folder``'s ``isotropic`` as a bool and where it came from."""
+    if not isinstance(isotropic, str):
+        return bool(isotropic), "config"
+    req = meta.get("requirements", {}) if isinstance(meta.get("requirements"), dict) else {}
+    found = req.get("isotropic")
+    if isinstance(found, bool):
+        return found, "dataset (meta.json)"
+    return False, "default for captured data"
+
+
+def _rig_from_cameras(poses, lo, hi):
+    """The :class:`Rig` the training cameras describe: aimed at the box centre, at their median
+    distance from it and their mean elevation."""
+    from nerfvol.scenes.scene import Rig
+
+    target = 0.5 * (np.asarray(lo) + np.asarray(hi))
+    offset = np.asarray(poses[:, :3, 3], np.float64) - target
+    dist = np.linalg.norm(offset, axis=-1)
+    el = float(
+        np.degrees(np.mean(np.arcsin(np.clip(offset[:, 2] / np.maximum(dist, 1e-12), -1, 1))))
+    )
+    return Rig(radius=float(np.median(dist)), elevation_deg=(el, el), target=tuple(target.tolist()))
+
+
+def _view_counts(root: Path, train: Split, test: Split) -> dict:
+    """Views per split; ``val`` counted from transforms_val.json where there is one."""
+    views = {s: len(x.poses) for s, x in (("train", train), ("test", test))}
+    jval = root / "transforms_val.json"
+    if jval.is_file():
+        views["val"] = len(_frames(jval, _load_json(jval)))
+    return views
+
+
 def open_folder(
     root: str | Path,
     *,
@@ -657,79 +735,29 @@ def open_folder(
     - ``isotropic``: a bool, or ``"auto"``: ``meta.json``'s requirement when nerfvol wrote the
       folder, else False (captured data is view dependent: keep the view-direction branch).
     """
-    from nerfvol.scenes.scene import Requirements, Rig
+    from nerfvol.scenes.scene import Requirements
 
     root = Path(root)
-    if not root.is_dir():
-        raise DatasetError(f"{root}: dataset directory not found")
-    for s in REQUIRED_SPLITS:
-        if not (root / f"transforms_{s}.json").is_file():
-            raise DatasetError(
-                f"{root / f'transforms_{s}.json'}: file not found (a dataset folder needs "
-                "transforms_train.json and transforms_test.json; transforms_val.json is optional)"
-            )
+    _check_folder(root)
     jtrain = root / "transforms_train.json"
     meta = _load_json(root / "meta.json") if (root / "meta.json").is_file() else {}
     sources = {}
-    if isinstance(background, str):
-        if background != "auto":
-            raise ValueError(f"background must be [r, g, b] or 'auto', got {background!r}")
-        found = _json_background(jtrain)
-        background = found if found is not None else (1.0, 1.0, 1.0)
-        sources["background"] = (
-            "dataset (transforms_train.json 'background')" if found is not None else "white"
-        )
-    else:
-        sources["background"] = "config"
-    background = tuple(float(v) for v in background)
+    background, sources["background"] = _resolve_background(background, jtrain)
     train = read_split(root, "train", background, downscale, exact=False)
     test = read_split(root, "test", background, downscale)
     train, test = train._replace(color=train.images), test._replace(color=test.images)
-    if isinstance(bounds, str):
-        if bounds not in ("auto", "cameras"):
-            raise ValueError(f"bounds must be a box, 'auto' or 'cameras', got {bounds!r}")
-        found = _json_bounds(jtrain) if bounds == "auto" else None
-        if found is not None:
-            bounds, sources["bounds"] = found, "dataset (transforms_train.json 'bounds')"
-        else:
-            bounds = camera_bounds(train.camera, train.poses, pad, where=str(jtrain))
-            sources["bounds"] = (
-                f"cameras: the region all {len(train.poses)} training cameras see, each side "
-                f"moved out by {pad:g} x its extent"
-            )
-    else:
-        sources["bounds"] = "config"
-    lo, hi = (tuple(float(v) for v in b) for b in bounds)
-    if isinstance(isotropic, str):
-        req = meta.get("requirements", {}) if isinstance(meta.get("requirements"), dict) else {}
-        found = req.get("isotropic")
-        isotropic = bool(found) if isinstance(found, bool) else False
-        sources["isotropic"] = (
-            "dataset (meta.json)" if isinstance(found, bool) else "default for captured data"
-        )
-    else:
-        sources["isotropic"] = "config"
-    target = 0.5 * (np.asarray(lo) + np.asarray(hi))
-    offset = np.asarray(train.poses[:, :3, 3], np.float64) - target
-    dist = np.linalg.norm(offset, axis=-1)
-    el = float(
-        np.degrees(np.mean(np.arcsin(np.clip(offset[:, 2] / np.maximum(dist, 1e-12), -1, 1))))
-    )
-    rig = Rig(radius=float(np.median(dist)), elevation_deg=(el, el), target=tuple(target.tolist()))
-    views = {s: len(x.poses) for s, x in (("train", train), ("test", test))}
-    jval = root / "transforms_val.json"
-    if jval.is_file():
-        views["val"] = len(_frames(jval, _load_json(jval)))
+    (lo, hi), sources["bounds"] = _resolve_bounds(bounds, jtrain, train, pad)
+    isotropic, sources["isotropic"] = _resolve_isotropic(isotropic, meta)
     scene = FolderScene(
         name=root.resolve().name,
         root=root,
         bounds=(lo, hi),
         background=background,
         requirements=Requirements(isotropic=bool(isotropic)),
-        rig=rig,
+        rig=_rig_from_cameras(train.poses, lo, hi),
         sources=sources,
         meta=meta,
-        views=views,
+        views=_view_counts(root, train, test),
     )
     return scene, train, test
 

@@ -15,13 +15,6 @@ from pathlib import Path
 PACKAGE = Path(__file__).resolve().parents[1] / "nerfvol"
 LIMIT = 60
 
-# Functions known to be over the limit, being split by their owners: "module.py:function" ->
-# its code lines when this list was written. Shrink it; never grow it. A listed function
-# that has come under the limit fails the test too, so that the list stays true.
-KNOWN_LONG = {
-    "data.py:open_folder": 83,
-}
-
 
 def _code_lines(source: str) -> set[int]:
     """Line numbers holding at least one token of code (not a comment, not only layout)."""
@@ -80,7 +73,4 @@ def test_no_function_in_nerfvol_is_over_60_code_lines():
         for name, n in function_lengths(path).items():
             if n > LIMIT:
                 too_long[f"{rel}:{name}"] = n
-    new = {k: v for k, v in too_long.items() if k not in KNOWN_LONG}
-    fixed = sorted(set(KNOWN_LONG) - set(too_long))
-    assert not new, f"functions over {LIMIT} code lines (split them): {new}"
-    assert not fixed, f"now under {LIMIT} code lines: remove them from KNOWN_LONG: {fixed}"
+    assert not too_long, f"functions over {LIMIT} code lines (split them): {too_long}"
