@@ -1,12 +1,12 @@
 """Mesh accuracy against the analytic surfaces: exact field and trained model, two scenes.
 
     python scripts/bench_mesh.py            # 128^3 grids, models trained with configs/default.toml
-    python scripts/bench_mesh.py --quick    # 64^3 grids, configs/quick.toml for 300 steps
+    python scripts/bench_mesh.py --quick    # seconds: 32^3 grids, 20-step models (a test runs it)
 
 For the ``solid`` scene (sigma 1e4 .. 5e4, sharp surfaces) and the ``default`` scene (sigma 2 ..
 30, semi-transparent), meshes of (a) the scene's exact field and (b) a model trained on it
 (``--run-solid`` / ``--run-default`` reuse finished run folders; otherwise the script trains
-them under ``runs/mesh_bench/``) are extracted with ``nerfvol.export.field_mesh`` at two
+them under ``--runs``, default ``runs/mesh_bench/``) are extracted with ``nerfvol.export.field_mesh`` at two
 density levels:
 
 - ``default``: ``-log(0.9) / l``, where one cell absorbs a tenth of the light crossing it
@@ -19,17 +19,17 @@ density levels:
 The true surface is the boundary of the union of the primitives (``nerfvol.surface``: closed
 forms for spheres and boxes, a float64 root for ellipsoids); distances from every vertex to it
 and from 100 k area-uniform surface samples to the mesh: mean and 95th percentile, in world
-units and in grid cells ``h``. Writes ``benchmarks/mesh.json``, ``benchmarks/mesh.md`` and
-``benchmarks/mesh.png`` (the meshes, shaded with their vertex colours).
+units and in grid cells ``h``. Writes ``benchmarks/mesh.json`` (``scripts/harness.py``),
+``benchmarks/mesh.md`` (``scripts/report.py``) and ``benchmarks/mesh.png`` (the meshes, shaded
+with their vertex colours). ``--quick``: the default scene alone, configs/quick.toml at 16 x 16
+px for 20 steps, 32^3 grids, 2000 surface samples, written to a temporary folder (runs under
+it).
 """
 
 from __future__ import annotations
 
-import argparse
 import dataclasses
 import json
-import os
-import platform
 import sys
 import time
 from pathlib import Path
@@ -37,20 +37,28 @@ from pathlib import Path
 sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
 ROOT = Path(__file__).resolve().parents[1]
 
+import harness
+
 from nerfvol import devices  # before jax starts: the training runs use every core
 
 devices.configure()
 
 
-def train_run(scene_file: Path, quick: bool, run_dir: Path) -> Path:
+SCENES = ("solid", "default")
+QUICK = [*harness.quick_data_overrides(), "train.steps=20", "train.log_every=10"]
+
+
+def train_run(scene_file: Path, quick: bool, run_dir: Path, cache_dir: str | None = None) -> Path:
     from nerfvol import config as C
     from nerfvol.experiment import run
 
     if quick:
-        cfg = C.load(ROOT / "configs/quick.toml", ["train.steps=300"])
+        cfg = C.load(ROOT / "configs/quick.toml", QUICK)
     else:
         cfg = C.load(ROOT / "configs/default.toml")
-    cfg = C.apply_overrides(cfg, [f"scene.file={json.dumps(str(scene_file))}", "eval.gif_frames=0"])
+    over = [f"scene.file={json.dumps(str(scene_file))}", "eval.gif_frames=0"]
+    over += [f"scene.cache_dir={json.dumps(cache_dir)}"] if cache_dir else []
+    cfg = C.apply_overrides(cfg, over)
     cfg = dataclasses.replace(cfg, train=dataclasses.replace(cfg.train, eval_every=0))
     print(f"training {scene_file.name} -> {run_dir}", flush=True)
     run(cfg, run_dir=run_dir, progress=False, write_images=False, log=lambda *_: None)
@@ -135,52 +143,15 @@ def plot(panels, path: Path, box):
     plt.close(fig)
 
 
-def fmt(x, nd=4):
-    return "—" if x is None else f"{x:.{nd}f}"
-
-
-def write_md(result: dict, path: Path):
-    lines = [
-        "# Mesh accuracy against the analytic surfaces",
-        "",
-        f"`python scripts/bench_mesh.py{' --quick' if result['quick'] else ''}`; grid "
-        f"{result['resolution']}^3 over the scene box (spacing h = {result['spacing']:.4f}); "
-        f"{result['num_surface_samples']} area-uniform samples of the true surface; distances in "
-        "world units (the scenes are 3 units across), in grid cells h in brackets. Load average "
-        f"{result['load_average_before'][0]:.1f} before, {result['load_average_after'][0]:.1f} after.",
-        "",
-        "| scene | field | level | density level | vertices | vertex → surface mean | p95 | "
-        "surface → mesh mean | p95 |",
-        "|---|---|---|---|---|---|---|---|---|",
-    ]
-    for r in result["rows"]:
-        head = f"| {r['scene']} | {r['field']} | {r['level_name']} | {r['level']:.4g} |"
-        if "error" in r:
-            lines.append(head + " 0 | no surface: the field never reaches the level | | | |")
-            continue
-        v, s = r["vertex_to_surface"], r["surface_to_mesh"]
-        lines.append(
-            head + f" {r['num_vertices']} | {fmt(v['mean'])} ({v['mean_cells']:.2f} h) | "
-            f"{fmt(v['p95'])} ({v['p95_cells']:.2f} h) | {fmt(s['mean'])} ({s['mean_cells']:.2f} h)"
-            f" | {fmt(s['p95'])} ({s['p95_cells']:.2f} h) |"
-        )
-    lines += ["", "Trained models:", ""]
-    lines += ["| scene | run | steps | test PSNR |", "|---|---|---|---|"]
-    for name, t in result["trained"].items():
-        lines.append(f"| {name} | `{t['run_dir']}` | {t['steps']} | {t['test_psnr']:.2f} dB |")
-    path.write_text("\n".join(lines) + "\n")
-
-
 def main(argv=None) -> int:
-    p = argparse.ArgumentParser(
-        description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter
-    )
-    p.add_argument("--quick", action="store_true", help="64^3 grids, 300-step quick models")
-    p.add_argument("--resolution", type=int, help="grid points per axis (default 128, quick 64)")
+    p = harness.parser(__doc__)
+    p.add_argument("--scenes", nargs="+", choices=SCENES, help="default both (quick: default)")
+    p.add_argument("--resolution", type=int, help="grid points per axis (default 128, quick 32)")
     p.add_argument("--run-solid", help="a finished run folder trained on the solid scene")
     p.add_argument("--run-default", help="a finished run folder trained on the default scene")
-    p.add_argument("--samples", type=int, default=100_000, help="true-surface samples")
-    p.add_argument("--out", default=str(ROOT / "benchmarks"))
+    p.add_argument("--samples", type=int, help="true-surface samples (default 100 000, quick 2000)")
+    p.add_argument("--runs", help="where to train (default runs/mesh_bench; quick: OUT/runs)")
+    p.add_argument("--cache-dir", help="dataset cache (default: the config's)")
     args = p.parse_args(argv)
 
     import numpy as np
@@ -189,13 +160,16 @@ def main(argv=None) -> int:
     from nerfvol.experiment import load_run
     from nerfvol.scenes import exact_field, load_scene
 
-    load_before = os.getloadavg()
-    res = args.resolution or (64 if args.quick else 128)
-    out = Path(args.out)
-    out.mkdir(parents=True, exist_ok=True)
+    run = harness.begin("mesh", args)
+    res = args.resolution or (32 if args.quick else 128)
+    samples = args.samples or (2000 if args.quick else 100_000)
+    out = run.out
+    runs = (
+        Path(args.runs) if args.runs else (out / "runs" if args.quick else ROOT / "runs/mesh_bench")
+    )
     rows, trained, pictures = [], {}, {}
     given = {"solid": args.run_solid, "default": args.run_default}
-    for name in ("solid", "default"):
+    for name in args.scenes or (("default",) if args.quick else SCENES):
         scene_file = ROOT / "synthetic_scenes" / f"{name}.toml"
         scene = load_scene(scene_file)
         box = scene.bounds
@@ -207,9 +181,7 @@ def main(argv=None) -> int:
         run_dir = Path(given[name]) if given[name] else None
         if run_dir is None:
             tag = "quick" if args.quick else "default"
-            run_dir = train_run(
-                scene_file, args.quick, ROOT / "runs" / "mesh_bench" / f"{name}_{tag}"
-            )
+            run_dir = train_run(scene_file, args.quick, runs / f"{name}_{tag}", args.cache_dir)
         loaded = load_run(run_dir)
         metrics = json.loads((run_dir / "metrics.json").read_text())
         trained[name] = {
@@ -228,21 +200,16 @@ def main(argv=None) -> int:
         }
         for field_name, (fn, params, spacing) in fields.items():
             print(f"{name} / {field_name}", flush=True)
-            r, meshes = measure(scene, fn, params, box, res, levels, args.samples, spacing)
+            r, meshes = measure(scene, fn, params, box, res, levels, samples, spacing)
             rows += [{"scene": name, "field": field_name, **x} for x in r]
             pictures[(name, field_name)] = meshes
-    load_after = os.getloadavg()
     _, h = E.grid_points(*load_scene(ROOT / "synthetic_scenes/solid.toml").bounds, res)
     result = {
-        "quick": args.quick,
         "resolution": res,
         "spacing": float(np.max(h)),
-        "num_surface_samples": args.samples,
+        "num_surface_samples": samples,
         "rows": rows,
         "trained": trained,
-        "load_average_before": list(load_before),
-        "load_average_after": list(load_after),
-        "machine": {"cpus": os.cpu_count(), "platform": platform.platform()},
         "definitions": {
             "true surface": "boundary of the union of the scene's primitives (nerfvol.surface)",
             "vertex_to_surface": "distance from every mesh vertex to the true surface",
@@ -252,10 +219,11 @@ def main(argv=None) -> int:
             "half_min_sigma": "half the scene's smallest primitive density",
         },
     }
-    (out / "mesh.json").write_text(json.dumps(result, indent=2))
-    write_md(result, out / "mesh.md")
+    harness.write(run, result, timing="mesh_seconds: wall clock of one field_mesh call each")
     panels = []
     for name, level in (("solid", "default"), ("default", "half_min_sigma")):
+        if name not in trained:
+            continue
         for field_name in ("exact", "trained"):
             r = next(
                 x

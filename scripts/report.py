@@ -1030,12 +1030,42 @@ def adaptive_md(data: dict) -> str:
     )
 
 
+def mesh_md(m: dict) -> str:
+    """benchmarks/mesh.md: every scene / field / level row, then the trained models."""
+    rows = []
+    for r in m["rows"]:
+        head = [r["scene"], r["field"], r["level_name"], f"{r['level']:.4g}"]
+        if "error" in r:
+            rows.append([*head, 0, "no surface: the field never reaches the level", "", "", ""])
+            continue
+        v, s = r["vertex_to_surface"], r["surface_to_mesh"]
+        rows.append([*head, r["num_vertices"], *(
+            f"{_f(d[k], '{:.4f}')} ({d[k + '_cells']:.2f} h)" for d in (v, s) for k in ("mean", "p95")
+        )])  # fmt: skip
+    head = ["scene", "field", "level", "density level", "vertices", "vertex → surface mean",
+            "p95", "surface → mesh mean", "p95"]  # fmt: skip
+    intro = (
+        f"Grid {m['resolution']}^3 over the scene box (spacing h = {m['spacing']:.4f}); "
+        f"{m['num_surface_samples']} area-uniform samples of the true surface; distances in "
+        "world units (the scenes are 3 units across), in grid cells h in brackets."
+    )
+    trained = [
+        [name, f"`{t['run_dir']}`", t["steps"], f"{t['test_psnr']:.2f} dB"]
+        for name, t in m["trained"].items()
+    ]
+    return _doc(
+        "Mesh accuracy against the analytic surfaces", m["meta"], [intro], _table(head, rows),
+        ["Trained models:", "", *_table(["scene", "run", "steps", "test PSNR"], trained)],
+    )  # fmt: skip
+
+
 MARKDOWN = {  # benchmarks/<name>.md from <name>.json, one function each
     "adaptive": adaptive_md,
     "compile": compile_md,
     "composite": composite_md,
     "floaters": floaters_md,
     "hashgrid": hashgrid_md,
+    "mesh": mesh_md,
     "presets": presets_md,
     "quadrature": quadrature_md,
     "skipping": skipping_md,
