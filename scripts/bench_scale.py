@@ -5,8 +5,9 @@
     python scripts/bench_scale.py --quick              # a 32 px smoke run (seconds; a test runs it)
     python scripts/bench_scale.py --devices-only       # 256 px: 1 against 4 host devices
 
-Writes benchmarks/scale.json (``--out``). Every row runs in its own process (peak resident
-memory is that process's; the device count is fixed when XLA starts): a scene rig of
+Writes benchmarks/scale.json (``--out``: the folder) through scripts/harness.py. Every row runs
+in its own process (peak resident memory is that process's; the device count is fixed when XLA
+starts): a scene rig of
 ``--train`` / ``--test`` views at the size (the scene file with its rig's counts replaced,
 cached like the main job's datasets), the scene's config (configs/default.toml,
 configs/bricks.toml) trained for ``--budget`` seconds of training with its periodic
@@ -30,6 +31,12 @@ from pathlib import Path
 
 ROOT = Path(__file__).resolve().parents[1]
 sys.path.insert(0, str(ROOT))
+import harness  # scripts/ is on sys.path when a script runs
+
+TIMING = (
+    "steps_per_s: nerfvol.experiment.step_rate, 20 warm steps after 2; other seconds: wall "
+    "clock of one call each, in the row's own process"
+)
 CONFIGS = {"default": "configs/default.toml", "bricks": "configs/bricks.toml"}
 
 
@@ -172,8 +179,7 @@ def run_row(scene, size, args, devices=None) -> dict:
 
 
 def main(argv=None) -> int:
-    ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
-    ap.add_argument("--quick", action="store_true", help="32 px, few views, 3 s budget")
+    ap = harness.parser(__doc__)  # --quick: 32 px, few views, 3 s budget
     ap.add_argument("--scenes", nargs="+", default=["default", "bricks"], choices=list(CONFIGS))
     ap.add_argument("--sizes", nargs="+", type=int, default=[64, 128, 256, 400])
     ap.add_argument("--budget", type=float, default=120.0, help="training seconds per row")
@@ -182,7 +188,6 @@ def main(argv=None) -> int:
     ap.add_argument("--devices-only", action="store_true", help="256 px, 1 and 4 devices")
     ap.add_argument("--set", action="append", default=[], help="config override for every row")
     ap.add_argument("--cache", default=str(ROOT / ".cache" / "datasets"))
-    ap.add_argument("--out", default=str(ROOT / "benchmarks" / "scale.json"))
     ap.add_argument("--probe", nargs=2, metavar=("SCENE", "SIZE"), help=argparse.SUPPRESS)
     args = ap.parse_args(argv)
     if args.probe:
@@ -192,7 +197,7 @@ def main(argv=None) -> int:
     if args.quick:
         args.scenes, args.sizes, args.budget, args.train, args.test = ["default"], [32], 3.0, 4, 2
         args.set = [*args.set, "train.eval_every_seconds=1.0", "eval.periodic_views=1"]
-    load0 = os.getloadavg()
+    run = harness.begin("scale", args)
     rows, dev_rows = [], []
     if not args.devices_only:
         for scene in args.scenes:
@@ -212,22 +217,17 @@ def main(argv=None) -> int:
         for n in (1, 4):
             dev_rows.append(run_row(args.scenes[0], size, args, devices=n))
     result = {
-        "quick": args.quick,
         "budget_s": args.budget,
         "views": {"train": args.train, "test": args.test},
         "overrides": args.set,
         "rows": rows,
         "devices": dev_rows,
-        "load_before": load0,
-        "load_after": os.getloadavg(),
-        "cpu_count": os.cpu_count(),
     }
-    out = Path(args.out)
+    out = run.out / "scale.json"
     if args.devices_only and out.is_file():  # keep the size rows of an earlier run
-        result = {**json.loads(out.read_text()), "devices": dev_rows}
-    out.parent.mkdir(parents=True, exist_ok=True)
-    out.write_text(json.dumps(result, indent=1))
-    print(out)
+        earlier = {k: v for k, v in json.loads(out.read_text()).items() if k != "meta"}
+        result = {**earlier, "devices": dev_rows}
+    harness.write(run, result, timing=TIMING)
     return 0
 
 

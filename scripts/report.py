@@ -206,10 +206,10 @@ def devices() -> str:
     return "\n".join(_table(head, rows) + ["", f"{cores} cores. " + _src("training.json")])
 
 
-def scale() -> str:
+def scale(t: dict | None = None) -> str:
     """Real-size scenes (benchmarks/scale.json, scripts/bench_scale.py). Not yet in TABLES:
     register it (and add its README block) with the first measured full run."""
-    t = _load("scale.json")
+    t = t if t is not None else _load("scale.json")
 
     def ttp(r, th):
         v = r["time_to_psnr"].get(th)
@@ -248,7 +248,7 @@ def scale() -> str:
         row(dict(r, scene=f"{r['scene']} ({r['mesh_devices']} device(s))")) for r in t["devices"]
     ]
     v = t["views"]
-    lb, la = t["load_before"][0], t["load_after"][0]
+    lb, la = t["meta"]["load_average_before"][0], t["meta"]["load_average_after"][0]
     note = (
         f"{v['train']} training / {v['test']} test views per row; load average {lb:.1f} before, "
         f"{la:.1f} after (2 cores, shared). "
@@ -1059,6 +1059,12 @@ def mesh_md(m: dict) -> str:
     )  # fmt: skip
 
 
+def scale_md(t: dict) -> str:
+    return _doc(
+        "Real-size scenes: memory, step rate and time to PSNR by size", t["meta"], [scale(t)]
+    )
+
+
 MARKDOWN = {  # benchmarks/<name>.md from <name>.json, one function each
     "adaptive": adaptive_md,
     "compile": compile_md,
@@ -1068,6 +1074,7 @@ MARKDOWN = {  # benchmarks/<name>.md from <name>.json, one function each
     "mesh": mesh_md,
     "presets": presets_md,
     "quadrature": quadrature_md,
+    "scale": scale_md,
     "skipping": skipping_md,
     "solver": solver_md,
     "training": training_md,
