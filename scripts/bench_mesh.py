@@ -81,7 +81,7 @@ def measure(scene, field_fn, params, box, resolution: int, levels: dict, num_sam
             )
         except ValueError as e:  # the field never reaches the level
             lv = (
-                E.surface_level(*box, resolution, sample_spacing=spacing)
+                E.surface_level(*box, resolution, opacity, sample_spacing=spacing)
                 if level is None
                 else level
             )
