@@ -8,11 +8,6 @@ of a grid field with features at its finest scale (the learned start).
 
 import dataclasses
 import functools
-import json
-import os
-import subprocess
-import sys
-from pathlib import Path
 
 import jax
 import jax.numpy as jnp
@@ -41,7 +36,6 @@ from nerfvol.scenes import (
     solve,
 )
 
-ROOT = Path(__file__).resolve().parents[1]
 BOX = ((-1.5, -1.5, -1.5), (1.5, 1.5, 1.5))
 EXACT = Start(breakpoints=packed_breakpoints)
 DECLARED = Start()  # the caller's word that the floor resolves the field (the slab tests)
@@ -313,23 +307,6 @@ def test_one_sided_values_at_breakpoints_make_a_slab_exact():
                 assert err <= 1e-12 and int(out.rounds) == 0, (rule, lo, err)
                 assert int(out.samples_used[0]) == 2 * 10 + 1 + 2
                 assert not np.any(out.flagged)
-
-
-@pytest.mark.slow
-def test_bench_quick_writes_json_with_load_average(tmp_path):
-    env = dict(os.environ, PYTHONPATH=str(ROOT) + os.pathsep + os.environ.get("PYTHONPATH", ""))
-    subprocess.run(
-        [sys.executable, str(ROOT / "scripts/bench_adaptive.py"), "--quick", "--out",
-         str(tmp_path)], check=True, env=env, capture_output=True, timeout=600,
-    )  # fmt: skip
-    data = json.loads((tmp_path / "adaptive.json").read_text())
-    meta = data["meta"]
-    assert meta["quick"] and len(meta["load_average_before"]) == 3
-    assert len(meta["load_average_after"]) == 3
-    rows = [r for r in data["results"] if "tol" in r]
-    assert rows and all(0.0 <= r["within_tol"] <= 1.0 for r in rows)
-    assert all(r["wrong_unflagged"] == 0.0 for r in rows)
-    assert (tmp_path / "adaptive.md").read_text().startswith("# Rendering to a tolerance")
 
 
 RGB = (0.9, 0.3, 0.1)

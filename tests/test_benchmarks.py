@@ -5,6 +5,7 @@ it; every committed benchmarks/*.json carries the same block."""
 import argparse
 import importlib.util
 import json
+import math
 import subprocess
 import sys
 from pathlib import Path
@@ -13,11 +14,6 @@ import pytest
 
 ROOT = Path(__file__).resolve().parents[1]
 SCRIPTS = ROOT / "scripts"
-# Run elsewhere or not yet on the harness (bench_adaptive: its quick mode runs in
-# test_adaptive.py; bench_floaters: on the harness, its quick mode runs in
-# test_bench_floaters.py, which checks its metrics; bench_mesh; bench_scale): each leaves
-# this set when its quick mode runs here.
-PENDING = {"adaptive", "floaters", "mesh", "scale"}
 BENCHES = sorted(p.stem.removeprefix("bench_") for p in SCRIPTS.glob("bench_*.py"))
 
 
@@ -35,31 +31,112 @@ harness = _module("harness")
 report = _module("report")
 
 
+def _numbers(x):
+    """Every number in a json value (bools excluded)."""
+    if isinstance(x, dict):
+        x = list(x.values())
+    if isinstance(x, list):
+        return [n for v in x for n in _numbers(v)]
+    return [x] if isinstance(x, int | float) and not isinstance(x, bool) else []
+
+
+def _adaptive(data, out):
+    rows = [r for r in data["results"] if "tol" in r]
+    assert rows and all(r["scene"] == "shell" for r in rows)
+    assert all(0.0 <= r["within_tol"] <= 1.0 for r in rows)
+    assert all(r["wrong_unflagged"] == 0.0 for r in rows)
+    assert data["settings"]["rays_per_scene"] == 48 and data["trained"] is None
+    assert (out / "adaptive.png").is_file()
+
+
+def _floaters(data, out):
+    rows = {r["variant"]: r for r in data["rows"]}
+    assert set(rows) == {"baseline", "combined"}
+    for r in rows.values():
+        assert r["scene"] == "default" and r["steps"] == 20
+        fl = r["floater_opacity"]
+        assert 0.0 <= fl["mean"] <= fl["p99"] <= fl["max"] <= 1.0
+        assert 0.0 <= r["empty_space_mass"] <= 1.0
+        assert r["depth_rmse_opaque"] is not None and r["depth_rmse_clear"] is not None
+    assert (out / "floaters.png").is_file()
+
+
+def _mesh(data, out):
+    assert (data["resolution"], data["num_surface_samples"]) == (32, 2000)
+    assert 0 < data["spacing"] < 0.2
+    levels = ("default", "opacity_0.5", "half_min_sigma")
+    keys = [(r["scene"], r["field"], r["level_name"]) for r in data["rows"]]
+    assert keys == [("default", f, lv) for f in ("exact", "trained") for lv in levels]
+    for r in data["rows"]:
+        assert r["level"] > 0
+        if r["field"] == "exact" or "error" not in r:  # the exact field reaches every level
+            assert r["num_vertices"] > 0 and r["num_faces"] > 0
+            for k in ("vertex_to_surface", "surface_to_mesh"):
+                assert 0 <= r[k]["mean"] < 1 and r[k]["mean_cells"] * r["spacing"] == (
+                    pytest.approx(r[k]["mean"])
+                )
+    for f in ("exact", "trained"):  # log(2) / l above -log(0.9) / l, reached or not
+        lv = {r["level_name"]: r["level"] for r in data["rows"] if r["field"] == f}
+        assert lv["opacity_0.5"] == pytest.approx(lv["default"] * math.log(2) / -math.log(0.9))
+    (trained,) = data["trained"].values()
+    assert trained["steps"] == 20 and 5 < trained["test_psnr"] < 60
+    assert (out / "mesh.png").is_file()
+
+
+def _scale(data, out):
+    assert data["budget_s"] == 3.0 and data["views"] == {"train": 4, "test": 2}
+    assert data["devices"] == [] and len(data["rows"]) == 1
+    r = data["rows"][0]
+    assert (r["scene"], r["size"], r["views"]) == ("default", 32, {"train": 4, "test": 2})
+    assert r["training_rays"] == 4 * 32 * 32 and r["steps"] > 0 and r["steps_per_s"] > 0
+    assert 0 < r["rss_after_data_MB"] <= r["peak_rss_MB"] and r["dataset_seconds"] > 0
+    assert set(r["time_to_psnr"]) == {"25", "30"} and 5 < r["final_psnr"] < 60
+    assert r["final_eval_seconds"] > 0 and r["periodic_eval_seconds"] > 0
+    assert r["grid"]["grid_levels"] >= 1 and len(r["load_before"]) == 3
+
+
+# What a quick run needs besides --quick --out (its runs and datasets kept in tmp_path), and
+# what its json must hold. Each script runs in its own process: each configures its devices
+# before jax starts (bench_adaptive one device, the others all), and the metadata block
+# records the script's own command line.
+EXTRA_ARGS = {
+    "floaters": ["--runs", "{tmp}/runs", "--cache-dir", "{tmp}/cache"],
+    "mesh": ["--runs", "{tmp}/runs", "--cache-dir", "{tmp}/cache"],
+    "scale": ["--cache", "{tmp}/cache"],
+}
+CONTENT = {"adaptive": _adaptive, "floaters": _floaters, "mesh": _mesh, "scale": _scale}
+
+
 @pytest.mark.slow
-@pytest.mark.parametrize("name", [b for b in BENCHES if b not in PENDING])
+@pytest.mark.parametrize("name", BENCHES)
 def test_quick_mode_writes_the_metadata_block_and_its_markdown(name, tmp_path):
+    out = tmp_path / "out"
+    extra = [a.format(tmp=tmp_path) for a in EXTRA_ARGS.get(name, [])]
     p = subprocess.run(
-        [sys.executable, str(SCRIPTS / f"bench_{name}.py"), "--quick", "--out", str(tmp_path)],
+        [sys.executable, str(SCRIPTS / f"bench_{name}.py"), "--quick", "--out", str(out), *extra],
         cwd=ROOT,
         capture_output=True,
         text=True,
         timeout=900,
     )
     assert p.returncode == 0, p.stdout[-2000:] + p.stderr[-4000:]
-    data = json.loads((tmp_path / f"{name}.json").read_text())
+    data = json.loads((out / f"{name}.json").read_text())
     meta = data["meta"]
     assert harness.check_meta(meta, fresh=True) == []
     assert meta["benchmark"] == name and meta["quick"] is True
     assert meta["load_average_before"] and meta["load_average_after"] and meta["wall_seconds"] > 0
     assert "--quick" in meta["command"]
     assert name in report.MARKDOWN, f"report.py has no MARKDOWN function for {name}"
-    assert (tmp_path / f"{name}.md").read_text() == report.MARKDOWN[name](data)
+    assert (out / f"{name}.md").read_text() == report.MARKDOWN[name](data)
+    body = {k: v for k, v in data.items() if k != "meta"}
+    assert all(math.isfinite(x) for x in _numbers(body)), f"{name}.json has a non-finite number"
+    if name in CONTENT:
+        CONTENT[name](data, out)
 
 
-def test_pending_benchmarks_still_exist():
-    # When a pending script adopts the harness, drop it from PENDING (its quick mode is then
-    # run above).
-    assert PENDING <= set(BENCHES)
+def test_content_checks_name_existing_benchmarks():
+    # A benchmark added without one still runs above (metadata, markdown, finite numbers).
+    assert set(CONTENT) <= set(BENCHES) and set(EXTRA_ARGS) <= set(BENCHES)
 
 
 @pytest.mark.parametrize("path", sorted((ROOT / "benchmarks").glob("*.json")), ids=lambda p: p.name)
