@@ -12,6 +12,7 @@ import pytest
 
 from nerfvol import config as C
 from nerfvol import losses
+from nerfvol import testing as NT
 from nerfvol import train as T
 from nerfvol.composite import composite
 from nerfvol.rays import camera_rays
@@ -202,19 +203,7 @@ def test_zero_weight_terms_are_not_built():
     assert full.needs == {"alpha", "random_background"}
 
 
-TINY = C.apply_overrides(
-    C.Config(),
-    [
-        "field.encoding=frequency",
-        "field.width=16",
-        "field.depth=2",
-        "field.num_freqs=2",
-        "sampling.num_samples=8",
-        "train.batch_rays=64",
-        "optim.warmup_steps=2",
-        "sampling.skip=none",
-    ],
-)
+TINY = NT.tiny_config("sampling.skip=none")
 
 
 def _split(scene=SCENE, with_alpha=True):

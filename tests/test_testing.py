@@ -275,6 +275,14 @@ def test_tiny_scene_renders_are_cached_on_disk(tmp_path, monkeypatch):
     )
 
 
+def test_one_sphere_is_one_object_per_rig_and_tiny_config_appends_overrides():
+    assert NT.one_sphere() is NT.one_sphere() and NT.one_sphere(test=2).rig.test == 2
+    (sphere,) = NT.one_sphere().primitives
+    assert (sphere.radius, sphere.sigma) == (0.6, 5.0) and NT.one_sphere().rig.width == 12
+    cfg = NT.tiny_config("sampling.skip=none", "field.width=32")
+    assert (cfg.field.encoding, cfg.field.width, cfg.sampling.skip) == ("frequency", 32, "none")
+
+
 @pytest.mark.parametrize("nerfvol_scene", ["spheres"], indirect=True)
 def test_plugin_fixtures(nerfvol_scene, nerfvol_precision):
     assert nerfvol_scene.test_color.shape == (2, 32, 32, 3)

@@ -12,26 +12,10 @@ from nerfvol import config as C
 from nerfvol import testing as NT
 from nerfvol import train as T
 from nerfvol.resolve import resolve
-from nerfvol.scenes import Requirements, Rig, Scene, Sphere
+from nerfvol.scenes import Requirements
 
-SCENE = Scene(
-    primitives=[Sphere((0.0, 0.0, 0.0), 0.6, 5.0, (0.8, 0.3, 0.2))],
-    background=(0.1, 0.1, 0.1),
-    bounds=((-1.0, -1.0, -1.0), (1.0, 1.0, 1.0)),
-    rig=Rig(train=3, val=0, test=1, width=12, height=12, fov_x_deg=40.0, radius=3.0),
-)
-TINY = C.apply_overrides(
-    C.Config(),
-    [
-        "field.encoding=frequency",
-        "field.width=16",
-        "field.depth=2",
-        "field.num_freqs=2",
-        "sampling.num_samples=8",
-        "train.batch_rays=64",
-        "optim.warmup_steps=2",
-    ],
-)
+SCENE = NT.one_sphere()
+TINY = NT.tiny_config()
 
 
 def _data(scene=SCENE, renderer=None):

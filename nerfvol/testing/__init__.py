@@ -64,11 +64,13 @@ _EXPORTS = {
     "evaluate": "nerfvol.testing.kernel",
     "exact_views": "nerfvol.testing.scenes",
     "from_weights": "nerfvol.testing.kernel",
+    "one_sphere": "nerfvol.testing.scenes",
     "precision": "nerfvol.testing.kernel",
     "quadrature_errors": "nerfvol.testing.convergence",
     "quadrature_order": "nerfvol.testing.convergence",
     "ray_set": "nerfvol.testing.convergence",
     "scene_names": "nerfvol.testing.scenes",
+    "tiny_config": "nerfvol.testing.scenes",
     "tiny_scene": "nerfvol.testing.scenes",
 }
 
@@ -96,11 +98,13 @@ __all__ = [
     "evaluate",
     "exact_views",
     "from_weights",
+    "one_sphere",
     "precision",
     "quadrature_errors",
     "quadrature_order",
     "ray_set",
     "scene_names",
+    "tiny_config",
     "tiny_scene",
 ]
 

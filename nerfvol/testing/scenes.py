@@ -39,7 +39,9 @@ __all__ = [
     "as_tiny_scene",
     "cache_dir",
     "exact_views",
+    "one_sphere",
     "scene_names",
+    "tiny_config",
     "tiny_scene",
 ]
 
@@ -89,6 +91,37 @@ def _mixed() -> Scene:
 
 
 SCENES = {"spheres": _spheres, "blobs": _blobs, "mixed": _mixed}
+
+
+@functools.cache
+def one_sphere(test: int = 1) -> Scene:
+    """The smallest training scene of nerfvol's own tests: one sphere (radius 0.6, sigma 5) in
+    ``[-1, 1]^3`` on a dark background, a 12 x 12 rig of 3 training and ``test`` test views.
+    The same object on every call (so :func:`exact_views` renders it once)."""
+    return Scene(
+        primitives=[Sphere((0.0, 0.0, 0.0), 0.6, 5.0, (0.8, 0.3, 0.2))],
+        background=(0.1, 0.1, 0.1),
+        bounds=_BOUNDS,
+        rig=Rig(train=3, val=0, test=test, width=12, height=12, fov_x_deg=40.0, radius=3.0),
+    )
+
+
+TINY_OVERRIDES = (  # a field and step small enough to train :func:`one_sphere` in seconds
+    "field.encoding=frequency",
+    "field.width=16",
+    "field.depth=2",
+    "field.num_freqs=2",
+    "sampling.num_samples=8",
+    "train.batch_rays=64",
+    "optim.warmup_steps=2",
+)
+
+
+def tiny_config(*overrides: str):
+    """``Config()`` with :data:`TINY_OVERRIDES`, then ``overrides``."""
+    from nerfvol import config as C
+
+    return C.apply_overrides(C.Config(), [*TINY_OVERRIDES, *overrides])
 
 
 def scene_names() -> tuple[str, ...]:
