@@ -206,10 +206,10 @@ def devices() -> str:
     return "\n".join(_table(head, rows) + ["", f"{cores} cores. " + _src("training.json")])
 
 
-def scale() -> str:
+def scale(t: dict | None = None) -> str:
     """Real-size scenes (benchmarks/scale.json, scripts/bench_scale.py). Not yet in TABLES:
     register it (and add its README block) with the first measured full run."""
-    t = _load("scale.json")
+    t = t if t is not None else _load("scale.json")
 
     def ttp(r, th):
         v = r["time_to_psnr"].get(th)
@@ -248,7 +248,7 @@ def scale() -> str:
         row(dict(r, scene=f"{r['scene']} ({r['mesh_devices']} device(s))")) for r in t["devices"]
     ]
     v = t["views"]
-    lb, la = t["load_before"][0], t["load_after"][0]
+    lb, la = t["meta"]["load_average_before"][0], t["meta"]["load_average_after"][0]
     note = (
         f"{v['train']} training / {v['test']} test views per row; load average {lb:.1f} before, "
         f"{la:.1f} after (2 cores, shared). "
@@ -1030,14 +1030,51 @@ def adaptive_md(data: dict) -> str:
     )
 
 
+def mesh_md(m: dict) -> str:
+    """benchmarks/mesh.md: every scene / field / level row, then the trained models."""
+    rows = []
+    for r in m["rows"]:
+        head = [r["scene"], r["field"], r["level_name"], f"{r['level']:.4g}"]
+        if "error" in r:
+            rows.append([*head, 0, "no surface: the field never reaches the level", "", "", ""])
+            continue
+        v, s = r["vertex_to_surface"], r["surface_to_mesh"]
+        rows.append([*head, r["num_vertices"], *(
+            f"{_f(d[k], '{:.4f}')} ({d[k + '_cells']:.2f} h)" for d in (v, s) for k in ("mean", "p95")
+        )])  # fmt: skip
+    head = ["scene", "field", "level", "density level", "vertices", "vertex → surface mean",
+            "p95", "surface → mesh mean", "p95"]  # fmt: skip
+    intro = (
+        f"Grid {m['resolution']}^3 over the scene box (spacing h = {m['spacing']:.4f}); "
+        f"{m['num_surface_samples']} area-uniform samples of the true surface; distances in "
+        "world units (the scenes are 3 units across), in grid cells h in brackets."
+    )
+    trained = [
+        [name, f"`{t['run_dir']}`", t["steps"], f"{t['test_psnr']:.2f} dB"]
+        for name, t in m["trained"].items()
+    ]
+    return _doc(
+        "Mesh accuracy against the analytic surfaces", m["meta"], [intro], _table(head, rows),
+        ["Trained models:", "", *_table(["scene", "run", "steps", "test PSNR"], trained)],
+    )  # fmt: skip
+
+
+def scale_md(t: dict) -> str:
+    return _doc(
+        "Real-size scenes: memory, step rate and time to PSNR by size", t["meta"], [scale(t)]
+    )
+
+
 MARKDOWN = {  # benchmarks/<name>.md from <name>.json, one function each
     "adaptive": adaptive_md,
     "compile": compile_md,
     "composite": composite_md,
     "floaters": floaters_md,
     "hashgrid": hashgrid_md,
+    "mesh": mesh_md,
     "presets": presets_md,
     "quadrature": quadrature_md,
+    "scale": scale_md,
     "skipping": skipping_md,
     "solver": solver_md,
     "training": training_md,
