@@ -182,14 +182,11 @@ def _sample_density(field_fn, params, x: Array) -> Array:
     return jnp.where(jnp.isfinite(sigma), jnp.maximum(sigma, 0.0), jnp.inf)
 
 
-def update(grid: Grid, key, field_fn, params, step, rule: UpdateRule, sharding=None) -> Grid:
+def update(grid: Grid, key, field_fn, params, step, rule: UpdateRule) -> Grid:
     """One instant-ngp update: sample, decay, take the running max, re-mark (see module doc).
 
     ``field_fn(params, x, d) -> (sigma, rgb)`` is any renderer field (world units); no
     gradient flows through the update. Jittable (``field_fn`` and ``rule`` static).
-    ``sharding``: where the cells' points are split inside a jitted multi-device program
-    (the training step's ray split), so that each device evaluates its share of the cells
-    instead of all of them (same values; the grid itself stays replicated).
     """
     r = grid.resolution
     n_cells = r**3
@@ -199,10 +196,7 @@ def update(grid: Grid, key, field_fn, params, step, rule: UpdateRule, sharding=N
         cells = jnp.arange(n_cells, dtype=jnp.int32)
     else:
         cells = jax.random.randint(k_cells, (n,), 0, n_cells, dtype=jnp.int32)
-    points = _cell_points(grid, k_jit, cells)
-    if sharding is not None:
-        points = jax.lax.with_sharding_constraint(points, sharding)
-    sigma = _sample_density(field_fn, params, points)
+    sigma = _sample_density(field_fn, params, _cell_points(grid, k_jit, cells))
     dens = (grid.density.reshape(-1) * rule.decay).at[cells].max(sigma).reshape(grid.density.shape)
     return grid._replace(density=dens, occupied=mark(dens, rule, step))
 

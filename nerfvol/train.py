@@ -369,9 +369,7 @@ def make_step(
             k_grid = jax.random.fold_in(key, 0x6F63)  # leaves the batch/render keys unchanged
 
             def refresh(g):
-                return occupancy.update(
-                    g, k_grid, field_fn, state.params, state.step, grid_rule, sharding=split
-                )
+                return occupancy.update(g, k_grid, field_fn, state.params, state.step, grid_rule)
 
             grid = jax.lax.cond(state.step % grid_rule.every == 0, refresh, lambda g: g, grid)
 
