@@ -182,6 +182,24 @@ def _sample_density(field_fn, params, x: Array) -> Array:
     return jnp.where(jnp.isfinite(sigma), jnp.maximum(sigma, 0.0), jnp.inf)
 
 
+UPDATE_BLOCK = 1 << 15  # points per field call of an update (its memory: one block's)
+
+
+def _sample_blocks(field_fn, params, x: Array) -> Array:
+    """``_sample_density`` of ``x [N, 3]`` in blocks of ``UPDATE_BLOCK`` points (``lax.map``;
+    the last block padded with copies of the first point): the update's temporary memory is
+    one block's whatever the grid's resolution or the field's encoding. (Every device of the
+    data-parallel training step runs the update whole: splitting its cells over the mesh
+    puts a collective inside the step's ``lax.cond``, which deadlocked XLA's CPU devices.)"""
+    n = x.shape[0]
+    if n <= UPDATE_BLOCK:
+        return _sample_density(field_fn, params, x)
+    pad = -n % UPDATE_BLOCK
+    xp = jnp.concatenate([x, jnp.broadcast_to(x[:1], (pad, 3))]).reshape(-1, UPDATE_BLOCK, 3)
+    sigma = jax.lax.map(lambda b: _sample_density(field_fn, params, b), xp)
+    return sigma.reshape(-1)[:n]
+
+
 def update(grid: Grid, key, field_fn, params, step, rule: UpdateRule) -> Grid:
     """One instant-ngp update: sample, decay, take the running max, re-mark (see module doc).
 
@@ -196,7 +214,7 @@ def update(grid: Grid, key, field_fn, params, step, rule: UpdateRule) -> Grid:
         cells = jnp.arange(n_cells, dtype=jnp.int32)
     else:
         cells = jax.random.randint(k_cells, (n,), 0, n_cells, dtype=jnp.int32)
-    sigma = _sample_density(field_fn, params, _cell_points(grid, k_jit, cells))
+    sigma = _sample_blocks(field_fn, params, _cell_points(grid, k_jit, cells))
     dens = (grid.density.reshape(-1) * rule.decay).at[cells].max(sigma).reshape(grid.density.shape)
     return grid._replace(density=dens, occupied=mark(dens, rule, step))
 
