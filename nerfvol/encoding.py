@@ -21,12 +21,15 @@ apply, where its parameters live and whether they need their own optimiser setti
 from __future__ import annotations
 
 import dataclasses
+import functools
 from collections.abc import Callable, Hashable
 from typing import NamedTuple
 
 import jax
 import jax.numpy as jnp
 import numpy as np
+
+from nerfvol import native
 
 
 def encoded_size(dim: int, num_freqs: int) -> int:
@@ -227,6 +230,11 @@ def grid_corners(spec: GridSpec, x: jax.Array) -> tuple[jax.Array, jax.Array]:
 def hashgrid_encode(grid: GridTables, x: jax.Array) -> jax.Array:
     """Grid features ``[..., L * F]`` of positions ``x [..., 3]`` in [-1, 1]^3 (clamped).
 
+    On the CPU with x and the table of one dtype (float32 or float64), a fused C++ kernel
+    computes it (all levels in one pass over the points, the reverse pass without atomics:
+    :func:`nerfvol.native.fused_hashgrid`); elsewhere, with ``NERFVOL_NATIVE=0`` or inside
+    :func:`nerfvol.native.disabled`, pure JAX (``_hashgrid_xla``), with the same results.
+
     >>> spec = grid_spec(2, 2, 4, 8, 1)
     >>> g = GridTables(jnp.ones((spec.num_rows, 1)), spec)
     >>> hashgrid_encode(g, jnp.zeros((5, 3))).shape
@@ -243,6 +251,18 @@ def hashgrid_encode(grid: GridTables, x: jax.Array) -> jax.Array:
         )
     if not jnp.issubdtype(x.dtype, jnp.floating):
         raise ValueError(f"hashgrid_encode: x must be a float array, got {x.dtype}")
+    if x.dtype == table.dtype and x.dtype in (jnp.float32, jnp.float64) and native.enabled():
+        # The fused CPU kernel (nerfvol/_native/hashgrid.cc; same function, see
+        # nerfvol.native.fused_hashgrid); the platform is chosen when the program is lowered.
+        fused = functools.partial(native.fused_hashgrid, spec=spec, reference=_hashgrid_xla)
+        return jax.lax.platform_dependent(
+            table, x, cpu=fused, default=functools.partial(_hashgrid_xla, spec=spec)
+        )
+    return _hashgrid_xla(table, x, spec)
+
+
+def _hashgrid_xla(table: jax.Array, x: jax.Array, spec: GridSpec) -> jax.Array:
+    """``hashgrid_encode`` in pure JAX (every platform; the fused kernel's reference)."""
     rows, w = grid_corners(spec, x.astype(jnp.result_type(x.dtype, table.dtype)))
     # rows are in range by construction (clipped cells, masked hash); "clip" costs nothing.
     feats = table.at[rows].get(mode="clip")  # [..., L, 8, F]

@@ -58,12 +58,13 @@ from typing import NamedTuple
 
 __all__ = [
     "ENV",
-    "SOURCE",
+    "SOURCES",
     "TARGETS",
     "cache_root",
     "cpu_id",
     "disabled",
     "enabled",
+    "fused_hashgrid",
     "fused_medium",
     "library_path",
     "mode",
@@ -74,15 +75,19 @@ __all__ = [
 ]
 
 ENV = "NERFVOL_NATIVE"
-SOURCE = Path(__file__).resolve().parent / "_native" / "composite.cc"
+_DIR = Path(__file__).resolve().parent / "_native"
+SOURCES = (_DIR / "composite.cc", _DIR / "hashgrid.cc")  # compiled into one library
+HEADERS = (_DIR / "common.h",)  # what they share (part of the cache key)
 TARGETS = {
-    # (rule, call) -> FFI target name; the C++ symbols carry the same names.
+    # (rule or kernel, call) -> FFI target name; the C++ symbols carry the same names.
     ("constant", "sums"): "NerfvolCompositeSums",
     ("linear", "sums"): "NerfvolCompositeSumsLinear",
     ("constant", "fields"): "NerfvolCompositeFields",
     ("linear", "fields"): "NerfvolCompositeFieldsLinear",
     ("constant", "backward"): "NerfvolCompositeBackward",
     ("linear", "backward"): "NerfvolCompositeBackwardLinear",
+    ("hashgrid", "forward"): "NerfvolHashgridForward",
+    ("hashgrid", "backward"): "NerfvolHashgridBackward",
 }
 FLAGS = (
     "-O3",
@@ -140,15 +145,16 @@ def cpu_id() -> str:
 
 
 def library_path() -> Path:
-    """Where the build for this source, compiler, jaxlib and CPU lives (built or not)."""
+    """Where the build for these sources, compiler, jaxlib and CPU lives (built or not)."""
     import jaxlib
 
     key = hashlib.sha256()
-    for part in (SOURCE.read_bytes(), " ".join(_compiler() + list(FLAGS)).encode(),
+    sources = [f.read_bytes() for f in SOURCES + HEADERS]
+    for part in (*sources, " ".join(_compiler() + list(FLAGS)).encode(),
                  jaxlib.__version__.encode(), platform.machine().encode(), cpu_id().encode()):  # fmt: skip
         key.update(part)
         key.update(b"\0")
-    return cache_root() / f"composite-{key.hexdigest()[:16]}.so"
+    return cache_root() / f"kernels-{key.hexdigest()[:16]}.so"
 
 
 def cache_root() -> Path:
@@ -164,13 +170,12 @@ def _build(path: Path) -> None:
     # load a half-written library.
     fd, tmp = tempfile.mkstemp(suffix=".so", dir=path.parent)
     os.close(fd)
-    cmd = _compiler() + list(FLAGS) + ["-I", jax.ffi.include_dir(), str(SOURCE), "-o", tmp]
+    cmd = _compiler() + list(FLAGS) + ["-I", jax.ffi.include_dir(), *map(str, SOURCES), "-o", tmp]
     try:
         proc = subprocess.run(cmd, capture_output=True, text=True, timeout=600)
         if proc.returncode != 0:
             raise RuntimeError(
-                f"compiling the fused composite kernel failed ({shlex.join(cmd)}):\n"
-                + proc.stderr[-4000:]
+                f"compiling the fused kernels failed ({shlex.join(cmd)}):\n" + proc.stderr[-4000:]
             )
         os.replace(tmp, path)
     finally:
@@ -178,7 +183,7 @@ def _build(path: Path) -> None:
             os.unlink(tmp)
 
 
-BUILD_NOTICE = "nerfvol: building the fused compositing kernel"  # its stderr line starts so
+BUILD_NOTICE = "nerfvol: building the fused CPU kernels"  # its stderr line starts so
 
 
 def elf_damage(path: Path) -> str | None:
@@ -230,7 +235,8 @@ def _load() -> None:
 
 
 def enabled() -> bool:
-    """Whether ``composite`` uses the fused kernel on the CPU (builds and loads it once)."""
+    """Whether ``composite`` and ``hashgrid_encode`` use the fused kernels on the CPU (builds
+    and loads them once)."""
     mode = _mode()
     if mode == "off" or _off.get():
         return False
@@ -244,8 +250,8 @@ def enabled() -> bool:
                 _state["error"] = str(e)
                 if mode == "auto":
                     warnings.warn(
-                        f"nerfvol: the fused CPU compositing kernel is unavailable, using the "
-                        f"pure-JAX kernel (same results, slower). Set {ENV}=0 to silence "
+                        f"nerfvol: the fused CPU kernels are unavailable, using the "
+                        f"pure-JAX kernels (same results, slower). Set {ENV}=0 to silence "
                         f"this. Reason: {e}",
                         RuntimeWarning,
                         stacklevel=3,
@@ -338,38 +344,50 @@ def _attrs(dtype):
             "fmax": np.float64(fi.max)}  # fmt: skip
 
 
-def _ffi(name, rule, shapes, dtype, *args, **attrs):
+def _ffi(name, rule, shapes, dtype, *args, shared=(), summed=(), **attrs):
     """One kernel call: every operand and result has the same leading (ray) axes; they are
-    flattened to one for the kernel and restored on the results."""
+    flattened to one for the kernel and restored on the results.  Except: the operands
+    numbered in ``shared`` (a table every ray reads) and the results numbered in ``summed``
+    (that table's gradient: a sum over all rays) are whole arrays, ``shapes`` giving the
+    latter in full.  Attribute values are scalars or tuples of ints (int64 arrays)."""
     import jax.numpy as jnp
 
     batch = args[0].shape[:-1]
     rays = math.prod(batch)
-    flat = [a.reshape((rays,) + a.shape[len(batch) :]) for a in args]
-    in_tails = tuple(a.shape[1:] for a in flat)
-    out_tails = tuple(tuple(s[len(batch) :]) for s in shapes)
-    key = (name, rule, jnp.dtype(dtype).name, tuple(sorted(attrs.items())), in_tails, out_tails)
+    flat = [a if k in shared else a.reshape((rays,) + a.shape[len(batch) :])
+            for k, a in enumerate(args)]  # fmt: skip
+    in_tails = tuple(a.shape if k in shared else a.shape[1:] for k, a in enumerate(flat))
+    out_tails = tuple(tuple(s) if k in summed else tuple(s[len(batch) :])
+                      for k, s in enumerate(shapes))  # fmt: skip
+    roles = (tuple(k in shared for k in range(len(args))),
+             tuple(k in summed for k in range(len(shapes))))  # fmt: skip
+    key = (TARGETS[(rule, name)], jnp.dtype(dtype).name, tuple(sorted(attrs.items())),
+           in_tails, out_tails, roles)  # fmt: skip
     outs = _kernel_call(*key)(*flat)
-    return tuple(o.reshape(batch + o.shape[1:]) for o in outs)
+    return tuple(o if k in summed else o.reshape(batch + o.shape[1:]) for k, o in enumerate(outs))
 
 
 @functools.cache
-def _kernel_call(name, rule, dtype, attrs, in_tails, out_tails):
-    """The FFI call on ``[rays, ...]`` operands: on each device's own rays when they are
-    sharded (:func:`_sharded`), batched under vmap by folding the mapped axis into the rays
-    (``custom_vmap``)."""
+def _kernel_call(target, dtype, attrs, in_tails, out_tails, roles):
+    """The FFI call on ``[rays, ...]`` operands (``roles``: which operands are shared, which
+    results summed, see :func:`_ffi`): on each device's own rays when they are sharded
+    (:func:`_sharded`), batched under vmap by folding the mapped axis into the rays
+    (``custom_vmap``), or one batch element after another (``lax.map``) where a shared
+    operand is mapped or a result is summed (a sum per batch element)."""
     import jax
     import jax.numpy as jnp
+    import numpy as np
 
-    target = TARGETS[(rule, name)]
-    attrs = {**_attrs(dtype), **dict(attrs)}
+    shared, summed = roles
+    attrs = {k: np.asarray(v, np.int64) if isinstance(v, tuple) else v for k, v in attrs}
 
     def local(*flat):
-        rays = flat[0].shape[0]
-        types = [jax.ShapeDtypeStruct((rays,) + tail, dtype) for tail in out_tails]
+        rays = next(a for a, s in zip(flat, shared, strict=True) if not s).shape[0]
+        types = [jax.ShapeDtypeStruct(tail if s else (rays,) + tail, dtype)
+                 for tail, s in zip(out_tails, summed, strict=True)]  # fmt: skip
         return tuple(jax.ffi.ffi_call(target, types)(*flat, **attrs))
 
-    sharded = _sharded(local, in_tails, out_tails)
+    sharded = _sharded(local, in_tails, out_tails, roles)
 
     @jax.custom_batching.custom_vmap
     def call(*flat):
@@ -377,10 +395,12 @@ def _kernel_call(name, rule, dtype, attrs, in_tails, out_tails):
 
     @call.def_vmap
     def _(axis_size, in_batched, *flat):
-        merged = []
-        for a, b in zip(flat, in_batched, strict=True):
-            a = a if b else jnp.broadcast_to(a, (axis_size,) + a.shape)
-            merged.append(a.reshape((-1,) + a.shape[2:]))
+        whole = lambda a, b: a if b else jnp.broadcast_to(a, (axis_size,) + a.shape)  # noqa: E731
+        if any(summed) or any(b and s for b, s in zip(in_batched, shared, strict=True)):
+            outs = jax.lax.map(lambda args: call(*args), tuple(map(whole, flat, in_batched)))
+            return tuple(outs), (True,) * len(outs)
+        merged = [a if s else whole(a, b).reshape((-1,) + a.shape[1 + b :])
+                  for a, b, s in zip(flat, in_batched, shared, strict=True)]  # fmt: skip
         outs = call(*merged)
         outs = tuple(o.reshape((axis_size, -1) + o.shape[1:]) for o in outs)
         return outs, (True,) * len(outs)
@@ -388,45 +408,66 @@ def _kernel_call(name, rule, dtype, attrs, in_tails, out_tails):
     return call
 
 
-def _sharded(local, in_tails, out_tails):
+def _sharded(local, in_tails, out_tails, roles):
     """``local`` on ``[rays, ...]`` operands, run on each device's own rays: with
     ``shard_map`` under :func:`shard_rays`, else through ``custom_partitioning`` with a
-    Shardy rule (every operand and result split along the ray axis, no all-gather)."""
+    Shardy rule (every per-ray operand and result split along the ray axis, no all-gather;
+    shared operands replicated, summed results added over the devices)."""
     import jax
     from jax.experimental.custom_partitioning import custom_partitioning
     from jax.sharding import NamedSharding
     from jax.sharding import PartitionSpec as P
 
+    shared, summed = roles
+
+    def summing(axis):
+        def fn(*flat):
+            outs = local(*flat)
+            if axis is None or not any(summed):
+                return outs
+            return tuple(jax.lax.psum(o, axis) if s else o
+                         for o, s in zip(outs, summed, strict=True))  # fmt: skip
+
+        return fn
+
+    def specs(axis, tails, whole):
+        return [
+            P() if w else P(axis, *([None] * len(t))) for t, w in zip(tails, whole, strict=True)
+        ]
+
     def shardings(mesh, arg_shapes, result_shape):
-        spec = getattr(arg_shapes[0].sharding, "spec", ())
+        first = next(a for a, s in zip(arg_shapes, shared, strict=True) if not s)
+        spec = getattr(first.sharding, "spec", ())
         axis = spec[0] if len(spec) else None
-        per_ray = lambda rank: NamedSharding(mesh, P(axis, *([None] * (rank - 1))))  # noqa: E731
-        return [per_ray(1 + len(t)) for t in in_tails], [per_ray(1 + len(t)) for t in out_tails]
+        named = lambda ps: [NamedSharding(mesh, p) for p in ps]  # noqa: E731
+        return axis, named(specs(axis, in_tails, shared)), named(specs(axis, out_tails, summed))
 
     def partition(mesh, arg_shapes, result_shape):
-        args, results = shardings(mesh, arg_shapes, result_shape)
-        return mesh, local, tuple(results), tuple(args)
+        axis, args, results = shardings(mesh, arg_shapes, result_shape)
+        return mesh, summing(axis), tuple(results), tuple(args)
 
     letters = iter("abcdefghjklmnopqrstuvwxyz")
-    factors = lambda tails: ", ".join(  # noqa: E731
-        " ".join(["i"] + [next(letters) for _ in t]) for t in tails
+    factors = lambda tails, whole: ", ".join(  # noqa: E731
+        " ".join(([] if w else ["i"]) + [next(letters) for _ in t])
+        for t, w in zip(tails, whole, strict=True)
     )
     part = custom_partitioning(local)
     part.def_partition(
         partition=partition,
-        infer_sharding_from_operands=lambda *a: tuple(shardings(*a)[1]),
-        sharding_rule=f"{factors(in_tails)} -> {factors(out_tails)}",
+        infer_sharding_from_operands=lambda *a: tuple(shardings(*a)[2]),
+        sharding_rule=f"{factors(in_tails, shared)} -> {factors(out_tails, summed)}",
     )
 
     def run(*flat):
         hint = _ray_mesh.get()
+        first = next(a for a, s in zip(flat, shared, strict=True) if not s)
         if hint is not None:
             mesh, axis = hint
             size = mesh.shape[axis]
-            if size > 1 and flat[0].shape[0] % size == 0:
-                ins, outs = (P(axis),) * len(in_tails), (P(axis),) * len(out_tails)
-                mapped = jax.shard_map(local, mesh=mesh, in_specs=ins, out_specs=outs,
-                                       check_vma=False)  # fmt: skip
+            if size > 1 and first.shape[0] % size == 0:
+                ins, outs = specs(axis, in_tails, shared), specs(axis, out_tails, summed)
+                mapped = jax.shard_map(summing(axis), mesh=mesh, in_specs=tuple(ins),
+                                       out_specs=tuple(outs), check_vma=False)  # fmt: skip
                 return mapped(*flat)
         return part(*flat)
 
@@ -440,9 +481,10 @@ def _medium_shapes(t, color):
 
 def _medium_native_eval(t, sigma, color, rule):
     rgb_s, b, _, w_s, *_ = _medium_shapes(t, color)
-    sums = _ffi("sums", rule, (rgb_s, b, b, b, b), t.dtype, t, sigma, color)
+    attrs = _attrs(t.dtype)
+    sums = _ffi("sums", rule, (rgb_s, b, b, b, b), t.dtype, t, sigma, color, **attrs)
     rgb, depth, opacity, t_final, t_far = sums
-    weights, trans = _ffi("fields", rule, (w_s, w_s), t.dtype, t, sigma)
+    weights, trans = _ffi("fields", rule, (w_s, w_s), t.dtype, t, sigma, **attrs)
     return rgb, depth, opacity, weights, trans, t_final, t_far
 
 
@@ -486,7 +528,7 @@ def _native_backward(rule, flags, reference, t, sigma, color, g_rgb, g_depth, g_
     shapes = [x.shape if f[k] else t.shape[:-1] + (1,)
               for x, k in zip((t, sigma, color), ("need_dt", "need_ds", "need_dc"), strict=True)]  # fmt: skip
     return _ffi("backward", rule, shapes, t.dtype, t, sigma, color, g_rgb, g_depth, g_opacity,
-                g_final, g_far, g_weights, g_trans, **f)  # fmt: skip
+                g_final, g_far, g_weights, g_trans, **_attrs(t.dtype), **f)  # fmt: skip
 
 
 def _native_backward_jvp(rule, flags, reference, primals, tangents):
@@ -555,6 +597,137 @@ def _transforms() -> _Transforms:
     ad.primitive_transposes[p] = _medium_tangents_transpose
     batching.primitive_batchers[p] = _medium_tangents_batch
     return _Transforms(medium, backward, p)
+
+
+# ----------------------------------------------------------------------------- the hash grid
+#
+# The encoding kernel as a JAX function of (table, x), made differentiable the same way as
+# the medium: a custom_jvp whose tangent is a primitive linear in (d table, d x), evaluated
+# (forward mode) as the JVP of the pure-JAX ``reference(table, x, spec)`` and transposed
+# (reverse mode) as the fused reverse pass, itself a custom_jvp for second order.  The table
+# is a shared operand of the kernel calls and its gradient a summed result (:func:`_ffi`).
+
+HASHGRID_STRATEGIES = {"levels": 0, "partial_tables": 1}  # hashgrid.cc's `strategy`
+
+
+def fused_hashgrid(table, x, spec, reference, strategy: str = "levels"):
+    """``reference(table, x, spec)`` -- the grid features ``[..., L * F]`` of positions
+    ``x [..., 3]`` (``spec`` a ``nerfvol.encoding.GridSpec``, ``table [spec.num_rows, F]`` of
+    x's dtype) -- computed by the fused kernel (CPU only; float32 or float64; call
+    :func:`enabled` first).  Differentiable in both modes (reverse fused, forward and higher
+    orders through ``reference``), batchable under vmap (mapped positions join the points; a
+    mapped table runs the batch one element after another), and partitioned point by point
+    when the points are sharded (the table replicated, its gradient summed over the devices).
+    ``strategy`` is how the reverse pass accumulates the table gradient without atomics
+    (``HASHGRID_STRATEGIES``; the default is the faster on this machine,
+    ``benchmarks/hashgrid.json``)."""
+    return _grid_transforms().encode(table, x, spec, reference, HASHGRID_STRATEGIES[strategy])
+
+
+def _grid_attrs(spec):
+    return dict(res=tuple(spec.resolutions), offsets=tuple(spec.offsets),
+                dense=tuple(int(d) for d in spec.dense),
+                log2_table_size=int(spec.log2_table_size))  # fmt: skip
+
+
+def _grid_native(table, x, spec, reference, strategy):
+    shape = x.shape[:-1] + (spec.output_size,)
+    return _ffi("forward", "hashgrid", (shape,), x.dtype, x, table, shared=(1,),
+                **_grid_attrs(spec))[0]  # fmt: skip
+
+
+def _grid_native_jvp(spec, reference, strategy, primals, tangents):
+    f = _grid_transforms()
+    out = f.encode(*primals, spec, reference, strategy)
+    return out, f.tangents.bind(*primals, *tangents, spec=spec, reference=reference,
+                                strategy=strategy)  # fmt: skip
+
+
+def _grid_tangents_eval(table, x, d_table, dx, *, spec, reference, strategy):
+    import jax
+
+    fn = functools.partial(reference, spec=spec)
+    return jax.jvp(fn, (table, x), (d_table, dx))[1]
+
+
+def _grid_tangents_abstract(table, x, d_table, dx, *, spec, reference, strategy):
+    import jax
+
+    return jax.core.ShapedArray(x.shape[:-1] + (spec.output_size,), table.dtype)
+
+
+def _grid_tangents_transpose(ct, table, x, d_table, dx, *, spec, reference, strategy):
+    from jax.interpreters import ad
+
+    need = (ad.is_undefined_primal(d_table), ad.is_undefined_primal(dx))
+    if isinstance(ct, ad.Zero):
+        return [None] * 4
+    grads = _grid_transforms().backward(spec, reference, strategy, need, table, x, ct)
+    return [None, None] + [g if k else None for g, k in zip(grads, need, strict=True)]
+
+
+def _grid_backward(spec, reference, strategy, need, table, x, g):
+    """The fused reverse pass: the features' cotangent ``g [..., L F]`` -> (d table, d x),
+    an unneeded one a dummy (``[1, 1]``, ``[..., 1]``)."""
+    shapes = (table.shape if need[0] else (1, 1), x.shape if need[1] else x.shape[:-1] + (1,))
+    return _ffi("backward", "hashgrid", shapes, x.dtype, x, table, g, shared=(1,),
+                summed=(0,), need_dt=need[0], need_dx=need[1], strategy=strategy,
+                **_grid_attrs(spec))  # fmt: skip
+
+
+def _grid_backward_jvp(spec, reference, strategy, need, primals, tangents):
+    """Second order (e.g. a Hessian in x): the derivative of the pure-JAX reverse pass."""
+    import jax
+    import jax.numpy as jnp
+
+    def ref(table, x, g):
+        _, vjp = jax.vjp(functools.partial(reference, spec=spec), table, x)
+        d_table, dx = vjp(g)
+        return (d_table if need[0] else jnp.zeros((1, 1), x.dtype),
+                dx if need[1] else jnp.zeros(x.shape[:-1] + (1,), x.dtype))  # fmt: skip
+
+    out = _grid_transforms().backward(spec, reference, strategy, need, *primals)
+    return out, jax.jvp(ref, primals, tangents)[1]
+
+
+def _grid_tangents_batch(args, dims, *, spec, reference, strategy):
+    import jax
+    from jax.interpreters import batching
+
+    params = dict(spec=spec, reference=reference, strategy=strategy)
+    if dims[0] is not None or dims[2] is not None:  # mapped tables: the reference's JVP
+        fn = functools.partial(_grid_tangents_eval, **params)
+        return jax.vmap(fn, in_axes=tuple(dims))(*args), 0
+    size = next(a.shape[d] for a, d in zip(args, dims, strict=True) if d is not None)
+    table, x, d_table, dx = args
+    x, dx = (batching.bdim_at_front(a, d, size) for a, d in ((x, dims[1]), (dx, dims[3])))
+    return _grid_transforms().tangents.bind(table, x, d_table, dx, **params), 0
+
+
+class _GridTransforms(NamedTuple):
+    encode: object  # custom_jvp: the fused forward pass, its JVP the tangent primitive
+    backward: object  # custom_jvp: the fused reverse pass, its JVP the reference's
+    tangents: object  # Primitive: evaluated, the reference's JVP; transposed, `backward`
+
+
+@functools.cache
+def _grid_transforms() -> _GridTransforms:
+    """The hash grid's custom derivatives and tangent primitive, made (and registered) once."""
+    import jax
+    from jax.extend.core import Primitive
+    from jax.interpreters import ad, batching, mlir
+
+    encode = jax.custom_jvp(_grid_native, nondiff_argnums=(2, 3, 4))
+    encode.defjvp(_grid_native_jvp)
+    backward = jax.custom_jvp(_grid_backward, nondiff_argnums=(0, 1, 2, 3))
+    backward.defjvp(_grid_backward_jvp)
+    p = Primitive("nerfvol_hashgrid_tangents")
+    p.def_impl(_grid_tangents_eval)
+    p.def_abstract_eval(_grid_tangents_abstract)
+    mlir.register_lowering(p, mlir.lower_fun(_grid_tangents_eval, multiple_results=False))
+    ad.primitive_transposes[p] = _grid_tangents_transpose
+    batching.primitive_batchers[p] = _grid_tangents_batch
+    return _GridTransforms(encode, backward, p)
 
 
 if __name__ == "__main__":  # python -m nerfvol.native: build now and report

@@ -50,13 +50,7 @@
 #include <type_traits>
 #include <vector>
 
-#include "xla/ffi/api/ffi.h"
-
-#ifdef __linux__
-#include <sys/mman.h>
-#endif
-
-namespace ffi = xla::ffi;
+#include "common.h"
 
 namespace {
 
@@ -274,26 +268,6 @@ void scatter(const V* xt, int64_t rb, int nl, int64_t len, T* x) {
   for (; i + 4 <= len; i += 4) store_tile(rows, nl, i, xt + i);
   for (; i < len; ++i)
     for (int l = 0; l < nl; ++l) rows[l][i] = static_cast<T>(xt[i][l]);
-}
-
-// A large output is a fresh buffer whose pages fault in one by one as they are first written
-// (4 KiB each; on a virtual machine each fault costs microseconds).  Asking for transparent
-// huge pages on its 2 MiB-aligned interior makes that one fault per 2 MiB; the advice only
-// changes how the pages are backed, never their contents, and an error is ignored.
-inline void advise_huge(void* data, size_t bytes) {
-#if defined(__linux__) && defined(MADV_HUGEPAGE)
-  constexpr uintptr_t kHuge = uintptr_t{1} << 21;
-  if (bytes < 2 * kHuge) return;
-  const uintptr_t begin = (reinterpret_cast<uintptr_t>(data) + kHuge - 1) & ~(kHuge - 1);
-  const uintptr_t end = (reinterpret_cast<uintptr_t>(data) + bytes) & ~(kHuge - 1);
-  if (end > begin) madvise(reinterpret_cast<void*>(begin), end - begin, MADV_HUGEPAGE);
-#else
-  (void)data;
-  (void)bytes;
-#endif
-}
-inline void advise_huge(ffi::Result<ffi::AnyBuffer>& b) {
-  advise_huge(b->untyped_data(), b->size_bytes());
 }
 
 // Per-lane values of a per-ray array (nl lanes used).
@@ -552,41 +526,13 @@ void backward_rays(const Params& p, int64_t r0, int64_t r1, const T* t, const T*
   }
 }
 
-// Run body(r0, r1) over [0, rays) on the caller and the intra-op pool.
+// Run body(r0, r1) over [0, rays) on the caller and the intra-op pool, in chunks of about
+// 8192 samples (a multiple of the 4-ray blocks).
 template <typename Body>
 void parallel_rays(ffi::ThreadPool& pool, int64_t rays, int64_t samples_per_ray, Body body) {
   const int64_t per_chunk =
       std::max<int64_t>(L, (8192 / std::max<int64_t>(1, samples_per_ray)) / L * L);
-  const int64_t chunks = (rays + per_chunk - 1) / per_chunk;
-  const int64_t workers = std::min<int64_t>(pool.num_threads(), chunks - 1);
-  if (workers <= 0) {
-    body(0, rays);
-    return;
-  }
-  struct State {
-    std::atomic<int64_t> next{0};
-    std::atomic<int64_t> done{0};
-    std::mutex mu;
-    std::condition_variable cv;
-  };
-  auto state = std::make_shared<State>();
-  // Tasks may start after the call returned (no chunk left): they only touch `state`.
-  auto run = [state, chunks, per_chunk, rays, body]() {
-    for (int64_t c; (c = state->next.fetch_add(1)) < chunks;) {
-      body(c * per_chunk, std::min(rays, (c + 1) * per_chunk));
-      if (state->done.fetch_add(1) + 1 == chunks) {
-        std::lock_guard<std::mutex> lock(state->mu);
-        state->cv.notify_all();
-      }
-    }
-  };
-  for (int64_t k = 0; k < workers; ++k) {
-    auto task = run;
-    pool.Schedule(std::move(task));
-  }
-  run();
-  std::unique_lock<std::mutex> lock(state->mu);
-  state->cv.wait(lock, [&] { return state->done.load() == chunks; });
+  parallel_chunks(pool, rays, per_chunk, body);
 }
 
 // t [..., n + 1], sigma [..., m], color [..., m, C]: any leading axes (vmap adds its own).
@@ -599,25 +545,6 @@ Params params_of(const ffi::AnyBuffer& t, const ffi::AnyBuffer& sigma,
   for (size_t k = 0; k + 1 < td.size(); ++k) rays *= td[k];
   return Params{rays, td[td.size() - 1] - 1, sd[sd.size() - 1], cd[cd.size() - 1], cap, tiny,
                 fmax};
-}
-
-template <typename T>
-const T* in(const ffi::AnyBuffer& b) {
-  return reinterpret_cast<const T*>(b.untyped_data());
-}
-template <typename T>
-T* out(ffi::Result<ffi::AnyBuffer>& b) {
-  return reinterpret_cast<T*>(b->untyped_data());
-}
-
-template <typename F>
-ffi::Error by_dtype(ffi::DataType dtype, F f) {
-  switch (dtype) {
-    case ffi::F32: f(float{}); break;
-    case ffi::F64: f(double{}); break;
-    default: return ffi::Error::InvalidArgument("nerfvol composite kernel: float32 or float64");
-  }
-  return ffi::Error::Success();
 }
 
 template <bool kLinear>
