@@ -1,4 +1,4 @@
-"""The fused CPU compositing kernel: build it, load it, say whether it is in use.
+"""The fused CPU kernels (compositing, hash-grid encoding): build, load, say if in use.
 
 :func:`nerfvol.composite.composite` on the CPU runs its medium (the interval terms, the
 depth moment, the transmittances, the weights and every sum over samples, forward and
@@ -9,6 +9,10 @@ re-reads several ``[rays, n]`` arrays that the fused kernel keeps in cache
 Both kernels compute the same function; tests/test_native.py holds them to each other,
 values and gradients, from ordinary to extreme scales (the rest of the suite, the extremes
 matrix and the float64 references included, runs on whichever kernel the machine uses).
+Likewise :func:`nerfvol.encoding.hashgrid_encode` runs every level of the grid, forward and
+reverse, in ``nerfvol/_native/hashgrid.cc`` (:func:`fused_hashgrid`; its tests are
+tests/test_native_hashgrid.py).  Both kernels are one library, built, cached and switched
+together.
 
 The kernel is compiled once per machine with its C++ compiler (``$CXX``, else ``c++``;
 about 10 s, with a one-line message) against the XLA FFI headers that ship with jaxlib, and
@@ -297,7 +301,7 @@ def fused_medium(t, sigma, color, rule: str, reference):
     forward and higher orders through ``reference``), batchable under vmap (the mapped axis
     joins the rays), and partitioned ray by ray when the rays are sharded (see
     :func:`shard_rays`)."""
-    return _transforms().medium(t, sigma, color, rule, reference)
+    return _transforms().fused(t, sigma, color, rule, reference)
 
 
 _ray_mesh = contextvars.ContextVar("nerfvol_native_ray_mesh", default=None)
@@ -560,7 +564,7 @@ def _medium_native(t, sigma, color, rule, reference):
 
 def _medium_native_jvp(rule, reference, primals, tangents):
     f = _transforms()
-    out = f.medium(*primals, rule, reference)
+    out = f.fused(*primals, rule, reference)
     return out, tuple(f.tangents.bind(*primals, *tangents, rule=rule, reference=reference))
 
 
@@ -573,30 +577,46 @@ def _medium_tangents_batch(args, dims, *, rule, reference):
 
 
 class _Transforms(NamedTuple):
-    medium: object  # custom_jvp: the fused forward pass, its JVP the tangent primitive
+    fused: object  # custom_jvp: the fused forward pass, its JVP the tangent primitive
     backward: object  # custom_jvp: the fused reverse pass, its JVP the reference's
     tangents: object  # Primitive: evaluated, the reference's JVP; transposed, `backward`
 
 
-@functools.cache
-def _transforms() -> _Transforms:
-    """The custom derivatives and the tangent primitive, made (and registered) once."""
+def _make_transforms(name, fused, backward, tangents, multiple_results) -> _Transforms:
+    """A fused kernel's custom derivatives and tangent primitive, made (and registered) once
+    per kernel.  ``fused`` and ``backward``: ``(fn, nondiff_argnums, jvp)``; ``tangents``:
+    ``(eval, abstract_eval, transpose, batcher, jvp or None)`` of the primitive ``name``."""
     import jax
     from jax.extend.core import Primitive
     from jax.interpreters import ad, batching, mlir
 
-    medium = jax.custom_jvp(_medium_native, nondiff_argnums=(3, 4))
-    medium.defjvp(_medium_native_jvp)
-    backward = jax.custom_jvp(_native_backward, nondiff_argnums=(0, 1, 2))
-    backward.defjvp(_native_backward_jvp)
-    p = Primitive("nerfvol_composite_tangents")
-    p.multiple_results = True
-    p.def_impl(_medium_tangents_eval)
-    p.def_abstract_eval(_medium_tangents_abstract)
-    mlir.register_lowering(p, mlir.lower_fun(_medium_tangents_eval, multiple_results=True))
-    ad.primitive_transposes[p] = _medium_tangents_transpose
-    batching.primitive_batchers[p] = _medium_tangents_batch
-    return _Transforms(medium, backward, p)
+    fwd, bwd = (jax.custom_jvp(fn, nondiff_argnums=nd) for fn, nd, _ in (fused, backward))
+    fwd.defjvp(fused[2])
+    bwd.defjvp(backward[2])
+    impl, abstract, transpose, batcher, jvp = tangents
+    p = Primitive(name)
+    p.multiple_results = multiple_results
+    p.def_impl(impl)
+    p.def_abstract_eval(abstract)
+    mlir.register_lowering(p, mlir.lower_fun(impl, multiple_results=multiple_results))
+    ad.primitive_transposes[p] = transpose
+    batching.primitive_batchers[p] = batcher
+    if jvp is not None:
+        ad.primitive_jvps[p] = jvp
+    return _Transforms(fwd, bwd, p)
+
+
+@functools.cache
+def _transforms() -> _Transforms:
+    """The medium's custom derivatives and tangent primitive."""
+    return _make_transforms(
+        "nerfvol_composite_tangents",
+        (_medium_native, (3, 4), _medium_native_jvp),
+        (_native_backward, (0, 1, 2), _native_backward_jvp),
+        (_medium_tangents_eval, _medium_tangents_abstract, _medium_tangents_transpose,
+         _medium_tangents_batch, None),
+        multiple_results=True,
+    )  # fmt: skip
 
 
 # ----------------------------------------------------------------------------- the hash grid
@@ -621,7 +641,7 @@ def fused_hashgrid(table, x, spec, reference, strategy: str = "levels"):
     ``strategy`` is how the reverse pass accumulates the table gradient without atomics
     (``HASHGRID_STRATEGIES``; the default is the faster on this machine,
     ``benchmarks/hashgrid.json``)."""
-    return _grid_transforms().encode(table, x, spec, reference, HASHGRID_STRATEGIES[strategy])
+    return _grid_transforms().fused(table, x, spec, reference, HASHGRID_STRATEGIES[strategy])
 
 
 def _grid_attrs(spec):
@@ -638,7 +658,7 @@ def _grid_native(table, x, spec, reference, strategy):
 
 def _grid_native_jvp(spec, reference, strategy, primals, tangents):
     f = _grid_transforms()
-    out = f.encode(*primals, spec, reference, strategy)
+    out = f.fused(*primals, spec, reference, strategy)
     return out, f.tangents.bind(*primals, *tangents, spec=spec, reference=reference,
                                 strategy=strategy)  # fmt: skip
 
@@ -690,6 +710,15 @@ def _grid_backward_jvp(spec, reference, strategy, need, primals, tangents):
     return out, jax.jvp(ref, primals, tangents)[1]
 
 
+def _grid_tangents_jvp(primals, tangents, **params):
+    """Forward over forward mode: the derivative of the reference's JVP."""
+    import jax
+    from jax.interpreters import ad
+
+    tangents = tuple(ad.instantiate_zeros(t) for t in tangents)
+    return jax.jvp(functools.partial(_grid_tangents_eval, **params), tuple(primals), tangents)
+
+
 def _grid_tangents_batch(args, dims, *, spec, reference, strategy):
     import jax
     from jax.interpreters import batching
@@ -704,30 +733,17 @@ def _grid_tangents_batch(args, dims, *, spec, reference, strategy):
     return _grid_transforms().tangents.bind(table, x, d_table, dx, **params), 0
 
 
-class _GridTransforms(NamedTuple):
-    encode: object  # custom_jvp: the fused forward pass, its JVP the tangent primitive
-    backward: object  # custom_jvp: the fused reverse pass, its JVP the reference's
-    tangents: object  # Primitive: evaluated, the reference's JVP; transposed, `backward`
-
-
 @functools.cache
-def _grid_transforms() -> _GridTransforms:
-    """The hash grid's custom derivatives and tangent primitive, made (and registered) once."""
-    import jax
-    from jax.extend.core import Primitive
-    from jax.interpreters import ad, batching, mlir
-
-    encode = jax.custom_jvp(_grid_native, nondiff_argnums=(2, 3, 4))
-    encode.defjvp(_grid_native_jvp)
-    backward = jax.custom_jvp(_grid_backward, nondiff_argnums=(0, 1, 2, 3))
-    backward.defjvp(_grid_backward_jvp)
-    p = Primitive("nerfvol_hashgrid_tangents")
-    p.def_impl(_grid_tangents_eval)
-    p.def_abstract_eval(_grid_tangents_abstract)
-    mlir.register_lowering(p, mlir.lower_fun(_grid_tangents_eval, multiple_results=False))
-    ad.primitive_transposes[p] = _grid_tangents_transpose
-    batching.primitive_batchers[p] = _grid_tangents_batch
-    return _GridTransforms(encode, backward, p)
+def _grid_transforms() -> _Transforms:
+    """The hash grid's custom derivatives and tangent primitive."""
+    return _make_transforms(
+        "nerfvol_hashgrid_tangents",
+        (_grid_native, (2, 3, 4), _grid_native_jvp),
+        (_grid_backward, (0, 1, 2, 3), _grid_backward_jvp),
+        (_grid_tangents_eval, _grid_tangents_abstract, _grid_tangents_transpose,
+         _grid_tangents_batch, _grid_tangents_jvp),
+        multiple_results=False,
+    )  # fmt: skip
 
 
 if __name__ == "__main__":  # python -m nerfvol.native: build now and report

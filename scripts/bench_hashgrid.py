@@ -1,6 +1,7 @@
-"""Where a training step's time goes: the grid-encoded field against the PE MLP (the baseline).
+"""Where a training step's time goes: the grid-encoded field against the PE MLP (the baseline),
+and the fused hash-grid kernel against XLA's encoding.
 
-    python scripts/bench_hashgrid.py            # every setting below (about 3 min)
+    python scripts/bench_hashgrid.py            # every setting below (about 5 min)
     python scripts/bench_hashgrid.py --quick    # the baseline and the preset, tiny (seconds)
 
 Writes benchmarks/hashgrid.json and benchmarks/hashgrid.md (scripts/report.py). For each field setting: the warm
@@ -9,7 +10,14 @@ that every setting marches the same 32 samples per ray) and its parts on the sam
 field's forward, forward+backward, and for grid fields the encoding's forward and its gradient
 (the gather and the scatter-add into the table). Times are ``harness.time_variants``'s minima
 over rounds that visit every setting in turn (a change of load hits them all alike); each step is a ratio against the PE
-baseline's step in the same run. PSNR versus time of the grid field is measured with the other
+baseline's step in the same run; the grid settings in ``BOTH_KERNELS`` are stepped twice, as
+shipped (the fused kernels where they are built) and with both fused kernels off
+(``step_pure_jax_ms``: what ``NERFVOL_NATIVE=0`` runs).
+
+``encoding``: the encoding alone, 2^15 points (a step's), F = 2, levels geometric from 16 to 512
+cells, L = 4, 8, 16 and T = 2^15, 2^19: forward and forward+backward (the table gradient, what
+training needs) of the fused kernel (both reverse strategies: tasks owning levels, or partial
+tables per task) against XLA's (``native.disabled``), timed together. PSNR versus time of the grid field is measured with the other
 training configurations by ``scripts/bench_training.py``.
 """
 
@@ -33,16 +41,17 @@ import jax.numpy as jnp
 
 from nerfvol import config as C
 from nerfvol import field as F
+from nerfvol import native
 from nerfvol import train as T
-from nerfvol.encoding import hashgrid_encode
+from nerfvol.encoding import _hashgrid_xla, grid_spec, hashgrid_encode, init_hashgrid
 from nerfvol.experiment import load_data
 
 
-def _grid(levels, max_res, features=2, log2=15, lr_scale=10.0, eps=1e-15):
+def _grid(levels, max_res, features=2, log2=15, lr_scale=10.0, eps=1e-15, min_res=8):
     return [
         "field.encoding=hashgrid",
         f"field.grid_levels={levels}",
-        "field.grid_min_res=8",
+        f"field.grid_min_res={min_res}",
         f"field.grid_max_res={max_res}",
         f"field.grid_features={features}",
         f"field.grid_log2_size={log2}",
@@ -64,8 +73,12 @@ SETTINGS = {  # every grid key explicit, so a table row does not change with the
     "grid L16 F2 T2^15 8..256 lr x10": _grid(16, 256),
     "grid L8 F2 T2^12 8..128 lr x10": _grid(8, 128, log2=12),
     "grid L8 F2 T2^18 8..128 lr x10 (dense to 63)": _grid(8, 128, log2=18),
+    "grid L16 F2 T2^19 16..512 lr x10": _grid(16, 512, log2=19, min_res=16),
 }
-QUICK = [BASELINE, "grid L4 F2 T2^15 8..64 lr x10 (preset)"]
+PRESET = "grid L4 F2 T2^15 8..64 lr x10 (preset)"
+QUICK = [BASELINE, PRESET]
+BOTH_KERNELS = [PRESET, "grid L16 F2 T2^19 16..512 lr x10"]  # also stepped with kernels off
+ENCODING_LEVELS, ENCODING_LOG2 = (4, 8, 16), (15, 19)
 
 
 def _setup(overrides, splits, steps):
@@ -92,6 +105,10 @@ def case(name, overrides, splits) -> tuple[dict, dict]:
         "field_fwd_bwd_ms": functools.partial(fwd_bwd, p, x),
     }
     row = {"overrides": SETTINGS[name], "num_params": F.num_params(p), "points_per_step": n_pts}
+    if name in BOTH_KERNELS:  # the same setting traced with both fused kernels off
+        with native.disabled():
+            off = _setup(overrides, splits, 100)
+        calls["step_pure_jax_ms"] = _disabled(harness.stepper(off.step, off.state, off.data))
     if "grid" in p:
         enc_grad = jax.jit(jax.grad(lambda g, x: jnp.sum(hashgrid_encode(g, x) ** 2)))
         calls["encode_fwd_ms"] = functools.partial(jax.jit(hashgrid_encode), p["grid"], x)
@@ -99,6 +116,66 @@ def case(name, overrides, splits) -> tuple[dict, dict]:
         row["grid_resolutions"] = list(p["grid"].spec.resolutions)
         row["grid_dense_levels"] = int(sum(p["grid"].spec.dense))
     return row, calls
+
+
+def _disabled(fn):
+    """``fn`` run (so traced, on its first call) with the fused kernels off."""
+
+    def call():
+        with native.disabled():
+            return fn()
+
+    return call
+
+
+def encoding_cases(levels, log2s, n_pts):
+    """The encoding alone: fused (both reverse strategies) against XLA's, forward and
+    forward+backward (the table gradient of a random projection of the features)."""
+    key = jax.random.PRNGKey(0)
+    x = jax.random.uniform(key, (n_pts, 3), minval=-1, maxval=1)
+    r = jax.random.normal(jax.random.fold_in(key, 1), (n_pts, 1))
+    rows, calls = {}, {}
+    for n_lev in levels:
+        for log2 in log2s:
+            spec = grid_spec(n_lev, 16, 512, log2, 2)
+            name = f"L{n_lev} T2^{log2}"
+            grid = init_hashgrid(jax.random.fold_in(key, 2), spec)
+
+            def fused(table, x, strategy, spec=spec):
+                return native.fused_hashgrid(table, x, spec, _hashgrid_xla, strategy=strategy)
+
+            def xla(table, x, strategy, spec=spec):
+                return _hashgrid_xla(table, x, spec)
+
+            variants = {"fused": (fused, "levels"), "fused_partial_tables": (fused, "partial_tables"),
+                        "xla": (xla, None)}  # fmt: skip
+            for kind, (enc, strat) in variants.items():
+                fwd = jax.jit(functools.partial(enc, strategy=strat))
+                grad = jax.jit(jax.grad(lambda t, x, e=enc, s=strat: jnp.sum(e(t, x, s) * r)))
+                if kind != "fused_partial_tables":  # its forward is the fused one
+                    calls[(name, f"{kind}_fwd_ms")] = functools.partial(fwd, grid.table, x)
+                calls[(name, f"{kind}_fwd_bwd_ms")] = functools.partial(grad, grid.table, x)
+            rows[name] = {"levels": n_lev, "log2_table_size": log2, "points": n_pts,
+                          "features": 2, "resolutions": list(spec.resolutions),
+                          "dense_levels": int(sum(spec.dense)), "table_rows": spec.num_rows}  # fmt: skip
+    return rows, calls
+
+
+def encoding(levels, log2s, n_pts, log, rounds):
+    rows, calls = encoding_cases(levels, log2s, n_pts)
+    for (name, key), sec in harness.time_variants(calls, rounds).items():
+        rows[name][key] = 1e3 * sec
+    for name, r in rows.items():
+        r["fwd_speedup"] = r["xla_fwd_ms"] / r["fused_fwd_ms"]
+        r["fwd_bwd_speedup"] = r["xla_fwd_bwd_ms"] / r["fused_fwd_bwd_ms"]
+        r["fwd_bwd_speedup_partial_tables"] = (
+            r["xla_fwd_bwd_ms"] / r["fused_partial_tables_fwd_bwd_ms"]
+        )
+        log(
+            f"{name:12s} "
+            + " ".join(f"{k} {v:.2f}" for k, v in r.items() if k.endswith(("_ms", "speedup")))
+        )
+    return rows
 
 
 def profile(names, splits, log, rounds=5, extra=()):
@@ -122,6 +199,7 @@ def main(argv=None):
     ap = harness.parser(__doc__)
     ap.add_argument("--settings", nargs="*", help="names from SETTINGS (default: all)")
     ap.add_argument("--rounds", type=int, default=5, help="interleaved timing rounds")
+    ap.add_argument("--no-profile", action="store_true", help="the encoding section only")
     args = ap.parse_args(argv)
     names = args.settings or (QUICK if args.quick else list(SETTINGS))
     names = [BASELINE, *[n for n in names if n != BASELINE]]  # the baseline first, always
@@ -130,7 +208,14 @@ def main(argv=None):
     run = harness.begin("hashgrid", args)
     splits = load_data(C.load(ROOT / "configs/default.toml", extra), progress=False)
     result = {"settings": {"rounds": rounds, "overrides": extra}}
-    result["profile"] = profile(names, splits, print, rounds, extra)
+    if not args.no_profile:
+        result["profile"] = profile(names, splits, print, rounds, extra)
+    quick = args.quick
+    result["encoding"] = encoding(
+        (4,) if quick else ENCODING_LEVELS, (15,) if quick else ENCODING_LOG2,
+        2**10 if quick else 2**15, print, rounds,
+    )  # fmt: skip
+    result["native"] = native.status()
     harness.write(run, result, timing=harness.timing_note(rounds, "one device"))
 
 

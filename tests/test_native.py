@@ -235,7 +235,7 @@ def test_failed_build_falls_back_or_raises(tmp_path):
     proc = _run(code, dict(env, NERFVOL_NATIVE="auto"))
     assert proc.returncode == 0 and "fallback ok" in proc.stdout, proc.stderr[-2000:]
     proc = _run("import nerfvol.native as n; n.enabled()", dict(env, NERFVOL_NATIVE="1"))
-    assert proc.returncode != 0 and "compiling the fused composite kernel failed" in proc.stderr
+    assert proc.returncode != 0 and "compiling the fused kernels failed" in proc.stderr
     proc = _run("import nerfvol.native as n; n.enabled()", dict(env, NERFVOL_NATIVE="maybe"))
     assert proc.returncode != 0 and "allowed values are auto, 0 (off), 1 (require)" in proc.stderr
 
