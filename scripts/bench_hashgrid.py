@@ -130,7 +130,10 @@ def _disabled(fn):
 
 def encoding_cases(levels, log2s, n_pts):
     """The encoding alone: fused (both reverse strategies) against XLA's, forward and
-    forward+backward (the table gradient of a random projection of the features)."""
+    forward+backward (the table gradient of a loss that needs the features: a random
+    projection of their squares)."""
+    if not native.enabled():
+        raise SystemExit(f"bench_hashgrid: the fused kernels are not built: {native.status()}")
     key = jax.random.PRNGKey(0)
     x = jax.random.uniform(key, (n_pts, 3), minval=-1, maxval=1)
     r = jax.random.normal(jax.random.fold_in(key, 1), (n_pts, 1))
@@ -151,7 +154,7 @@ def encoding_cases(levels, log2s, n_pts):
                         "xla": (xla, None)}  # fmt: skip
             for kind, (enc, strat) in variants.items():
                 fwd = jax.jit(functools.partial(enc, strategy=strat))
-                grad = jax.jit(jax.grad(lambda t, x, e=enc, s=strat: jnp.sum(e(t, x, s) * r)))
+                grad = jax.jit(jax.grad(lambda t, x, e=enc, s=strat: jnp.sum(e(t, x, s) ** 2 * r)))
                 if kind != "fused_partial_tables":  # its forward is the fused one
                     calls[(name, f"{kind}_fwd_ms")] = functools.partial(fwd, grid.table, x)
                 calls[(name, f"{kind}_fwd_bwd_ms")] = functools.partial(grad, grid.table, x)

@@ -769,18 +769,32 @@ def composite_md(c: dict) -> str:
 
 def hashgrid_md(h: dict) -> str:
     rows = [
-        [name, r["num_params"], _f(r["step_ms"], "{:.0f}"), _f(r["step_time_vs_baseline"]),
-         _f(r["field_fwd_ms"], "{:.0f}"), _f(r["field_fwd_bwd_ms"], "{:.0f}"),
-         _f(r.get("encode_fwd_ms"), "{:.0f}"), _f(r.get("encode_grad_ms"), "{:.0f}")]
-        for name, r in h["profile"].items()
+        [name, r["num_params"], _f(r["step_ms"], "{:.0f}"), _f(r.get("step_pure_jax_ms"), "{:.0f}"),
+         _f(r["step_time_vs_baseline"]), _f(r["field_fwd_ms"], "{:.0f}"),
+         _f(r["field_fwd_bwd_ms"], "{:.0f}"), _f(r.get("encode_fwd_ms"), "{:.0f}"),
+         _f(r.get("encode_grad_ms"), "{:.0f}")]
+        for name, r in h.get("profile", {}).items()
     ]  # fmt: skip
-    head = ["setting", "params", "step", "vs baseline", "field fwd", "field fwd+bwd",
-            "encode fwd", "encode grad"]  # fmt: skip
-    return _doc(
-        "Grid-encoded field vs the PE MLP (baseline), default scene", h["meta"],
-        ["## Where a training step's time goes (ms, warm, jitted, one device)"],
-        _table(head, rows),
-    )  # fmt: skip
+    head = ["setting", "params", "step", "step, kernels off", "vs baseline", "field fwd",
+            "field fwd+bwd", "encode fwd", "encode grad"]  # fmt: skip
+    enc = [
+        [name, r["points"], len(r["resolutions"]), f"2^{r['log2_table_size']}",
+         _f(r["fused_fwd_ms"]), _f(r["xla_fwd_ms"]), _f(r["fwd_speedup"], "{:.1f}"),
+         _f(r["fused_fwd_bwd_ms"]), _f(r["fused_partial_tables_fwd_bwd_ms"]),
+         _f(r["xla_fwd_bwd_ms"]), _f(r["fwd_bwd_speedup"], "{:.1f}")]
+        for name, r in h.get("encoding", {}).items()
+    ]  # fmt: skip
+    enc_head = ["grid", "points", "levels", "T", "fused fwd", "XLA fwd", "x", "fused fwd+bwd",
+                "partial tables", "XLA fwd+bwd", "x"]  # fmt: skip
+    sections = []
+    if rows:
+        sections.append(["## Where a training step's time goes (ms, warm, jitted, one device)",
+                         "", *_table(head, rows)])  # fmt: skip
+    if enc:
+        sections.append(["## The encoding alone: fused kernel vs XLA (ms; F = 2, levels 16..512 "
+                         "cells; fwd+bwd: the table gradient; 'partial tables': the other "
+                         "reverse strategy)", "", *_table(enc_head, enc)])  # fmt: skip
+    return _doc("Grid-encoded field vs the PE MLP (baseline), default scene", h["meta"], *sections)
 
 
 def presets_md(p: dict) -> str:

@@ -105,13 +105,35 @@ inline int64_t width(const Grid& g) {
   return kF > 0 ? kF : g.features;
 }
 
+// Visit the points [p0, p1) at level l, each point's cell located kAhead points before its
+// visit and its rows in `a` (and `b`, if not null) prefetched then: the gathers (or the
+// scatter's reads) of several points are in flight at once instead of one after another.
+constexpr int kAhead = 8;  // a power of two
+template <typename T, bool kSlope, bool kWrite, typename Visit>
+inline void for_cells(const Grid& g, int64_t l, int64_t p0, int64_t p1, const T* x,
+                      const T* a, const T* b, int64_t F, Visit visit) {
+  Cell<T> ring[kAhead];
+  const int64_t n = p1 - p0;
+  auto load = [&](int64_t q) {
+    Cell<T>& c = ring[q % kAhead];
+    locate<T, kSlope>(g, l, x + 3 * (p0 + q), c);
+    for (int j = 0; j < 8; ++j) {
+      __builtin_prefetch(a + c.row[j] * F, kWrite, 3);
+      if (b) __builtin_prefetch(b + c.row[j] * F, 0, 3);
+    }
+  };
+  for (int64_t q = 0; q < std::min<int64_t>(kAhead, n); ++q) load(q);
+  for (int64_t q = 0; q < n; ++q) {
+    visit(p0 + q, ring[q % kAhead]);
+    if (q + kAhead < n) load(q + kAhead);
+  }
+}
+
 template <typename T, int kF>
 void forward_points(const Grid& g, int64_t p0, int64_t p1, const T* x, const T* table, T* out) {
   const int64_t F = width<kF>(g), LF = g.levels * F;
-  Cell<T> c;
   for (int64_t l = 0; l < g.levels; ++l)  // level-major: one level's rows stay in cache
-    for (int64_t p = p0; p < p1; ++p) {
-      locate<T, false>(g, l, x + 3 * p, c);
+    for_cells<T, false, false>(g, l, p0, p1, x, table, nullptr, F, [&](int64_t p, auto& c) {
       T* o = out + p * LF + l * F;
       if constexpr (kF > 0) {  // the sums in registers
         T acc[kF] = {};
@@ -123,40 +145,42 @@ void forward_points(const Grid& g, int64_t p0, int64_t p1, const T* x, const T* 
         for (int j = 0; j < 8; ++j)
           for (int64_t k = 0; k < F; ++k) o[k] += c.w[j] * table[c.row[j] * F + k];
       }
-    }
+    });
 }
 
-// Point p at level l: scatter w G into d_table (kTable) and return sum_a d x_a (kDx).
+// Points [p0, p1) at level l: scatter w G into d_table (kTable) and add d x into dx (kDx).
 template <typename T, int kF, bool kTable, bool kDx>
-inline void backward_point(const Grid& g, int64_t l, int64_t p, const T* x, const T* table,
-                           const T* gout, T* dtable, double* dx) {
+inline void backward_points(const Grid& g, int64_t l, int64_t p0, int64_t p1, const T* x,
+                            const T* table, const T* gout, T* dtable, double* dx) {
   const int64_t F = width<kF>(g), LF = g.levels * F;
-  Cell<T> c;
-  locate<T, kDx>(g, l, x + 3 * p, c);
-  const T* gp = gout + p * LF + l * F;
-  if constexpr (kTable)
-    for (int j = 0; j < 8; ++j) {
-      T* r = dtable + c.row[j] * F;
-      for (int64_t k = 0; k < F; ++k) r[k] += c.w[j] * gp[k];
-    }
-  if constexpr (kDx) {
-    T dot[8];
-    for (int j = 0; j < 8; ++j) {
-      const T* r = table + c.row[j] * F;
-      T s = T(0);
-      for (int64_t k = 0; k < F; ++k) s += gp[k] * r[k];
-      dot[j] = s;
-    }
-    for (int a = 0; a < 3; ++a) {
-      const int b0 = (a + 1) % 3, b1 = (a + 2) % 3;
-      T d = T(0);
+  const T* first = kTable ? dtable : table;
+  const T* second = kTable && kDx ? table : nullptr;
+  for_cells<T, kDx, kTable>(g, l, p0, p1, x, first, second, F, [&](int64_t p, auto& c) {
+    const T* gp = gout + p * LF + l * F;
+    if constexpr (kTable)
       for (int j = 0; j < 8; ++j) {
-        const T other = c.fac[b0][(j >> b0) & 1] * c.fac[b1][(j >> b1) & 1];
-        d += ((j >> a) & 1 ? dot[j] : -dot[j]) * other;
+        T* r = dtable + c.row[j] * F;
+        for (int64_t k = 0; k < F; ++k) r[k] += c.w[j] * gp[k];
       }
-      dx[3 * p + a] += static_cast<double>(d * c.slope[a]);
+    if constexpr (kDx) {
+      T dot[8];
+      for (int j = 0; j < 8; ++j) {
+        const T* r = table + c.row[j] * F;
+        T s = T(0);
+        for (int64_t k = 0; k < F; ++k) s += gp[k] * r[k];
+        dot[j] = s;
+      }
+      for (int a = 0; a < 3; ++a) {
+        const int b0 = (a + 1) % 3, b1 = (a + 2) % 3;
+        T d = T(0);
+        for (int j = 0; j < 8; ++j) {
+          const T other = c.fac[b0][(j >> b0) & 1] * c.fac[b1][(j >> b1) & 1];
+          d += ((j >> a) & 1 ? dot[j] : -dot[j]) * other;
+        }
+        dx[3 * p + a] += static_cast<double>(d * c.slope[a]);
+      }
     }
-  }
+  });
 }
 
 template <typename T, int kF, bool kTable, bool kDx>
@@ -171,12 +195,16 @@ void backward(ffi::ThreadPool& pool, const Grid& g, int64_t strategy, const T* x
     std::vector<double> part(kDx ? static_cast<size_t>(groups * 3 * g.points) : 0, 0.0);
     parallel_chunks(pool, g.levels, per, [&](int64_t l0, int64_t l1) {
       double* mine = kDx ? part.data() + (l0 / per) * 3 * g.points : nullptr;
-      for (int64_t l = l0; l < l1; ++l) {
-        if constexpr (kTable)
+      if constexpr (kTable)
+        for (int64_t l = l0; l < l1; ++l)
           std::memset(dtable + g.offsets[l] * F, 0, sizeof(T) * g.level_rows(l) * F);
-        for (int64_t p = 0; p < g.points; ++p)
-          backward_point<T, kF, kTable, kDx>(g, l, p, x, table, gout, dtable, mine);
-      }
+      // Points in blocks, the group's levels inside: a block's cotangents (strided by L F)
+      // stay in cache while its levels are visited.
+      constexpr int64_t kBlock = 2048;
+      for (int64_t q0 = 0; q0 < g.points; q0 += kBlock)
+        for (int64_t l = l0; l < l1; ++l)
+          backward_points<T, kF, kTable, kDx>(g, l, q0, std::min(g.points, q0 + kBlock), x,
+                                              table, gout, dtable, mine);
     });
     if constexpr (kDx) {
       const int64_t used = (g.levels + per - 1) / per;
@@ -203,8 +231,7 @@ void backward(ffi::ThreadPool& pool, const Grid& g, int64_t strategy, const T* x
     }
     std::memset(mine, 0, sizeof(T) * size);
     for (int64_t l = 0; l < g.levels; ++l)
-      for (int64_t p = p0; p < p1; ++p)
-        backward_point<T, kF, true, kDx>(g, l, p, x, table, gout, mine, dxd.data());
+      backward_points<T, kF, true, kDx>(g, l, p0, p1, x, table, gout, mine, dxd.data());
   });
   if (chunks > 1) {
     const int64_t block = 1 << 16;
