@@ -627,10 +627,10 @@ def _transforms() -> _Transforms:
 # (reverse mode) as the fused reverse pass, itself a custom_jvp for second order.  The table
 # is a shared operand of the kernel calls and its gradient a summed result (:func:`_ffi`).
 
-HASHGRID_STRATEGIES = {"levels": 0, "partial_tables": 1}  # hashgrid.cc's `strategy`
+HASHGRID_STRATEGIES = {"auto": 2, "levels": 0, "partial_tables": 1}  # hashgrid.cc's `strategy`
 
 
-def fused_hashgrid(table, x, spec, reference, strategy: str = "levels"):
+def fused_hashgrid(table, x, spec, reference, strategy: str = "auto"):
     """``reference(table, x, spec)`` -- the grid features ``[..., L * F]`` of positions
     ``x [..., 3]`` (``spec`` a ``nerfvol.encoding.GridSpec``, ``table [spec.num_rows, F]`` of
     x's dtype) -- computed by the fused kernel (CPU only; float32 or float64; call
@@ -639,7 +639,8 @@ def fused_hashgrid(table, x, spec, reference, strategy: str = "levels"):
     mapped table runs the batch one element after another), and partitioned point by point
     when the points are sharded (the table replicated, its gradient summed over the devices).
     ``strategy`` is how the reverse pass accumulates the table gradient without atomics
-    (``HASHGRID_STRATEGIES``; the default is the faster on this machine,
+    (``HASHGRID_STRATEGIES``: tasks owning levels, or a partial table per task; ``auto``
+    takes partial tables up to 1 MiB of table, where they measured faster, else levels:
     ``benchmarks/hashgrid.json``)."""
     return _grid_transforms().fused(table, x, spec, reference, HASHGRID_STRATEGIES[strategy])
 

@@ -16,8 +16,8 @@ shipped (the fused kernels where they are built) and with both fused kernels off
 
 ``encoding``: the encoding alone, 2^15 points (a step's), F = 2, levels geometric from 16 to 512
 cells, L = 4, 8, 16 and T = 2^15, 2^19: forward and forward+backward (the table gradient, what
-training needs) of the fused kernel (both reverse strategies: tasks owning levels, or partial
-tables per task) against XLA's (``native.disabled``), timed together. PSNR versus time of the grid field is measured with the other
+training needs) of the fused kernel (as shipped, reverse strategy ``auto``, and each strategy:
+tasks owning levels, or partial tables per task) against XLA's (``native.disabled``), timed together. PSNR versus time of the grid field is measured with the other
 training configurations by ``scripts/bench_training.py``.
 """
 
@@ -150,12 +150,12 @@ def encoding_cases(levels, log2s, n_pts):
             def xla(table, x, strategy, spec=spec):
                 return _hashgrid_xla(table, x, spec)
 
-            variants = {"fused": (fused, "levels"), "fused_partial_tables": (fused, "partial_tables"),
-                        "xla": (xla, None)}  # fmt: skip
+            variants = {"fused": (fused, "auto"), "fused_levels": (fused, "levels"),
+                        "fused_partial_tables": (fused, "partial_tables"), "xla": (xla, None)}  # fmt: skip
             for kind, (enc, strat) in variants.items():
                 fwd = jax.jit(functools.partial(enc, strategy=strat))
                 grad = jax.jit(jax.grad(lambda t, x, e=enc, s=strat: jnp.sum(e(t, x, s) ** 2 * r)))
-                if kind != "fused_partial_tables":  # its forward is the fused one
+                if kind in ("fused", "xla"):  # one fused forward whatever the strategy
                     calls[(name, f"{kind}_fwd_ms")] = functools.partial(fwd, grid.table, x)
                 calls[(name, f"{kind}_fwd_bwd_ms")] = functools.partial(grad, grid.table, x)
             rows[name] = {"levels": n_lev, "log2_table_size": log2, "points": n_pts,
@@ -218,7 +218,6 @@ def main(argv=None):
         (4,) if quick else ENCODING_LEVELS, (15,) if quick else ENCODING_LOG2,
         2**10 if quick else 2**15, print, rounds,
     )  # fmt: skip
-    result["native"] = native.status()
     harness.write(run, result, timing=harness.timing_note(rounds, "one device"))
 
 

@@ -780,20 +780,21 @@ def hashgrid_md(h: dict) -> str:
     enc = [
         [name, r["points"], len(r["resolutions"]), f"2^{r['log2_table_size']}",
          _f(r["fused_fwd_ms"]), _f(r["xla_fwd_ms"]), _f(r["fwd_speedup"], "{:.1f}"),
-         _f(r["fused_fwd_bwd_ms"]), _f(r["fused_partial_tables_fwd_bwd_ms"]),
-         _f(r["xla_fwd_bwd_ms"]), _f(r["fwd_bwd_speedup"], "{:.1f}")]
+         _f(r["fused_fwd_bwd_ms"]), _f(r["fused_levels_fwd_bwd_ms"]),
+         _f(r["fused_partial_tables_fwd_bwd_ms"]), _f(r["xla_fwd_bwd_ms"]),
+         _f(r["fwd_bwd_speedup"], "{:.1f}")]
         for name, r in h.get("encoding", {}).items()
     ]  # fmt: skip
     enc_head = ["grid", "points", "levels", "T", "fused fwd", "XLA fwd", "x", "fused fwd+bwd",
-                "partial tables", "XLA fwd+bwd", "x"]  # fmt: skip
+                "by levels", "partial tables", "XLA fwd+bwd", "x"]  # fmt: skip
     sections = []
     if rows:
         sections.append(["## Where a training step's time goes (ms, warm, jitted, one device)",
                          "", *_table(head, rows)])  # fmt: skip
     if enc:
         sections.append(["## The encoding alone: fused kernel vs XLA (ms; F = 2, levels 16..512 "
-                         "cells; fwd+bwd: the table gradient; 'partial tables': the other "
-                         "reverse strategy)", "", *_table(enc_head, enc)])  # fmt: skip
+                         "cells; fwd+bwd: the table gradient, as shipped (reverse strategy auto) "
+                         "and by each strategy)", "", *_table(enc_head, enc)])  # fmt: skip
     return _doc("Grid-encoded field vs the PE MLP (baseline), default scene", h["meta"], *sections)
 
 

@@ -30,6 +30,8 @@
 //     from one small double buffer per group.
 //   1 (partial tables): each task takes a range of points and scatters into a private
 //     zeroed copy of the table (the first task into the output), reduced once at the end.
+//   2 (auto): partial tables for tables up to 1 MiB, else levels (the faster of the two in
+//     scripts/bench_hashgrid.py on a 2-core machine).
 
 #include <cmath>
 #include <cstring>
@@ -188,9 +190,13 @@ void backward(ffi::ThreadPool& pool, const Grid& g, int64_t strategy, const T* x
               const T* table, const T* gout, T* dtable, T* dx) {
   const int64_t F = width<kF>(g);
   const int64_t threads = std::max<int64_t>(1, pool.num_threads() + 1);
+  if (strategy == 2)  // auto: partial tables while a copy per thread is cheap to zero and add
+    strategy = sizeof(T) * g.rows * F <= (size_t{1} << 20) ? 1 : 0;
   if (strategy == 0 || !kTable) {
-    // Levels: tasks own disjoint row ranges; d x per group of levels, summed after.
-    const int64_t groups = std::min<int64_t>(g.levels, threads);
+    // Levels: tasks own disjoint row ranges; d x per group of levels, summed after.  Without
+    // d x, one level a chunk (claimed dynamically: balanced); with it, one group per thread
+    // (one d x buffer each).
+    const int64_t groups = kDx ? std::min<int64_t>(g.levels, threads) : g.levels;
     const int64_t per = (g.levels + groups - 1) / groups;
     std::vector<double> part(kDx ? static_cast<size_t>(groups * 3 * g.points) : 0, 0.0);
     parallel_chunks(pool, g.levels, per, [&](int64_t l0, int64_t l1) {
