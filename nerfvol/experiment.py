@@ -470,7 +470,7 @@ def periodic_what(cfg: config_lib.Config) -> str:
 
 
 FIXED_COST_DOCS = {
-    "build_seconds": "building the fused compositing kernel (once per machine; at set-up, "
+    "build_seconds": "building the fused CPU kernels (once per machine; at set-up, "
     "before training starts; 0 when a build was loaded)",
     "compile_seconds": "per compiled program, its first call's wall time minus a later "
     "call's (step: the first training step minus the median of the next ten; evaluation: "

@@ -62,6 +62,7 @@ from typing import NamedTuple
 
 __all__ = [
     "ENV",
+    "HASHGRID_STRATEGIES",
     "SOURCES",
     "TARGETS",
     "cache_root",

@@ -827,7 +827,7 @@ def setup(cfg: Config, scene, train_split, test_split=None, *, mesh: Mesh | None
 
     Before anything is traced it turns the persistent compilation cache on
     (``cfg.train.compile_cache``, see ``nerfvol.compile_cache``) and builds the fused
-    compositing kernel if this machine has no build yet (``build_seconds``), so neither is
+    CPU kernels if this machine has no build yet (``build_seconds``), so neither is
     counted as training time.
 
     With several processes (``jax.process_count() > 1``) each keeps only its share of the
