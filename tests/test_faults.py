@@ -548,7 +548,7 @@ FLAG4 = "--xla_force_host_platform_device_count=4"
          "jax cannot start: invalid truth value 'maybe'"),
         ("train.py", [], {"JAX_NUM_PROCESSES": "2"}, "multi-host needs --coordinator"),
         ("eval.py", ["RUN"], {"CXX": "false", "NERFVOL_NATIVE": "1", "NERFVOL_CACHE": "TMP"},
-         "NERFVOL_NATIVE=1 but the fused kernel is unavailable: compiling the fused composite"),
+         "NERFVOL_NATIVE=1 but the fused kernel is unavailable: compiling the fused kernels"),
         ("train.py", ["--frobnicate"], {}, "unrecognized arguments: --frobnicate (see train.py"),
     ],
 )  # fmt: skip
