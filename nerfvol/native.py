@@ -349,12 +349,14 @@ def _attrs(dtype):
             "fmax": np.float64(fi.max)}  # fmt: skip
 
 
-def _ffi(name, rule, shapes, dtype, *args, shared=(), summed=(), **attrs):
+def _ffi(name, rule, shapes, dtype, *args, shared=(), summed=(), partition=True, **attrs):
     """One kernel call: every operand and result has the same leading (ray) axes; they are
     flattened to one for the kernel and restored on the results.  Except: the operands
     numbered in ``shared`` (a table every ray reads) and the results numbered in ``summed``
     (that table's gradient: a sum over all rays) are whole arrays, ``shapes`` giving the
-    latter in full.  Attribute values are scalars or tuples of ints (int64 arrays)."""
+    latter in full.  Attribute values are scalars or tuples of ints (int64 arrays).
+    ``partition=False``: outside :func:`shard_rays` no ``custom_partitioning`` (XLA runs the
+    call on whole arrays), so that a program holding it keeps one persistent-cache key."""
     import jax.numpy as jnp
 
     batch = args[0].shape[:-1]
@@ -365,7 +367,7 @@ def _ffi(name, rule, shapes, dtype, *args, shared=(), summed=(), **attrs):
     out_tails = tuple(tuple(s) if k in summed else tuple(s[len(batch) :])
                       for k, s in enumerate(shapes))  # fmt: skip
     roles = (tuple(k in shared for k in range(len(args))),
-             tuple(k in summed for k in range(len(shapes))))  # fmt: skip
+             tuple(k in summed for k in range(len(shapes))), partition)  # fmt: skip
     key = (TARGETS[(rule, name)], jnp.dtype(dtype).name, tuple(sorted(attrs.items())),
            in_tails, out_tails, roles)  # fmt: skip
     outs = _kernel_call(*key)(*flat)
@@ -383,7 +385,7 @@ def _kernel_call(target, dtype, attrs, in_tails, out_tails, roles):
     import jax.numpy as jnp
     import numpy as np
 
-    shared, summed = roles
+    shared, summed, _ = roles
     attrs = {k: np.asarray(v, np.int64) if isinstance(v, tuple) else v for k, v in attrs}
 
     def local(*flat):
@@ -423,7 +425,7 @@ def _sharded(local, in_tails, out_tails, roles):
     from jax.sharding import NamedSharding
     from jax.sharding import PartitionSpec as P
 
-    shared, summed = roles
+    shared, summed, partitioned = roles
 
     def summing(axis):
         def fn(*flat):
@@ -474,7 +476,7 @@ def _sharded(local, in_tails, out_tails, roles):
                 mapped = jax.shard_map(summing(axis), mesh=mesh, in_specs=tuple(ins),
                                        out_specs=tuple(outs), check_vma=False)  # fmt: skip
                 return mapped(*flat)
-        return part(*flat)
+        return part(*flat) if partitioned else local(*flat)
 
     return run
 
@@ -637,8 +639,12 @@ def fused_hashgrid(table, x, spec, reference, strategy: str = "auto"):
     x's dtype) -- computed by the fused kernel (CPU only; float32 or float64; call
     :func:`enabled` first).  Differentiable in both modes (reverse fused, forward and higher
     orders through ``reference``), batchable under vmap (mapped positions join the points; a
-    mapped table runs the batch one element after another), and partitioned point by point
-    when the points are sharded (the table replicated, its gradient summed over the devices).
+    mapped table runs the batch one element after another), and run on each device's own
+    points under :func:`shard_rays` (the table replicated, its gradient summed over the
+    devices).  Outside it there is no ``custom_partitioning`` (unlike the medium): the
+    field is also evaluated in unsharded programs (geometry metrics, occupancy) whose
+    persistent-cache key its callback id would change in every process; a sharded jit there
+    runs the kernel on whole arrays.
     ``strategy`` is how the reverse pass accumulates the table gradient without atomics
     (``HASHGRID_STRATEGIES``: tasks owning levels, or a partial table per task; ``auto``
     takes partial tables up to 1 MiB of table, where they measured faster, else levels:
@@ -655,7 +661,7 @@ def _grid_attrs(spec):
 def _grid_native(table, x, spec, reference, strategy):
     shape = x.shape[:-1] + (spec.output_size,)
     return _ffi("forward", "hashgrid", (shape,), x.dtype, x, table, shared=(1,),
-                **_grid_attrs(spec))[0]  # fmt: skip
+                partition=False, **_grid_attrs(spec))[0]  # fmt: skip
 
 
 def _grid_native_jvp(spec, reference, strategy, primals, tangents):
@@ -693,7 +699,7 @@ def _grid_backward(spec, reference, strategy, need, table, x, g):
     an unneeded one a dummy (``[1, 1]``, ``[..., 1]``)."""
     shapes = (table.shape if need[0] else (1, 1), x.shape if need[1] else x.shape[:-1] + (1,))
     return _ffi("backward", "hashgrid", shapes, x.dtype, x, table, g, shared=(1,),
-                summed=(0,), need_dt=need[0], need_dx=need[1], strategy=strategy,
+                summed=(0,), partition=False, need_dt=need[0], need_dx=need[1], strategy=strategy,
                 **_grid_attrs(spec))  # fmt: skip
 
 

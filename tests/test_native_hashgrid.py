@@ -186,7 +186,7 @@ SHARDED = textwrap.dedent(
     grad = jax.jit(jax.grad(loss, argnums=(0, 1)))
     mesh = T.data_mesh()  # the training step's mesh (automatic axes)
     xs = jax.device_put(x, NamedSharding(mesh, P("data")))
-    out = {"one": grad(table, x), "partitioned": grad(table, xs)}
+    out = {"one": grad(table, x), "sharded_jit": grad(table, xs)}
     with native.shard_rays(mesh, "data"):
         out["shard_map"] = jax.jit(jax.grad(loss, argnums=(0, 1)))(table, xs)
     with native.disabled():
@@ -221,9 +221,9 @@ SHARDED = textwrap.dedent(
 
 @pytest.mark.slow
 def test_sharded_and_training_step(kernel):
-    """Points split over 2 host devices (custom_partitioning and shard_map): the table
-    gradient summed over the devices; a hash-grid training step on 1 and 2 devices against
-    pure JAX."""
+    """Points split over 2 host devices: under ``shard_rays`` (shard_map, the table gradient
+    summed over the devices) and in a plain sharded jit (the kernel on whole arrays); a
+    hash-grid training step on 1 and 2 devices (the kernel in it) against pure JAX."""
     env = dict(os.environ, XLA_FLAGS="--xla_force_host_platform_device_count=2",
                JAX_PLATFORMS="cpu")  # fmt: skip
     proc = subprocess.run([sys.executable, "-c", SHARDED], capture_output=True, text=True,
@@ -231,7 +231,7 @@ def test_sharded_and_training_step(kernel):
     assert proc.returncode == 0, proc.stderr[-3000:]
     line = next(ln for ln in proc.stdout.splitlines() if ln.startswith("RESULT"))
     res = json.loads(line[len("RESULT") :])
-    for k in ("one", "partitioned", "shard_map"):
+    for k in ("one", "sharded_jit", "shard_map"):
         for a, b, what in zip(res[k], res["ref"], ("d table", "d x"), strict=True):
             _close(a, b, 2e-6, f"{k} {what}")
     assert len(res["step1"]) == 8
