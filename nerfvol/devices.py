@@ -32,7 +32,7 @@ import sys
 
 ENV = "NERFVOL_HOST_DEVICES"
 FLAG = "--xla_force_host_platform_device_count"
-DEVICES_PER_CORE = 2  # measured: see benchmarks/training.md, "Devices and cores"
+DEVICES_PER_CORE = 1  # measured with the fused kernels: see devices.choose
 
 _decision: dict = {}
 
@@ -47,7 +47,13 @@ def usable_cores() -> int:
 
 def choose(cores: int) -> int:
     """Host devices for ``cores`` usable cores: ``DEVICES_PER_CORE`` per core (a single core
-    gets 1: several devices on one core only add overhead)."""
+    gets 1: several devices on one core only add overhead).
+
+    One per core since the fused hash-grid kernel, which spreads its own work over XLA's
+    thread pool. Measured on 2 cores (warm steps/s, 1 / 2 / 4 devices, one process each,
+    issue 24's session): the default config 25.6 / 32.4 / 28.5; the bricks config at
+    400 px, 1024 rays a step, 19.0 / 16.0 / 13.9. (Every device also runs the whole
+    occupancy update: see ``occupancy._sample_blocks``.)"""
     return 1 if cores <= 1 else DEVICES_PER_CORE * cores
 
 
