@@ -207,8 +207,7 @@ def devices() -> str:
 
 
 def scale(t: dict | None = None) -> str:
-    """Real-size scenes (benchmarks/scale.json, scripts/bench_scale.py). Not yet in TABLES:
-    register it (and add its README block) with the first measured full run."""
+    """Real-size scenes (benchmarks/scale.json, scripts/bench_scale.py)."""
     t = t if t is not None else _load("scale.json")
 
     def ttp(r, th):
@@ -251,7 +250,7 @@ def scale(t: dict | None = None) -> str:
     lb, la = t["meta"]["load_average_before"][0], t["meta"]["load_average_after"][0]
     note = (
         f"{v['train']} training / {v['test']} test views per row; load average {lb:.1f} before, "
-        f"{la:.1f} after (2 cores, shared). "
+        f"{la:.1f} after ({t['meta']['cpu_count']} cores). "
     )
     return "\n".join(_table(head, rows + dev) + ["", note + _src("scale.json")])
 
@@ -669,6 +668,7 @@ TABLES = {
     "mesh": mesh,
     "compile": compile_costs,
     "floaters": floaters,
+    "scale": scale,
 }
 
 
