@@ -124,7 +124,7 @@ def run_variant(scene: str, variant: str, args, log) -> tuple[dict, object]:
     log(
         f"{scene:8s} {variant:18s} {row['test_psnr']:.2f} dB depth {row['depth_rmse']:.4f} "
         f"floater p99 {fl.get('p99')} mass {row['empty_space_mass']} "
-        f"{row['steps_per_s']:.2f} it/s"
+        f"{row['steps_per_s'] or float('nan'):.2f} it/s"
     )
     return row, mesh.get("mesh")
 

@@ -136,7 +136,7 @@ def run_one(name, overrides, scene_file, budget, data, log, quick=False) -> dict
         out["evaluated_candidate_fraction"] = evaluated_fraction(su, state)
     g = out.get("grid", {})
     log(
-        f"{scene.name:8s} {name:30s} {out['steps_done']:5d} steps {out['steps_per_s']:6.2f} it/s "
+        f"{scene.name:8s} {name:30s} {out['steps_done']:5d} steps {out['steps_per_s'] or float('nan'):6.2f} it/s "
         f"PSNR {out['final_psnr']:.2f}  ttp {out['time_to_psnr']}  FN {g.get('false_negative_cells')}"
     )
     return out

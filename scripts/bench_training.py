@@ -110,7 +110,7 @@ def train_curve(name, overrides, budget, splits, log, quick=False):
         "memory": {} if quick else step_memory(curve.setup),
     }
     log(
-        f"{name:24s} {out['steps_done']:5d} steps {out['steps_per_s']:6.2f} it/s  PSNR "
+        f"{name:24s} {out['steps_done']:5d} steps {out['steps_per_s'] or float('nan'):6.2f} it/s  PSNR "
         f"{out['final_psnr']:.2f}  ttp {out['time_to_psnr']}  compile {out['compile_seconds'] or float('nan'):.1f} s"
     )
     return out
@@ -234,7 +234,7 @@ def device_scaling(counts=(1, 2, 4, 8), quick=False):
         res[name] = json.loads(line[0][len("DEVICES") :])
     pinned = res["pinned to one core (taskset -c 0)"]["steps_per_s"]
     for r in res.values():
-        r["speedup_vs_pinned"] = r["steps_per_s"] / pinned
+        r["speedup_vs_pinned"] = r["steps_per_s"] / pinned if r["steps_per_s"] and pinned else None
     return res
 
 

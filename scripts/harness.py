@@ -386,7 +386,8 @@ def train_curve(
     final = su.evaluate(res.state.params, views=cfg.eval.num_views, grid=res.state.grid)
     done = int(res.state.step)
     first = res.first_step_seconds
-    warm = (done - 1) / (res.train_seconds - first) if done > 1 else float("nan")
+    # None (json null) when only the compiling step ran: no warm step was timed.
+    warm = (done - 1) / (res.train_seconds - first) if done > 1 else None
     points = [*evals.evals, {"train_seconds": res.train_seconds, "test_psnr": final["test_psnr"]}]
     curve = [(e["train_seconds"], e["test_psnr"]) for e in points]
     r = su.renderer
@@ -398,7 +399,7 @@ def train_curve(
         "steps_per_s": warm,
         "probe_steps_per_s": probe_rate,
         "samples_per_ray": r.samples_per_ray,
-        "samples_per_s": warm * cfg.train.batch_rays * r.samples_per_ray,
+        "samples_per_s": warm and warm * cfg.train.batch_rays * r.samples_per_ray,
         "num_params": field_lib.num_params(res.state.params),
         "train_seconds": res.train_seconds,
         "first_step_seconds": first,

@@ -103,7 +103,7 @@ def _training_row(name, r) -> list:
     return [
         name,
         r["samples_per_ray"],
-        f"{r['steps_per_s']:.1f}",
+        _f(r["steps_per_s"], "{:.1f}"),
         *_ttp(r["time_to_psnr"]),
         *(_s(at.get(k), "{:.2f}") for k in ("30", "60", "120")),
         f"{r['final_psnr']:.2f}",
@@ -196,8 +196,8 @@ def devices() -> str:
         [
             k,
             v["mesh_devices"],
-            f"{v['steps_per_s']:.2f}",
-            f"{v['speedup_vs_pinned']:.2f}x",
+            _f(v["steps_per_s"]),
+            _f(v["speedup_vs_pinned"], "{:.2f}x"),
         ]
         for k, v in t["devices"].items()
     ]
@@ -221,7 +221,7 @@ def scale(t: dict | None = None) -> str:
             f"{r['grid']['grid_max_res']} / {r['grid']['grid_levels']}",
             f"{r['peak_rss_MB'] / 1024:.2f} GB",
             f"{r['dataset_seconds']:.0f} s",
-            f"{r['steps_per_s']:.1f}",
+            _f(r["steps_per_s"], "{:.1f}"),
             ttp(r, "25"),
             ttp(r, "30"),
             f"{r['final_psnr']:.2f} dB",
@@ -470,7 +470,7 @@ def floaters_table(m: dict) -> str:
                 f"{f(fl.get('p99'), '{:.1e}')} / {f(fl.get('mean'), '{:.1e}')}",
                 f(r["empty_space_mass"], "{:.1e}"),
                 f"{v['mean']:.2f} / {v['p95']:.2f}" if v else "no surface",
-                f"{r['steps_per_s']:.1f}",
+                _f(r["steps_per_s"], "{:.1f}"),
             ]
         )
     head = [
@@ -838,7 +838,7 @@ def solver_md(s: dict) -> str:
 def _curve_rows(runs: dict, prefix=()) -> list:
     return [
         [*prefix, name, r["samples_per_ray"], _f(r["steps_per_s"], "{:.1f}"),
-         _f(r.get("samples_per_s", 0) / 1e6), *_ttp(r["time_to_psnr"]), _f(r["final_psnr"]),
+         _f(r["samples_per_s"] / 1e6 if r.get("samples_per_s") else None), *_ttp(r["time_to_psnr"]), _f(r["final_psnr"]),
          _f(r.get("final_ssim"), "{:.4f}"), _f(r.get("depth_rmse"), "{:.4f}"),
          _f(r.get("compile_seconds"), "{:.1f} s")]
         for name, r in runs.items()
