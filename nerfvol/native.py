@@ -15,7 +15,7 @@ tests/test_native_hashgrid.py).  Both kernels are one library, built, cached and
 together.
 
 The kernel is compiled once per machine with its C++ compiler (``$CXX``, else ``c++``;
-about 10 s, with a one-line message) against the XLA FFI headers that ship with jaxlib, and
+under a minute on 2 cores, with a one-line message) against the XLA FFI headers that ship with jaxlib, and
 cached under ``$NERFVOL_CACHE`` (default ``~/.cache/nerfvol``), keyed by the source, the
 compiler command, jaxlib's version and the CPU; an existing build is loaded in
 milliseconds. ``nerfvol.train.setup`` builds it (:func:`prepare`) before training starts,
@@ -226,7 +226,7 @@ def _load() -> None:
     if not path.exists():
         t0 = time.perf_counter()
         print(
-            f"{BUILD_NOTICE}, once (about 10 s; cached in "
+            f"{BUILD_NOTICE}, once (under a minute; cached in "
             f"{path.parent}; `python -m nerfvol.native` builds it ahead)",
             file=sys.stderr,
             flush=True,
