@@ -97,8 +97,8 @@ def _per_ray(p: P.PackedScene, idx) -> P.PackedScene:
 @jax.jit
 def _solve_rays(p, o, d, near, far, background):
     """``solve``'s many-interval path on per-ray primitives, on arrays with an interval axis
-    (not unrolled over the intervals: one small program per slot shape, compiled in about a
-    second): 5 ``[R]`` arrays (colour x3, opacity, depth).
+    (not unrolled over the intervals: one small program per slot shape, compiled in 1.5-4 s
+    here): 5 ``[R]`` arrays (colour x3, opacity, depth).
 
     The events are sorted along their axis; a segment's density is the plain sum of the
     intervals that contain it (a masked reduction, no running sum of signed deltas), and the
