@@ -261,7 +261,7 @@ def make_optimizer(
             [warm],
         )
 
-    parts = [optax.clip_by_global_norm(cfg.grad_clip)] if cfg.grad_clip > 0 else []
+    parts = [clip_by_global_norm(cfg.grad_clip)] if cfg.grad_clip > 0 else []
     adam = optax.adam(schedule_for(cfg.lr), b1=cfg.b1, b2=cfg.b2)
     tables_optim = None if field is None else field_lib.table_optim(field)
     if tables_optim is not None:
@@ -278,6 +278,24 @@ def make_optimizer(
         adam = _warn_if_grid(adam)
     parts.append(adam)
     return optax.chain(*parts)
+
+
+def clip_by_global_norm(max_norm: float) -> optax.GradientTransformation:
+    """``optax.clip_by_global_norm`` as one scalar factor: every gradient times
+    ``min(1, max_norm / norm)``. optax selects between ``g`` and ``(g / norm) * max_norm``;
+    that division has two consumers in Adam (both moments), so XLA's CPU backend writes the
+    clipped gradient out as a whole array before Adam reads it back: at 2^19-row tables one
+    more 42 MB round trip a step (an update of a 16-level grid field measured 60 ms with it,
+    35 ms with this, one device). The same result where clipping does not trigger (times
+    exactly 1); where it does, within a rounding of optax's."""
+
+    def update(updates, state, params=None):
+        del params
+        norm = optax.global_norm(updates)
+        factor = jnp.minimum(1.0, max_norm / jnp.maximum(norm, jnp.finfo(norm.dtype).tiny))
+        return jax.tree_util.tree_map(lambda g: g * factor.astype(g.dtype), updates), state
+
+    return optax.GradientTransformation(lambda params: optax.EmptyState(), update)
 
 
 def _warn_if_grid(opt: optax.GradientTransformation) -> optax.GradientTransformation:
