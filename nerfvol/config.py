@@ -175,6 +175,13 @@ class OptimConfig:
     grad_clip: float = spec(1.0, range=(0.0, 1e6), doc="global-norm clip; 0 = off")
     b1: float = spec(0.9, range=(0.0, 1.0))
     b2: float = spec(0.99, range=(0.0, 1.0))
+    update: str = spec(
+        "fused",
+        choices=("fused", "optax"),
+        doc="grid fields: fused = the step updates the parameters itself, the tables in one "
+        "pass of the CPU kernel (nerfvol.optim); optax = optax.chain(clip, multi_transform of "
+        "two adam), the same arithmetic",
+    )
 
 
 @dataclasses.dataclass(frozen=True)

@@ -69,6 +69,7 @@ __all__ = [
     "cpu_id",
     "disabled",
     "enabled",
+    "fused_adam",
     "fused_hashgrid",
     "fused_medium",
     "library_path",
@@ -81,7 +82,11 @@ __all__ = [
 
 ENV = "NERFVOL_NATIVE"
 _DIR = Path(__file__).resolve().parent / "_native"
-SOURCES = (_DIR / "composite.cc", _DIR / "hashgrid.cc")  # compiled into one library
+SOURCES = (  # compiled into one library
+    _DIR / "composite.cc",
+    _DIR / "hashgrid.cc",
+    _DIR / "adam.cc",
+)
 HEADERS = (_DIR / "common.h",)  # what they share (part of the cache key)
 TARGETS = {
     # (rule or kernel, call) -> FFI target name; the C++ symbols carry the same names.
@@ -93,6 +98,7 @@ TARGETS = {
     ("linear", "backward"): "NerfvolCompositeBackwardLinear",
     ("hashgrid", "forward"): "NerfvolHashgridForward",
     ("hashgrid", "backward"): "NerfvolHashgridBackward",
+    ("adam", "update"): "NerfvolAdam",
 }
 FLAGS = (
     "-O3",
@@ -620,6 +626,24 @@ def _transforms() -> _Transforms:
          _medium_tangents_batch, None),
         multiple_results=True,
     )  # fmt: skip
+
+
+# ----------------------------------------------------------------------------- table Adam
+
+
+def fused_adam(p, m, v, g, scalars, *, b1: float, b2: float, eps: float):
+    """One Adam step on an array in one pass (``_native/adam.cc``): ``(p, m, v)`` updated
+    from the gradient ``g`` and ``scalars = [clip, step, bc1, bc2]`` (clipping factor,
+    minus the learning rate, both bias corrections), all of one dtype (float32 or float64;
+    call :func:`enabled` first).  The results alias ``p, m, v``: with those donated (a
+    training step's state) the update is in place.  Not differentiable (an optimiser step)."""
+    import jax
+
+    out = tuple(jax.ShapeDtypeStruct(a.shape, a.dtype) for a in (p, m, v))
+    call = jax.ffi.ffi_call(
+        TARGETS[("adam", "update")], out, input_output_aliases={0: 0, 1: 1, 2: 2}
+    )
+    return tuple(call(p, m, v, g, scalars, b1=float(b1), b2=float(b2), eps=float(eps)))
 
 
 # ----------------------------------------------------------------------------- the hash grid

@@ -30,7 +30,7 @@ import numpy as np
 import optax
 from jax.sharding import Mesh, NamedSharding, PartitionSpec
 
-from nerfvol import compile_cache, footprint, geometry, losses, metrics, native, occupancy
+from nerfvol import compile_cache, footprint, geometry, losses, metrics, native, occupancy, optim
 from nerfvol import field as field_lib
 from nerfvol.config import Config, ConfigError, LossConfig
 from nerfvol.field import FieldConfig
@@ -234,18 +234,20 @@ def _draw(data, idx):
 # ----------------------------------------------------------------------------- optimisation
 
 
-def make_optimizer(
-    cfg, steps: int, field: FieldConfig | None = None
-) -> optax.GradientTransformation:
-    """Adam with linear warm-up then log-linear (exponential) decay to ``lr_final``.
+def make_optimizer(cfg, steps: int, field: FieldConfig | None = None):
+    """Adam with linear warm-up then log-linear (exponential) decay to ``lr_final``, and
+    global-norm clipping at ``grad_clip`` (0: off) over every parameter.
 
     When the field's encoding has tables (``Encoding.table_optim``: the grid's) they get
-    their own Adam (``optax.multi_transform``): learning rate ``lr * field.grid_lr_scale`` on
-    the same schedule and epsilon ``field.grid_eps``. A table row receives gradient only from
-    the points in the 8 cells around it, so its gradients are small and sparse and Adam's
-    ``sqrt(v)`` for it is tiny (~1e-6..1e-9 here); optax's default ``eps = 1e-8`` would then
-    dominate the denominator and shrink the table's steps by orders of magnitude, so tables
-    use ``eps ~ 1e-15`` (instant-ngp's choice). Global-norm clipping stays over everything.
+    their own Adam settings: learning rate ``lr * field.grid_lr_scale`` on the same schedule
+    and epsilon ``field.grid_eps``. A table row receives gradient only from the points in the
+    8 cells around it, so its gradients are small and sparse and Adam's ``sqrt(v)`` for it is
+    tiny (~1e-6..1e-9 here); optax's default ``eps = 1e-8`` would then dominate the
+    denominator and shrink the table's steps by orders of magnitude, so tables use
+    ``eps ~ 1e-15`` (instant-ngp's choice). That optimiser is :func:`nerfvol.optim.field_adam`
+    (optax's arithmetic; the step updates the tables in place with one pass of the fused
+    kernel), or with ``update = "optax"`` optax's ``chain(clip, multi_transform({grid: adam,
+    mlp: adam}))``; any other field gets ``optax.chain(clip, optax.adam)``.
     """
     warm = min(cfg.warmup_steps, max(steps - 1, 0))
     decay_steps = max(steps - warm, 1)
@@ -261,41 +263,23 @@ def make_optimizer(
             [warm],
         )
 
-    parts = [clip_by_global_norm(cfg.grad_clip)] if cfg.grad_clip > 0 else []
-    adam = optax.adam(schedule_for(cfg.lr), b1=cfg.b1, b2=cfg.b2)
     tables_optim = None if field is None else field_lib.table_optim(field)
-    if tables_optim is not None:
-        lr_scale, eps = tables_optim
+    parts = [optim.clip_by_global_norm(cfg.grad_clip)] if cfg.grad_clip > 0 else []
+    adam = optax.adam(schedule_for(cfg.lr), b1=cfg.b1, b2=cfg.b2)
+    if tables_optim is None:
+        return optax.chain(*parts, _warn_if_grid(adam) if field is None else adam)
+    lr_scale, eps = tables_optim
+    label = lambda path: "grid" if field_lib.is_grid_table(path) else "mlp"  # noqa: E731
+    if cfg.update == "optax":
         tables = optax.adam(schedule_for(cfg.lr * lr_scale), b1=cfg.b1, b2=cfg.b2, eps=eps)
-
-        def labels(params):
-            return jax.tree_util.tree_map_with_path(
-                lambda path, _: "grid" if field_lib.is_grid_table(path) else "mlp", params
-            )
-
-        adam = optax.multi_transform({"grid": tables, "mlp": adam}, labels)
-    elif field is None:
-        adam = _warn_if_grid(adam)
-    parts.append(adam)
-    return optax.chain(*parts)
-
-
-def clip_by_global_norm(max_norm: float) -> optax.GradientTransformation:
-    """``optax.clip_by_global_norm`` as one scalar factor: every gradient times
-    ``min(1, max_norm / norm)``. optax selects between ``g`` and ``(g / norm) * max_norm``;
-    that division has two consumers in Adam (both moments), so XLA's CPU backend writes the
-    clipped gradient out as a whole array before Adam reads it back: at 2^19-row tables one
-    more 42 MB round trip a step (an update of a 16-level grid field measured 60 ms with it,
-    35 ms with this, one device). The same result where clipping does not trigger (times
-    exactly 1); where it does, within a rounding of optax's."""
-
-    def update(updates, state, params=None):
-        del params
-        norm = optax.global_norm(updates)
-        factor = jnp.minimum(1.0, max_norm / jnp.maximum(norm, jnp.finfo(norm.dtype).tiny))
-        return jax.tree_util.tree_map(lambda g: g * factor.astype(g.dtype), updates), state
-
-    return optax.GradientTransformation(lambda params: optax.EmptyState(), update)
+        labels = lambda params: jax.tree_util.tree_map_with_path(lambda p, _: label(p), params)  # noqa: E731
+        return optax.chain(*parts, optax.multi_transform({"grid": tables, "mlp": adam}, labels))
+    groups = {
+        "grid": optim.Group(schedule_for(cfg.lr * lr_scale), eps),
+        "mlp": optim.Group(schedule_for(cfg.lr), 1e-8),  # optax.adam's eps
+    }
+    return optim.field_adam(groups, label, b1=cfg.b1, b2=cfg.b2, grad_clip=cfg.grad_clip,
+                            fused=frozenset({"grid"}))  # fmt: skip
 
 
 def _warn_if_grid(opt: optax.GradientTransformation) -> optax.GradientTransformation:
@@ -396,8 +380,11 @@ def make_step(
             return loss(out, target)
 
         (total, terms), grads = jax.value_and_grad(objective, has_aux=True)(state.params)
-        updates, opt_state = optimizer.update(grads, state.opt_state, state.params)
-        params = optax.apply_updates(state.params, updates)
+        if hasattr(optimizer, "apply"):  # updates the parameters itself (optim.FieldAdam)
+            params, opt_state = optimizer.apply(grads, state.opt_state, state.params)
+        else:
+            updates, opt_state = optimizer.update(grads, state.opt_state, state.params)
+            params = optax.apply_updates(state.params, updates)
         # A finite loss with non-finite gradients would poison the parameters (and the next
         # checkpoint) one step before the loss shows it: report both.
         metrics = {**terms, "loss": total, "grad_norm": optax.tree.norm(grads)}

@@ -11,8 +11,10 @@ field's forward, forward+backward, and for grid fields the encoding's forward an
 (the gather and the scatter-add into the table). Times are ``harness.time_variants``'s minima
 over rounds that visit every setting in turn (a change of load hits them all alike); each step is a ratio against the PE
 baseline's step in the same run; the grid settings in ``BOTH_KERNELS`` are stepped twice, as
-shipped (the fused kernels where they are built) and with both fused kernels off
-(``step_pure_jax_ms``: what ``NERFVOL_NATIVE=0`` runs).
+shipped (the fused kernels where they are built), with both fused kernels off
+(``step_pure_jax_ms``: what ``NERFVOL_NATIVE=0`` runs) and with optax's Adam instead of
+``nerfvol.optim``'s one-pass table update (``step_optax_adam_ms``: ``optim.update = "optax"``,
+the encoding kernel on).
 
 ``encoding``: the encoding alone, 2^15 points (a step's), F = 2, levels geometric from 16 to 512
 cells, L = 4, 8, 16 and T = 2^15, 2^19: forward and forward+backward (the table gradient, what
@@ -109,6 +111,9 @@ def case(name, overrides, splits) -> tuple[dict, dict]:
         with native.disabled():
             off = _setup(overrides, splits, 100)
         calls["step_pure_jax_ms"] = _disabled(harness.stepper(off.step, off.state, off.data))
+        # and with optax's Adam (chain of clip and multi_transform) instead of nerfvol.optim's
+        ref = _setup([*overrides, "optim.update=optax"], splits, 100)
+        calls["step_optax_adam_ms"] = harness.stepper(ref.step, ref.state, ref.data)
     if "grid" in p:
         enc_grad = jax.jit(jax.grad(lambda g, x: jnp.sum(hashgrid_encode(g, x) ** 2)))
         calls["encode_fwd_ms"] = functools.partial(jax.jit(hashgrid_encode), p["grid"], x)

@@ -770,13 +770,13 @@ def composite_md(c: dict) -> str:
 def hashgrid_md(h: dict) -> str:
     rows = [
         [name, r["num_params"], _f(r["step_ms"], "{:.0f}"), _f(r.get("step_pure_jax_ms"), "{:.0f}"),
-         _f(r["step_time_vs_baseline"]), _f(r["field_fwd_ms"], "{:.0f}"),
-         _f(r["field_fwd_bwd_ms"], "{:.0f}"), _f(r.get("encode_fwd_ms"), "{:.0f}"),
+         _f(r.get("step_optax_adam_ms"), "{:.0f}"), _f(r["step_time_vs_baseline"]),
+         _f(r["field_fwd_ms"], "{:.0f}"), _f(r["field_fwd_bwd_ms"], "{:.0f}"), _f(r.get("encode_fwd_ms"), "{:.0f}"),
          _f(r.get("encode_grad_ms"), "{:.0f}")]
         for name, r in h.get("profile", {}).items()
     ]  # fmt: skip
-    head = ["setting", "params", "step", "step, kernels off", "vs baseline", "field fwd",
-            "field fwd+bwd", "encode fwd", "encode grad"]  # fmt: skip
+    head = ["setting", "params", "step", "step, kernels off", "step, optax Adam", "vs baseline",
+            "field fwd", "field fwd+bwd", "encode fwd", "encode grad"]  # fmt: skip
     enc = [
         [name, r["points"], len(r["resolutions"]), f"2^{r['log2_table_size']}",
          _f(r["fused_fwd_ms"]), _f(r["xla_fwd_ms"]), _f(r["fwd_speedup"], "{:.1f}"),

@@ -163,35 +163,3 @@ def test_nan_camera_pose_is_a_clear_error():
     poses[1, 0, 3] = np.nan
     with pytest.raises(T.TrainingError, match=r"pose\(s\) \[1\] contain NaN"):
         T.rays_from_views(cam, poses, np.zeros((3, cam.height, cam.width, 3)))
-
-
-def test_clip_by_global_norm_is_optax_s_as_one_factor():
-    """train.clip_by_global_norm (one scalar factor, fusable into Adam) against optax's:
-    bit for bit where clipping does not trigger, to rounding where it does, and the same
-    non-finite results (a NaN or inf norm gives NaN / 0 as optax's does)."""
-    import optax
-
-    ours, ref = T.clip_by_global_norm(1.0), optax.clip_by_global_norm(1.0)
-    assert ours.init({"a": jnp.zeros(3)}) == ref.init({"a": jnp.zeros(3)})  # same state tree
-    key = jax.random.PRNGKey(3)
-    for scale in (1e-3, 0.5, 2.0, 1e6, 0.0):
-        g = {
-            "w": scale * jax.random.normal(key, (7, 5)),
-            "t": scale * jax.random.normal(jax.random.fold_in(key, 1), (11,)),
-        }
-        a, _ = ours.update(g, ours.init(g))
-        b, _ = ref.update(g, ref.init(g))
-        norm = float(optax.global_norm(g))
-        for x, y in zip(jax.tree_util.tree_leaves(a), jax.tree_util.tree_leaves(b), strict=True):
-            if norm < 1.0:
-                np.testing.assert_array_equal(x, y)
-            else:
-                np.testing.assert_allclose(x, y, rtol=3e-7, atol=0)
-        if norm >= 1.0:
-            assert float(optax.global_norm(a)) == pytest.approx(1.0, rel=1e-6)
-    for bad in (jnp.nan, jnp.inf):
-        g = {"w": jnp.array([1.0, bad, 2.0])}
-        a, _ = ours.update(g, ours.init(g))
-        b, _ = ref.update(g, ref.init(g))
-        np.testing.assert_array_equal(np.isnan(a["w"]), np.isnan(b["w"]))
-        np.testing.assert_array_equal(a["w"][~np.isnan(a["w"])], b["w"][~np.isnan(b["w"])])

@@ -1,0 +1,161 @@
+"""The field's optimiser: Adam with global-norm clipping, the grid tables on their own settings
+and, on the CPU, updated by a one-pass kernel.
+
+``nerfvol.train.make_optimizer`` builds it for a field whose encoding trains tables
+(``Encoding.table_optim``). It is optax's ``chain(clip_by_global_norm, multi_transform(
+{grid: adam, mlp: adam}))`` written out, for one reason: a training step can then update the
+parameters itself (:meth:`FieldAdam.apply`) instead of optax's ``update`` returning a full
+``updates`` tree that ``apply_updates`` adds back. For the tables that is one pass of
+``nerfvol.native.fused_adam`` over the table, in place (read the gradient, the parameter and
+both moments once, write the three once), where XLA's CPU backend runs several fused loops
+that read the moments and the gradient back (``benchmarks/hashgrid.json``: the optimiser
+update of 16-level 2^19-row tables). The arithmetic is optax's, operation for operation
+(:func:`_adam`), the state is one count and the two moments (``FieldAdamState``), and
+``update`` keeps optax's interface (``optax.chain`` and friends accept it).
+
+Lazy (row-sparse) Adam was considered and not taken: a table row is 2 features (8 bytes) and
+a hashed level's touched rows are spread uniformly, so although a step touches about 40 % of
+a fine level's rows it touches nearly every 64-byte cache line of it; skipping the untouched
+rows saves arithmetic, not the memory traffic that sets the update's cost, and it would
+change the optimiser (untouched rows' momentum stops moving them).
+"""
+
+from __future__ import annotations
+
+from collections.abc import Callable
+from typing import Any, NamedTuple
+
+import jax
+import jax.numpy as jnp
+import optax
+
+from nerfvol import native
+
+
+def clip_factor(grads, max_norm: float) -> jax.Array:
+    """``min(1, max_norm / global_norm(grads))`` (1 where the norm is 0): the factor that
+    global-norm clipping multiplies every gradient by."""
+    norm = optax.tree.norm(grads)
+    return jnp.minimum(1.0, max_norm / jnp.maximum(norm, jnp.finfo(norm.dtype).tiny))
+
+
+def clip_by_global_norm(max_norm: float) -> optax.GradientTransformation:
+    """``optax.clip_by_global_norm`` as one scalar factor: every gradient times
+    :func:`clip_factor`. optax selects between ``g`` and ``(g / norm) * max_norm``; that
+    division has two consumers in Adam (both moments), so XLA's CPU backend writes the
+    clipped gradient out as a whole array before Adam reads it back: at 2^19-row tables one
+    more 42 MB round trip a step (an update of a 16-level grid field measured 60 ms with it,
+    35 ms with this, one device). The same result where clipping does not trigger (times
+    exactly 1); where it does, within a rounding of optax's."""
+
+    def update(updates, state, params=None):
+        del params
+        factor = clip_factor(updates, max_norm)
+        return jax.tree_util.tree_map(lambda g: g * factor.astype(g.dtype), updates), state
+
+    return optax.GradientTransformation(lambda params: optax.EmptyState(), update)
+
+
+class FieldAdamState(NamedTuple):
+    count: jax.Array  # int32 []: steps taken
+    mu: Any  # first moments, shaped like the parameters
+    nu: Any  # second moments
+
+
+class Group(NamedTuple):
+    """Adam settings of a group of leaves: learning-rate schedule (of the step count) and
+    epsilon."""
+
+    schedule: Callable[[jax.Array], jax.Array]
+    eps: float
+
+
+class FieldAdam(NamedTuple):
+    """``init(params)``, ``update(grads, state, params) -> (updates, state)`` (optax's
+    interface) and ``apply(grads, state, params) -> (params, state)``: the same step with
+    the parameters updated in it (the tables by the one-pass kernel where it is built)."""
+
+    init: Callable
+    update: Callable
+    apply: Callable
+
+
+def field_adam(
+    groups: dict[str, Group],
+    label: Callable[[Any], str],
+    *,
+    b1: float,
+    b2: float,
+    grad_clip: float,
+    fused: frozenset[str] = frozenset(),
+) -> FieldAdam:
+    """Adam over a parameter tree whose leaves fall into ``groups`` (``label(path)`` names a
+    leaf's group, from its ``jax.tree_util`` key path), with global-norm clipping at
+    ``grad_clip`` over all of them (0: none). Leaves of the groups named in ``fused`` are
+    updated by ``nerfvol.native.fused_adam`` in ``apply`` when the kernel is in use (float32
+    and float64 leaves; the pure-JAX update elsewhere, with the same results)."""
+    unknown = set(fused) - set(groups)
+    if unknown:
+        raise ValueError(f"field_adam: fused names unknown groups {sorted(unknown)}")
+
+    def init(params):
+        def zeros():  # a tree of its own for each moment: the step donates both
+            return jax.tree_util.tree_map(jnp.zeros_like, params)
+
+        return FieldAdamState(jnp.zeros([], jnp.int32), zeros(), zeros())
+
+    def scalars(grads, state):
+        """Per group: (clip factor, step = -learning rate, 1 - b1^t, 1 - b2^t)."""
+        clip = clip_factor(grads, grad_clip) if grad_clip > 0 else jnp.asarray(1.0)
+        t = optax.safe_increment(state.count)
+        bc1, bc2 = 1 - b1**t, 1 - b2**t  # as optax computes them (float32)
+        return {name: (clip, -1 * g.schedule(state.count), bc1, bc2) for name, g in groups.items()}
+
+    def leaves(tree, state):
+        flat, treedef = jax.tree_util.tree_flatten_with_path(tree)
+        labels = [label(path) for path, _ in flat]
+        unknown = sorted(set(labels) - set(groups))
+        if unknown:
+            raise ValueError(f"field_adam: leaves labelled {unknown}; groups are {sorted(groups)}")
+        mus, nus = (treedef.flatten_up_to(t) for t in (state.mu, state.nu))
+        return treedef, labels, [x for _, x in flat], mus, nus
+
+    def step(grads, state, params, in_place: bool):
+        sc = scalars(grads, state)
+        treedef, labels, gs, mus, nus = leaves(grads, state)
+        ps = treedef.flatten_up_to(params) if params is not None else [None] * len(gs)
+        new_p, new_m, new_v = [], [], []
+        kernel = in_place and bool(fused) and native.enabled()
+        for name, g, p, m, v in zip(labels, gs, ps, mus, nus, strict=True):
+            clip, lr_step, bc1, bc2 = sc[name]
+            eps = groups[name].eps
+            if kernel and name in fused and g.dtype in (jnp.float32, jnp.float64):
+                s = jnp.stack([clip, lr_step, bc1, bc2]).astype(g.dtype)
+                p, m, v = native.fused_adam(p, m, v, g, s, b1=b1, b2=b2, eps=eps)
+            else:
+                u, m, v = _adam(g, m, v, clip, lr_step, bc1, bc2, b1=b1, b2=b2, eps=eps)
+                p = optax.apply_updates(p, u) if in_place else u
+            new_p.append(p)
+            new_m.append(m)
+            new_v.append(v)
+        new_p, new_m, new_v = (
+            jax.tree_util.tree_unflatten(treedef, x) for x in (new_p, new_m, new_v)
+        )
+        return new_p, FieldAdamState(optax.safe_increment(state.count), new_m, new_v)
+
+    def update(grads, state, params=None):
+        return step(grads, state, params, in_place=False)
+
+    def apply(grads, state, params):
+        return step(grads, state, params, in_place=True)
+
+    return FieldAdam(init, update, apply)
+
+
+def _adam(g, m, v, clip, step, bc1, bc2, *, b1, b2, eps):
+    """One leaf's Adam step in optax's order of operations: ``(update, m, v)``."""
+    g = g * clip.astype(g.dtype)
+    m = (1 - b1) * g + b1 * m
+    v = (1 - b2) * (g**2) + b2 * v
+    u = (m / bc1.astype(m.dtype)) / (jnp.sqrt(v / bc2.astype(v.dtype)) + eps)
+    return jnp.asarray(step, dtype=g.dtype) * u, m, v
