@@ -21,6 +21,10 @@ cells, L = 4, 8, 16 and T = 2^15, 2^19: forward and forward+backward (the table 
 training needs) of the fused kernel (as shipped, reverse strategy ``auto``, and each strategy:
 tasks owning levels, or partial tables per task) against XLA's (``native.disabled``), timed together. PSNR versus time of the grid field is measured with the other
 training configurations by ``scripts/bench_training.py``.
+
+``main_job`` (not with ``--quick``): the main job (``scripts/train.py``, the default config) as
+shipped and with ``NERFVOL_NATIVE=0``, two fresh processes one after the other: test PSNR,
+training seconds and time to 25 / 30 / 35 dB of each, and the ratio of their times to 35 dB.
 """
 
 from __future__ import annotations
@@ -32,6 +36,7 @@ from pathlib import Path
 ROOT = Path(__file__).resolve().parents[1]
 sys.path.insert(0, str(ROOT))
 
+import bench_presets
 import harness
 
 from nerfvol import devices  # before jax starts
@@ -203,11 +208,26 @@ def profile(names, splits, log, rounds=5, extra=()):
     return rows
 
 
+def main_job(log) -> dict:
+    """The main job as shipped and with the fused kernels off (``NERFVOL_NATIVE=0``)."""
+    import tempfile
+
+    runs = {}
+    with tempfile.TemporaryDirectory() as d:
+        for name, env in (("as shipped", None), ("NERFVOL_NATIVE=0", {native.ENV: "0"})):
+            runs[name] = bench_presets.run_one(name, [], Path(d), env)
+    t = {k: r.get("time_to_psnr", {}).get("35") for k, r in runs.items()}
+    ratio = t["NERFVOL_NATIVE=0"] / t["as shipped"] if all(t.values()) else None
+    log(f"time to 35 dB {t}; kernels off / as shipped {ratio}")
+    return {"runs": runs, "time_to_35_db_ratio": ratio}
+
+
 def main(argv=None):
     ap = harness.parser(__doc__)
     ap.add_argument("--settings", nargs="*", help="names from SETTINGS (default: all)")
     ap.add_argument("--rounds", type=int, default=5, help="interleaved timing rounds")
     ap.add_argument("--no-profile", action="store_true", help="the encoding section only")
+    ap.add_argument("--no-main-job", action="store_true", help="skip the main job's two runs")
     args = ap.parse_args(argv)
     names = args.settings or (QUICK if args.quick else list(SETTINGS))
     names = [BASELINE, *[n for n in names if n != BASELINE]]  # the baseline first, always
@@ -223,6 +243,8 @@ def main(argv=None):
         (4,) if quick else ENCODING_LEVELS, (15,) if quick else ENCODING_LOG2,
         2**10 if quick else 2**15, print, rounds,
     )  # fmt: skip
+    if not (quick or args.no_main_job):
+        result["main_job"] = main_job(print)
     harness.write(run, result, timing=harness.timing_note(rounds, "one device"))
 
 

@@ -65,7 +65,8 @@ KEYS = (
 )
 
 
-def run_one(name: str, args: list[str], tmp: Path) -> dict:
+def run_one(name: str, args: list[str], tmp: Path, env: dict | None = None) -> dict:
+    """One fresh ``scripts/train.py`` run (``env``: variables set for it) and its metrics."""
     out = tmp / name.replace(" ", "_")
     load = os.getloadavg()[0]
     p = subprocess.run(
@@ -73,6 +74,7 @@ def run_one(name: str, args: list[str], tmp: Path) -> dict:
         cwd=ROOT,
         capture_output=True,
         text=True,
+        env=None if env is None else {**os.environ, **env},
     )
     if p.returncode:
         raise RuntimeError(f"{name}: train.py exited {p.returncode}:\n{p.stderr[-2000:]}")
