@@ -13,11 +13,11 @@ update of 16-level 2^19-row tables). The arithmetic is optax's, operation for op
 (:func:`_adam`), the state is one count and the two moments (``FieldAdamState``), and
 ``update`` keeps optax's interface (``optax.chain`` and friends accept it).
 
-Lazy (row-sparse) Adam was considered and not taken: a table row is 2 features (8 bytes) and
-a hashed level's touched rows are spread uniformly, so although a step touches about 40 % of
-a fine level's rows it touches nearly every 64-byte cache line of it; skipping the untouched
-rows saves arithmetic, not the memory traffic that sets the update's cost, and it would
-change the optimiser (untouched rows' momentum stops moving them).
+Lazy (row-sparse) Adam was measured and not taken: a table row is 2 features (8 bytes) and a
+hashed level's touched rows are spread uniformly, so a step's points touch 42 % of a 16-level
+2^19 table's rows but 89 % of its 64-byte cache lines (``benchmarks/hashgrid.json``); skipping
+the untouched rows saves arithmetic, not the memory traffic that sets the update's cost, and
+it would change the optimiser (untouched rows' momentum stops moving them).
 """
 
 from __future__ import annotations

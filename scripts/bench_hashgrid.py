@@ -123,9 +123,21 @@ def case(name, overrides, splits) -> tuple[dict, dict]:
         enc_grad = jax.jit(jax.grad(lambda g, x: jnp.sum(hashgrid_encode(g, x) ** 2)))
         calls["encode_fwd_ms"] = functools.partial(jax.jit(hashgrid_encode), p["grid"], x)
         calls["encode_grad_ms"] = functools.partial(enc_grad, p["grid"], x)
+        row.update(_touched(enc_grad(p["grid"], x).table))
         row["grid_resolutions"] = list(p["grid"].spec.resolutions)
         row["grid_dense_levels"] = int(sum(p["grid"].spec.dense))
     return row, calls
+
+
+def _touched(d_table) -> dict:
+    """Of the table, the fraction of rows the step's points touch (a non-zero gradient) and
+    of 64-byte cache lines holding one: what a row-sparse optimiser could skip."""
+    import numpy as np
+
+    rows = np.any(np.asarray(d_table) != 0, axis=1)
+    per_line = max(1, 64 // d_table[0].nbytes)
+    lines = np.pad(rows, (0, -len(rows) % per_line)).reshape(-1, per_line).any(axis=1)
+    return {"table_rows_touched": float(rows.mean()), "table_lines_touched": float(lines.mean())}
 
 
 def _disabled(fn):

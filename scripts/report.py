@@ -550,6 +550,8 @@ def hashgrid_profile() -> str:
             name,
             r["num_params"],
             f"{r['step_ms']:.0f}",
+            _f(r.get("step_pure_jax_ms"), "{:.0f}"),
+            _f(r.get("step_optax_adam_ms"), "{:.0f}"),
             f"{r['step_time_vs_baseline']:.2f}",
             f"{r['field_fwd_bwd_ms']:.0f}",
             _s(r.get("encode_grad_ms"), "{:.0f}"),
@@ -560,11 +562,38 @@ def hashgrid_profile() -> str:
         "field",
         "parameters",
         "step ms",
+        "kernels off",
+        "optax Adam",
         "x baseline step",
         "field fwd+bwd ms",
         "encoding grad ms",
     ]
     return "\n".join(_table(head, rows) + ["", _src("hashgrid.json")])
+
+
+def hashgrid_kernel() -> str:
+    """The encoding alone, fused vs XLA, and the main job with and without the kernels."""
+    h = _load("hashgrid.json")
+    rows = [
+        [name, _f(r["fused_fwd_ms"]), _f(r["xla_fwd_ms"]), _f(r["fwd_speedup"], "{:.1f}x"),
+         _f(r["fused_fwd_bwd_ms"]), _f(r["xla_fwd_bwd_ms"]), _f(r["fwd_bwd_speedup"], "{:.1f}x")]
+        for name, r in h["encoding"].items()
+    ]  # fmt: skip
+    head = ["grid (2^15 points)", "fused fwd ms", "XLA fwd ms", "x", "fused fwd+bwd ms",
+            "XLA fwd+bwd ms", "x"]  # fmt: skip
+    out = _table(head, rows)
+    job = h.get("main_job")
+    if job:
+        jrows = [
+            [name, _f(r["test_psnr"]), _f(r["train_seconds"], "{:.0f} s"),
+             *(_f(r["time_to_psnr"].get(k), "{:.1f} s") for k in ("25", "30", "35"))]
+            for name, r in job["runs"].items()
+        ]  # fmt: skip
+        out += ["", *_table(["main job", "test PSNR", "training", "to 25 dB", "to 30 dB",
+                             "to 35 dB"], jrows)]  # fmt: skip
+        out += ["", f"Time to 35 dB, kernels off / as shipped: "
+                    f"{_f(job['time_to_35_db_ratio'], '{:.2f}x')}."]  # fmt: skip
+    return "\n".join(out + ["", _src("hashgrid.json")])
 
 
 def _quadrature_best(configs, eps, metric="color_rmse"):
@@ -662,6 +691,7 @@ TABLES = {
     "quadrature-picks": quadrature_picks,
     "skipping": skipping,
     "hashgrid-profile": hashgrid_profile,
+    "hashgrid-kernel": hashgrid_kernel,
     "composite": composite_speed,
     "solver": solver_speed,
     "adaptive": adaptive,
