@@ -221,6 +221,13 @@ def apply(params: dict, x: jax.Array, d: jax.Array | None = None) -> tuple[jax.A
         )
     enc = ENCODINGS[tag.name]
     h = enc.apply(tag.static, None if enc.state_key is None else params[enc.state_key], x)
+    return decode(params, h, d)
+
+
+def decode(params: dict, h: jax.Array, d: jax.Array | None = None) -> tuple[jax.Array, jax.Array]:
+    """The MLP part of :func:`apply`: density and radiance from encoded positions ``h [..., E]``
+    (and directions ``d [..., 3]`` for a view branch); ``apply`` checks the shapes."""
+    has_view = "view" in params
     for layer in params["trunk"]:
         h = jax.nn.relu(_dense(layer, h))
     sigma = density_activation(_dense(params["sigma"], h)[..., 0], bias=0.0)  # shift: head bias

@@ -124,6 +124,13 @@ def case(name, overrides, splits) -> tuple[dict, dict]:
         calls["encode_fwd_ms"] = functools.partial(jax.jit(hashgrid_encode), p["grid"], x)
         calls["encode_grad_ms"] = functools.partial(enc_grad, p["grid"], x)
         row.update(_touched(enc_grad(p["grid"], x).table))
+        # The decoder alone (the MLP after the encoding) on the step's encoded points.
+        mlp = {k: v for k, v in p.items() if k in ("trunk", "sigma", "bottleneck", "view", "rgb")}
+        h = jax.jit(hashgrid_encode)(p["grid"], x)
+        dec = jax.jit(jax.grad(lambda m, h: sum(jnp.sum(o) for o in F.decode(m, h))))
+        calls["decoder_fwd_bwd_ms"] = functools.partial(dec, mlp, h)
+        macs = sum(w.size for w in jax.tree_util.tree_leaves(mlp) if w.ndim == 2)
+        row["decoder_flops"] = 3 * 2 * macs * n_pts  # fwd, and bwd's two products
         row["grid_resolutions"] = list(p["grid"].spec.resolutions)
         row["grid_dense_levels"] = int(sum(p["grid"].spec.dense))
     return row, calls
@@ -210,9 +217,16 @@ def profile(names, splits, log, rounds=5, extra=()):
     for name in names:
         rows[name], parts = case(name, [*SETTINGS[name], *extra], splits)
         calls.update({(name, k): fn for k, fn in parts.items()})
+    flops, calls[("ceiling", "matmul")] = harness.matmul_ceiling()
     times = harness.time_variants(calls, rounds)
+    ceiling = flops / times.pop(("ceiling", "matmul")) / 1e9
     for (name, key), sec in times.items():
         rows[name][key] = 1e3 * sec
+    for r in rows.values():
+        if "decoder_fwd_bwd_ms" in r:
+            r["decoder_gflops"] = r["decoder_flops"] / r["decoder_fwd_bwd_ms"] / 1e6
+            r["decoder_fraction_of_matmul_ceiling"] = r["decoder_gflops"] / ceiling
+            r["ceiling_large_matmul_gflops"] = ceiling
     base = rows[names[0]]["step_ms"]
     for name, r in rows.items():
         r["step_time_vs_baseline"] = r["step_ms"] / base

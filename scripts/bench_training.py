@@ -164,14 +164,6 @@ def _parts(cfg, su, params, m):
     }
 
 
-def _matmul(size=2048, dtype=jnp.float32):
-    """The machine's ceiling: one jitted ``size^3`` product (its flops and the call)."""
-    key = jax.random.PRNGKey(0)
-    a = jax.random.normal(key, (size, size), dtype)
-    b = jax.random.normal(jax.random.fold_in(key, 1), (size, size), dtype)
-    return 2 * size**3, functools.partial(jax.jit(lambda a, b: a @ b), a, b)
-
-
 def throughput(splits, log, rounds=10, quick=False):
     """Training-step samples/s (PE field, one device) against a same-shape *baseline* (the
     field's dense layers alone, jitted, forward + backward) and the machine's *ceiling* (its
@@ -184,7 +176,7 @@ def throughput(splits, log, rounds=10, quick=False):
     su = T.setup(_with(cfg, steps=1000), scene, train_split, mesh=T.data_mesh(jax.devices()[:1]))
     params = jax.tree_util.tree_map(jnp.copy, su.state.params)  # the step donates its state
     m = cfg.train.batch_rays * su.renderer.samples_per_ray
-    mm_flops, mm = _matmul(256 if quick else 2048)
+    mm_flops, mm = harness.matmul_ceiling(256 if quick else 2048)
     calls = {"step": harness.stepper(su.step, su.state, su.data), **_parts(cfg, su, params, m)}
     t = harness.time_variants({**calls, "matmul": mm}, rounds)
     flops = _mlp_flops_per_sample(cfg)

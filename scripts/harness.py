@@ -304,6 +304,19 @@ def time_variants(variants: dict, rounds: int, warmup: int = 2) -> dict[str, flo
     return best
 
 
+def matmul_ceiling(size: int = 2048):
+    """The machine's compute ceiling: one jitted float32 ``size^3`` matrix product, as
+    ``(flops, call)`` for :func:`time_variants`."""
+    import functools
+
+    import jax
+
+    key = jax.random.PRNGKey(0)
+    a = jax.random.normal(key, (size, size))
+    b = jax.random.normal(jax.random.fold_in(key, 1), (size, size))
+    return 2 * size**3, functools.partial(jax.jit(lambda a, b: a @ b), a, b)
+
+
 def stepper(step, state, data):
     """A zero-argument callable for :func:`time_variants` that runs one training step and
     carries the (donated) state on from call to call."""

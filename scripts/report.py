@@ -555,6 +555,8 @@ def hashgrid_profile() -> str:
             f"{r['step_time_vs_baseline']:.2f}",
             f"{r['field_fwd_bwd_ms']:.0f}",
             _s(r.get("encode_grad_ms"), "{:.0f}"),
+            _s(r.get("decoder_fwd_bwd_ms"), "{:.1f}"),
+            _s(r.get("decoder_fraction_of_matmul_ceiling"), "{:.0%}"),
         ]
         for name, r in h["profile"].items()
     ]
@@ -567,6 +569,8 @@ def hashgrid_profile() -> str:
         "x baseline step",
         "field fwd+bwd ms",
         "encoding grad ms",
+        "decoder fwd+bwd ms",
+        "decoder / matmul ceiling",
     ]
     return "\n".join(_table(head, rows) + ["", _src("hashgrid.json")])
 
