@@ -174,6 +174,8 @@ def cache_root() -> Path:
 
 
 def _build(path: Path) -> None:
+    """Compile each source to an object file in its own compiler process (all at once: the
+    build takes the longest source's time, not their sum), then link them into ``path``."""
     import jax.ffi
 
     path.parent.mkdir(parents=True, exist_ok=True)
@@ -181,17 +183,39 @@ def _build(path: Path) -> None:
     # load a half-written library.
     fd, tmp = tempfile.mkstemp(suffix=".so", dir=path.parent)
     os.close(fd)
-    cmd = _compiler() + list(FLAGS) + ["-I", jax.ffi.include_dir(), *map(str, SOURCES), "-o", tmp]
+    base = _compiler() + list(FLAGS) + ["-I", jax.ffi.include_dir()]
     try:
-        proc = subprocess.run(cmd, capture_output=True, text=True, timeout=600)
-        if proc.returncode != 0:
-            raise RuntimeError(
-                f"compiling the fused kernels failed ({shlex.join(cmd)}):\n" + proc.stderr[-4000:]
-            )
+        with tempfile.TemporaryDirectory(dir=path.parent) as work:
+            objects = [str(Path(work) / f"{src.stem}.o") for src in SOURCES]
+            jobs = [
+                base + ["-c", str(src), "-o", obj]
+                for src, obj in zip(SOURCES, objects, strict=True)
+            ]
+            procs = [subprocess.Popen(cmd, stdout=subprocess.DEVNULL, stderr=subprocess.PIPE,
+                                      text=True) for cmd in jobs]  # fmt: skip
+            try:
+                for cmd, proc in zip(jobs, procs, strict=True):
+                    err = proc.communicate(timeout=600)[1]
+                    _check_compiler(cmd, proc.returncode, err)
+            finally:
+                for proc in procs:  # a failed or timed-out source: stop the others
+                    if proc.poll() is None:
+                        proc.kill()
+                        proc.wait()
+            cmd = base + objects + ["-o", tmp]
+            proc = subprocess.run(cmd, capture_output=True, text=True, timeout=600)
+            _check_compiler(cmd, proc.returncode, proc.stderr)
         os.replace(tmp, path)
     finally:
         if os.path.exists(tmp):
             os.unlink(tmp)
+
+
+def _check_compiler(cmd, returncode, stderr) -> None:
+    if returncode != 0:
+        raise RuntimeError(
+            f"compiling the fused kernels failed ({shlex.join(cmd)}):\n" + stderr[-4000:]
+        )
 
 
 BUILD_NOTICE = "nerfvol: building the fused CPU kernels"  # its stderr line starts so
