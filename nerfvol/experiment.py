@@ -326,7 +326,7 @@ def fit_run(su: T.Setup, run_dir: Path, *, resume: bool, progress: bool, writer:
                 f"reduction order changes). Resume with --host-devices {trained_on} (or "
                 f"NERFVOL_HOST_DEVICES={trained_on}), or start a new run"
             )
-        state, _ = ckpt.load(latest, state)
+        state, _ = T.restore(latest, su)
         log(f"resumed from {latest} at step {int(state.step)}")
     metrics_log = run_dir / "metrics.jsonl"
 
@@ -634,7 +634,7 @@ def load_run(run_dir: str | Path, step: int | None = None) -> LoadedRun:
     compile_cache.enable(cfg.train.compile_cache)  # before loading the data compiles
     scene, train_split, test_split = load_data(cfg, progress=False)
     su = T.setup(cfg, scene, train_split, test_split)
-    state, _ = ckpt.load(path, su.state)
+    state, _ = T.restore(path, su)
     return LoadedRun(su, scene, state.params, int(state.step), path, state.grid)
 
 

@@ -22,6 +22,7 @@ it would change the optimiser (untouched rows' momentum stops moving them).
 
 from __future__ import annotations
 
+import functools
 from collections.abc import Callable
 from typing import Any, NamedTuple
 
@@ -73,11 +74,15 @@ class Group(NamedTuple):
 class FieldAdam(NamedTuple):
     """``init(params)``, ``update(grads, state, params) -> (updates, state)`` (optax's
     interface) and ``apply(grads, state, params) -> (params, state)``: the same step with
-    the parameters updated in it (the tables by the one-pass kernel where it is built)."""
+    the parameters updated in it (the tables by the one-pass kernel where it is built).
+    ``from_optax(opt_state, params)``: the state of optax's ``chain(..., multi_transform(
+    {group: adam}))`` over the same groups (what ``optim.update = "optax"`` trains, and what
+    nerfvol's checkpoints held before) as this optimiser's, the same moments and count."""
 
     init: Callable
     update: Callable
     apply: Callable
+    from_optax: Callable
 
 
 def field_adam(
@@ -146,10 +151,25 @@ def field_adam(
     def update(grads, state, params=None):
         return step(grads, state, params, in_place=False)
 
+    def from_optax(opt_state, params):
+        # The chain's last state is multi_transform's; each group's Adam state holds its own
+        # leaves only (the others are empty MaskedNodes), in the parameters' order.
+        adams = {k: s.inner_state[0] for k, s in opt_state[-1].inner_states.items()}
+        own = {k: [iter(jax.tree_util.tree_leaves(a.mu)), iter(jax.tree_util.tree_leaves(a.nu))]
+               for k, a in adams.items()}  # fmt: skip
+        flat, treedef = jax.tree_util.tree_flatten_with_path(params)
+        mus = [next(own[label(path)][0]) for path, _ in flat]
+        nus = [next(own[label(path)][1]) for path, _ in flat]
+        counts = {int(a.count) for a in adams.values()}
+        if len(counts) != 1:
+            raise ValueError(f"from_optax: the groups' Adam counts differ: {sorted(counts)}")
+        unflat = functools.partial(jax.tree_util.tree_unflatten, treedef)
+        return FieldAdamState(next(iter(adams.values())).count, unflat(mus), unflat(nus))
+
     def apply(grads, state, params):
         return step(grads, state, params, in_place=True)
 
-    return FieldAdam(init, update, apply)
+    return FieldAdam(init, update, apply, from_optax)
 
 
 def _adam(g, m, v, clip, step, bc1, bc2, *, b1, b2, eps):

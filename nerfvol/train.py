@@ -30,6 +30,7 @@ import numpy as np
 import optax
 from jax.sharding import Mesh, NamedSharding, PartitionSpec
 
+from nerfvol import checkpoint as ckpt
 from nerfvol import compile_cache, footprint, geometry, losses, metrics, native, occupancy, optim
 from nerfvol import field as field_lib
 from nerfvol.config import Config, ConfigError, LossConfig
@@ -280,6 +281,26 @@ def make_optimizer(cfg, steps: int, field: FieldConfig | None = None):
     }
     return optim.field_adam(groups, label, b1=cfg.b1, b2=cfg.b2, grad_clip=cfg.grad_clip,
                             fused=frozenset({"grid"}))  # fmt: skip
+
+
+def restore(path, su: Setup) -> tuple[TrainState, dict]:
+    """``checkpoint.load(path, su.state)``, also from a checkpoint whose optimiser state is
+    optax's chain (what nerfvol saved before ``optim.field_adam``, and what ``optim.update =
+    "optax"`` trains) into a run whose optimiser is ``field_adam``: the Adam moments and count
+    carried over (``FieldAdam.from_optax``), so such a run resumes and is evaluated."""
+    try:
+        return ckpt.load(path, su.state)
+    except ckpt.CheckpointError as err:
+        if not isinstance(su.optimizer, optim.FieldAdam):
+            raise
+        old = make_optimizer(dataclasses.replace(su.cfg.optim, update="optax"),
+                             su.cfg.train.steps, su.field_cfg)  # fmt: skip
+        try:
+            state, meta = ckpt.load(path, su.state._replace(opt_state=old.init(su.state.params)))
+        except ckpt.CheckpointError:
+            raise err from None
+        opt_state = su.optimizer.from_optax(state.opt_state, state.params)
+        return state._replace(opt_state=opt_state), meta
 
 
 def _warn_if_grid(opt: optax.GradientTransformation) -> optax.GradientTransformation:

@@ -193,3 +193,41 @@ def test_field_adam_names_what_is_wrong():
     params = {"w": jnp.zeros(3)}
     with pytest.raises(ValueError, match=r"leaves labelled \['other'\]; groups are \['mlp'\]"):
         opt.update(params, opt.init(params), params)
+
+
+def test_a_checkpoint_with_optax_s_state_resumes_with_the_same_moments(tmp_path):
+    """A run saved with optax's chain (``optim.update = "optax"``, the layout of nerfvol's
+    checkpoints before ``field_adam``) restored into the default optimiser (``train.restore``,
+    what resume and ``load_run`` use): same parameters, count and moments, and the next step
+    then matches the optax run's next step."""
+    from nerfvol import checkpoint as ckpt
+    from nerfvol import testing as NT
+
+    scene = NT.one_sphere()
+    split = NT.exact_views(scene, "train")
+    from nerfvol import config as C
+
+    small = ["field.encoding=hashgrid", "field.grid_levels=2", "field.grid_max_res=16",
+             "field.grid_log2_size=10", "field.width=16", "sampling.skip=none",
+             "sampling.num_samples=8", "train.batch_rays=64", "train.steps=6"]  # fmt: skip
+    cfg_optax = C.apply_overrides(C.Config(), [*small, "optim.update=optax"])
+    cfg = C.apply_overrides(C.Config(), small)
+    old = T.setup(cfg_optax, scene, split)
+    state = old.state
+    for _ in range(3):
+        state, _ = old.step(state, old.data)
+    path = ckpt.save(tmp_path / "step_3.npz", state, {})
+    new = T.setup(cfg, scene, split)
+    with pytest.raises(ckpt.CheckpointError, match="does not match"):
+        ckpt.load(path, new.state)  # the layouts differ: a plain load refuses it
+    restored, _ = T.restore(path, new)
+    assert isinstance(restored.opt_state, optim.FieldAdamState)
+    assert int(restored.opt_state.count) == 3 and int(restored.step) == 3
+    tables = state.opt_state[-1].inner_states["grid"].inner_state[0]
+    np.testing.assert_array_equal(restored.opt_state.mu["grid"].table, tables.mu["grid"].table)
+    np.testing.assert_array_equal(restored.opt_state.nu["grid"].table, tables.nu["grid"].table)
+    mlp = state.opt_state[-1].inner_states["mlp"].inner_state[0]
+    np.testing.assert_array_equal(restored.opt_state.mu["sigma"]["w"], mlp.mu["sigma"]["w"])
+    after_old, _ = old.step(state, old.data)
+    after_new, _ = new.step(restored, new.data)
+    _close(after_new.params, after_old.params, rtol=1e-5, atol=1e-7)
