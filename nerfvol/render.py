@@ -214,8 +214,9 @@ def _skip_pass(field_fn, params, renderer, origins, directions, t, s, background
     if renderer.skip_packing == "ray":
         slot, rep, _ = thin_occupied(key, occ, k)
         # Representative candidate of each of the k slots per ray (m: unused slot).
-        idx = (
-            jnp.full((r, k), m, jnp.int32).at[rows, jnp.where(rep, slot, k)].set(cols, mode="drop")
+        # A scatter per ray (see sampling.thin_occupied: split across devices by XLA).
+        idx = jax.vmap(lambda i, c: jnp.full((k,), m, jnp.int32).at[i].set(c, mode="drop"))(
+            jnp.where(rep, slot, k), cols
         )
         s_k = jnp.take_along_axis(s2, jnp.minimum(idx, m - 1), axis=-1)
         sig_k, rgb_k = query(field_fn, params, o, d, s_k)  # [r, k], [r, k, 3]

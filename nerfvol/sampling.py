@@ -323,9 +323,11 @@ def thin_occupied(key, mask: Array, k: Array) -> tuple[Array, Array, Array]:
     rep_rank = jnp.floor((j.astype(jnp.float32) + u) * stride).astype(jnp.int32)
     rep_rank = jnp.where(stride > 1.0, rep_rank, j)  # c <= k: every rank (exact integers)
     use = (j < kk) & (rep_rank < count[:, None])
-    rows = jnp.broadcast_to(jnp.arange(r, dtype=jnp.int32)[:, None], (r, m))
-    is_rep_rank = (
-        jnp.zeros((r, m), bool).at[rows, jnp.where(use, rep_rank, m)].set(True, mode="drop")
+    # A scatter per ray (vmap: the ray axis a batch axis of the scatter, which XLA's SPMD
+    # partitioner splits across devices; with explicit row indices it gathers every device's
+    # rays and scatters them all on each).
+    is_rep_rank = jax.vmap(lambda i: jnp.zeros((m,), bool).at[i].set(True, mode="drop"))(
+        jnp.where(use, rep_rank, m)
     )
     kept = jnp.minimum(count, k)
     q = jnp.clip(rank, 0, m - 1)

@@ -5,6 +5,7 @@ solver on culled primitive lists for detailed scenes."""
 import dataclasses
 import json
 import os
+import re
 import subprocess
 import sys
 import textwrap
@@ -255,6 +256,12 @@ def test_training_pixels_are_split_not_replicated_across_devices():
         if "all-gather(" in ln and (f"s32[{n}]" in ln or f"s32[{4 * n}]" in ln)
     ]
     assert not big, big[:2]
+    # Nor one the batch (64 rays): the skipping sampler's per-ray scatters are split across
+    # the devices (before, XLA gathered every device's [rays, candidates] indices to scatter
+    # them all on each: evaluation twice as slow on 2 devices).
+    batch = [ln for ln in four["hlo"].splitlines()
+             if "all-gather(" in ln and re.search(r"\[64,[0-9]{2,}", ln)]  # fmt: skip
+    assert not batch, batch[:2]
     assert one["loss"] == pytest.approx(four["loss"], rel=1e-4)  # same batches
 
 
