@@ -208,22 +208,45 @@ def sample_spacing(renderer) -> float:
     return diag / (renderer.skip_candidates or renderer.num_samples)
 
 
+FLOATER_PIXELS = 2**16  # at most this many test pixels for floater_opacity (a fixed subset)
+
+
 def run_metrics(
-    scene, field_fn, params, renderer, camera, poses, *, grid=None, resolution: int = 128
+    scene,
+    field_fn,
+    params,
+    renderer,
+    camera,
+    poses,
+    *,
+    grid=None,
+    resolution: int = 128,
+    max_pixels: int = FLOATER_PIXELS,
 ) -> dict:
     """The floater metrics of a trained field on the test views ``poses [N, 4, 4]``:
-    ``{"floater_opacity": {"mean", "p99", "max"}, "empty_space_mass", "floater_margin"}``
-    (``None`` values for a scene without exact empty space); ``grid``: a skipping
-    renderer's occupancy grid, so that the field measured is the one the renderer draws."""
+    ``{"floater_opacity": {"mean", "p99", "max", "pixels", "of"}, "empty_space_mass",
+    "floater_margin"}`` (``None`` values for a scene without exact empty space); ``grid``: a
+    skipping renderer's occupancy grid, so that the field measured is the one the renderer
+    draws. Views with more than ``max_pixels`` pixels in all are measured on that many of
+    them, drawn uniformly without replacement (seed 0: the same pixels every run); 256
+    samples a ray against every primitive, all 200 test views of 400 x 400 would be 8e9
+    field evaluations."""
     from nerfvol.rays import camera_rays
 
     margin = sample_spacing(renderer)
     rays = [camera_rays(camera, jnp.asarray(p, jnp.float32)) for p in np.asarray(poses)]
     o = np.concatenate([np.asarray(r.origins).reshape(-1, 3) for r in rays])
     d = np.concatenate([np.asarray(r.directions).reshape(-1, 3) for r in rays])
+    total = o.shape[0]
+    if total > max_pixels:
+        pick = np.sort(np.random.default_rng(0).choice(total, max_pixels, replace=False))
+        o, d = o[pick], d[pick]
     per_pixel = floater_opacity(scene, field_fn, params, o, d, margin=margin, grid=grid)
+    summary = floater_summary(per_pixel)
+    if summary is not None:
+        summary.update(pixels=int(o.shape[0]), of=int(total))
     return {
-        "floater_opacity": floater_summary(per_pixel),
+        "floater_opacity": summary,
         "empty_space_mass": empty_space_mass(
             scene, field_fn, params, resolution=resolution, grid=grid
         ),
@@ -234,7 +257,8 @@ def run_metrics(
 GEOMETRY_DOC = {
     "floater_opacity": "per test pixel, 1 - exp(-int sigma dt) of the trained field over the "
     "parts of the ray farther than floater_margin (one sample spacing) from every exact "
-    "primitive interval; mean, p99, max over the pixels (nerfvol.geometry)",
+    "primitive interval; mean, p99, max over the pixels (pixels of all: a fixed random subset "
+    "where the test views hold more than 65536; nerfvol.geometry)",
     "empty_space_mass": "share of the trained field's density, summed at the centres of a "
     "128^3 grid, in cells the exact occupancy (threshold 0, dilated by one cell) calls empty",
     "depth_rmse_opaque": "depth RMSE over pixels of exact opacity > 0.5 (_clear: <= 0.5)",

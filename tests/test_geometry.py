@@ -128,3 +128,25 @@ def test_mesh_culling_by_an_occupancy_grid_removes_a_floater():
     rad = np.linalg.norm(culled.vertices, axis=-1)
     assert np.all(np.abs(rad - 0.5) <= h) and info["culled_points"] > 0
     assert np.max(np.linalg.norm(plain.vertices, axis=-1)) > 0.9  # the floater's corner
+
+
+def test_run_metrics_measures_many_pixels_on_a_fixed_subset():
+    """Test views with more pixels than ``max_pixels``: that many, the same ones every call,
+    and their floater opacities are the full set's at those pixels; fewer: all of them."""
+    from nerfvol.rays import Camera, orbit_poses
+    from nerfvol.render import Renderer
+
+    floater = GaussianBlob((0.0, 0.0, -0.76), (0.1, 0.1, 0.1), 8.0, (0.2, 0.2, 0.2))
+    field = exact_field(Scene(primitives=[SPHERE, floater], bounds=BOUNDS))
+    cam, poses = Camera.from_fov(12, 12, 0.8), orbit_poses(3, 3.0, (10.0, 40.0), (0.0,) * 3)
+    renderer = Renderer(box_min=BOUNDS[0], box_max=BOUNDS[1], num_samples=16, num_fine=0)
+
+    def run(max_pixels):
+        return geometry.run_metrics(SCENE, field, None, renderer, cam, poses, resolution=16,
+                                    max_pixels=max_pixels)["floater_opacity"]  # fmt: skip
+
+    full, sub, again = run(10**6), run(100), run(100)
+    assert (full["pixels"], full["of"]) == (432, 432) and (sub["pixels"], sub["of"]) == (100, 432)
+    assert sub == again and 0 < sub["mean"] and sub["max"] <= full["max"]
+    # the subset is drawn from the same pixels: its mean within the full set's range
+    assert 0 < full["mean"] and abs(sub["mean"] - full["mean"]) < 4 * full["max"] / 10
