@@ -44,10 +44,9 @@ def clip_by_global_norm(max_norm: float) -> optax.GradientTransformation:
     """``optax.clip_by_global_norm`` as one scalar factor: every gradient times
     :func:`clip_factor`. optax selects between ``g`` and ``(g / norm) * max_norm``; that
     division has two consumers in Adam (both moments), so XLA's CPU backend writes the
-    clipped gradient out as a whole array before Adam reads it back: at 2^19-row tables one
-    more 42 MB round trip a step (an update of a 16-level grid field measured 60 ms with it,
-    35 ms with this, one device). The same result where clipping does not trigger (times
-    exactly 1); where it does, within a rounding of optax's."""
+    clipped gradient out as a whole array before Adam reads it back: at 16 levels of 2^19
+    rows one more 42 MB round trip a step. The same result where clipping does not trigger
+    (times exactly 1); where it does, within a rounding of optax's."""
 
     def update(updates, state, params=None):
         del params
