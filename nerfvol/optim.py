@@ -150,25 +150,27 @@ def field_adam(
     def update(grads, state, params=None):
         return step(grads, state, params, in_place=False)
 
-    def from_optax(opt_state, params):
-        # The chain's last state is multi_transform's; each group's Adam state holds its own
-        # leaves only (the others are empty MaskedNodes), in the parameters' order.
-        adams = {k: s.inner_state[0] for k, s in opt_state[-1].inner_states.items()}
-        own = {k: [iter(jax.tree_util.tree_leaves(a.mu)), iter(jax.tree_util.tree_leaves(a.nu))]
-               for k, a in adams.items()}  # fmt: skip
-        flat, treedef = jax.tree_util.tree_flatten_with_path(params)
-        mus = [next(own[label(path)][0]) for path, _ in flat]
-        nus = [next(own[label(path)][1]) for path, _ in flat]
-        counts = {int(a.count) for a in adams.values()}
-        if len(counts) != 1:
-            raise ValueError(f"from_optax: the groups' Adam counts differ: {sorted(counts)}")
-        unflat = functools.partial(jax.tree_util.tree_unflatten, treedef)
-        return FieldAdamState(next(iter(adams.values())).count, unflat(mus), unflat(nus))
-
     def apply(grads, state, params):
         return step(grads, state, params, in_place=True)
 
-    return FieldAdam(init, update, apply, from_optax)
+    return FieldAdam(init, update, apply, functools.partial(_from_optax, label))
+
+
+def _from_optax(label, opt_state, params) -> FieldAdamState:
+    """:attr:`FieldAdam.from_optax`: ``label`` the optimiser's leaf labelling."""
+    # The chain's last state is multi_transform's; each group's Adam state holds its own
+    # leaves only (the others are empty MaskedNodes), in the parameters' order.
+    adams = {k: s.inner_state[0] for k, s in opt_state[-1].inner_states.items()}
+    own = {k: [iter(jax.tree_util.tree_leaves(a.mu)), iter(jax.tree_util.tree_leaves(a.nu))]
+           for k, a in adams.items()}  # fmt: skip
+    flat, treedef = jax.tree_util.tree_flatten_with_path(params)
+    mus = [next(own[label(path)][0]) for path, _ in flat]
+    nus = [next(own[label(path)][1]) for path, _ in flat]
+    counts = {int(a.count) for a in adams.values()}
+    if len(counts) != 1:
+        raise ValueError(f"from_optax: the groups' Adam counts differ: {sorted(counts)}")
+    unflat = functools.partial(jax.tree_util.tree_unflatten, treedef)
+    return FieldAdamState(next(iter(adams.values())).count, unflat(mus), unflat(nus))
 
 
 def _adam(g, m, v, clip, step, bc1, bc2, *, b1, b2, eps):
