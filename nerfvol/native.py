@@ -211,6 +211,25 @@ def _build(path: Path) -> None:
             os.unlink(tmp)
 
 
+@contextlib.contextmanager
+def _build_lock(path: Path):
+    """One builder at a time per library (an exclusive ``flock`` on ``<path>.lock``): the
+    processes that start together (pytest workers, two runs) build it once, not each on the
+    same cores. Without ``fcntl`` (not POSIX) no lock: each builds, the rename keeps it safe."""
+    try:
+        import fcntl
+    except ImportError:  # pragma: no cover
+        yield
+        return
+    path.parent.mkdir(parents=True, exist_ok=True)
+    with open(path.parent / (path.name + ".lock"), "a") as fh:
+        fcntl.flock(fh, fcntl.LOCK_EX)
+        try:
+            yield
+        finally:
+            fcntl.flock(fh, fcntl.LOCK_UN)
+
+
 def _check_compiler(cmd, returncode, stderr) -> None:
     if returncode != 0:
         raise RuntimeError(
@@ -254,15 +273,17 @@ def _load() -> None:
         )
         path.unlink(missing_ok=True)
     if not path.exists():
-        t0 = time.perf_counter()
-        print(
-            f"{BUILD_NOTICE}, once (under a minute; cached in "
-            f"{path.parent}; `python -m nerfvol.native` builds it ahead)",
-            file=sys.stderr,
-            flush=True,
-        )
-        _build(path)
-        _state["build_seconds"] = time.perf_counter() - t0
+        with _build_lock(path):
+            if not path.exists():  # else another process built it while this one waited
+                t0 = time.perf_counter()
+                print(
+                    f"{BUILD_NOTICE}, once (under a minute; cached in "
+                    f"{path.parent}; `python -m nerfvol.native` builds it ahead)",
+                    file=sys.stderr,
+                    flush=True,
+                )
+                _build(path)
+                _state["build_seconds"] = time.perf_counter() - t0
     lib = ctypes.cdll.LoadLibrary(str(path))
     for name in TARGETS.values():
         jax.ffi.register_ffi_target(name, jax.ffi.pycapsule(getattr(lib, name)), platform="cpu")

@@ -266,3 +266,35 @@ def test_other_platforms_lower_the_pure_jax_kernel():
     both = f.trace(sigma).lower(lowering_platforms=("cpu", "cuda")).as_text()
     assert "Nerfvol" not in gpu and "exponential" in gpu
     assert native.TARGETS[("constant", "backward")] in both
+
+
+def test_processes_that_start_together_build_the_kernel_once(tmp_path):
+    """Two processes needing the kernel at once, an empty cache: one builds it (its notice,
+    its build_seconds), the other waits on the build lock and loads that library. The
+    compiler is a stand-in (``CXX``) that takes a second a call and links the real build."""
+    assert native.enabled(), native.status()  # the real build, to link
+    fake = tmp_path / "cxx"
+    fake.write_text(
+        textwrap.dedent(f"""\
+        #!{sys.executable}
+        import shutil, sys, time
+        args = sys.argv[1:]
+        out = args[args.index("-o") + 1]
+        time.sleep(1.0)
+        if "-c" in args:
+            open(out, "wb").close()
+        else:
+            shutil.copyfile({native.status()["path"]!r}, out)
+        """)
+    )
+    fake.chmod(0o755)
+    env = dict(os.environ, NERFVOL_CACHE=str(tmp_path / "cache"), NERFVOL_NATIVE="1", CXX=str(fake))
+    code = "from nerfvol import native; print('BUILD', native.prepare())"
+    procs = [subprocess.Popen([sys.executable, "-c", code], env=env, stdout=subprocess.PIPE,
+                              stderr=subprocess.PIPE, text=True) for _ in range(2)]  # fmt: skip
+    outs = [p.communicate(timeout=600) for p in procs]
+    assert all(p.returncode == 0 for p in procs), [err[-2000:] for _, err in outs]
+    built = [float(out.split("BUILD")[1]) for out, _ in outs]
+    notices = [err.count(native.BUILD_NOTICE) for _, err in outs]
+    assert sorted(notices) == [0, 1] and sorted(b > 0 for b in built) == [False, True]
+    assert len(list((tmp_path / "cache").glob("kernels-*.so"))) == 1
