@@ -234,13 +234,21 @@ def run_metrics(
     from nerfvol.rays import camera_rays
 
     margin = sample_spacing(renderer)
-    rays = [camera_rays(camera, jnp.asarray(p, jnp.float32)) for p in np.asarray(poses)]
-    o = np.concatenate([np.asarray(r.origins).reshape(-1, 3) for r in rays])
-    d = np.concatenate([np.asarray(r.directions).reshape(-1, 3) for r in rays])
-    total = o.shape[0]
+    poses = np.asarray(poses)
+    per_view = camera.height * camera.width
+    total = len(poses) * per_view
+    pick = np.arange(total)
     if total > max_pixels:
         pick = np.sort(np.random.default_rng(0).choice(total, max_pixels, replace=False))
-        o, d = o[pick], d[pick]
+    # The picked pixels' rays, one view at a time (all 200 views of 400 x 400 at once would
+    # hold 32 M rays, 1.5 GB, only to keep 65536 of them).
+    o, d = [], []
+    for v in np.unique(pick // per_view):
+        rays = camera_rays(camera, jnp.asarray(poses[v], jnp.float32))
+        idx = pick[pick // per_view == v] - v * per_view
+        o.append(np.asarray(rays.origins).reshape(-1, 3)[idx])
+        d.append(np.asarray(rays.directions).reshape(-1, 3)[idx])
+    o, d = np.concatenate(o), np.concatenate(d)
     per_pixel = floater_opacity(scene, field_fn, params, o, d, margin=margin, grid=grid)
     summary = floater_summary(per_pixel)
     if summary is not None:
