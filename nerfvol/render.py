@@ -209,7 +209,6 @@ def _skip_pass(field_fn, params, renderer, origins, directions, t, s, background
     r = o.shape[0]
     x = o[:, None, :] + s2[..., None] * d[:, None, :]
     occ = occupancy.occupied(grid, jax.lax.stop_gradient(x))  # [r, m]
-    rows = jnp.broadcast_to(jnp.arange(r, dtype=jnp.int32)[:, None], (r, m))
     cols = jnp.broadcast_to(jnp.arange(m, dtype=jnp.int32)[None, :], (r, m))
     if renderer.skip_packing == "ray":
         slot, rep, _ = thin_occupied(key, occ, k)
@@ -234,6 +233,7 @@ def _skip_pass(field_fn, params, renderer, origins, directions, t, s, background
         offset = jnp.cumsum(kept) - kept  # exclusive: first global slot of each ray
         g = jnp.broadcast_to(offset[:, None], (r, m)) + slot
         g_rep = jnp.where(rep, g, budget)  # budget: out of range, dropped
+        rows = jnp.broadcast_to(jnp.arange(r, dtype=jnp.int32)[:, None], (r, m))
         ray = jnp.full((budget,), r, jnp.int32).at[g_rep].set(rows, mode="drop")
         cand = jnp.zeros((budget,), jnp.int32).at[g_rep].set(cols, mode="drop")
         rc = jnp.minimum(ray, r - 1)

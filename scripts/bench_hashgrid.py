@@ -52,6 +52,7 @@ from nerfvol import native
 from nerfvol import train as T
 from nerfvol.encoding import _hashgrid_xla, grid_spec, hashgrid_encode, init_hashgrid
 from nerfvol.experiment import load_data
+from nerfvol.render import render_rays
 
 
 def _grid(levels, max_res, features=2, log2=15, lr_scale=10.0, eps=1e-15, min_res=8):
@@ -123,9 +124,9 @@ def case(name, overrides, splits) -> tuple[dict, dict]:
         enc_grad = jax.jit(jax.grad(lambda g, x: jnp.sum(hashgrid_encode(g, x) ** 2)))
         calls["encode_fwd_ms"] = functools.partial(jax.jit(hashgrid_encode), p["grid"], x)
         calls["encode_grad_ms"] = functools.partial(enc_grad, p["grid"], x)
-        row.update(_touched(enc_grad(p["grid"], x).table))
+        row.update(_touched(_batch_table_grad(su, p)))
         # The decoder alone (the MLP after the encoding) on the step's encoded points.
-        mlp = {k: v for k, v in p.items() if k in ("trunk", "sigma", "bottleneck", "view", "rgb")}
+        mlp = {k: v for k, v in p.items() if k != "grid"}
         h = jax.jit(hashgrid_encode)(p["grid"], x)
         dec = jax.jit(jax.grad(lambda m, h: sum(jnp.sum(o) for o in F.decode(m, h))))
         calls["decoder_fwd_bwd_ms"] = functools.partial(dec, mlp, h)
@@ -136,8 +137,21 @@ def case(name, overrides, splits) -> tuple[dict, dict]:
     return row, calls
 
 
+def _batch_table_grad(su, params):
+    """The table gradient of one training batch: ``batch_rays`` training rays drawn as the
+    step draws them, rendered by the setting's renderer (its samples, not uniform points)."""
+    key = jax.random.PRNGKey(1)
+    idx = jax.random.randint(key, (su.cfg.train.batch_rays,), 0, su.data.num_rays)
+    o, d = su.data.rays(idx)
+
+    def colour(p):
+        return jnp.sum(render_rays(su.field_fn, p, su.renderer, o, d, key).color)
+
+    return jax.jit(jax.grad(colour))(params)["grid"].table
+
+
 def _touched(d_table) -> dict:
-    """Of the table, the fraction of rows the step's points touch (a non-zero gradient) and
+    """Of the table, the fraction of rows a training batch touches (a non-zero gradient) and
     of 64-byte cache lines holding one: what a row-sparse optimiser could skip."""
     import numpy as np
 
