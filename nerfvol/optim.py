@@ -14,8 +14,8 @@ update of 16-level 2^19-row tables). The arithmetic is optax's, operation for op
 ``update`` keeps optax's interface (``optax.chain`` and friends accept it).
 
 Lazy (row-sparse) Adam was measured and not taken: a table row is 2 features (8 bytes) and a
-hashed level's touched rows are spread uniformly, so a step's points touch 42 % of a 16-level
-2^19 table's rows but 89 % of its 64-byte cache lines (``benchmarks/hashgrid.json``); skipping
+hashed level's touched rows are spread uniformly, so one training batch touches 40 % of a
+16-level 2^19 table's rows but 87 % of its 64-byte cache lines (``benchmarks/hashgrid.json``); skipping
 the untouched rows saves arithmetic, not the memory traffic that sets the update's cost, and
 it would change the optimiser (untouched rows' momentum stops moving them).
 """
