@@ -236,27 +236,48 @@ def of_field(key, field_fn, params, like: Grid, *, rule: UpdateRule, points: int
 # ----------------------------------------------------------------------------- exact grids
 
 
-def _cells(lo, hi, r, margin):
-    """Cell bounds ``[r, r, r, 3]`` (float64), each grown by ``margin`` cell sizes so that
-    float32 rounding of a sample's cell lookup cannot put it in an unchecked neighbour."""
-    lo, hi = np.asarray(lo, np.float64), np.asarray(hi, np.float64)
-    size = (hi - lo) / r
-    i = np.stack(np.meshgrid(*(np.arange(r),) * 3, indexing="ij"), axis=-1)
+def _cells(lo, size, i0, i1, margin):
+    """Bounds ``[n0, n1, n2, 3]`` (float64) of the cells ``i0 <= i < i1`` (per axis) of a grid
+    from ``lo`` with cell ``size``, each grown by ``margin`` cell sizes so that float32
+    rounding of a sample's cell lookup cannot put it in an unchecked neighbour."""
+    i = np.stack(
+        np.meshgrid(*(np.arange(a, b) for a, b in zip(i0, i1, strict=True)), indexing="ij"), -1
+    )
     return lo + (i - margin) * size, lo + (i + 1 + margin) * size
+
+
+def _item_blocks(packed, lo, size, r, margin):
+    """Per primitive of the scene (family order, then item order): its family, the one-item
+    arrays and the cell index range ``(i0, i1)`` that can overlap its bounding box (the
+    whole grid for a family without boxes: Gaussian blobs are positive everywhere)."""
+    for f, item in packed.items():
+        i0, i1 = np.zeros(3, int), np.full(3, r)
+        if f.boxes is not None:
+            b_lo, b_hi = (np.asarray(b, np.float64)[0] for b in f.boxes(item))
+            i0 = np.clip(np.floor((b_lo - lo) / size - 1 - margin), 0, r).astype(int)
+            i1 = np.clip(np.ceil((b_hi - lo) / size + margin) + 1, 0, r).astype(int)
+        yield f, item, i0, i1
 
 
 def cell_density_bound(scene, resolution: int, margin: float = 1e-3) -> np.ndarray:
     """Upper bound ``[R, R, R]`` (float64) of the largest density in each cell of the scene's
-    bounds box: the sum over primitives of each one's own bound (``PackedScene.cell_terms``,
-    one ``Family.cell_terms`` per kind of layout): a hard primitive's density where it
-    overlaps the cell (spheres, boxes and shells exactly, ellipsoids by their box and a
-    whitened bounding ball), a Gaussian blob's peak times ``exp(-q/2)`` at a lower bound ``q``
-    of the cell's squared Mahalanobis distance."""
+    bounds box: the sum over primitives of each one's own bound (``Family.cell_terms``): a
+    hard primitive's density where it overlaps the cell (spheres, boxes and shells exactly,
+    ellipsoids by their box and a whitened bounding ball), a Gaussian blob's peak times
+    ``exp(-q/2)`` at a lower bound ``q`` of the cell's squared Mahalanobis distance. A hard
+    primitive is bounded only on the cells its bounding box can reach (it is 0 elsewhere):
+    the cost follows the primitives' size, not ``R^3`` per primitive."""
     r = _check_resolution(resolution)
-    c_lo, c_hi = _cells(*scene.bounds, r, margin)
+    lo, hi = (np.asarray(b, np.float64) for b in scene.bounds)
+    size = (hi - lo) / r
     bound = np.zeros((r, r, r))
-    for term in scene.packed.cell_terms(c_lo, c_hi):  # each kind bounds its own primitives
-        bound += term
+    for f, item, i0, i1 in _item_blocks(scene.packed, lo, size, r, margin):
+        if np.any(i1 <= i0):
+            continue  # the box misses the grid
+        c_lo, c_hi = _cells(lo, size, i0, i1, margin)
+        block = tuple(slice(a, b) for a, b in zip(i0, i1, strict=True))
+        for term in f.cell_terms(item, c_lo, c_hi):
+            bound[block] += term
     return bound
 
 

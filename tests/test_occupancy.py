@@ -36,6 +36,7 @@ from nerfvol.scenes import (
     scene_files,
     solve,
 )
+from nerfvol.scenes.primitives import FAMILIES
 
 ROOT = Path(__file__).resolve().parents[1]
 SCENE_FILES = scene_files(ROOT / "synthetic_scenes")
@@ -255,6 +256,24 @@ def test_exact_grid_of_every_shipped_scene_has_no_false_negatives(path):
         sig = np.asarray(scene.density(jnp.asarray(x, jnp.float32)))
         ijk = _cell_of(scene, r, x[sig > th])
         assert occ[ijk[:, 0], ijk[:, 1], ijk[:, 2]].all()
+
+
+@pytest.mark.parametrize("path", SCENE_FILES, ids=lambda p: p.stem)
+def test_exact_bound_on_each_primitives_cells_equals_the_whole_grid_bound(path):
+    """cell_density_bound bounds each primitive on the cells its box reaches only: bit for bit
+    the sum of every family's terms over the whole grid (the unblocked computation)."""
+    scene = load_scene(path)
+    r = 48
+    lo, hi = (np.asarray(b, np.float64) for b in scene.bounds)
+    size = (hi - lo) / r
+    i = np.stack(np.meshgrid(*(np.arange(r),) * 3, indexing="ij"), axis=-1)
+    c_lo, c_hi = lo + (i - 1e-3) * size, lo + (i + 1 + 1e-3) * size
+    whole = np.zeros((r, r, r))
+    for f in FAMILIES.values():
+        for term in f.cell_terms(scene.packed.groups[f.name], c_lo, c_hi):
+            whole += term
+    np.testing.assert_array_equal(O.cell_density_bound(scene, r), whole)
+    assert whole.max() > 0
 
 
 def _rays(scene, n, seed=0):

@@ -159,7 +159,8 @@ class Family:
       ``color [K, 3]``.
     - ``density(a, xk) -> [..., K]``: the items' densities at points ``xk [..., 1, 3]``.
     - ``cell_terms(a, c_lo, c_hi)``: yields, per item of positive density, an upper bound
-      ``[R, R, R]`` of its density in each cell ``c_lo .. c_hi [R, R, R, 3]`` (numpy).
+      ``[...]`` of its density in each cell ``c_lo .. c_hi [..., 3]`` (numpy, cell by cell:
+      any block of cells; a hard item's is 0 outside its ``boxes``).
     - ``intervals(a, o, d)`` (hard families; None for soft ones): the exact intervals of rays
       ``o, d`` (lists of 3 ``[R]`` arrays) with every item, as a tuple of *ranks*, each a
       list of ``Interval``; the solver takes rank 0 of every family, then rank 1, ... (the
@@ -808,11 +809,13 @@ class PackedScene:
         """Number of primitives of soft families (Gaussian blobs)."""
         return sum(len(self.groups[f.name].sigma) for f in FAMILIES.values() if not f.hard)
 
-    def cell_terms(self, c_lo, c_hi) -> Iterator[np.ndarray]:
-        """Per primitive of positive density (family order), an upper bound ``[R, R, R]`` of
-        its density in each cell ``c_lo .. c_hi [R, R, R, 3]`` (``Family.cell_terms``)."""
+    def items(self) -> Iterator[tuple[Family, tuple]]:
+        """Every primitive as ``(family, its arrays with a leading axis of 1)``, family order
+        then packing order (``occupancy.cell_density_bound`` bounds them one at a time)."""
         for f in FAMILIES.values():
-            yield from f.cell_terms(self.groups[f.name], c_lo, c_hi)
+            a = self.groups[f.name]
+            for k in range(len(a.sigma)):
+                yield f, type(a)(*(np.asarray(x)[k : k + 1] for x in a))
 
 
 def pack(primitives) -> PackedScene:
