@@ -48,7 +48,7 @@ from nerfvol import data as data_lib
 from nerfvol import field as field_lib
 from nerfvol import train as T
 from nerfvol.rays import look_at
-from nerfvol.render import render_image
+from nerfvol.render import render_views
 from nerfvol.scenes.loader import SceneError, load_scene
 
 # What a user's input can raise (a config, a scene or data folder, a checkpoint, a path): the
@@ -146,25 +146,14 @@ def write_orbit_gif(run_dir: Path, su: T.Setup, scene, params, grid=None):
     rig = scene.rig
     el = np.deg2rad(float(np.mean(rig.elevation_deg)))
     target = np.asarray(rig.target, np.float64)
-    imgs = []
-    for a in np.linspace(0.0, 2 * np.pi, frames, endpoint=False):
-        eye = target + rig.radius * np.array(
-            [np.cos(el) * np.cos(a), np.cos(el) * np.sin(a), np.sin(el)]
-        )
-        imgs.append(
-            _to_u8(
-                render_image(
-                    su.field_fn,
-                    params,
-                    su.renderer,
-                    su.test.camera,
-                    look_at(eye, target),
-                    chunk,
-                    grid if grid is not None else su.eval_grid(params),
-                ).color
-            )
-        )
-    iio.imwrite(run_dir / "orbit.gif", np.stack(imgs), duration=80, loop=0)
+    a = np.linspace(0.0, 2 * np.pi, frames, endpoint=False)
+    eyes = target + rig.radius * np.stack(
+        [np.cos(el) * np.cos(a), np.cos(el) * np.sin(a), np.full_like(a, np.sin(el))], axis=-1
+    )
+    poses = np.stack([look_at(eye, target) for eye in eyes])
+    grid = grid if grid is not None else su.eval_grid(params)  # once, not per frame
+    out = render_views(su.field_fn, params, su.renderer, su.test.camera, poses, chunk, grid)
+    iio.imwrite(run_dir / "orbit.gif", _to_u8(out.color), duration=80, loop=0)
 
 
 def step_rate(step, state, data, n: int = 10, warmup: int = 1):

@@ -435,6 +435,37 @@ def render_flat(
     )
 
 
+@functools.partial(jax.jit, static_argnums=0)
+def _views_rays(camera: Camera, c2w):
+    """Origins and directions ``[V * H * W, 3]`` of the views ``c2w [V, 4, 4]``, in one call."""
+    rays = jax.vmap(camera_rays, in_axes=(None, 0))(camera, c2w)
+    return rays.origins.reshape(-1, 3), rays.directions.reshape(-1, 3)
+
+
+def render_views(
+    field_fn: Field,
+    params,
+    renderer: Renderer,
+    camera: Camera,
+    c2w,
+    chunk: int = 4096,
+    grid: occupancy.Grid | None = None,
+    max_rays: int = 2**20,
+) -> RenderOutput:
+    """Render the views ``c2w [V, 4, 4]``: colour ``[V, H, W, 3]``, depth and opacity
+    ``[V, H, W]`` (numpy); as few ``render_flat`` calls as keep at most ``max_rays`` rays
+    (and at least one view) in flight, the rays of each made in one jitted call."""
+    c2w = np.asarray(c2w, np.float32).reshape(-1, 4, 4)
+    h, w = camera.height, camera.width
+    per = max(1, max_rays // (h * w))
+    outs = []
+    for i in range(0, len(c2w), per):
+        o, d = _views_rays(camera, jnp.asarray(c2w[i : i + per]))
+        out = render_flat(field_fn, params, renderer, o, d, chunk, grid)
+        outs.append(jax.tree_util.tree_map(lambda v: v.reshape(-1, h, w, *v.shape[1:]), out))
+    return jax.tree_util.tree_map(lambda *xs: np.concatenate(xs), *outs)
+
+
 def render_image(
     field_fn: Field,
     params,
@@ -445,20 +476,5 @@ def render_image(
     grid: occupancy.Grid | None = None,
 ) -> RenderOutput:
     """Render one view: colour ``[H, W, 3]``, depth and opacity ``[H, W]`` (numpy)."""
-    rays = camera_rays(camera, jnp.asarray(c2w, jnp.float32))
-    out = render_flat(
-        field_fn,
-        params,
-        renderer,
-        rays.origins.reshape(-1, 3),
-        rays.directions.reshape(-1, 3),
-        chunk,
-        grid,
-    )
-    h, w = camera.height, camera.width
-    return RenderOutput(
-        np.asarray(out.color).reshape(h, w, 3),
-        np.asarray(out.depth).reshape(h, w),
-        np.asarray(out.opacity).reshape(h, w),
-        np.asarray(out.coarse_color).reshape(h, w, 3),
-    )
+    out = render_views(field_fn, params, renderer, camera, np.asarray(c2w)[None], chunk, grid)
+    return jax.tree_util.tree_map(lambda a: a[0], out)
