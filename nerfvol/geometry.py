@@ -72,7 +72,8 @@ def _floater_depth(scene, field_fn, params, grid, origins, directions, margin, s
     s = near[:, None] + h[:, None] * (jnp.arange(samples, dtype=origins.dtype) + 0.5)[None, :]
     x = origins[:, None, :] + s[..., None] * directions[:, None, :]
     d = jnp.broadcast_to(directions[:, None, :], x.shape)
-    sigma, _ = field_fn(params, x, d)
+    # One flat batch of points: the default field on [2048, 256, 3] took 1.6x as long.
+    sigma = field_fn(params, x.reshape(-1, 3), d.reshape(-1, 3))[0].reshape(s.shape)
     if grid is not None:
         sigma = jnp.where(occupancy.occupied(grid, x), sigma, 0.0)
     empty = empty_samples(scene, origins, directions, s, margin)
@@ -166,13 +167,17 @@ def empty_space_mass(
     lo, hi = (np.asarray(b, np.float64) for b in scene.bounds)
     axes = [lo[i] + (np.arange(resolution) + 0.5) * (hi[i] - lo[i]) / resolution for i in range(3)]
     xs, ys = np.meshgrid(axes[0], axes[1], indexing="ij")
+    per = max(1, min(resolution, 2**18 // resolution**2))  # z-slices per call: 2^18 points
     total = inside = 0.0
-    for k, z in enumerate(axes[2]):  # one z-slice per call: memory R^2 points
-        x = np.stack([xs, ys, np.full_like(xs, z)], axis=-1).reshape(-1, 3).astype(np.float32)
-        sigma = np.asarray(_grid_density(field_fn, params, jnp.asarray(x), grid), np.float64)
-        sigma = np.maximum(sigma.reshape(resolution, resolution), 0.0)
+    for k0 in range(0, resolution, per):
+        ks = np.minimum(np.arange(k0, k0 + per), resolution - 1)  # the last call padded: one shape
+        z = np.broadcast_to(axes[2][ks], (*xs.shape, per))
+        x = np.stack(np.broadcast_arrays(xs[..., None], ys[..., None], z), axis=-1)
+        x = jnp.asarray(x.reshape(-1, 3), jnp.float32)
+        sigma = np.asarray(_grid_density(field_fn, params, x, grid), np.float64)
+        sigma = np.maximum(sigma.reshape(*xs.shape, per), 0.0)[..., : resolution - k0]
         total += float(np.sum(sigma))
-        inside += float(np.sum(sigma[empty[:, :, k]]))
+        inside += float(np.sum(sigma[empty[:, :, k0 : k0 + per]]))
     return inside / total if total > 0 else 0.0
 
 
@@ -208,7 +213,7 @@ def sample_spacing(renderer) -> float:
     return diag / (renderer.skip_candidates or renderer.num_samples)
 
 
-FLOATER_PIXELS = 2**16  # at most this many test pixels for floater_opacity (a fixed subset)
+FLOATER_PIXELS = 2**14  # at most this many test pixels for floater_opacity (a fixed subset)
 
 
 def run_metrics(
@@ -241,7 +246,7 @@ def run_metrics(
     if total > max_pixels:
         pick = np.sort(np.random.default_rng(0).choice(total, max_pixels, replace=False))
     # The picked pixels' rays, one view at a time (all 200 views of 400 x 400 at once would
-    # hold 32 M rays, 1.5 GB, only to keep 65536 of them).
+    # hold 32 M rays, 1.5 GB, only to keep 16384 of them).
     o, d = [], []
     for v in np.unique(pick // per_view):
         rays = camera_rays(camera, jnp.asarray(poses[v], jnp.float32))
@@ -266,7 +271,7 @@ GEOMETRY_DOC = {
     "floater_opacity": "per test pixel, 1 - exp(-int sigma dt) of the trained field over the "
     "parts of the ray farther than floater_margin (one sample spacing) from every exact "
     "primitive interval; mean, p99, max over the pixels (pixels of all: a fixed random subset "
-    "where the test views hold more than 65536; nerfvol.geometry)",
+    "where the test views hold more than 16384; nerfvol.geometry)",
     "empty_space_mass": "share of the trained field's density, summed at the centres of a "
     "128^3 grid, in cells the exact occupancy (threshold 0, dilated by one cell) calls empty",
     "depth_rmse_opaque": "depth RMSE over pixels of exact opacity > 0.5 (_clear: <= 0.5)",
