@@ -13,7 +13,8 @@ build fails the suite) and is ``auto`` otherwise: the kernel tests compare the f
 the pure-JAX one, so an inherited ``0`` (or a value that is not valid) must not turn them into
 comparisons of the pure-JAX kernel with itself.
 
-Silent rank promotion is an error everywhere in the suite. The fixtures of nerfvol.testing's
+Silent rank promotion is an error everywhere in the suite. nerfvol's persistent compilation
+cache is on in every worker (as in the jobs the tests start). The fixtures of nerfvol.testing's
 pytest plugin are loaded here (also an installed ``pytest11`` entry point of the same name,
 which pytest then loads only once).
 """
@@ -51,6 +52,12 @@ import pytest  # noqa: E402
 pytest_plugins = ["nerfvol.testing.plugin"]
 
 jax.config.update("jax_numpy_rank_promotion", "raise")
+
+# The persistent compilation cache for the suite's own programs too (not only the jobs it
+# starts): the xdist workers compile many of the same programs, and a second run loads them.
+from nerfvol import compile_cache  # noqa: E402
+
+compile_cache.enable()
 
 
 @pytest.fixture(autouse=True)
