@@ -455,7 +455,9 @@ def render_views(
     """Render the views ``c2w [V, 4, 4]``: colour ``[V, H, W, 3]``, depth and opacity
     ``[V, H, W]`` (numpy); as few ``render_flat`` calls as keep at most ``max_rays`` rays
     (and at least one view) in flight, the rays of each made in one jitted call."""
-    c2w = np.asarray(c2w, np.float32).reshape(-1, 4, 4)
+    c2w = np.asarray(c2w, np.float32)
+    if c2w.ndim != 3 or c2w.shape[1:] != (4, 4) or not len(c2w):
+        raise ValueError(f"render_views: c2w must be [V, 4, 4] with V >= 1, got {c2w.shape}")
     h, w = camera.height, camera.width
     per = max(1, max_rays // (h * w))
     outs = []

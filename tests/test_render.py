@@ -10,7 +10,7 @@ import pytest
 from nerfvol import field
 from nerfvol import quadrature as Q
 from nerfvol import testing as NT
-from nerfvol.render import Renderer, render_rays, render_rays_jit
+from nerfvol.render import Renderer, render_image, render_rays, render_rays_jit, render_views
 from nerfvol.sampling import jitter_fenceposts
 from nerfvol.scenes import exact_field, load_scene, packed_field, solve
 
@@ -157,3 +157,23 @@ def test_field_shape_errors_name_the_shapes():
         render_rays(bad, None, r, jnp.zeros((2, 3)), jnp.ones((2, 3)) / np.sqrt(3))
     with pytest.raises(ValueError, match=r"origins and directions"):
         render_rays(bad, None, r, jnp.zeros((2, 3)), jnp.ones((3, 3)))
+
+
+def test_render_views_equals_one_view_at_a_time(default_scene):
+    """Several views rendered together (and split over calls by max_rays) give each view's
+    own render_image, bit for bit; a c2w that is not [V, 4, 4] is a clear error."""
+    s = default_scene
+    cam = s.rig.camera()._replace(width=12, height=10, cx=6.0, cy=5.0)
+    poses = np.asarray(s.rig.poses("test")[:3])
+    r = Renderer(tuple(s.bounds[0]), tuple(s.bounds[1]), tuple(s.background), num_samples=16)
+    f = exact_field(s)
+    one = [render_image(f, None, r, cam, p, chunk=37) for p in poses]
+    for max_rays in (2**20, 120, 1):  # all views in one call, one view a call
+        many = render_views(f, None, r, cam, poses, chunk=37, max_rays=max_rays)
+        assert many.color.shape == (3, 10, 12, 3) and many.depth.shape == (3, 10, 12)
+        for k in ("color", "depth", "opacity"):
+            np.testing.assert_array_equal(getattr(many, k), np.stack([getattr(o, k) for o in one]))
+    assert float(np.ptp(many.color)) > 0  # the views show something
+    for bad in (poses[0], np.zeros((0, 4, 4)), np.zeros((2, 3, 4))):
+        with pytest.raises(ValueError, match=r"c2w must be \[V, 4, 4\]"):
+            render_views(f, None, r, cam, bad)
