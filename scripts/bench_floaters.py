@@ -1,7 +1,7 @@
 """Floater remedies, measured against the exact empty space of the analytic scenes.
 
     python scripts/bench_floaters.py                      # every remedy, four scenes
-    python scripts/bench_floaters.py --scenes default --variants baseline combined
+    python scripts/bench_floaters.py --scenes default --variants color combined
     python scripts/bench_floaters.py --quick              # seconds: a smoke run (tests)
 
 Each variant is ``configs/default.toml`` with ``[loss]`` overrides, trained with the same
@@ -11,7 +11,7 @@ opacity 0.5, ``floater_opacity`` (mean / p99 over the test pixels) and ``empty_s
 (``nerfvol.geometry``), steps/s, and the mesh at ``scripts/export_mesh.py``'s default level
 (128^3; 32^3 with ``--quick``): vertex -> true surface and true surface -> mesh distances in
 grid cells (``nerfvol.surface.mesh_accuracy``). Writes ``benchmarks/floaters.json``, ``.md``
-and ``floaters.png`` (the trained default scene's mesh for the baseline and the chosen
+and ``floaters.png`` (the trained default scene's mesh for the colour loss alone and the last
 variant). Run it alone (``flock /work/bench.lock``): the json records the load average.
 """
 
@@ -32,12 +32,16 @@ from nerfvol import devices  # before jax starts
 
 devices.configure()
 
+# Each variant names every [loss] weight it relies on, so that a row means the same whatever
+# the default config's loss is.
+_COLOR = ["loss.color=1", "loss.random_background=0", "loss.opacity=0", "loss.distortion=0"]
+_RANDOM = ["loss.color=0", "loss.random_background=1", "loss.opacity=0", "loss.distortion=0"]
 VARIANTS = {
-    "baseline": [],
-    "distortion": ["loss.distortion=0.01"],
-    "random_background": ["loss.color=0", "loss.random_background=1"],
-    "opacity": ["loss.opacity=0.1"],
-    "combined": ["loss.color=0", "loss.random_background=1", "loss.distortion=0.01"],
+    "color": _COLOR,
+    "distortion": [*_COLOR, "loss.distortion=0.01"],
+    "opacity": [*_COLOR, "loss.opacity=0.1"],
+    "random_background": _RANDOM,
+    "combined": [*_RANDOM, "loss.distortion=0.01"],
 }
 SCENES = ("default", "solid", "shell", "mixed")
 QUICK = [
@@ -189,7 +193,7 @@ def main(argv=None) -> int:
     )
     args = p.parse_args(argv)
     scenes = args.scenes or (["default"] if args.quick else list(SCENES))
-    variants = args.variants or (["baseline", "combined"] if args.quick else list(VARIANTS))
+    variants = args.variants or (["color", "combined"] if args.quick else list(VARIANTS))
     run = harness.begin("floaters", args)
     out = run.out
     out.mkdir(parents=True, exist_ok=True)
@@ -206,7 +210,7 @@ def main(argv=None) -> int:
         for variant in variants:
             row, mesh = run_variant(scene, variant, args, print)
             rows.append(row)
-            if scene == "default" and variant in ("baseline", variants[-1]):
+            if scene == "default" and variant in ("color", variants[-1]):
                 pictures.append((f"default scene, {variant}", mesh))
             write_outputs(run, rows, variants, earlier)  # after every row
     if pictures:

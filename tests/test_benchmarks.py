@@ -51,7 +51,7 @@ def _adaptive(data, out):
 
 def _floaters(data, out):
     rows = {r["variant"]: r for r in data["rows"]}
-    assert set(rows) == {"baseline", "combined"}
+    assert set(rows) == {"color", "combined"}
     for r in rows.values():
         assert r["scene"] == "default" and r["steps"] == 20
         fl = r["floater_opacity"]
