@@ -62,8 +62,9 @@ class Split(NamedTuple):
     """One split. ``images [N, H, W, 3]`` float32 in [0, 1] (from the PNGs, composited),
     ``poses [N, 4, 4]`` float32 camera-to-world, ``camera`` intrinsics, ``file_paths``.
 
-    ``color [N, H, W, 3]``, ``opacity``, ``depth``, ``depth_normalized [N, H, W]``: the exact
-    float32 ground truth when the ``.npz`` files exist (our renders), else ``None``.
+    ``color [N, H, W, 3]``, ``opacity``, ``depth [N, H, W]``: the exact float32 ground truth
+    when the ``.npz`` files exist (our renders), else ``None``; ``depth_normalized`` is made
+    from them when asked for (not held: 128 MB for 200 views of 400 x 400).
     """
 
     images: np.ndarray
@@ -73,11 +74,19 @@ class Split(NamedTuple):
     color: np.ndarray | None = None
     opacity: np.ndarray | None = None
     depth: np.ndarray | None = None
-    depth_normalized: np.ndarray | None = None
 
     @property
     def has_exact(self) -> bool:
         return self.color is not None
+
+    @property
+    def depth_normalized(self) -> np.ndarray | None:
+        """``depth / opacity [N, H, W]`` (0 where the opacity is 0), ``None`` without truth."""
+        if self.depth is None or self.opacity is None:
+            return None
+        out = np.zeros_like(self.depth)
+        np.divide(self.depth, self.opacity, out=out, where=self.opacity > 0)
+        return out
 
 
 class Dataset(NamedTuple):
@@ -493,7 +502,7 @@ def _check_size(png: Path, jpath: Path, doc: dict, size, downscale: int) -> None
 def _read_exact(npzs: list[Path], size, downscale: int) -> dict:
     """The exact arrays of every frame, checked against the image size and downscaled like the
     images (``depth`` is unnormalised, so its block mean is the block's expected depth;
-    ``depth_normalized`` is recomputed from the means), float32, filled in place."""
+    ``Split.depth_normalized`` is made from the means), float32, filled in place."""
     keys = ("color", "opacity", "depth")
     h, w = size[0] // downscale, size[1] // downscale
     gt = {}
@@ -511,10 +520,6 @@ def _read_exact(npzs: list[Path], size, downscale: int) -> dict:
                 if k not in gt:
                     gt[k] = np.empty((len(npzs), h, w, *a.shape[2:]), np.float32)
                 gt[k][i] = area_downscale(a.astype(np.float32, copy=False), downscale)
-    op = gt["opacity"]
-    dn = np.zeros_like(op)
-    np.divide(gt["depth"], op, out=dn, where=op > 0)
-    gt["depth_normalized"] = dn
     return gt
 
 

@@ -643,7 +643,8 @@ def run(
     """
     wall0 = time.perf_counter()
     compile_cache.enable(cfg.train.compile_cache)  # before loading the data compiles
-    scene, train_split, test_split = load_data(cfg, progress)
+    data = list(load_data(cfg, progress))  # [scene, train, test]: _run_in empties it
+    scene = data[0]
     run_dir = (
         Path(run_dir)
         if run_dir is not None
@@ -654,9 +655,7 @@ def run(
     with runlock.hold(run_dir) if writer else contextlib.nullcontext():
         return _run_in(
             cfg,
-            scene,
-            train_split,
-            test_split,
+            data,
             run_dir,
             resume,
             progress,
@@ -667,10 +666,13 @@ def run(
         )
 
 
-def _run_in(
-    cfg, scene, train_split, test_split, run_dir, resume, progress, write_images, log, writer, wall0
-) -> dict:
-    """``run``'s work in ``run_dir`` (owned by this process if ``writer``)."""
+def _run_in(cfg, data, run_dir, resume, progress, write_images, log, writer, wall0) -> dict:
+    """``run``'s work in ``run_dir`` (owned by this process if ``writer``). ``data``: the list
+    ``[scene, train_split, test_split]``, emptied here so that the training split's host
+    arrays (colour, opacity, depth: 384 MB at 100 views of 400 x 400) are freed once ``setup``
+    has made the training pixels from them."""
+    scene, train_split, test_split = data
+    data.clear()
     if writer or resume:
         prepare_run_dir(cfg, run_dir, resume) if writer else check_resumable(run_dir, cfg)
     su = T.setup(cfg, scene, train_split, test_split)
@@ -678,6 +680,7 @@ def _run_in(
         f"scene {scene.name}: {len(train_split.poses)} train / {len(test_split.poses)} test views "
         f"at {train_split.camera.width}x{train_split.camera.height}; derived {derived_choices(su)}"
     )
+    del train_split, test_split  # su.test holds what evaluation needs
     log(
         f"field: {field_lib.num_params(su.state.params)} parameters, "
         f"{su.renderer.samples_per_ray} samples/ray, {su.data.num_rays} training rays, "

@@ -37,6 +37,8 @@ from nerfvol.scenes import primitives as P
 
 __all__ = [
     "depth_split",
+    "depth_split_rmse",
+    "depth_split_sums",
     "empty_space_mass",
     "empty_samples",
     "floater_opacity",
@@ -181,20 +183,35 @@ def empty_space_mass(
     return inside / total if total > 0 else 0.0
 
 
-def depth_split(depth, true_depth, true_opacity, split: float = 0.5) -> dict:
-    """Depth RMSE over pixels whose exact opacity is ``> split`` (``"depth_rmse_opaque"``) and
-    ``<= split`` (``"depth_rmse_clear"``); ``None`` where a part has no pixel. Any shape."""
+def depth_split_sums(depth, true_depth, true_opacity, split: float = 0.5) -> np.ndarray:
+    """``[4]`` float64: the squared depth error summed over pixels whose exact opacity is
+    ``> split``, their count, the same over the pixels ``<= split`` and their count (any shape;
+    sums of views add up, so that evaluation keeps no view's depth)."""
     err = (np.asarray(depth, np.float64) - np.asarray(true_depth, np.float64)) ** 2
     opaque = np.asarray(true_opacity) > split
     if err.shape != opaque.shape:
         raise ValueError(
             f"depth_split: depth {err.shape} and true_opacity {opaque.shape} differ in shape"
         )
+    n = int(np.count_nonzero(opaque))
+    return np.array([err[opaque].sum(), n, err[~opaque].sum(), err.size - n], np.float64)
 
-    def rmse(m):
-        return float(np.sqrt(np.mean(err[m]))) if np.any(m) else None
 
-    return {"depth_rmse_opaque": rmse(opaque), "depth_rmse_clear": rmse(~opaque)}
+def depth_split_rmse(sums) -> dict:
+    """``{"depth_rmse_opaque", "depth_rmse_clear"}`` of :func:`depth_split_sums` (summed over
+    views); ``None`` where a part has no pixel."""
+    s = np.asarray(sums, np.float64)
+
+    def rmse(total, count):
+        return float(np.sqrt(total / count)) if count > 0 else None
+
+    return {"depth_rmse_opaque": rmse(s[0], s[1]), "depth_rmse_clear": rmse(s[2], s[3])}
+
+
+def depth_split(depth, true_depth, true_opacity, split: float = 0.5) -> dict:
+    """Depth RMSE over pixels whose exact opacity is ``> split`` (``"depth_rmse_opaque"``) and
+    ``<= split`` (``"depth_rmse_clear"``); ``None`` where a part has no pixel. Any shape."""
+    return depth_split_rmse(depth_split_sums(depth, true_depth, true_opacity, split))
 
 
 def floater_summary(values: np.ndarray | None) -> dict | None:

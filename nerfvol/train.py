@@ -524,7 +524,8 @@ def evaluate(
     chunk = eval_chunk(camera, chunk)
     keep = len(poses) if keep_images is True else int(keep_images)
     h, w = camera.height, camera.width
-    psnrs, ssims, d_err, a_err, images, depths = [], [], [], [], [], []
+    psnrs, ssims, d_err, a_err, images = [], [], [], [], []
+    split = np.zeros(4)  # depth error sums of the opaque and clear pixels (no view kept)
     for i, pose in enumerate(poses):
         rays = camera_rays(camera, jnp.asarray(pose, jnp.float32))
         o, d = rays.origins.reshape(-1, 3), rays.directions.reshape(-1, 3)
@@ -540,9 +541,12 @@ def evaluate(
         ssims.append(metrics.ssim(np.clip(out.color, 0, 1), np.clip(gt, 0, 1)))
         if truth.get("depth") is not None:
             d_err.append(metrics.mse(out.depth, truth["depth"][i]))
-            depths.append(out.depth)
         if truth.get("opacity") is not None:
             a_err.append(metrics.mse(out.opacity, truth["opacity"][i]))
+            if truth.get("depth") is not None:
+                split += geometry.depth_split_sums(
+                    out.depth, truth["depth"][i], truth["opacity"][i]
+                )
         if i < keep:
             images.append(out)
     result = {
@@ -552,9 +556,8 @@ def evaluate(
     }
     result["depth_rmse"] = float(np.sqrt(np.mean(d_err))) if d_err else None
     result["opacity_rmse"] = float(np.sqrt(np.mean(a_err))) if a_err else None
-    if depths and truth.get("opacity") is not None:  # depth RMSE split at exact opacity 0.5
-        n = len(depths)
-        result.update(geometry.depth_split(depths, truth["depth"][:n], truth["opacity"][:n]))
+    if d_err and a_err:  # depth RMSE split at exact opacity 0.5
+        result.update(geometry.depth_split_rmse(split))
     if keep:
         result["images"] = images
     return result

@@ -109,6 +109,16 @@ def test_depth_split():
     assert geometry.depth_split(depth, true, np.zeros((2, 2)))["depth_rmse_opaque"] is None
     with pytest.raises(ValueError, match="shape"):
         geometry.depth_split(depth, true, np.zeros(3))
+    # Views' sums add up to the split of all views at once (what evaluation accumulates).
+    rng = np.random.default_rng(0)
+    d, t, a = rng.uniform(0, 3, (3, 5, 6, 7))
+    whole = geometry.depth_split(d, t, a, split=1.5)
+    summed = geometry.depth_split_rmse(
+        sum(geometry.depth_split_sums(d[i], t[i], a[i], split=1.5) for i in range(5))
+    )
+    assert summed.keys() == whole.keys()
+    for k in whole:
+        assert summed[k] == pytest.approx(whole[k], rel=1e-12)
 
 
 @pytest.mark.slow
