@@ -669,7 +669,7 @@ def run(
 def _run_in(cfg, data, run_dir, resume, progress, write_images, log, writer, wall0) -> dict:
     """``run``'s work in ``run_dir`` (owned by this process if ``writer``). ``data``: the list
     ``[scene, train_split, test_split]``, emptied here so that the training split's host
-    arrays (colour, opacity, depth: 384 MB at 100 views of 400 x 400) are freed once ``setup``
+    arrays (colour, opacity, depth: 320 MB at 100 views of 400 x 400) are freed once ``setup``
     has made the training pixels from them."""
     scene, train_split, test_split = data
     data.clear()
