@@ -236,7 +236,9 @@ class TrainConfig:
 
 @dataclasses.dataclass(frozen=True)
 class EvalConfig:
-    chunk: int = spec(4096, range=(1, 2**22), doc="rays per rendering chunk")
+    chunk: int = spec(
+        4096, range=(1, 2**22), doc="rays per rendering call (split over the devices)"
+    )
     num_views: int = spec(0, range=(0, 10**6), doc="test views to evaluate; 0 = all")
     periodic_views: int = spec(2, range=(1, 10**6), doc="test views used by periodic evaluation")
     periodic_pixels: int = spec(

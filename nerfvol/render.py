@@ -378,7 +378,7 @@ def _local_copy(tree, device):
 @functools.cache
 def _render_chunks(field_fn, renderer, devices: tuple):
     """:func:`_render_chunk` as one program over ``devices`` (compiled once, not once per
-    device): the rays split across them, one chunk each, parameters and grid replicated; the
+    device): the rays split across them, parameters and grid replicated; the
     fused compositing kernel runs on each device's rays (``native.shard_rays``).  Returns
     the jitted function and the rays' and the replicated shardings."""
     mesh = Mesh(np.asarray(devices), ("rays",))
@@ -395,6 +395,14 @@ def _render_chunks(field_fn, renderer, devices: tuple):
     return jax.jit(render_chunks, out_shardings=rays), rays, replicated
 
 
+def flat_layout(n: int, chunk: int) -> tuple[int, tuple]:
+    """How :func:`render_flat` lays ``n`` rays out in calls of at most ``chunk``: the rays per
+    device and call, and the local devices a call uses."""
+    devs = jax.local_devices()
+    per = max(1, -(-min(int(chunk), n) // len(devs)))
+    return per, tuple(devs[: min(len(devs), -(-n // per))])
+
+
 def render_flat(
     field_fn: Field,
     params,
@@ -407,16 +415,15 @@ def render_flat(
     """Deterministic render of many rays ``[N, 3]`` in fixed chunks; ``grid``: the occupancy
     grid of a skipping renderer.
 
-    With several local devices (see ``nerfvol.devices``) each call renders one chunk on each
-    of them (at most ``ceil(N / devices)`` rays each), so that every core renders, in one
-    program compiled once for them all; the last call is padded to a whole number of chunks
-    (by repeating the first ray). Each ray's result does not depend on the chunk it lands
-    in. Returns numpy arrays."""
+    Each call renders at most ``chunk`` rays, whatever the number of devices: with several
+    local devices (see ``nerfvol.devices``) they are split across them, ``ceil(chunk /
+    devices)`` each, so that every core renders, in one program compiled once for them all,
+    and the memory in flight is that of one chunk with 1 device or 4. The last call is
+    padded to a whole group (by repeating the first ray). Each ray's result does not depend
+    on the call it lands in. Returns numpy arrays."""
     n = origins.shape[0]
-    devs = jax.local_devices()
-    chunk = int(min(chunk, max(-(-n // len(devs)), 1)))
-    used = tuple(devs[: min(len(devs), -(-n // chunk))])
-    group = chunk * len(used)
+    per, used = flat_layout(n, chunk)
+    group = per * len(used)
     pad = (-n) % group
 
     def padded(a):

@@ -477,26 +477,24 @@ def shard_training_rays(local: RayData, mesh: Mesh) -> RayData:
 # ----------------------------------------------------------------------------- evaluation
 
 
-def eval_chunk(camera, chunk: int, devices: int | None = None) -> int:
-    """Rays per device per rendering call of evaluation: ``chunk``, or less so that one view
-    (``H W`` rays) fills the local devices' calls exactly when it is smaller. Periodic and
-    final evaluation render in blocks of ``eval_chunk * devices`` rays (the last one padded),
-    so they share one compiled shape and memory stays that of one block and one view."""
-    n_dev = devices or len(jax.local_devices())
-    return int(max(1, min(chunk, -(-camera.width * camera.height // n_dev))))
+def eval_chunk(camera, chunk: int) -> int:
+    """Rays per rendering call of evaluation: ``chunk``, or one view's ``H W`` when that is
+    smaller. Periodic and final evaluation render in blocks of this many rays (the last one
+    padded, split over the local devices by ``render_flat``), so they share one compiled shape
+    and memory stays that of one block and one view, with 1 device or 4."""
+    return int(max(1, min(chunk, camera.width * camera.height)))
 
 
 def render_blocks(field_fn, params, renderer, origins, directions, chunk: int, grid=None):
-    """``render_flat`` of rays ``[N, 3]`` in blocks of ``chunk`` rays per local device (the
-    last block padded): every call has the same shape whatever ``N``. Numpy outputs."""
-    block = chunk * len(jax.local_devices())
+    """``render_flat`` of rays ``[N, 3]`` in blocks of ``chunk`` rays (the last block padded):
+    every call has the same shape whatever ``N``. Numpy outputs."""
     n = origins.shape[0]
     outs = []
-    for i in range(0, n, block):
-        o, d = np.asarray(origins[i : i + block]), np.asarray(directions[i : i + block])
+    for i in range(0, n, chunk):
+        o, d = np.asarray(origins[i : i + chunk]), np.asarray(directions[i : i + chunk])
         m = o.shape[0]
-        if m < block:
-            o, d = (np.concatenate([x, np.broadcast_to(x[:1], (block - m, 3))]) for x in (o, d))
+        if m < chunk:
+            o, d = (np.concatenate([x, np.broadcast_to(x[:1], (chunk - m, 3))]) for x in (o, d))
         out = render_flat(field_fn, params, renderer, o, d, chunk, grid)
         outs.append(jax.tree_util.tree_map(lambda x, m=m: np.asarray(x)[:m], out))
     return jax.tree_util.tree_map(lambda *xs: np.concatenate(xs), *outs)
@@ -514,7 +512,7 @@ def evaluate(
     grid: occupancy.Grid | None = None,
 ) -> dict:
     """Render ``poses`` and compare with exact ground truth (``grid``: a skipping renderer's
-    occupancy grid), one view at a time in blocks of :func:`eval_chunk` rays per device.
+    occupancy grid), one view at a time in blocks of :func:`eval_chunk` rays.
 
     ``truth`` is a dict of float arrays: ``color [N, H, W, 3]`` and, where known,
     ``depth [N, H, W]`` (unnormalised expected termination distance) and ``opacity``.

@@ -124,11 +124,10 @@ def child_programs(spec) -> dict:
         out["grid_update"] = _staged(update, *args)
     cam = su.test.camera
     chunk = T.eval_chunk(cam, su.cfg.eval.chunk)
-    devs = jax.local_devices()
-    used = tuple(devs[: min(len(devs), -(-cam.width * cam.height // chunk))])
+    per, used = render.flat_layout(chunk, chunk)
     fn, rays_sharding, replicated = render._render_chunks(su.field_fn, su.renderer, used)
     rays = camera_rays(cam, jax.numpy.asarray(su.test.poses[0], jax.numpy.float32))
-    o, d = (jax.device_put(np.asarray(x).reshape(-1, 3)[: chunk * len(used)], rays_sharding)
+    o, d = (jax.device_put(np.asarray(x).reshape(-1, 3)[: per * len(used)], rays_sharding)
             for x in rays[:2])  # fmt: skip
     params, grid = jax.device_put((state.params, state.grid), replicated)
     out["evaluation_render"] = {**_staged(fn, params, o, d, grid), "devices": len(used)}

@@ -225,6 +225,10 @@ SHARDED = textwrap.dedent(
             with jax.transfer_guard_host_to_device("disallow"):
                 state, m = su.step(res.state, su.data)
                 jax.block_until_ready(m)
+    # Evaluation: a call renders at most its chunk of rays, split over the 4 devices.
+    from nerfvol.render import flat_layout
+    out["layout"] = [[per, len(used)] for per, used in
+                     (flat_layout(n, c) for n, c in ((1000, 64), (30, 64), (1000, 62), (3, 64)))]
     print("RESULT" + json.dumps(out))
     """
 )
@@ -263,6 +267,9 @@ def test_training_pixels_are_split_not_replicated_across_devices():
              if "all-gather(" in ln and re.search(r"\[64,[0-9]{2,}", ln)]  # fmt: skip
     assert not batch, batch[:2]
     assert one["loss"] == pytest.approx(four["loss"], rel=1e-4)  # same batches
+    # An evaluation call holds the same rays with 4 devices as with 1 (before: a chunk on
+    # each device, 4x the memory): 64 = 4 x 16; 30 rays, 8 a device; 62 padded to 4 x 16.
+    assert out["layout"] == [[16, 4], [8, 4], [16, 4], [1, 3]]
 
 
 def test_bench_scale_scene_variant(tmp_path):
