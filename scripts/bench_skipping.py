@@ -1,7 +1,7 @@
 """Empty-space skipping: PSNR versus training time with and without a learned occupancy grid.
 
     python scripts/bench_skipping.py                 # full run: 4 scenes, 120 s budget each
-    python scripts/bench_skipping.py --quick         # default scene, the grid variant, 2 s
+    python scripts/bench_skipping.py --quick         # default scene, the grid variant, 0.5 s
     python scripts/bench_skipping.py --budget 60     # any budget (seconds of training per run)
 
 Writes benchmarks/skipping.json, benchmarks/skipping.md (scripts/report.py) and
@@ -110,7 +110,7 @@ def evaluated_fraction(su, state) -> float:
 
 
 def run_one(name, overrides, scene_file, budget, data, log, quick=False) -> dict:
-    """One variant's curve (harness.train_curve: ``budget`` seconds, 2 in a quick run) and,
+    """One variant's curve (harness.train_curve: ``budget`` seconds, 0.5 in a quick run) and,
     with skipping, its learned grid against the scene's exact grid."""
     scene, _, test_split = data
     extra = harness.quick_data_overrides() if quick else []
@@ -118,9 +118,9 @@ def run_one(name, overrides, scene_file, budget, data, log, quick=False) -> dict
         ROOT / "configs/default.toml",
         [f"scene.file={json.dumps(scene_file)}", *overrides, *extra],
     )
-    # Quick: the full run's path (a probe, then a time budget) on a 2-second budget.
+    # Quick: the full run's path (a probe, then a time budget) on a half-second budget.
     curve = harness.train_curve(
-        cfg, data, seconds=2.0 if quick else budget, eval_every_s=EVAL_SECONDS,
+        cfg, data, seconds=0.5 if quick else budget, eval_every_s=EVAL_SECONDS,
         thresholds=THRESHOLDS, psnr_at=PSNR_AT, probe_steps=3 if quick else 15,
     )  # fmt: skip
     su, state, r = curve.setup, curve.state, curve.setup.renderer

@@ -1,7 +1,7 @@
 """Training trade: PSNR versus wall time per configuration, and step throughput vs the machine.
 
     python scripts/bench_training.py            # full run (see README for its duration)
-    python scripts/bench_training.py --quick    # one config, 2 s budget, tiny views
+    python scripts/bench_training.py --quick    # one config, 0.5 s budget, tiny views
 
 Writes benchmarks/training.json, benchmarks/training.md (scripts/report.py) and
 benchmarks/training_psnr_vs_time.png.
@@ -287,7 +287,7 @@ def main(argv=None):
         return _devices_child(args.quick)
     run = harness.begin("training", args)
     q = args.quick
-    rounds, args.budget = (1, 2.0) if q else (10, args.budget)
+    rounds, args.budget = (1, 0.5) if q else (10, args.budget)
     extra = harness.quick_data_overrides() if q else []
     splits = load_data(C.load(ROOT / "configs/default.toml", extra), progress=False)
     names = args.only or (QUICK if q else list(CONFIGS))

@@ -20,6 +20,9 @@ which pytest then loads only once).
 """
 
 import os
+import subprocess
+import sys
+import textwrap
 
 SCRUBBED = ("XLA_FLAGS", "CXX", "NERFVOL_HOST_DEVICES", "NERFVOL_TEST_FAULT")
 
@@ -36,13 +39,15 @@ scrub(os.environ)
 # Most of the suite's time is XLA compiling small programs once. With LLVM's expensive passes
 # off (and for the jobs it starts: they inherit the variable) a compile takes about half as
 # long; the programs compute the same HLO. The modules in FULLY_OPTIMISED (the numerics at
-# the extremes and the kernels' equality) run at full optimisation, as users run them.
+# the extremes, the compositing quadrature against its closed forms, the samplers) run at
+# full optimisation, as users run them. tests/test_native.py does not: the fused kernel is
+# C++ built at -O3 whatever XLA's setting, and its pure-JAX reference is the better
+# reference for not sharing LLVM's optimised code.
 os.environ["JAX_DISABLE_MOST_OPTIMIZATIONS"] = "1"
 FULLY_OPTIMISED = {
     "test_extremes",
     "test_numerics",
     "test_composite",
-    "test_native",
     "test_sampling",
 }
 
@@ -58,6 +63,7 @@ jax.config.update("jax_numpy_rank_promotion", "raise")
 from nerfvol import compile_cache  # noqa: E402
 
 compile_cache.enable()
+from nerfvol import native  # noqa: E402
 
 
 @pytest.fixture(autouse=True)
@@ -69,3 +75,48 @@ def _xla_optimisation(request):
         jax.clear_caches()
         jax.config.update("jax_disable_most_optimizations", not full)
     yield
+
+
+def pytest_sessionstart(session):
+    """The fused kernel's build (about 12 s on 2 cores, a fresh cache) starts in the background
+    as the session starts, in the controller only: the xdist workers run the tests that do
+    not need it meanwhile, and a worker that needs it waits on its build lock instead of
+    building it (nothing to do when it is cached: the process checks and exits)."""
+    if hasattr(session.config, "workerinput") or os.environ["NERFVOL_NATIVE"] == "0":
+        return
+    cmd = [sys.executable, "-m", "nerfvol.native"]
+    session.config._nerfvol_build = subprocess.Popen(
+        cmd, stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL
+    )
+
+
+def pytest_sessionfinish(session):
+    build = getattr(session.config, "_nerfvol_build", None)
+    if build is not None:
+        build.wait()
+
+
+@pytest.fixture
+def stand_in_cxx(tmp_path):
+    """A stand-in for the C++ compiler (for ``CXX``) that takes ``STAND_IN_SECONDS`` a call and
+    "builds" the fused kernels by linking a copy of the real build: tests of the build's
+    bookkeeping (its lock, a damaged cache) without a 12-second compile each."""
+    if not native.enabled():
+        pytest.skip("no fused kernel on this machine (CI builds it: NERFVOL_NATIVE=1)")
+    real = native.status()  # the real build, to link
+    fake = tmp_path / "cxx"
+    fake.write_text(
+        textwrap.dedent(f"""\
+        #!{sys.executable}
+        import os, shutil, sys, time
+        args = sys.argv[1:]
+        out = args[args.index("-o") + 1]
+        time.sleep(float(os.environ.get("STAND_IN_SECONDS", "0")))
+        if "-c" in args:
+            open(out, "wb").close()
+        else:
+            shutil.copyfile({real["path"]!r}, out)
+        """)
+    )
+    fake.chmod(0o755)
+    return fake

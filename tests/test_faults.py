@@ -720,25 +720,28 @@ def test_quick_config_trains_on_a_data_folder(tmp_path):
 
 
 @pytest.mark.slow
-def test_damaged_kernel_cache_is_rebuilt(tmp_path):
+def test_damaged_kernel_cache_is_rebuilt(tmp_path, stand_in_cxx, monkeypatch):
     """A truncated build in the kernel cache (dlopen would die on it with SIGBUS): the
-    command warns in one line, removes it and rebuilds it."""
-    if not native.enabled():
-        pytest.skip("no fused kernel on this machine (CI builds it: NERFVOL_NATIVE=1)")
+    command warns in one line, removes it and rebuilds it (with a stand-in compiler that
+    links a copy of the real build: the bookkeeping is tested, not the 12 s compile)."""
     good = Path(native.status()["path"])
     cache = tmp_path / "cache"
     cache.mkdir()
-    (cache / good.name).write_bytes(good.read_bytes()[:4096])
-    assert "truncated" in native.elf_damage(cache / good.name)
+    monkeypatch.setenv("CXX", str(stand_in_cxx))  # the build's cache key names the compiler
+    monkeypatch.setenv("NERFVOL_CACHE", str(cache))
+    damaged = native.library_path()
+    damaged.write_bytes(good.read_bytes()[:4096])
+    assert "truncated" in native.elf_damage(damaged)
     (tmp_path / "scene.toml").write_text(TINY_SCENE)
     args = ["--exact", "scene.toml", "--resolution", "8", "--no-colors", "--out", "m.ply"]
-    p = _cli("export_mesh.py", args, tmp_path, NERFVOL_CACHE=str(cache), NERFVOL_NATIVE="1")
+    p = _cli("export_mesh.py", args, tmp_path, NERFVOL_NATIVE="1")
     assert p.returncode == 0 and "Traceback" not in p.stderr, p.stderr[-2000:]
     assert (
-        f"warning: the cached fused kernel {cache / good.name} is damaged (truncated: 4096 "
+        f"warning: the cached fused kernel {damaged} is damaged (truncated: 4096 "
         f"bytes of {good.stat().st_size}); rebuilding it"
     ) in p.stderr.splitlines(), p.stderr[-2000:]
-    assert native.elf_damage(cache / good.name) is None
+    assert native.elf_damage(damaged) is None
+    assert damaged.read_bytes() == good.read_bytes()  # rebuilt (by the stand-in: a copy)
 
 
 # The settings a user's shell may hold that used to change what the suite tests.

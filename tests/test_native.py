@@ -268,27 +268,13 @@ def test_other_platforms_lower_the_pure_jax_kernel():
     assert native.TARGETS[("constant", "backward")] in both
 
 
-def test_processes_that_start_together_build_the_kernel_once(tmp_path):
+def test_processes_that_start_together_build_the_kernel_once(tmp_path, stand_in_cxx):
     """Two processes needing the kernel at once, an empty cache: one builds it (its notice,
     its build_seconds), the other waits on the build lock and loads that library. The
     compiler is a stand-in (``CXX``) that takes a second a call and links the real build."""
-    assert native.enabled(), native.status()  # the real build, to link
-    fake = tmp_path / "cxx"
-    fake.write_text(
-        textwrap.dedent(f"""\
-        #!{sys.executable}
-        import shutil, sys, time
-        args = sys.argv[1:]
-        out = args[args.index("-o") + 1]
-        time.sleep(1.0)
-        if "-c" in args:
-            open(out, "wb").close()
-        else:
-            shutil.copyfile({native.status()["path"]!r}, out)
-        """)
-    )
-    fake.chmod(0o755)
+    fake = stand_in_cxx
     env = dict(os.environ, NERFVOL_CACHE=str(tmp_path / "cache"), NERFVOL_NATIVE="1", CXX=str(fake))
+    env["STAND_IN_SECONDS"] = "1"
     code = "from nerfvol import native; print('BUILD', native.prepare())"
     procs = [subprocess.Popen([sys.executable, "-c", code], env=env, stdout=subprocess.PIPE,
                               stderr=subprocess.PIPE, text=True) for _ in range(2)]  # fmt: skip
