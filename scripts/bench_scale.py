@@ -29,6 +29,8 @@ import sys
 import time
 from pathlib import Path
 
+import numpy as np
+
 ROOT = Path(__file__).resolve().parents[1]
 sys.path.insert(0, str(ROOT))
 import harness  # scripts/ is on sys.path when a script runs
@@ -60,6 +62,51 @@ def scene_variant(scene_file: str, train: int, test: int, cache: Path) -> Path:
     return out
 
 
+def row_config(args, scene: str, size: int):
+    """The scene's config at ``size`` px on its ``--train`` / ``--test`` rig, ``--set``
+    applied, trained for ``--budget`` seconds."""
+    from nerfvol import config as C
+
+    cache = Path(args.cache)
+    scene_file = scene_variant(f"synthetic_scenes/{scene}.toml", args.train, args.test, cache)
+    cfg = C.load(ROOT / CONFIGS[scene], list(args.set))
+    over = [f"scene.file={json.dumps(str(scene_file))}", f"scene.resolution={size}"]
+    over += [f"scene.cache_dir={json.dumps(str(cache))}", f"train.max_seconds={args.budget}"]
+    return C.apply_overrides(cfg, over)
+
+
+def step_probe(args) -> dict:
+    """The scene config's training step at each of ``--step-sizes``, set up in this one
+    process and timed interleaved (``harness.time_rounds``: 40 rounds after 3 warm-up calls):
+    median and minimum ms a step, and each size's median over the smallest size's."""
+    from nerfvol import devices
+
+    devices.configure()
+    from nerfvol import train as T
+    from nerfvol.experiment import derived_choices, load_data
+
+    steps, grids = {}, {}
+    for size in args.step_sizes:
+        cfg = row_config(args, args.scene, size)
+        scene, train, _ = load_data(cfg, progress=False)
+        su = T.setup(cfg, scene, train)
+        steps[str(size)] = harness.stepper(su.step, su.state, su.data)
+        derived = derived_choices(su)
+        grids[str(size)] = {k: derived.get(k) for k in ("grid_levels", "grid_max_res")}
+        del train, su
+    times = harness.time_rounds(steps, 40, 3)
+    base = float(np.median(times[str(args.step_sizes[0])]))
+    return {
+        size: {
+            "median_ms": 1e3 * float(np.median(t)),
+            "min_ms": 1e3 * min(t),
+            "ratio_to_smallest": float(np.median(t)) / base,
+            "grid": grids[size],
+        }
+        for size, t in times.items()
+    }
+
+
 def probe(args) -> dict:
     """One row, in this process (see the module docstring)."""
     from nerfvol import devices
@@ -67,17 +114,11 @@ def probe(args) -> dict:
     devices.configure()
     import jax
 
-    from nerfvol import config as C
     from nerfvol import train as T
     from nerfvol.experiment import derived_choices, load_data, step_rate, time_to_psnr
 
     load0 = os.getloadavg()
-    cache = Path(args.cache)
-    scene_file = scene_variant(f"synthetic_scenes/{args.scene}.toml", args.train, args.test, cache)
-    cfg = C.load(ROOT / CONFIGS[args.scene], list(args.set))
-    over = [f"scene.file={json.dumps(str(scene_file))}", f"scene.resolution={args.size}"]
-    over += [f"scene.cache_dir={json.dumps(str(cache))}", f"train.max_seconds={args.budget}"]
-    cfg = C.apply_overrides(cfg, over)
+    cfg = row_config(args, args.scene, args.size)
     t0 = time.perf_counter()
     scene, train, test = load_data(cfg, progress=False)
     dataset_s = time.perf_counter() - t0
@@ -151,12 +192,14 @@ def data_dir(cfg) -> Path:
 
 
 def run_row(scene, size, args, devices=None) -> dict:
+    """One row in its own process: ``probe`` at ``size``, or ``step_probe`` (``size`` None)."""
+    probe = ["--probe", scene, str(size)] if size is not None else ["--step-probe", scene]
     cmd = [
         sys.executable,
         __file__,
-        "--probe",
-        scene,
-        str(size),
+        *probe,
+        "--step-sizes",
+        *map(str, args.step_sizes),
         "--budget",
         str(args.budget),
         "--train",
@@ -174,12 +217,12 @@ def run_row(scene, size, args, devices=None) -> dict:
     proc = subprocess.run(cmd, capture_output=True, text=True, env=env, cwd=ROOT)
     line = [x for x in proc.stdout.splitlines() if x.startswith("RESULT ")]
     if proc.returncode or not line:
-        raise RuntimeError(f"{scene} {size} px failed:\n{proc.stderr[-3000:]}")
+        raise RuntimeError(f"{scene} {size or 'steps'} px failed:\n{proc.stderr[-3000:]}")
     return json.loads(line[-1][len("RESULT ") :])
 
 
 def main(argv=None) -> int:
-    ap = harness.parser(__doc__)  # --quick: 32 px, few views, 3 s budget
+    ap = harness.parser(__doc__)  # --quick: 32 px, few views, 1 s budget
     ap.add_argument("--scenes", nargs="+", default=["default", "bricks"], choices=list(CONFIGS))
     ap.add_argument("--sizes", nargs="+", type=int, default=[64, 128, 256, 400])
     ap.add_argument("--budget", type=float, default=120.0, help="training seconds per row")
@@ -188,15 +231,25 @@ def main(argv=None) -> int:
     ap.add_argument("--devices-only", action="store_true", help="256 px, 1 and 4 devices")
     ap.add_argument("--set", action="append", default=[], help="config override for every row")
     ap.add_argument("--cache", default=str(ROOT / ".cache" / "datasets"))
+    ap.add_argument(
+        "--step-sizes", nargs="*", type=int, help="sizes of the step table (default: --sizes)"
+    )
     ap.add_argument("--probe", nargs=2, metavar=("SCENE", "SIZE"), help=argparse.SUPPRESS)
+    ap.add_argument("--step-probe", metavar="SCENE", help=argparse.SUPPRESS)
     args = ap.parse_args(argv)
     if args.probe:
         args.scene, args.size = args.probe[0], int(args.probe[1])
         print("RESULT " + json.dumps(probe(args)))
         return 0
+    if args.step_probe:
+        args.scene = args.step_probe
+        print("RESULT " + json.dumps(step_probe(args)))
+        return 0
     if args.quick:
-        args.scenes, args.sizes, args.budget, args.train, args.test = ["default"], [32], 3.0, 4, 2
-        args.set = [*args.set, "train.eval_every_seconds=1.0", "eval.periodic_views=1"]
+        args.scenes, args.sizes, args.budget, args.train, args.test = ["default"], [32], 1.0, 4, 2
+        args.set = [*args.set, "train.eval_every_seconds=0.4", "eval.periodic_views=1"]
+        args.step_sizes = [16, 32]
+    args.step_sizes = sorted(args.step_sizes or args.sizes)
     run = harness.begin("scale", args)
     rows, dev_rows = [], []
     if not args.devices_only:
@@ -212,6 +265,7 @@ def main(argv=None) -> int:
                     ),
                     flush=True,
                 )
+    steps = {} if args.devices_only else {s: run_row(s, None, args) for s in args.scenes}
     if args.devices_only or not args.quick:
         size = 256 if not args.quick else args.sizes[0]
         for n in (1, 4):
@@ -221,6 +275,7 @@ def main(argv=None) -> int:
         "views": {"train": args.train, "test": args.test},
         "overrides": args.set,
         "rows": rows,
+        "steps": steps,
         "devices": dev_rows,
     }
     out = run.out / "scale.json"

@@ -281,11 +281,10 @@ def write(run: Run, result: dict, timing: str | None = None) -> Path:
 # ----------------------------------------------------------------------------- timing
 
 
-def time_variants(variants: dict, rounds: int, warmup: int = 2) -> dict[str, float]:
-    """Seconds per call of each zero-argument callable in ``variants``: the minimum over
-    ``rounds`` interleaved rounds, after ``warmup`` calls of each (the first compiles); every
-    call is synchronised with ``jax.block_until_ready``. See the module docstring for why
-    the minimum."""
+def time_rounds(variants: dict, rounds: int, warmup: int = 2) -> dict[str, list[float]]:
+    """Seconds of every call of each zero-argument callable in ``variants``: ``rounds``
+    interleaved rounds, after ``warmup`` calls of each (the first compiles); every call is
+    synchronised with ``jax.block_until_ready``."""
     import jax
 
     if rounds < 1 or warmup < 1:
@@ -294,14 +293,20 @@ def time_variants(variants: dict, rounds: int, warmup: int = 2) -> dict[str, flo
     for name in names:
         for _ in range(warmup):
             jax.block_until_ready(variants[name]())
-    best = dict.fromkeys(names, float("inf"))
+    times = {name: [] for name in names}
     for r in range(rounds):
         k = r % len(names)
         for name in names[k:] + names[:k]:  # rotated: no variant always runs first
             t0 = time.perf_counter()
             jax.block_until_ready(variants[name]())
-            best[name] = min(best[name], time.perf_counter() - t0)
-    return best
+            times[name].append(time.perf_counter() - t0)
+    return times
+
+
+def time_variants(variants: dict, rounds: int, warmup: int = 2) -> dict[str, float]:
+    """Seconds per call of each callable: the minimum over :func:`time_rounds`' rounds. See
+    the module docstring for why the minimum."""
+    return {k: min(v) for k, v in time_rounds(variants, rounds, warmup).items()}
 
 
 def matmul_ceiling(size: int = 2048):

@@ -252,7 +252,35 @@ def scale(t: dict | None = None) -> str:
         f"{v['train']} training / {v['test']} test views per row; load average {lb:.1f} before, "
         f"{la:.1f} after ({t['meta']['cpu_count']} cores). "
     )
-    return "\n".join(_table(head, rows + dev) + ["", note + _src("scale.json")])
+    return "\n".join(_table(head, rows + dev) + ["", note + _src("scale.json")] + _steps(t))
+
+
+def _steps(t: dict) -> list[str]:
+    """The step-by-size table of scale.json (one process a scene, interleaved rounds)."""
+    steps = t.get("steps") or {}
+    sizes = sorted({int(k) for v in steps.values() for k in v})
+    if not sizes:
+        return []
+    head = ["training step (median; / smallest size)", *(f"{n} px" for n in sizes)]
+
+    def cell(r):
+        return "—" if r is None else f"{r['median_ms']:.1f} ms ({r['ratio_to_smallest']:.2f}x)"
+
+    rows = [[scene, *(cell(v.get(str(n))) for n in sizes)] for scene, v in steps.items()]
+    note = (
+        "Each scene's config set up at every size in one process, the steps timed interleaved "
+        "(40 rounds after 3 warm-up calls); the grid's derived finest / levels: "
+        + "; ".join(
+            f"{scene} "
+            + ", ".join(
+                f"{n} px {r['grid']['grid_max_res']} / {r['grid']['grid_levels']}"
+                for n, r in ((int(k), r) for k, r in v.items())
+            )  # fmt: skip
+            for scene, v in steps.items()
+        )
+        + "."
+    )
+    return ["", *_table(head, rows), "", note]
 
 
 def throughput() -> str:

@@ -84,7 +84,7 @@ def _mesh(data, out):
 
 
 def _scale(data, out):
-    assert data["budget_s"] == 3.0 and data["views"] == {"train": 4, "test": 2}
+    assert data["budget_s"] == 1.0 and data["views"] == {"train": 4, "test": 2}
     assert data["devices"] == [] and len(data["rows"]) == 1
     r = data["rows"][0]
     assert (r["scene"], r["size"], r["views"]) == ("default", 32, {"train": 4, "test": 2})
@@ -93,6 +93,12 @@ def _scale(data, out):
     assert set(r["time_to_psnr"]) == {"25", "30"} and 5 < r["final_psnr"] < 60
     assert r["final_eval_seconds"] > 0 and r["periodic_eval_seconds"] > 0
     assert r["grid"]["grid_levels"] >= 1 and len(r["load_before"]) == 3
+    steps = data["steps"]["default"]  # the step at each size, one process
+    assert set(steps) == {"16", "32"} and steps["16"]["ratio_to_smallest"] == 1.0
+    assert all(0 < s["min_ms"] <= s["median_ms"] for s in steps.values())
+    assert steps["32"]["ratio_to_smallest"] == pytest.approx(
+        steps["32"]["median_ms"] / steps["16"]["median_ms"]
+    )
 
 
 # What a quick run needs besides --quick --out (its runs and datasets kept in tmp_path), and
