@@ -254,7 +254,11 @@ def run_metrics(
     samples a ray against every primitive, all 200 test views of 400 x 400 would be 8e9
     field evaluations."""
     from nerfvol.rays import camera_rays
+    from nerfvol.render import local_copy
 
+    # On one device: parameters replicated over several (training's) would make every jitted
+    # call below run on each of them, the same work 4 times on 4 host devices.
+    params, grid = local_copy((params, grid), jax.local_devices()[0])
     margin = sample_spacing(renderer)
     poses = np.asarray(poses)
     per_view = camera.height * camera.width

@@ -363,7 +363,7 @@ def _render_chunk(field_fn, params, renderer, origins, directions, grid=None):
     return out._replace(weights=None, t=None)
 
 
-def _local_copy(tree, device):
+def local_copy(tree, device):
     """``tree`` on ``device``; a replicated array that spans several processes (multi-host
     training) is taken from this process's own copy."""
 
@@ -432,7 +432,7 @@ def render_flat(
 
     o, d = padded(origins), padded(directions)
     fn, rays, replicated = _render_chunks(field_fn, renderer, used)
-    p, g = jax.device_put(_local_copy((params, grid), used[0]), replicated)
+    p, g = jax.device_put(local_copy((params, grid), used[0]), replicated)
     outs = []
     for i in range(0, n + pad, group):
         oi, di = (jax.device_put(a[i : i + group], rays) for a in (o, d))
