@@ -59,11 +59,13 @@ def empty_samples(scene, origins, directions, s, margin: float) -> jax.Array:
     p = P.cast(scene.packed, s.dtype)
     o = [origins[:, i] for i in range(3)]
     d = [directions[:, i] for i in range(3)]
-    empty = jnp.ones(s.shape, bool)
-    for enter, exit_, hit, sigma, _ in P.hard_intervals_soa(p, o, d):
-        inside = (s > (enter - margin)[:, None]) & (s < (exit_ + margin)[:, None])
-        empty &= ~(inside & (hit & (sigma > 0))[:, None])
-    return empty
+    lo, hi, on = P.hard_intervals_stacked(p, o, d)  # [M, R]
+    lo, hi = lo - margin, hi + margin
+
+    def drop(k, empty):  # one interval at a time on [R, N]: [R, N, M] reductions are slow
+        return empty & ~((s > lo[k][:, None]) & (s < hi[k][:, None]) & on[k][:, None])
+
+    return jax.lax.fori_loop(0, lo.shape[0], drop, jnp.ones(s.shape, bool))
 
 
 @functools.partial(jax.jit, static_argnums=(0, 1, 7))

@@ -10,6 +10,7 @@ import pytest
 from nerfvol import geometry
 from nerfvol.rays import camera_rays
 from nerfvol.scenes import Box, GaussianBlob, Scene, Sphere, exact_field, load_scene
+from nerfvol.scenes import primitives as P
 
 BOUNDS = ((-1.0, -1.0, -1.0), (1.0, 1.0, 1.0))
 SPHERE = Sphere((0.0, 0.0, 0.0), 0.5, 5.0, (0.9, 0.3, 0.2))
@@ -160,3 +161,31 @@ def test_run_metrics_measures_many_pixels_on_a_fixed_subset():
     assert sub == again and 0 < sub["mean"] and sub["max"] <= full["max"]
     # the subset is drawn from the same pixels: its mean within the full set's range
     assert 0 < full["mean"] and abs(sub["mean"] - full["mean"]) < 4 * full["max"] / 10
+
+
+@pytest.mark.parametrize("name", ["bricks", "default", "mixed", "shell"])
+def test_empty_samples_equal_the_unrolled_intervals(name):
+    """``empty_samples`` loops over the stacked intervals (each family vmapped over its
+    items, a small program for the detailed scene's ~100): the same samples as the
+    intervals of ``hard_intervals_soa`` tested one after another, on random grazing rays."""
+    scene = load_scene(f"synthetic_scenes/{name}.toml")
+    rng = np.random.default_rng(1)
+    u = rng.normal(size=(300, 3))
+    o = 3.2 * u / np.linalg.norm(u, axis=1, keepdims=True)
+    d = 0.8 * rng.normal(size=(300, 3)) - o
+    o, d = (
+        jnp.asarray(o, jnp.float32),
+        jnp.asarray(d / np.linalg.norm(d, axis=1, keepdims=True), jnp.float32),
+    )
+    s = jnp.asarray(np.sort(rng.uniform(0.0, 7.0, (300, 64)), axis=1), jnp.float32)
+    p = P.cast(scene.packed, jnp.float32)
+    lists = P.hard_intervals_soa(p, [o[:, i] for i in range(3)], [d[:, i] for i in range(3)])
+    want = np.ones(s.shape, bool)
+    for enter, exit_, hit, sigma, _ in lists:
+        inside = (s > (enter - 0.03)[:, None]) & (s < (exit_ + 0.03)[:, None])
+        want &= ~np.asarray(inside & (hit & (sigma > 0))[:, None])
+    got = np.asarray(geometry.empty_samples(scene, o, d, s, 0.03))
+    assert 0.05 < want.mean() < 0.99  # both kinds of sample present
+    np.testing.assert_array_equal(got, want)
+    lo, _, _ = P.hard_intervals_stacked(p, [o[:, i] for i in range(3)], [d[:, i] for i in range(3)])
+    assert lo.shape == (scene.packed.n_hard_intervals, 300)

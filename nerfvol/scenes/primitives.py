@@ -905,6 +905,32 @@ def hard_intervals_soa(p: PackedScene, o: list, d: list) -> list:
     return out
 
 
+def hard_intervals_stacked(p: PackedScene, o: list, d: list) -> tuple[Array, Array, Array]:
+    """The intervals of :func:`hard_intervals_soa` that have positive density, stacked:
+    ``(enter, exit, on)``, each ``[M, R]`` (``on``: the ray meets it and its sigma is > 0),
+    in another order. Each family's ``intervals`` is vmapped over its items, so the program
+    is as small for a hundred primitives as for one; for per-sample tests over all intervals
+    (``nerfvol.geometry``), where the unrolled lists took seconds and 0.4 GB to compile."""
+    enters, exits, ons = [], [], []
+    for f in FAMILIES.values():
+        g = p.groups[f.name]
+        if not f.hard or not len(g.sigma):
+            continue
+
+        def one(item, f=f):
+            ranks = f.intervals(jax.tree_util.tree_map(lambda x: x[None], item), o, d)
+            return [(r[0][0], r[0][1], r[0][2] & (r[0][3] > 0)) for r in ranks]
+
+        for enter, exit_, on in jax.vmap(one)(g):
+            enters.append(enter)
+            exits.append(exit_)
+            ons.append(on)
+    if not enters:
+        empty = jnp.zeros((0, o[0].shape[0]), o[0].dtype)
+        return empty, empty, empty.astype(bool)
+    return jnp.concatenate(enters), jnp.concatenate(exits), jnp.concatenate(ons)
+
+
 class GaussRay(NamedTuple):
     """A Gaussian blob restricted to a ray: ``sigma(t) = peak exp(-1/2 qmin - k^2 (t - tc)^2)``.
 
