@@ -15,6 +15,8 @@ evaluation, then the final evaluation over every test view. Recorded per row: da
 seconds (render or cached read) and peak resident MB, warm steps/s, time to 25 / 30 dB
 (training seconds at the first periodic evaluation at or above), final PSNR, final and
 periodic evaluation seconds, the grid's derived size, the load average before and after.
+``steps``: per scene, its config set up at every size (``--step-sizes``, default ``--sizes``)
+in one process, the steps timed interleaved, so that sizes compare within one run.
 """
 
 from __future__ import annotations
@@ -217,7 +219,8 @@ def run_row(scene, size, args, devices=None) -> dict:
     proc = subprocess.run(cmd, capture_output=True, text=True, env=env, cwd=ROOT)
     line = [x for x in proc.stdout.splitlines() if x.startswith("RESULT ")]
     if proc.returncode or not line:
-        raise RuntimeError(f"{scene} {size or 'steps'} px failed:\n{proc.stderr[-3000:]}")
+        what = f"{size} px" if size is not None else "step probe"
+        raise RuntimeError(f"{scene} {what} failed:\n{proc.stderr[-3000:]}")
     return json.loads(line[-1][len("RESULT ") :])
 
 
