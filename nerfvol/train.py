@@ -486,18 +486,15 @@ def eval_chunk(camera, chunk: int) -> int:
 
 
 def render_blocks(field_fn, params, renderer, origins, directions, chunk: int, grid=None):
-    """``render_flat`` of rays ``[N, 3]`` in blocks of ``chunk`` rays (the last block padded):
-    every call has the same shape whatever ``N``. Numpy outputs."""
+    """``render_flat`` of rays ``[N, 3]`` padded to a whole number of ``chunk``-ray calls, so
+    that every call has the same shape whatever ``N``. Numpy outputs."""
     n = origins.shape[0]
-    outs = []
-    for i in range(0, n, chunk):
-        o, d = np.asarray(origins[i : i + chunk]), np.asarray(directions[i : i + chunk])
-        m = o.shape[0]
-        if m < chunk:
-            o, d = (np.concatenate([x, np.broadcast_to(x[:1], (chunk - m, 3))]) for x in (o, d))
-        out = render_flat(field_fn, params, renderer, o, d, chunk, grid)
-        outs.append(jax.tree_util.tree_map(lambda x, m=m: np.asarray(x)[:m], out))
-    return jax.tree_util.tree_map(lambda *xs: np.concatenate(xs), *outs)
+    pad = (-n) % chunk
+    o, d = (np.asarray(x) for x in (origins, directions))
+    if pad:
+        o, d = (np.concatenate([x, np.broadcast_to(x[:1], (pad, 3))]) for x in (o, d))
+    out = render_flat(field_fn, params, renderer, o, d, chunk, grid)
+    return jax.tree_util.tree_map(lambda x: x[:n], out)
 
 
 def evaluate(

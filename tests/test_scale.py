@@ -17,7 +17,7 @@ import numpy as np
 import pytest
 
 from nerfvol import config as C
-from nerfvol import footprint
+from nerfvol import footprint, render
 from nerfvol import testing as NT
 from nerfvol import train as T
 from nerfvol.rays import Camera, camera_rays, orbit_poses
@@ -98,14 +98,19 @@ def test_evaluation_renders_blocks_of_one_shape(monkeypatch):
     test = _split(split="test")
     renderer, _ = T.resolve(C.apply_overrides(TINY, ["sampling.skip=none"]), SCENE)
     field = exact_field(SCENE)
-    shapes = []
-    real = T.render_flat
+    shapes = []  # the rays of every call of the compiled rendering program
+    real = render._render_chunks
 
-    def spy(field_fn, params, renderer, o, d, chunk=4096, grid=None):
-        shapes.append((o.shape, chunk))
-        return real(field_fn, params, renderer, o, d, chunk, grid)
+    def spy(*args):
+        fn, rays, replicated = real(*args)
 
-    monkeypatch.setattr(T, "render_flat", spy)
+        def call(p, o, d, g):
+            shapes.append(o.shape)
+            return fn(p, o, d, g)
+
+        return call, rays, replicated
+
+    monkeypatch.setattr(render, "_render_chunks", spy)
     truth = {"color": test.color, "depth": None, "opacity": None}
     args = (field, None, renderer, test.camera, test.poses, truth)
     full = T.evaluate(*args, chunk=50, keep_images=1)
