@@ -16,6 +16,7 @@ The pieces are small and pure where they can be:
 
 from __future__ import annotations
 
+import collections
 import dataclasses
 import math
 import time
@@ -328,6 +329,9 @@ def init_state(seed: int, field_cfg: FieldConfig, optimizer) -> TrainState:
     return TrainState(params, optimizer.init(params), jnp.asarray(0, jnp.int32), k_train)
 
 
+MAX_QUEUED_STEPS = 8  # training steps a loop may queue on a multi-device mesh (make_step)
+
+
 def data_mesh(devices=None) -> Mesh:
     """A 1-D mesh (axis ``"data"``) over ``devices`` (default: every visible device)."""
     return Mesh(np.asarray(devices if devices is not None else jax.devices()), ("data",))
@@ -418,10 +422,21 @@ def make_step(
     jitted = jax.jit(step_on_mesh, out_shardings=(replicated, replicated), donate_argnums=(0,))
     place = _placer(mesh)
 
+    queued = collections.deque()  # the losses of the steps not yet waited for
+
     def placed_step(state: TrainState, data):
+        # XLA's CPU client deadlocks a multi-device program once a loop queues about a hundred
+        # calls without waiting (each device's queue is bounded, the dispatching thread blocks
+        # on one device's while another device's share of the same step waits in the
+        # collective's rendezvous): wait for the oldest step past MAX_QUEUED_STEPS.
+        if len(queued) >= MAX_QUEUED_STEPS:
+            jax.block_until_ready(queued.popleft())
         # A fresh (or restored) state is not yet laid out on the mesh; placing it here keeps
         # the jitted step's input types identical from the first step on (no recompile).
-        return jitted(jax.device_put(state, replicated), place(data))
+        out = jitted(jax.device_put(state, replicated), place(data))
+        if n_dev > 1:
+            queued.append(out[1]["loss"])
+        return out
 
     def lower(state, data):  # for memory and cost analysis of the compiled step
         return jitted.lower(jax.device_put(state, replicated), place(data))

@@ -230,6 +230,10 @@ SHARDED = textwrap.dedent(
             with jax.transfer_guard_host_to_device("disallow"):
                 state, m = su.step(res.state, su.data)
                 jax.block_until_ready(m)
+    # A loop that never waits (XLA's CPU client deadlocked ~150 queued 4-device steps).
+    for _ in range(400):
+        state, m = su.step(state, su.data)
+    out["unwaited"] = int(jax.block_until_ready(state.step))
     # Evaluation: a call renders at most its chunk of rays, split over the 4 devices.
     from nerfvol.render import flat_layout
     out["layout"] = [[per, len(used)] for per, used in
@@ -275,6 +279,7 @@ def test_training_pixels_are_split_not_replicated_across_devices():
     # An evaluation call holds the same rays with 4 devices as with 1 (before: a chunk on
     # each device, 4x the memory): 64 = 4 x 16; 30 rays, 8 a device; 62 padded to 4 x 16.
     assert out["layout"] == [[16, 4], [8, 4], [16, 4], [1, 3]]
+    assert out["unwaited"] == 5 + 1 + 400  # finished, not hung in a collective
 
 
 def test_bench_scale_scene_variant(tmp_path):
