@@ -101,3 +101,40 @@ def _template(cfg):
 
     scene, train_split, _ = load_data(cfg, progress=False)
     return T.setup(cfg, scene, train_split).state
+
+
+ARENAS = """
+import ctypes, sys
+from nerfvol import devices
+if sys.argv[1] == "configure":
+    print("R", devices.configure(4)["malloc_arenas"])
+import jax, jax.numpy as jnp, numpy as np
+from jax.sharding import Mesh, NamedSharding, PartitionSpec
+mesh = Mesh(np.array(jax.devices()), ("d",))
+x = jax.device_put(jnp.ones((4096, 256)), NamedSharding(mesh, PartitionSpec("d")))
+f = jax.jit(lambda x: jnp.tanh(x @ x.T).sum())
+for _ in range(5):
+    f(x).block_until_ready()
+sys.stderr.flush()
+ctypes.CDLL(None).malloc_stats()  # one "Arena i:" block per arena, on stderr
+"""
+
+
+@pytest.mark.skipif(not sys.platform.startswith("linux"), reason="glibc's malloc arenas")
+def test_configure_keeps_the_devices_threads_on_one_malloc_arena():
+    env = dict(os.environ, JAX_PLATFORMS="cpu", XLA_FLAGS=f"{devices.FLAG}=4")
+    env.pop("MALLOC_ARENA_MAX", None)
+
+    def arenas(*args, **extra):
+        p = subprocess.run(
+            [sys.executable, "-c", ARENAS, *args],
+            capture_output=True, text=True, env={**env, **extra}, timeout=120,
+        )  # fmt: skip
+        assert p.returncode == 0, p.stderr[-2000:]
+        said = [ln.split()[1] for ln in p.stdout.splitlines() if ln.startswith("R ")]
+        return sum(ln.startswith("Arena ") for ln in p.stderr.splitlines()), said
+
+    assert arenas("configure") == (devices.MALLOC_ARENAS, [str(devices.MALLOC_ARENAS)])
+    assert arenas("plain")[0] > devices.MALLOC_ARENAS  # XLA's threads take arenas of their own
+    # The user's own setting is kept (configure changes nothing and says so).
+    assert arenas("configure", MALLOC_ARENA_MAX="3")[1] == ["None"]
