@@ -50,6 +50,19 @@ MALLOC_ARENAS = 1
 M_ARENA_MAX = -8  # mallopt's parameter number (glibc malloc.h)
 
 
+def release_free_heap() -> bool:
+    """Give the C heap's free pages back to the OS (glibc ``malloc_trim(0)``; False where
+    there is none). The phases of a run (training, final evaluation, floater metrics) free
+    large blocks that the next one's allocations cannot all reuse; without this the peak of
+    a 4-device run at 400 px grew by 0.15 GB a phase."""
+    try:
+        trim = ctypes.CDLL(None).malloc_trim
+    except (OSError, AttributeError):
+        return False
+    trim(0)
+    return True
+
+
 def limit_malloc_arenas(n: int = MALLOC_ARENAS) -> int | None:
     """Cap glibc's malloc arenas at ``n`` for the threads started from now on (XLA's: call it
     before jax starts). Returns ``n``, or None where nothing was changed: the user set

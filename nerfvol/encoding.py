@@ -63,7 +63,8 @@ def encode(x: jax.Array, num_freqs: int) -> jax.Array:
 # index their ``T`` rows by the spatial hash ``(i * 1) ^ (j * 2654435761) ^ (k * 805459861)
 # mod T`` (eq. 4 of the paper; uint32 arithmetic wraps mod 2^32 and T is a power of two, so
 # ``mod T`` is a mask). All levels live in ONE table ``[sum_l rows_l, F]`` (level l's rows
-# start at ``offsets[l]``): one gather forward and one scatter-add backward for all levels.
+# start at ``offsets[l]``; zero rows pad it to a multiple of ``ROW_ALIGN``): one gather
+# forward and one scatter-add backward for all levels.
 #
 # Positions ``x [..., 3]`` are normalised to the box, [-1, 1]^3. Points outside are CLAMPED
 # to the box (the feature of the nearest box point; zero gradient with respect to x across
@@ -127,7 +128,10 @@ class GridSpec:
 
     @property
     def num_rows(self) -> int:
-        return sum(self.rows)
+        """The table's rows: the levels' (``sum(rows)``), then zero rows that no level reads up
+        to a multiple of ``ROW_ALIGN``, so that the table (and its Adam moments) splits evenly
+        over 1, 2, 4, ... 64 devices (``optim.moment_specs``)."""
+        return -(-sum(self.rows) // ROW_ALIGN) * ROW_ALIGN
 
     @property
     def output_size(self) -> int:
@@ -155,6 +159,9 @@ def grid_spec(
     return GridSpec(res, int(log2_table_size), int(features))
 
 
+ROW_ALIGN = 64  # the table's row count is a multiple of this (GridSpec.num_rows)
+
+
 @dataclasses.dataclass(frozen=True)
 class GridTables:
     """The trainable table ``[spec.num_rows, spec.features]`` and its static ``spec``.
@@ -175,7 +182,9 @@ def init_hashgrid(key, spec: GridSpec, scale: float = 1e-4, dtype=jnp.float32) -
     decoder starts as a function of its biases, and every vertex receives gradient)."""
     if not scale >= 0:
         raise ValueError(f"grid init scale must be >= 0, got {scale}")
-    table = jax.random.uniform(key, (spec.num_rows, spec.features), dtype, -scale, scale)
+    used = sum(spec.rows)  # the padding rows are zeros (the levels' draw whatever the padding)
+    table = jax.random.uniform(key, (used, spec.features), dtype, -scale, scale)
+    table = jnp.concatenate([table, jnp.zeros((spec.num_rows - used, spec.features), dtype)])
     return GridTables(table, spec)
 
 

@@ -31,6 +31,7 @@ parameters) for ``scripts/render.py``, ``eval.py`` and ``export_mesh.py``.
 from __future__ import annotations
 
 import contextlib
+import dataclasses
 import json
 import shutil
 import time
@@ -428,6 +429,7 @@ def geometry_metrics(su: T.Setup, scene, params, final: dict, grid=None) -> dict
     if isinstance(scene, data_lib.FolderScene):
         return out
     n = len(final["per_view_psnr"])
+    devices.release_free_heap()  # what the final evaluation freed
     fl = geometry.run_metrics(
         scene, su.field_fn, params, su.renderer, su.test.camera, su.test.poses[:n], grid=grid
     )
@@ -681,6 +683,7 @@ def _run_in(cfg, data, run_dir, resume, progress, write_images, log, writer, wal
         f"at {train_split.camera.width}x{train_split.camera.height}; derived {derived_choices(su)}"
     )
     del train_split, test_split  # su.test holds what evaluation needs
+    devices.release_free_heap()  # the training split's host arrays, freed above
     log(
         f"field: {field_lib.num_params(su.state.params)} parameters, "
         f"{su.renderer.samples_per_ray} samples/ray, {su.data.num_rays} training rays, "
@@ -691,6 +694,9 @@ def _run_in(cfg, data, run_dir, resume, progress, write_images, log, writer, wal
     )
     if not writer:
         return {"steps": int(result.state.step), "train_seconds": result.train_seconds}
+    # The last checkpoint is written: evaluate from one copy of the parameters.
+    result = dataclasses.replace(result, state=T.evaluation_state(result.state))
+    devices.release_free_heap()
     summary = report(su, scene, result, evals.evals, run_dir, write_images)
     summary["wall_seconds"] = time.perf_counter() - wall0
     (run_dir / "metrics.json").write_text(json.dumps(summary, indent=2))

@@ -29,6 +29,7 @@ from typing import Any, NamedTuple
 import jax
 import jax.numpy as jnp
 import optax
+from jax.sharding import PartitionSpec
 
 from nerfvol import native
 
@@ -82,6 +83,22 @@ class FieldAdam(NamedTuple):
     update: Callable
     apply: Callable
     from_optax: Callable
+    apply_split: Callable  # (grads, state, params, mesh, axis): apply, moments split (below)
+
+
+SPLIT_MIN_SIZE = 1 << 13  # moments smaller than this (a width-64 MLP's) stay whole on each device
+
+
+def moment_specs(params, size: int, axis: str):
+    """Per leaf of ``params``: ``PartitionSpec(axis)`` where its moments are split over the
+    ``size`` devices of a mesh axis (at least ``SPLIT_MIN_SIZE`` entries and a first dimension
+    that divides by ``size``: the grid tables), else ``PartitionSpec()`` (whole on each)."""
+
+    def spec(p):
+        split = size > 1 and p.ndim >= 1 and p.size >= SPLIT_MIN_SIZE and p.shape[0] % size == 0
+        return PartitionSpec(axis) if split else PartitionSpec()
+
+    return jax.tree_util.tree_map(spec, params)
 
 
 def field_adam(
@@ -124,8 +141,8 @@ def field_adam(
         mus, nus = (treedef.flatten_up_to(t) for t in (state.mu, state.nu))
         return treedef, labels, [x for _, x in flat], mus, nus
 
-    def step(grads, state, params, in_place: bool):
-        sc = scalars(grads, state)
+    def step(grads, state, params, in_place: bool, sc=None):
+        sc = scalars(grads, state) if sc is None else sc
         treedef, labels, gs, mus, nus = leaves(grads, state)
         ps = treedef.flatten_up_to(params) if params is not None else [None] * len(gs)
         new_p, new_m, new_v = [], [], []
@@ -153,7 +170,25 @@ def field_adam(
     def apply(grads, state, params):
         return step(grads, state, params, in_place=True)
 
-    return FieldAdam(init, update, apply, functools.partial(_from_optax, label))
+    def apply_split(grads, state, params, mesh, axis: str):
+        """``apply`` with the moments split over ``axis`` of ``mesh`` (ZeRO's first stage):
+        each device updates its own rows of the tables' moments and parameters (``shard_map``,
+        the kernel on its share), the parameters then gathered whole; the clipping factor
+        and the schedule come from the whole gradient. The same arithmetic row for row, so
+        the same results as ``apply``; each device holds 1/size of the tables' moments."""
+        sc = scalars(grads, state)
+        specs = moment_specs(params, mesh.shape[axis], axis)
+
+        def local(g, m, v, p, sc):
+            return step(g, FieldAdamState(state.count, m, v), p, True, sc)
+
+        new_p, new = jax.shard_map(
+            local, mesh=mesh, in_specs=(specs, specs, specs, specs, PartitionSpec()),
+            out_specs=(specs, FieldAdamState(PartitionSpec(), specs, specs)), check_vma=False,
+        )(grads, state.mu, state.nu, params, sc)  # fmt: skip
+        return new_p, new
+
+    return FieldAdam(init, update, apply, functools.partial(_from_optax, label), apply_split)
 
 
 def _from_optax(label, opt_state, params) -> FieldAdamState:

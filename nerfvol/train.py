@@ -34,6 +34,7 @@ from jax.sharding import Mesh, NamedSharding, PartitionSpec
 from nerfvol import checkpoint as ckpt
 from nerfvol import compile_cache, footprint, geometry, losses, metrics, native, occupancy, optim
 from nerfvol import field as field_lib
+from nerfvol import render as render_lib
 from nerfvol.config import Config, ConfigError, LossConfig
 from nerfvol.field import FieldConfig
 from nerfvol.numerics import safe_normalize
@@ -332,6 +333,19 @@ def init_state(seed: int, field_cfg: FieldConfig, optimizer) -> TrainState:
 MAX_QUEUED_STEPS = 8  # training steps a loop may queue on a multi-device mesh (make_step)
 
 
+def evaluation_state(state: TrainState) -> TrainState:
+    """What evaluation reads of a trained ``state``, on one local device: the parameters and
+    the grid, with the optimiser state dropped (``opt_state=None``). A state replicated over
+    a mesh of N devices holds N copies of the parameters and of both Adam moments; once the
+    last checkpoint is written, evaluating from this one copy keeps the memory of the final
+    evaluation that of one device."""
+    one = jax.local_devices()[0]
+    params, grid = (
+        None if x is None else render_lib.local_copy(x, one) for x in (state.params, state.grid)
+    )
+    return state._replace(params=params, opt_state=None, grid=grid)
+
+
 def data_mesh(devices=None) -> Mesh:
     """A 1-D mesh (axis ``"data"``) over ``devices`` (default: every visible device)."""
     return Mesh(np.asarray(devices if devices is not None else jax.devices()), ("data",))
@@ -358,7 +372,9 @@ def make_step(
     from ``fold_in(state.key, state.step)``: the step is a pure function of its inputs, and the
     batch does not depend on the number of devices. ``data`` is a :class:`PixelData` (views
     stored once; each drawn pixel's ray is made in the step from its pose and the camera) or
-    a :class:`RayData` (explicit rays). Parameters and optimiser state are replicated; the
+    a :class:`RayData` (explicit rays). Parameters are replicated, and so is the optimiser
+    state but for a FieldAdam's table moments on several devices, split across them (each
+    device updates its own rows: ``optim.FieldAdam.apply_split``, the same results); the
     training data is split across the mesh's ``"data"`` axis (:func:`place_data`, done once
     per data object here, never per step), the gather of the drawn rows is partitioned by XLA
     (each device picks the rows it holds, one small all-reduce of the ``[B, 3]`` batch), and
@@ -383,6 +399,17 @@ def make_step(
         )
     replicated = NamedSharding(mesh, PartitionSpec())
     split = NamedSharding(mesh, PartitionSpec("data"))
+    split_moments = n_dev > 1 and hasattr(optimizer, "apply_split")
+
+    def layout(state: TrainState) -> TrainState:
+        """The state's shardings: all replicated but the tables' Adam moments, which a
+        FieldAdam on several devices splits across them (``optim.moment_specs``)."""
+        whole = jax.tree_util.tree_map(lambda _: replicated, state)
+        if not split_moments:
+            return whole
+        specs = optim.moment_specs(state.params, n_dev, "data")
+        moments = jax.tree_util.tree_map(lambda p: NamedSharding(mesh, p), specs)
+        return whole._replace(opt_state=whole.opt_state._replace(mu=moments, nu=moments))
 
     def step(state: TrainState, data):
         key = jax.random.fold_in(state.key, state.step)
@@ -405,7 +432,11 @@ def make_step(
             return loss(out, target)
 
         (total, terms), grads = jax.value_and_grad(objective, has_aux=True)(state.params)
-        if hasattr(optimizer, "apply"):  # updates the parameters itself (optim.FieldAdam)
+        if split_moments:  # each device updates its own rows of the tables (optim.FieldAdam)
+            params, opt_state = optimizer.apply_split(
+                grads, state.opt_state, state.params, mesh, "data"
+            )
+        elif hasattr(optimizer, "apply"):  # updates the parameters itself (optim.FieldAdam)
             params, opt_state = optimizer.apply(grads, state.opt_state, state.params)
         else:
             updates, opt_state = optimizer.update(grads, state.opt_state, state.params)
@@ -413,13 +444,15 @@ def make_step(
         # A finite loss with non-finite gradients would poison the parameters (and the next
         # checkpoint) one step before the loss shows it: report both.
         metrics = {**terms, "loss": total, "grad_norm": optax.tree.norm(grads)}
-        return TrainState(params, opt_state, state.step + 1, state.key, grid), metrics
+        new = TrainState(params, opt_state, state.step + 1, state.key, grid)
+        constrain = jax.lax.with_sharding_constraint
+        return constrain(new, layout(new)), constrain(metrics, replicated)
 
     del sharded_data  # the data is always split across the mesh now (place_data)
     # The fused kernel on each device's rays by shard_map, not custom_partitioning: the
     # program's persistent compilation cache key is then the same in every process.
     step_on_mesh = native.sharding_rays(step, mesh, "data")
-    jitted = jax.jit(step_on_mesh, out_shardings=(replicated, replicated), donate_argnums=(0,))
+    jitted = jax.jit(step_on_mesh, donate_argnums=(0,))  # out: the constraints' layout
     place = _placer(mesh)
 
     queued = collections.deque()  # the losses of the steps not yet waited for
@@ -433,17 +466,18 @@ def make_step(
             jax.block_until_ready(queued.popleft())
         # A fresh (or restored) state is not yet laid out on the mesh; placing it here keeps
         # the jitted step's input types identical from the first step on (no recompile).
-        out = jitted(jax.device_put(state, replicated), place(data))
+        out = jitted(jax.device_put(state, layout(state)), place(data))
         if n_dev > 1:
             queued.append(out[1]["loss"])
         return out
 
     def lower(state, data):  # for memory and cost analysis of the compiled step
-        return jitted.lower(jax.device_put(state, replicated), place(data))
+        return jitted.lower(jax.device_put(state, layout(state)), place(data))
 
-    placed_step.trace = lambda s, d: jitted.trace(jax.device_put(s, replicated), place(d))  # AOT
+    placed_step.trace = lambda s, d: jitted.trace(jax.device_put(s, layout(s)), place(d))  # AOT
     placed_step.lower = lower
     placed_step.place = place
+    placed_step.place_state = lambda s: jax.device_put(s, layout(s))
     return placed_step
 
 
@@ -918,6 +952,9 @@ def setup(cfg: Config, scene, train_split, test_split=None, *, mesh: Mesh | None
         loss=loss,
     )
     data = step.place(data)  # on the mesh once: split across its devices
+    # The state laid out as the step takes it, so that the first step donates these buffers
+    # (placed by the step instead, the set-up's copy would stay resident the whole run).
+    state = step.place_state(state)
     return Setup(
         cfg,
         renderer,

@@ -14,6 +14,7 @@ from scipy import stats
 
 from nerfvol.encoding import (
     HASH_PRIMES,
+    ROW_ALIGN,
     GridSpec,
     GridTables,
     grid_corners,
@@ -247,8 +248,12 @@ def test_level_layout_follows_the_spec():
     np.testing.assert_allclose(ratios, ratios.mean(), atol=0.03)  # geometric (rounded)
     assert spec.dense == (True, True, False, False, False, False)  # 17^3, 33^3 <= 2^16 < 65^3
     assert spec.rows[:2] == (17**3, 33**3) and spec.rows[2:] == (2**16,) * 4
-    assert spec.num_rows == sum(spec.rows) and spec.offsets[1] == 17**3
+    assert spec.offsets[1] == 17**3
+    # Padded with rows no level reads to a whole number of ROW_ALIGN rows (zeros).
+    used = sum(spec.rows)
+    assert spec.num_rows % ROW_ALIGN == 0 and 0 <= spec.num_rows - used < ROW_ALIGN
     # The static spec rides in the pytree: one leaf, and jit sees it as structure.
     g = init_hashgrid(jax.random.PRNGKey(0), spec)
     assert len(jax.tree_util.tree_leaves(g)) == 1
     assert float(jnp.abs(g.table).max()) <= 1e-4
+    assert g.table.shape == (spec.num_rows, 2) and not np.any(np.asarray(g.table[used:]))

@@ -234,6 +234,21 @@ SHARDED = textwrap.dedent(
     for _ in range(400):
         state, m = su.step(state, su.data)
     out["unwaited"] = int(jax.block_until_ready(state.step))
+    # The grid field's Adam moments: each device holds its quarter of the table's rows.
+    gcfg = C.apply_overrides(C.Config(), ["field.width=16", "sampling.num_samples=8",
+        "train.batch_rays=64"])
+    out["grid"] = {}
+    for n in (1, 4):
+        su = T.setup(gcfg, scene, split, mesh=T.data_mesh(jax.devices()[:n]))
+        log = T.Logger(1)
+        res = T.fit(su.state, su.step, su.data, 5, callbacks=[log], progress=False)
+        rows = lambda tree: [int(s.data.shape[0]) for s in jax.tree.leaves(tree)[0].addressable_shards]
+        out["grid"][n] = {"loss": [h["loss"] for h in log.history],
+            "mu": rows(res.state.opt_state.mu), "nu": rows(res.state.opt_state.nu),
+            "params": rows(res.state.params)}
+    ev = T.evaluation_state(res.state)  # what the final evaluation reads: one copy
+    out["grid"]["evaluation"] = [sorted({len(x.devices()) for x in jax.tree.leaves(ev.params)}),
+        ev.opt_state is None, int(ev.step)]
     # Evaluation: a call renders at most its chunk of rays, split over the 4 devices.
     from nerfvol.render import flat_layout
     out["layout"] = [[per, len(used)] for per, used in
@@ -280,6 +295,12 @@ def test_training_pixels_are_split_not_replicated_across_devices():
     # each device, 4x the memory): 64 = 4 x 16; 30 rays, 8 a device; 62 padded to 4 x 16.
     assert out["layout"] == [[16, 4], [8, 4], [16, 4], [1, 3]]
     assert out["unwaited"] == 5 + 1 + 400  # finished, not hung in a collective
+    g1, g4 = out["grid"]["1"], out["grid"]["4"]
+    (rows,) = g1["params"]
+    assert g4["params"] == [rows] * 4  # the parameters whole on every device
+    assert g4["mu"] == g4["nu"] == [rows // 4] * 4  # the table's moments split
+    assert g1["loss"] == pytest.approx(g4["loss"], rel=1e-4)  # the same updates
+    assert out["grid"]["evaluation"] == [[1], True, 5]  # one device, no optimiser state
 
 
 def test_bench_scale_scene_variant(tmp_path):
