@@ -16,10 +16,6 @@ fixed when XLA starts):
   or turned it off with ``NERFVOL_HOST_DEVICES=1`` (any integer N forces N devices; ``auto``
   or unset chooses). A bad value is an error even when ``XLA_FLAGS`` decides, and so is an
   explicit count that contradicts ``XLA_FLAGS`` (one of the two would be ignored silently);
-- it limits glibc's malloc to :data:`MALLOC_ARENAS` arena (:func:`limit_malloc_arenas`):
-  several devices run on several threads, and glibc gives each allocating thread an arena of
-  its own whose freed blocks stay resident, so 4 devices held more memory than the buffers
-  they own;
 - :func:`describe` reports what was decided (devices, cores, flags, who chose), for
   ``metrics.json``.
 
@@ -41,14 +37,6 @@ DEVICES_PER_CORE = 1  # measured with the fused kernels: see devices.choose
 
 _decision: dict = {}
 
-# One malloc arena for the whole process (glibc's M_ARENA_MAX; unlimited by default: 8 per
-# core). Measured on the bricks config at 400 px, one 30 s run each (2 cores, 2026-12-24):
-# peak RSS with 4 devices 2.19 GB by default, 2.16 GB with 2 arenas, 2.03 GB with 1; with
-# 1 device 1.82 / 1.77 / 1.77 GB; the 4-device step rate unchanged (27.9-28.9 steps/s with 1
-# arena, 23.3-25.9 without).
-MALLOC_ARENAS = 1
-M_ARENA_MAX = -8  # mallopt's parameter number (glibc malloc.h)
-
 
 def release_free_heap() -> bool:
     """Give the C heap's free pages back to the OS (glibc ``malloc_trim(0)``; False where
@@ -61,19 +49,6 @@ def release_free_heap() -> bool:
         return False
     trim(0)
     return True
-
-
-def limit_malloc_arenas(n: int = MALLOC_ARENAS) -> int | None:
-    """Cap glibc's malloc arenas at ``n`` for the threads started from now on (XLA's: call it
-    before jax starts). Returns ``n``, or None where nothing was changed: the user set
-    ``MALLOC_ARENA_MAX`` (theirs is kept) or the C library has no glibc ``mallopt``."""
-    if "MALLOC_ARENA_MAX" in os.environ:
-        return None
-    try:
-        mallopt = ctypes.CDLL(None).mallopt
-    except (OSError, AttributeError):  # not glibc (macOS, Windows)
-        return None
-    return n if mallopt(M_ARENA_MAX, n) == 1 else None
 
 
 def usable_cores() -> int:
@@ -166,9 +141,8 @@ def configure(requested: str | int | None = None, *, what: str | None = None) ->
         n, source = have, f"jax already running: its {have} device(s) kept"
     elif user is None and n > 1:
         os.environ["XLA_FLAGS"] = f"{flags} {FLAG}={n}".strip()
-    arenas = limit_malloc_arenas()
     _decision.clear()
-    _decision.update(host_devices=n, usable_cores=cores, source=source, malloc_arenas=arenas)
+    _decision.update(host_devices=n, usable_cores=cores, source=source)
     return describe()
 
 

@@ -6,6 +6,7 @@ import subprocess
 import sys
 from pathlib import Path
 
+import numpy as np
 import pytest
 
 from nerfvol import checkpoint as ckpt
@@ -103,38 +104,17 @@ def _template(cfg):
     return T.setup(cfg, scene, train_split).state
 
 
-ARENAS = """
-import ctypes, sys
-from nerfvol import devices
-if sys.argv[1] == "configure":
-    print("R", devices.configure(4)["malloc_arenas"])
-import jax, jax.numpy as jnp, numpy as np
-from jax.sharding import Mesh, NamedSharding, PartitionSpec
-mesh = Mesh(np.array(jax.devices()), ("d",))
-x = jax.device_put(jnp.ones((4096, 256)), NamedSharding(mesh, PartitionSpec("d")))
-f = jax.jit(lambda x: jnp.tanh(x @ x.T).sum())
-for _ in range(5):
-    f(x).block_until_ready()
-sys.stderr.flush()
-ctypes.CDLL(None).malloc_stats()  # one "Arena i:" block per arena, on stderr
-"""
+@pytest.mark.skipif(not sys.platform.startswith("linux"), reason="glibc's malloc_trim")
+def test_release_free_heap_returns_freed_blocks_to_the_os():
+    def rss():
+        return int(Path("/proc/self/statm").read_text().split()[1]) * os.sysconf("SC_PAGE_SIZE")
 
-
-@pytest.mark.skipif(not sys.platform.startswith("linux"), reason="glibc's malloc arenas")
-def test_configure_keeps_the_devices_threads_on_one_malloc_arena():
-    env = dict(os.environ, JAX_PLATFORMS="cpu", XLA_FLAGS=f"{devices.FLAG}=4")
-    env.pop("MALLOC_ARENA_MAX", None)
-
-    def arenas(*args, **extra):
-        p = subprocess.run(
-            [sys.executable, "-c", ARENAS, *args],
-            capture_output=True, text=True, env={**env, **extra}, timeout=120,
-        )  # fmt: skip
-        assert p.returncode == 0, p.stderr[-2000:]
-        said = [ln.split()[1] for ln in p.stdout.splitlines() if ln.startswith("R ")]
-        return sum(ln.startswith("Arena ") for ln in p.stderr.splitlines()), said
-
-    assert arenas("configure") == (devices.MALLOC_ARENAS, [str(devices.MALLOC_ARENAS)])
-    assert arenas("plain")[0] > devices.MALLOC_ARENAS  # XLA's threads take arenas of their own
-    # The user's own setting is kept (configure changes nothing and says so).
-    assert arenas("configure", MALLOC_ARENA_MAX="3")[1] == ["None"]
+    # 100 kB blocks come from the heap (under glibc's mmap threshold); the last one kept
+    # pins the heap's top, so only a trim can give the freed ones back.
+    blocks = [np.ones(12_500) for _ in range(2000)]  # 200 MB
+    keep = blocks.pop()
+    del blocks
+    before = rss()
+    assert devices.release_free_heap() is True
+    assert before - rss() > 100e6, (before, rss())
+    del keep
