@@ -86,7 +86,10 @@ class FieldAdam(NamedTuple):
     apply_split: Callable  # (grads, state, params, mesh, axis): apply, moments split (below)
 
 
-SPLIT_MIN_SIZE = 1 << 13  # moments smaller than this (a width-64 MLP's) stay whole on each device
+# Moments of fewer entries than this (a width-64 MLP's) stay whole on each device. Splitting
+# costs no step time that shows (interleaved, one process, 2026-12-24: default config on 2
+# devices 7.8-8.1 ms split, 8.1 ms whole; bricks on 4, 36.7 ms split, 36.3 ms whole).
+SPLIT_MIN_SIZE = 1 << 13
 
 
 def moment_specs(params, size: int, axis: str):
