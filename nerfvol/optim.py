@@ -174,24 +174,27 @@ def field_adam(
         return step(grads, state, params, in_place=True)
 
     def apply_split(grads, state, params, mesh, axis: str):
-        """``apply`` with the moments split over ``axis`` of ``mesh`` (ZeRO's first stage):
-        each device updates its own rows of the tables' moments and parameters (``shard_map``,
-        the kernel on its share), the parameters then gathered whole; the clipping factor
-        and the schedule come from the whole gradient. The same arithmetic row for row, so
-        the same results as ``apply``; each device holds 1/size of the tables' moments."""
-        sc = scalars(grads, state)
-        specs = moment_specs(params, mesh.shape[axis], axis)
-
-        def local(g, m, v, p, sc):
-            return step(g, FieldAdamState(state.count, m, v), p, True, sc)
-
-        new_p, new = jax.shard_map(
-            local, mesh=mesh, in_specs=(specs, specs, specs, specs, PartitionSpec()),
-            out_specs=(specs, FieldAdamState(PartitionSpec(), specs, specs)), check_vma=False,
-        )(grads, state.mu, state.nu, params, sc)  # fmt: skip
-        return new_p, new
+        return _apply_split(step, scalars(grads, state), grads, state, params, mesh, axis)
 
     return FieldAdam(init, update, apply, functools.partial(_from_optax, label), apply_split)
+
+
+def _apply_split(step, sc, grads, state, params, mesh, axis: str):
+    """:attr:`FieldAdam.apply_split`: ``apply`` with the moments split over ``axis`` of
+    ``mesh`` (ZeRO's first stage). Each device updates its own rows of the tables' moments and
+    parameters (``shard_map``: the kernel on its share), the parameters then gathered whole;
+    the clipping factor and the schedule (``sc``) come from the whole gradient. The same
+    arithmetic row for row, so the same results as ``apply``; each device holds 1/size of
+    the tables' moments."""
+    specs = moment_specs(params, mesh.shape[axis], axis)
+
+    def local(g, m, v, p, sc):
+        return step(g, FieldAdamState(state.count, m, v), p, True, sc)
+
+    return jax.shard_map(
+        local, mesh=mesh, in_specs=(specs, specs, specs, specs, PartitionSpec()),
+        out_specs=(specs, FieldAdamState(PartitionSpec(), specs, specs)), check_vma=False,
+    )(grads, state.mu, state.nu, params, sc)  # fmt: skip
 
 
 def _from_optax(label, opt_state, params) -> FieldAdamState:

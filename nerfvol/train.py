@@ -400,16 +400,7 @@ def make_step(
     replicated = NamedSharding(mesh, PartitionSpec())
     split = NamedSharding(mesh, PartitionSpec("data"))
     split_moments = n_dev > 1 and hasattr(optimizer, "apply_split")
-
-    def layout(state: TrainState) -> TrainState:
-        """The state's shardings: all replicated but the tables' Adam moments, which a
-        FieldAdam on several devices splits across them (``optim.moment_specs``)."""
-        whole = jax.tree_util.tree_map(lambda _: replicated, state)
-        if not split_moments:
-            return whole
-        specs = optim.moment_specs(state.params, n_dev, "data")
-        moments = jax.tree_util.tree_map(lambda p: NamedSharding(mesh, p), specs)
-        return whole._replace(opt_state=whole.opt_state._replace(mu=moments, nu=moments))
+    layout = _state_layout(mesh, split_moments)
 
     def step(state: TrainState, data):
         key = jax.random.fold_in(state.key, state.step)
@@ -432,15 +423,10 @@ def make_step(
             return loss(out, target)
 
         (total, terms), grads = jax.value_and_grad(objective, has_aux=True)(state.params)
-        if split_moments:  # each device updates its own rows of the tables (optim.FieldAdam)
-            params, opt_state = optimizer.apply_split(
-                grads, state.opt_state, state.params, mesh, "data"
-            )
-        elif hasattr(optimizer, "apply"):  # updates the parameters itself (optim.FieldAdam)
-            params, opt_state = optimizer.apply(grads, state.opt_state, state.params)
-        else:
-            updates, opt_state = optimizer.update(grads, state.opt_state, state.params)
-            params = optax.apply_updates(state.params, updates)
+        mesh_if_split = mesh if split_moments else None
+        params, opt_state = _optimise(
+            optimizer, grads, state.opt_state, state.params, mesh_if_split
+        )
         # A finite loss with non-finite gradients would poison the parameters (and the next
         # checkpoint) one step before the loss shows it: report both.
         metrics = {**terms, "loss": total, "grad_norm": optax.tree.norm(grads)}
@@ -453,32 +439,77 @@ def make_step(
     # program's persistent compilation cache key is then the same in every process.
     step_on_mesh = native.sharding_rays(step, mesh, "data")
     jitted = jax.jit(step_on_mesh, donate_argnums=(0,))  # out: the constraints' layout
+    return _placed(jitted, mesh, layout)
+
+
+def _placed(jitted, mesh: Mesh, layout: Callable) -> Callable:
+    """``make_step``'s step: ``jitted`` on the state and the data laid out on ``mesh`` (a
+    fresh or restored state is not yet; placing it here keeps the jitted step's input types
+    identical from the first step on: no recompile), with at most ``MAX_QUEUED_STEPS`` calls
+    queued on several devices. ``.lower`` / ``.trace`` (AOT: memory and cost analysis),
+    ``.place`` (the data) and ``.place_state``."""
     place = _placer(mesh)
 
-    queued = collections.deque()  # the losses of the steps not yet waited for
+    def place_state(state: TrainState) -> TrainState:
+        return jax.device_put(state, layout(state))
+
+    run = _bounded_queue(jitted) if mesh.devices.size > 1 else jitted
 
     def placed_step(state: TrainState, data):
-        # XLA's CPU client deadlocks a multi-device program once a loop queues about a hundred
-        # calls without waiting (each device's queue is bounded, the dispatching thread blocks
-        # on one device's while another device's share of the same step waits in the
-        # collective's rendezvous): wait for the oldest step past MAX_QUEUED_STEPS.
+        return run(place_state(state), place(data))
+
+    placed_step.lower = lambda s, d: jitted.lower(place_state(s), place(d))
+    placed_step.trace = lambda s, d: jitted.trace(place_state(s), place(d))
+    placed_step.place = place
+    placed_step.place_state = place_state
+    return placed_step
+
+
+def _optimise(optimizer, grads, opt_state, params, split_over: Mesh | None):
+    """One optimiser step: ``(params, opt_state)``. A FieldAdam updates the parameters itself,
+    over ``split_over``'s devices each its own rows of the tables (``apply_split``) when given;
+    an optax optimiser returns updates that are added."""
+    if split_over is not None:
+        return optimizer.apply_split(grads, opt_state, params, split_over, "data")
+    if hasattr(optimizer, "apply"):
+        return optimizer.apply(grads, opt_state, params)
+    updates, opt_state = optimizer.update(grads, opt_state, params)
+    return optax.apply_updates(params, updates), opt_state
+
+
+def _state_layout(mesh: Mesh, split_moments: bool) -> Callable:
+    """``layout(state)``: the training state's shardings on ``mesh``, all replicated but, with
+    ``split_moments``, a FieldAdam's table moments, split across the devices
+    (``optim.moment_specs``)."""
+    replicated = NamedSharding(mesh, PartitionSpec())
+
+    def layout(state: TrainState) -> TrainState:
+        whole = jax.tree_util.tree_map(lambda _: replicated, state)
+        if not split_moments:
+            return whole
+        specs = optim.moment_specs(state.params, mesh.devices.size, "data")
+        moments = jax.tree_util.tree_map(lambda p: NamedSharding(mesh, p), specs)
+        return whole._replace(opt_state=whole.opt_state._replace(mu=moments, nu=moments))
+
+    return layout
+
+
+def _bounded_queue(step: Callable) -> Callable:
+    """``step`` that first waits for the oldest of the calls not yet waited for once
+    ``MAX_QUEUED_STEPS`` are queued. XLA's CPU client deadlocks a multi-device program once a
+    loop queues about a hundred calls without waiting (each device's queue is bounded: the
+    dispatching thread blocks on one device's while another device's share of the same step
+    waits in the collective's rendezvous)."""
+    queued = collections.deque()  # the losses of the steps not yet waited for
+
+    def bounded(state, data):
         if len(queued) >= MAX_QUEUED_STEPS:
             jax.block_until_ready(queued.popleft())
-        # A fresh (or restored) state is not yet laid out on the mesh; placing it here keeps
-        # the jitted step's input types identical from the first step on (no recompile).
-        out = jitted(jax.device_put(state, layout(state)), place(data))
-        if n_dev > 1:
-            queued.append(out[1]["loss"])
+        out = step(state, data)
+        queued.append(out[1]["loss"])
         return out
 
-    def lower(state, data):  # for memory and cost analysis of the compiled step
-        return jitted.lower(jax.device_put(state, layout(state)), place(data))
-
-    placed_step.trace = lambda s, d: jitted.trace(jax.device_put(s, layout(s)), place(d))  # AOT
-    placed_step.lower = lower
-    placed_step.place = place
-    placed_step.place_state = lambda s: jax.device_put(s, layout(s))
-    return placed_step
+    return bounded
 
 
 def _target(loss: losses.Loss, renderer: Renderer, data, idx, key, split, c):
@@ -943,18 +974,10 @@ def setup(cfg: Config, scene, train_split, test_split=None, *, mesh: Mesh | None
             grid=occupancy.init(renderer.box_min, renderer.box_max, cfg.sampling.grid_resolution)
         )
     step = make_step(
-        field_fn,
-        renderer,
-        optimizer,
-        cfg.train.batch_rays,
-        mesh,
-        grid_rule=rule,
-        loss=loss,
+        field_fn, renderer, optimizer, cfg.train.batch_rays, mesh, grid_rule=rule, loss=loss
     )
     data = step.place(data)  # on the mesh once: split across its devices
-    # The state laid out as the step takes it, so that the first step donates these buffers
-    # (placed by the step instead, the set-up's copy would stay resident the whole run).
-    state = step.place_state(state)
+    state = step.place_state(state)  # as the step takes it: its first call donates it
     return Setup(
         cfg,
         renderer,
