@@ -339,10 +339,7 @@ def evaluation_state(state: TrainState) -> TrainState:
     a mesh of N devices holds N copies of the parameters and of both Adam moments; once the
     last checkpoint is written, evaluating from this one copy keeps the memory of the final
     evaluation that of one device."""
-    one = jax.local_devices()[0]
-    params, grid = (
-        None if x is None else render_lib.local_copy(x, one) for x in (state.params, state.grid)
-    )
+    params, grid = render_lib.local_copy((state.params, state.grid), jax.local_devices()[0])
     return state._replace(params=params, opt_state=None, grid=grid)
 
 
