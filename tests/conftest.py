@@ -6,7 +6,9 @@ subprocess a test starts (they inherit it): ``XLA_FLAGS`` (a device count, fast-
 every ``JAX_*`` (platforms, x64, disabled jit, NaN checks, a multi-host coordinator that
 ``scripts/train.py`` would try to join), ``CXX`` (the fused kernel's compiler),
 ``NERFVOL_HOST_DEVICES`` and ``NERFVOL_TEST_FAULT``. A test that needs one of them sets it
-itself (tests/test_sharding.py: a device count; tests/test_native.py: a broken compiler).
+itself (tests/test_native.py: a broken compiler). ``XLA_FLAGS`` then holds the suite's fast
+compile only (below); a test that needs a device count adds it to them
+(tests/test_sharding.py).
 
 ``NERFVOL_NATIVE`` is kept at ``1`` / ``require`` (what CI sets, so that a kernel that fails to
 build fails the suite) and is ``auto`` otherwise: the kernel tests compare the fused kernel with
@@ -36,14 +38,18 @@ def scrub(env) -> None:
 
 
 scrub(os.environ)
-# Most of the suite's time is XLA compiling small programs once. With LLVM's expensive passes
-# off (and for the jobs it starts: they inherit the variable) a compile takes about half as
-# long; the programs compute the same HLO. The modules in FULLY_OPTIMISED (the numerics at
-# the extremes, the compositing quadrature against its closed forms, the samplers) run at
-# full optimisation, as users run them. tests/test_native.py does not: the fused kernel is
-# C++ built at -O3 whatever XLA's setting, and its pure-JAX reference is the better
-# reference for not sharing LLVM's optimised code.
+# Most of the suite's time is XLA compiling small programs once. The fast compile, here and
+# in the jobs the suite starts (they inherit both variables): LLVM's expensive passes off, and
+# XLA's CPU fusions emitted by its older emitters instead of its fusion emitters. Each halves
+# the compile time (the emitters: 39 -> 20 s of XLA compile in four test modules; the cold
+# suite 403 -> 324 s on 2 cores). The programs compute the same HLO; results may differ by an
+# ulp (a multiply-add fused or not). The modules in FULLY_OPTIMISED (the numerics at the
+# extremes, the compositing quadrature against its closed forms, the samplers) are compiled
+# as users compile them: full optimisation and the fusion emitters (``_compile_options``).
+# tests/test_native.py is not: the fused kernel is C++ built at -O3 whatever XLA's setting,
+# and its pure-JAX reference is the better reference for not sharing LLVM's optimised code.
 os.environ["JAX_DISABLE_MOST_OPTIMIZATIONS"] = "1"
+os.environ["XLA_FLAGS"] = "--xla_cpu_use_fusion_emitters=false"
 FULLY_OPTIMISED = {
     "test_extremes",
     "test_numerics",
@@ -63,7 +69,27 @@ jax.config.update("jax_numpy_rank_promotion", "raise")
 from nerfvol import compile_cache  # noqa: E402
 
 compile_cache.enable()
+from jax._src import compiler as _jax_compiler  # noqa: E402
+
 from nerfvol import native  # noqa: E402
+
+_default_compile_options = _jax_compiler.get_compile_options
+
+
+def _compile_options(*args, env_options_overrides=None, **kwargs):
+    """jax's compile options, with XLA's fusion emitters back on (``XLA_FLAGS`` above holds
+    them off for the whole process) while the full optimisation is on: every compilation of
+    a FULLY_OPTIMISED module as users compile it. (jax's own hook for per-jit options, the
+    same as ``jax.jit(..., compiler_options=...)``; its compilation-cache key includes them.)"""
+    if not jax.config.read("jax_disable_most_optimizations"):
+        env_options_overrides = {
+            "xla_cpu_use_fusion_emitters": True,
+            **(env_options_overrides or {}),
+        }
+    return _default_compile_options(*args, env_options_overrides=env_options_overrides, **kwargs)
+
+
+_jax_compiler.get_compile_options = _compile_options
 
 
 @pytest.fixture(autouse=True)

@@ -92,7 +92,6 @@ def _free_port() -> int:
 
 def _start(cwd: Path, args: list[str]) -> subprocess.Popen:
     env = dict(os.environ, JAX_PLATFORMS="cpu", JAX_CPU_COLLECTIVES_IMPLEMENTATION="gloo")
-    env.pop("XLA_FLAGS", None)  # one CPU device per process
     env["NERFVOL_HOST_DEVICES"] = "1"
     # nerfvol's compilation cache (on by default, shared by the suite): the single run fills it
     # and the pair reuses what they share (init, rays, rendering): the same programs.

@@ -224,8 +224,8 @@ def test_sharded_and_training_step(kernel):
     """Points split over 2 host devices: under ``shard_rays`` (shard_map, the table gradient
     summed over the devices) and in a plain sharded jit (the kernel on whole arrays); a
     hash-grid training step on 1 and 2 devices (the kernel in it) against pure JAX."""
-    env = dict(os.environ, XLA_FLAGS="--xla_force_host_platform_device_count=2",
-               JAX_PLATFORMS="cpu")  # fmt: skip
+    flags = f"{os.environ['XLA_FLAGS']} --xla_force_host_platform_device_count=2"
+    env = dict(os.environ, XLA_FLAGS=flags, JAX_PLATFORMS="cpu")  # the suite's flags kept
     proc = subprocess.run([sys.executable, "-c", SHARDED], capture_output=True, text=True,
                           env=env, timeout=300)  # fmt: skip
     assert proc.returncode == 0, proc.stderr[-3000:]

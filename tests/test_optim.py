@@ -90,15 +90,20 @@ def test_field_adam_is_optax_s_chain(dtype):
         adam_state = ref_state[1].inner_states["grid"].inner_state[0]  # optax's for the tables
         # Clipping rounds differently (g * (1 / norm) vs g / norm: an ulp) and Adam's first
         # moment can cancel (b1 m = -(1 - b1) g), so the tolerance is absolute, a millionth
-        # of the summed steps of the tables' learning rate (0.1 here), a 1e-13 in float64.
-        rtol, atol = (2e-6, 1e-6) if dtype == jnp.float32 else (1e-13, 1e-13)
+        # of the summed steps of the tables' learning rate (0.1 here). In float64 too the
+        # learning rate is float32 (optax casts its schedules), and two compilations of the
+        # warm-up's a + (b - a) t may round it apart by an ulp (with and without a fused
+        # multiply-add: 0.034000009 against 0.034000006 at step 1): 2^-23 of the summed steps.
+        rtol, atol = (2e-6, 1e-6) if dtype == jnp.float32 else (1e-13, 2.0**-23 * 0.7)
         for update_only in (True, False):
             got, state = _run(ours, params, update_only)
             for a, b in zip(got, want, strict=True):
                 _close(a, b, rtol, atol)
             assert int(state.count) == len(SCALES)
             for ours_m, ref_m in ((state.mu, adam_state.mu), (state.nu, adam_state.nu)):
-                np.testing.assert_allclose(ours_m["grid"].table, ref_m["grid"].table, rtol=rtol)
+                ref_t = np.asarray(ref_m["grid"].table)  # to a rounding of the moment's scale
+                scale = np.abs(ref_t).max()  # (the first moment cancels: see above)
+                np.testing.assert_allclose(ours_m["grid"].table, ref_t, rtol, rtol * scale)
 
 
 @pytest.mark.parametrize("dtype", [jnp.float32, jnp.float64])

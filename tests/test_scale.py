@@ -260,9 +260,8 @@ SHARDED = textwrap.dedent(
 
 @pytest.mark.slow
 def test_training_pixels_are_split_not_replicated_across_devices():
-    env = dict(
-        os.environ, XLA_FLAGS="--xla_force_host_platform_device_count=4", JAX_PLATFORMS="cpu"
-    )
+    flags = f"{os.environ['XLA_FLAGS']} --xla_force_host_platform_device_count=4"
+    env = dict(os.environ, XLA_FLAGS=flags, JAX_PLATFORMS="cpu")  # the suite's flags kept
     proc = subprocess.run(
         [sys.executable, "-c", SHARDED], capture_output=True, text=True, env=env, timeout=600
     )
