@@ -7,7 +7,7 @@
 
 Writes benchmarks/scale.json (``--out``: the folder) through scripts/harness.py. Every row runs
 in its own process (peak resident memory is that process's; the device count is fixed when XLA
-starts): a scene rig of
+starts; ``--quick`` runs them in this one): a scene rig of
 ``--train`` / ``--test`` views at the size (the scene file with its rig's counts replaced,
 cached like the main job's datasets), the scene's config (configs/default.toml,
 configs/bricks.toml) trained for ``--budget`` seconds of training with its periodic
@@ -194,12 +194,17 @@ def data_dir(cfg) -> Path:
 
 
 def run_row(scene, size, args, devices=None) -> dict:
-    """One row in its own process: ``probe`` at ``size``, or ``step_probe`` (``size`` None)."""
-    probe = ["--probe", scene, str(size)] if size is not None else ["--step-probe", scene]
+    """One row in its own process: ``probe`` at ``size``, or ``step_probe`` (``size`` None).
+    ``--quick`` (a smoke run of the code paths, not a measurement) runs them in this process:
+    they share its compiled programs, and its peak memory is theirs together."""
+    if args.quick and devices is None:
+        here = argparse.Namespace(**{**vars(args), "scene": scene, "size": size})
+        return probe(here) if size is not None else step_probe(here)
+    probe_args = ["--probe", scene, str(size)] if size is not None else ["--step-probe", scene]
     cmd = [
         sys.executable,
         __file__,
-        *probe,
+        *probe_args,
         "--step-sizes",
         *map(str, args.step_sizes),
         "--budget",
