@@ -128,13 +128,23 @@ def case(name, overrides, splits) -> tuple[dict, dict]:
         # The decoder alone (the MLP after the encoding) on the step's encoded points.
         mlp = {k: v for k, v in p.items() if k != "grid"}
         h = jax.jit(hashgrid_encode)(p["grid"], x)
-        dec = jax.jit(jax.grad(lambda m, h: sum(jnp.sum(o) for o in F.decode(m, h))))
-        calls["decoder_fwd_bwd_ms"] = functools.partial(dec, mlp, h)
+        for key, decode in (("decoder_fwd_bwd_ms", F.decode), ("decoder_two_heads_ms", _two_heads)):
+            dec = jax.jit(jax.grad(lambda m, h, f=decode: sum(jnp.sum(o) for o in f(m, h))))
+            calls[key] = functools.partial(dec, mlp, h)
         macs = sum(w.size for w in jax.tree_util.tree_leaves(mlp) if w.ndim == 2)
         row["decoder_flops"] = 3 * 2 * macs * n_pts  # fwd, and bwd's two products
         row["grid_resolutions"] = list(p["grid"].spec.resolutions)
         row["grid_dense_levels"] = int(sum(p["grid"].spec.dense))
     return row, calls
+
+
+def _two_heads(params, h):
+    """The decoder of a field without a view branch with its density and colour heads as two
+    products (``field.decode`` before it made them one): the alternative it is timed against."""
+    for layer in params["trunk"]:
+        h = jax.nn.relu(h @ layer["w"] + layer["b"])
+    sigma = F.density_activation((h @ params["sigma"]["w"] + params["sigma"]["b"])[..., 0], 0.0)
+    return sigma, F.color_activation(h @ params["rgb"]["w"] + params["rgb"]["b"])
 
 
 def _batch_table_grad(su, params):

@@ -41,6 +41,38 @@ def test_field_shapes_ranges_and_structure(viewdirs):
             field.apply(params, x)
 
 
+@pytest.mark.parametrize("viewdirs", [False, True])
+def test_decoder_is_the_written_out_mlp(viewdirs):
+    """``decode`` (its two heads in one product) against the architecture written out in
+    float64 numpy, one product a layer: the trunk (ReLU), the density head, then the colour
+    head, or the bottleneck, the view layer (ReLU) and the colour head; same activations."""
+    cfg = field.FieldConfig(width=16, depth=2, num_freqs=2, viewdirs=viewdirs, num_dir_freqs=2)
+    with jax.enable_x64(True):
+        params = field.init(jax.random.PRNGKey(3), cfg, jnp.float64)
+        x = jax.random.uniform(jax.random.PRNGKey(4), (9, 3), jnp.float64, -1, 1)
+        d = x / jnp.linalg.norm(x, axis=-1, keepdims=True)
+        sigma, rgb = field.decode(params, encode(x, 2), d if viewdirs else None)
+        np_p = jax.tree_util.tree_map(
+            np.asarray, {k: v for k, v in params.items() if k != "encoding"}
+        )
+
+        def dense(layer, h):
+            return h @ layer["w"] + layer["b"]
+
+        h = np.asarray(encode(x, 2))
+        for layer in np_p["trunk"]:
+            h = np.maximum(dense(layer, h), 0.0)
+        want_sigma = field.density_activation(jnp.asarray(dense(np_p["sigma"], h)[:, 0]), bias=0.0)
+        if viewdirs:
+            b = dense(np_p["bottleneck"], h)
+            h = np.maximum(
+                dense(np_p["view"], np.concatenate([b, np.asarray(encode(d, 2))], -1)), 0
+            )
+        want_rgb = field.color_activation(jnp.asarray(dense(np_p["rgb"], h)))
+        np.testing.assert_allclose(sigma, want_sigma, rtol=1e-12, atol=1e-15)
+        np.testing.assert_allclose(rgb, want_rgb, rtol=1e-12, atol=1e-15)
+
+
 def test_isotropic_field_is_smaller():
     iso = field.num_params(field.init(jax.random.PRNGKey(0), field.FieldConfig()))
     view = field.num_params(field.init(jax.random.PRNGKey(0), field.FieldConfig(viewdirs=True)))
