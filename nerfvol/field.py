@@ -230,18 +230,13 @@ def decode(params: dict, h: jax.Array, d: jax.Array | None = None) -> tuple[jax.
     has_view = "view" in params
     for layer in params["trunk"]:
         h = jax.nn.relu(_dense(layer, h))
-    # The heads that read the trunk's output in one product (density with the colour, or with
-    # the view branch's bottleneck): one [width, 1 + k] matrix instead of two thin ones
-    # (scripts/bench_hashgrid.py, decoder_*: forward and backward about 15 % faster).
-    heads = [params["sigma"], params["bottleneck" if has_view else "rgb"]]
-    both = {k: jnp.concatenate([p[k] for p in heads], axis=-1) for k in ("w", "b")}
-    out = _dense(both, h)
-    sigma = density_activation(out[..., 0], bias=0.0)  # shift: head bias
-    if not has_view:
-        return sigma, color_activation(out[..., 1:])
-    n_dir = _freqs_from_fan_in(params["view"]["w"].shape[0] - (out.shape[-1] - 1))
-    h = jax.nn.relu(_dense(params["view"], jnp.concatenate([out[..., 1:], encode(d, n_dir)], -1)))
-    return sigma, color_activation(_dense(params["rgb"], h))
+    sigma = density_activation(_dense(params["sigma"], h)[..., 0], bias=0.0)  # shift: head bias
+    if has_view:
+        b = _dense(params["bottleneck"], h)
+        n_dir = _freqs_from_fan_in(params["view"]["w"].shape[0] - b.shape[-1])
+        h = jax.nn.relu(_dense(params["view"], jnp.concatenate([b, encode(d, n_dir)], axis=-1)))
+    rgb = color_activation(_dense(params["rgb"], h))
+    return sigma, rgb
 
 
 def is_grid_table(path) -> bool:

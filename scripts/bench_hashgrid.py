@@ -128,9 +128,13 @@ def case(name, overrides, splits) -> tuple[dict, dict]:
         # The decoder alone (the MLP after the encoding) on the step's encoded points.
         mlp = {k: v for k, v in p.items() if k != "grid"}
         h = jax.jit(hashgrid_encode)(p["grid"], x)
-        for key, decode in (("decoder_fwd_bwd_ms", F.decode), ("decoder_two_heads_ms", _two_heads)):
-            dec = jax.jit(jax.grad(lambda m, h, f=decode: sum(jnp.sum(o) for o in f(m, h))))
-            calls[key] = functools.partial(dec, mlp, h)
+        # Both gradients, the parameters' and the encoded points' (training needs both).
+        for key, decode in (
+            ("decoder_fwd_bwd_ms", F.decode),
+            ("decoder_one_product_ms", _one_product),
+        ):
+            loss = lambda m, h, f=decode: sum(jnp.sum(o) for o in f(m, h))  # noqa: E731
+            calls[key] = functools.partial(jax.jit(jax.grad(loss, (0, 1))), mlp, h)
         macs = sum(w.size for w in jax.tree_util.tree_leaves(mlp) if w.ndim == 2)
         row["decoder_flops"] = 3 * 2 * macs * n_pts  # fwd, and bwd's two products
         row["grid_resolutions"] = list(p["grid"].spec.resolutions)
@@ -138,13 +142,15 @@ def case(name, overrides, splits) -> tuple[dict, dict]:
     return row, calls
 
 
-def _two_heads(params, h):
-    """The decoder of a field without a view branch with its density and colour heads as two
-    products (``field.decode`` before it made them one): the alternative it is timed against."""
+def _one_product(params, h):
+    """The decoder of a field without a view branch with its density and colour heads in one
+    product (one [width, 4] matrix instead of [width, 1] and [width, 3]): the alternative to
+    ``field.decode`` that ``decoder_one_product_ms`` times, the same function."""
     for layer in params["trunk"]:
         h = jax.nn.relu(h @ layer["w"] + layer["b"])
-    sigma = F.density_activation((h @ params["sigma"]["w"] + params["sigma"]["b"])[..., 0], 0.0)
-    return sigma, F.color_activation(h @ params["rgb"]["w"] + params["rgb"]["b"])
+    w, b = (jnp.concatenate([params["sigma"][k], params["rgb"][k]], -1) for k in ("w", "b"))
+    out = h @ w + b
+    return F.density_activation(out[..., 0], 0.0), F.color_activation(out[..., 1:])
 
 
 def _batch_table_grad(su, params):

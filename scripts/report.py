@@ -584,7 +584,7 @@ def hashgrid_profile() -> str:
             f"{r['field_fwd_bwd_ms']:.0f}",
             _s(r.get("encode_grad_ms"), "{:.0f}"),
             _s(r.get("decoder_fwd_bwd_ms"), "{:.1f}"),
-            _s(r.get("decoder_two_heads_ms"), "{:.1f}"),
+            _s(r.get("decoder_one_product_ms"), "{:.1f}"),
             _s(r.get("decoder_fraction_of_matmul_ceiling"), "{:.0%}"),
         ]
         for name, r in h["profile"].items()
@@ -599,7 +599,7 @@ def hashgrid_profile() -> str:
         "field fwd+bwd ms",
         "encoding grad ms",
         "decoder fwd+bwd ms",
-        "heads as two products",
+        "heads in one product",
         "decoder / matmul ceiling",
     ]
     return "\n".join(_table(head, rows) + ["", _src("hashgrid.json")])
