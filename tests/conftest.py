@@ -79,8 +79,9 @@ _default_compile_options = _jax_compiler.get_compile_options
 def _compile_options(*args, env_options_overrides=None, **kwargs):
     """jax's compile options, with XLA's fusion emitters back on (``XLA_FLAGS`` above holds
     them off for the whole process) while the full optimisation is on: every compilation of
-    a FULLY_OPTIMISED module as users compile it. (jax's own hook for per-jit options, the
-    same as ``jax.jit(..., compiler_options=...)``; its compilation-cache key includes them.)"""
+    a FULLY_OPTIMISED module as users compile it. jax has no global setting for XLA's options:
+    this wraps its private ``get_compile_options``, the function that carries the per-jit
+    ``jax.jit(..., compiler_options=...)`` to XLA (its compilation-cache key includes them)."""
     if not jax.config.read("jax_disable_most_optimizations"):
         env_options_overrides = {
             "xla_cpu_use_fusion_emitters": True,
