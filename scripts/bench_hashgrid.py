@@ -144,8 +144,8 @@ def case(name, overrides, splits) -> tuple[dict, dict]:
 
 def _one_product(params, h):
     """The decoder of a field without a view branch with its density and colour heads in one
-    product (one [width, 4] matrix instead of [width, 1] and [width, 3]): the alternative to
-    ``field.decode`` that ``decoder_one_product_ms`` times, the same function."""
+    product (one [width, 4] matrix instead of [width, 1] and [width, 3]): the same function
+    as ``field.decode``, its alternative, timed as ``decoder_one_product_ms``."""
     for layer in params["trunk"]:
         h = jax.nn.relu(h @ layer["w"] + layer["b"])
     w, b = (jnp.concatenate([params["sigma"][k], params["rgb"][k]], -1) for k in ("w", "b"))

@@ -43,9 +43,9 @@ def test_field_shapes_ranges_and_structure(viewdirs):
 
 @pytest.mark.parametrize("viewdirs", [False, True])
 def test_decoder_is_the_written_out_mlp(viewdirs):
-    """``decode`` (its two heads in one product) against the architecture written out in
-    float64 numpy, one product a layer: the trunk (ReLU), the density head, then the colour
-    head, or the bottleneck, the view layer (ReLU) and the colour head; same activations."""
+    """``decode`` against the architecture written out in float64 numpy, one product a layer:
+    the trunk (ReLU), the density head, then the colour head, or the bottleneck, the view
+    layer (ReLU) and the colour head; the same activations."""
     cfg = field.FieldConfig(width=16, depth=2, num_freqs=2, viewdirs=viewdirs, num_dir_freqs=2)
     with jax.enable_x64(True):
         params = field.init(jax.random.PRNGKey(3), cfg, jnp.float64)
