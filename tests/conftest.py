@@ -124,6 +124,18 @@ def pytest_sessionfinish(session):
 
 
 @pytest.fixture
+def host_devices_env():
+    """``env(n)``: this process's environment for a job on ``n`` host devices, the device
+    count added to the suite's ``XLA_FLAGS`` (the fast compile kept) and the CPU platform."""
+
+    def env(n: int) -> dict:
+        flags = f"{os.environ['XLA_FLAGS']} --xla_force_host_platform_device_count={n}"
+        return dict(os.environ, XLA_FLAGS=flags, JAX_PLATFORMS="cpu")
+
+    return env
+
+
+@pytest.fixture
 def stand_in_cxx(tmp_path):
     """A stand-in for the C++ compiler (for ``CXX``) that takes ``STAND_IN_SECONDS`` a call and
     "builds" the fused kernels by linking a copy of the real build: tests of the build's

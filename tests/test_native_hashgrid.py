@@ -12,7 +12,6 @@ NERFVOL_NATIVE=1, where a kernel that fails to build fails here instead.
 """
 
 import json
-import os
 import subprocess
 import sys
 import textwrap
@@ -220,12 +219,11 @@ SHARDED = textwrap.dedent(
 
 
 @pytest.mark.slow
-def test_sharded_and_training_step(kernel):
+def test_sharded_and_training_step(kernel, host_devices_env):
     """Points split over 2 host devices: under ``shard_rays`` (shard_map, the table gradient
     summed over the devices) and in a plain sharded jit (the kernel on whole arrays); a
     hash-grid training step on 1 and 2 devices (the kernel in it) against pure JAX."""
-    flags = f"{os.environ['XLA_FLAGS']} --xla_force_host_platform_device_count=2"
-    env = dict(os.environ, XLA_FLAGS=flags, JAX_PLATFORMS="cpu")  # the suite's flags kept
+    env = host_devices_env(2)
     proc = subprocess.run([sys.executable, "-c", SHARDED], capture_output=True, text=True,
                           env=env, timeout=300)  # fmt: skip
     assert proc.returncode == 0, proc.stderr[-3000:]

@@ -4,7 +4,6 @@ solver on culled primitive lists for detailed scenes."""
 
 import dataclasses
 import json
-import os
 import re
 import subprocess
 import sys
@@ -259,9 +258,8 @@ SHARDED = textwrap.dedent(
 
 
 @pytest.mark.slow
-def test_training_pixels_are_split_not_replicated_across_devices():
-    flags = f"{os.environ['XLA_FLAGS']} --xla_force_host_platform_device_count=4"
-    env = dict(os.environ, XLA_FLAGS=flags, JAX_PLATFORMS="cpu")  # the suite's flags kept
+def test_training_pixels_are_split_not_replicated_across_devices(host_devices_env):
+    env = host_devices_env(4)
     proc = subprocess.run(
         [sys.executable, "-c", SHARDED], capture_output=True, text=True, env=env, timeout=600
     )

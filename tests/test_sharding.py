@@ -5,7 +5,6 @@ Runs in a subprocess because the device count is fixed when XLA starts
 """
 
 import json
-import os
 import subprocess
 import sys
 import textwrap
@@ -62,9 +61,8 @@ SCRIPT = textwrap.dedent(
 
 
 @pytest.mark.slow
-def test_four_devices_match_one_device():
-    flags = f"{os.environ['XLA_FLAGS']} --xla_force_host_platform_device_count=4"
-    env = dict(os.environ, XLA_FLAGS=flags, JAX_PLATFORMS="cpu")  # the suite's flags kept
+def test_four_devices_match_one_device(host_devices_env):
+    env = host_devices_env(4)
     proc = subprocess.run(
         [sys.executable, "-c", SCRIPT], capture_output=True, text=True, env=env, timeout=600
     )
