@@ -8,11 +8,15 @@ without Gaussian blobs (a blob is positive everywhere, so such a scene has no ex
 space: the functions return ``None``):
 
 - ``floater_opacity`` (per ray): ``1 - exp(-tau_empty)``, ``tau_empty = int sigma_hat dt``
-  over the parts of ``[near, far]`` farther than ``margin`` from every primitive interval of
-  the ray (``margin`` = one sample spacing, so that a soft edge is not a floater). It is the
-  opacity of the floaters alone (what they would hide if nothing stood in front of them),
-  integrated by the midpoint rule on ``samples`` uniform intervals of ``[near, far]``, a
-  sample counted where it lies outside every interval widened by ``margin``.
+  over the parts of ``[near, far]`` farther than ``margin`` from every primitive (in space,
+  not along the ray: a ray that grazes a surface runs through its soft edge for far longer
+  than ``margin``, and that edge is not a floater). It is the opacity of the floaters alone
+  (what they would hide if nothing stood in front of them), integrated by the midpoint rule
+  on ``samples`` uniform intervals of ``[near, far]``, a sample counted where it lies outside
+  the ray's exact intervals of every primitive grown by ``margin`` (``Scene.dilated``).
+  ``floater_margin`` is the soft edge a trained field cannot avoid: the larger of one sample
+  spacing and the field's finest feature (``NeuralField.finest_scale``; a grid's finest cell,
+  across which trilinear interpolation spreads a surface).
 - ``empty_space_mass`` (per field): the share of ``sum sigma_hat`` over the centres of a
   ``resolution^3`` grid over the bounds that falls in cells the exact occupancy
   (``occupancy.from_scene``, threshold 0, dilated by one cell) calls empty.
@@ -52,15 +56,21 @@ def has_exact_empty_space(scene) -> bool:
     return getattr(scene, "packed", None) is not None and not scene.has_blobs
 
 
+@functools.lru_cache(maxsize=16)
+def _grown(scene, margin: float):
+    """``scene.dilated(margin)``, one object per (scene, margin): a jit static argument."""
+    return scene.dilated(margin)
+
+
 def empty_samples(scene, origins, directions, s, margin: float) -> jax.Array:
     """``bool [R, N]``: which distances ``s [R, N]`` along rays ``origins, directions [R, 3]``
-    lie farther than ``margin`` from every hard primitive interval (of positive density) of
-    their ray, i.e. in the scene's exact empty space widened away from each surface."""
-    p = P.cast(scene.packed, s.dtype)
+    lie outside every hard primitive (of positive density) grown by ``margin`` (a Python
+    float: ``Scene.dilated``), i.e. in the scene's exact empty space at least ``margin`` from
+    every surface."""
+    p = P.cast(_grown(scene, float(margin)).packed, s.dtype)
     o = [origins[:, i] for i in range(3)]
     d = [directions[:, i] for i in range(3)]
     lo, hi, on = P.hard_intervals_stacked(p, o, d)  # [M, R]
-    lo, hi = lo - margin, hi + margin
 
     def drop(k, empty):  # one interval at a time on [R, N]: [R, N, M] reductions are slow
         return empty & ~((s > lo[k][:, None]) & (s < hi[k][:, None]) & on[k][:, None])
@@ -68,7 +78,7 @@ def empty_samples(scene, origins, directions, s, margin: float) -> jax.Array:
     return jax.lax.fori_loop(0, lo.shape[0], drop, jnp.ones(s.shape, bool))
 
 
-@functools.partial(jax.jit, static_argnums=(0, 1, 7))
+@functools.partial(jax.jit, static_argnums=(0, 1, 6, 7))
 def _floater_depth(scene, field_fn, params, grid, origins, directions, margin, samples):
     """Optical depth ``[R]`` of ``field_fn`` over the rays' exact empty space."""
     near, far, _ = scene.ray_bounds(origins, directions)
@@ -227,9 +237,19 @@ def floater_summary(values: np.ndarray | None) -> dict | None:
 def sample_spacing(renderer) -> float:
     """One sample spacing of ``renderer`` (a ``nerfvol.render.Renderer``) on its longest ray:
     the box diagonal over the intervals of its first pass (``skip_candidates`` or
-    ``num_samples``): the margin ``floater_opacity`` leaves around each surface."""
+    ``num_samples``), one part of :func:`floater_margin`."""
     diag = float(np.linalg.norm(np.subtract(renderer.box_max, renderer.box_min)))
     return diag / (renderer.skip_candidates or renderer.num_samples)
+
+
+def floater_margin(renderer, field_fn, params) -> float:
+    """The soft edge ``floater_opacity`` leaves around each surface: the larger of one sample
+    spacing of ``renderer`` and the finest feature of the field (``field_fn.finest_scale``,
+    where the field has one: a grid's finest cell, across which interpolation spreads a
+    surface whatever the training; the exact field has none)."""
+    finest = getattr(field_fn, "finest_scale", None)
+    scale = float(finest(params)) if finest is not None else 0.0
+    return max(sample_spacing(renderer), scale)
 
 
 FLOATER_PIXELS = 2**14  # at most this many test pixels for floater_opacity (a fixed subset)
@@ -261,7 +281,7 @@ def run_metrics(
     # On one device: parameters replicated over several (training's) would make every jitted
     # call below run on each of them, the same work 4 times on 4 host devices.
     params, grid = local_copy((params, grid), jax.local_devices()[0])
-    margin = sample_spacing(renderer)
+    margin = floater_margin(renderer, field_fn, params)
     poses = np.asarray(poses)
     per_view = camera.height * camera.width
     total = len(poses) * per_view
@@ -292,9 +312,10 @@ def run_metrics(
 
 GEOMETRY_DOC = {
     "floater_opacity": "per test pixel, 1 - exp(-int sigma dt) of the trained field over the "
-    "parts of the ray farther than floater_margin (one sample spacing) from every exact "
-    "primitive interval; mean, p99, max over the pixels (pixels of all: a fixed random subset "
-    "where the test views hold more than 16384; nerfvol.geometry)",
+    "parts of the ray farther than floater_margin (the larger of one sample spacing and the "
+    "field's finest cell) from every exact primitive, in space; mean, p99, max over the pixels "
+    "(pixels of all: a fixed random subset where the test views hold more than 16384; "
+    "nerfvol.geometry)",
     "empty_space_mass": "share of the trained field's density, summed at the centres of a "
     "128^3 grid, in cells the exact occupancy (threshold 0, dilated by one cell) calls empty",
     "depth_rmse_opaque": "depth RMSE over pixels of exact opacity > 0.5 (_clear: <= 0.5)",

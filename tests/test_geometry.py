@@ -3,6 +3,7 @@ closed-form opacity and mass share, finite for a field that is all floaters."""
 
 import math
 
+import jax
 import jax.numpy as jnp
 import numpy as np
 import pytest
@@ -62,6 +63,71 @@ def test_floater_inside_the_margin_is_not_counted():
     assert np.all(inside == 0.0)
     outside = geometry.floater_opacity(SCENE, field, None, o, d, margin=0.002, samples=4096)
     assert np.all(outside > 1 - np.exp(-3.0 * 2 * 0.007))
+
+
+def test_grazing_ray_through_a_soft_edge_is_not_a_floater():
+    """A ray that passes the sphere at 0.505 (missing it by 0.005) runs through the skin of
+    radius 0.51 for a chord of 2 sqrt(0.51^2 - 0.505^2) = 0.143, far longer than the margin:
+    the margin is in space, so the skin is a soft edge (0) with margin 0.02, and a floater of
+    its closed-form opacity 1 - exp(-3 x 0.143) with margin 0.002, less than its distance."""
+    skin = Sphere((0.0, 0.0, 0.0), 0.51, 3.0, (0.9, 0.3, 0.2))
+    field = exact_field(Scene(primitives=[SPHERE, skin], bounds=BOUNDS))
+    o, d = _axis_rays([(0.505, 0.0), (0.0, -0.505)])
+    edge = geometry.floater_opacity(SCENE, field, None, o, d, margin=0.02, samples=4096)
+    assert np.all(edge == 0.0)
+    chord = 2 * math.sqrt(0.51**2 - 0.505**2)
+    far = geometry.floater_opacity(SCENE, field, None, o, d, margin=0.002, samples=8192)
+    np.testing.assert_allclose(far, -np.expm1(-3.0 * chord), rtol=2e-3)
+
+
+TILT = P.as_matrix3(P.euler_xyz((30.0, 20.0, 10.0)))
+
+
+def _distance(prim, x):
+    """Distance of points ``x [N, 3]`` to the region of ``prim`` (0 inside): float64."""
+    return np.where(prim.inside(x), 0.0, np.linalg.norm(prim.closest(x) - x, axis=-1))
+
+
+@pytest.mark.parametrize(
+    "prim, reach",
+    [
+        (Sphere((0.1, -0.2, 0.0), 0.4, 5.0, (0.5,) * 3), 1.0),
+        (Box((0.0, 0.1, -0.1), (0.6, 0.3, 0.8), 5.0, (0.5,) * 3), math.sqrt(3)),
+        (P.Ellipsoid((0.0, 0.0, 0.1), (0.5, 0.2, 0.3), 5.0, (0.5,) * 3, TILT), 0.5 / 0.2),
+        (P.Shell((0.0, 0.0, 0.0), 0.3, 0.5, 5.0, (0.5,) * 3), 1.0),
+        (P.Shell((0.0, 0.0, 0.0), 0.05, 0.5, 5.0, (0.5,) * 3), 1.0),  # the hole closes
+    ],
+)
+def test_dilated_primitive_holds_every_point_within_the_margin(prim, reach):
+    """``Primitive.dilated(m)`` holds every point within ``m`` of the primitive (checked
+    against the float64 closest-point distance) and nothing farther than ``reach * m``
+    (1 for a sphere and a shell, sqrt(3) at a box's corners, r_max / r_min for an ellipsoid)."""
+    m = 0.07
+    x = np.random.default_rng(3).uniform(-1.0, 1.0, (40000, 3))
+    dist = _distance(prim, x)
+    grown = prim.dilated(m)
+    inside = grown.inside(x)
+    near = dist <= m * (1 - 1e-9)
+    assert near.sum() > 500 and np.all(inside[near])
+    assert not np.any(inside[dist > reach * m * (1 + 1e-9)])
+    assert np.any(inside & (dist > 0.5 * m))  # it did grow
+
+
+def test_floater_margin_is_the_coarser_of_the_samples_and_the_field():
+    """The margin a trained grid field gets: its finest cell where that is wider than a
+    sample spacing (trilinear interpolation spreads a surface across it), else the spacing."""
+    from nerfvol.field import FieldConfig, NeuralField, init
+    from nerfvol.render import Renderer
+
+    r = Renderer(box_min=BOUNDS[0], box_max=BOUNDS[1], num_samples=64, num_fine=0)
+    spacing = geometry.sample_spacing(r)
+    assert spacing == pytest.approx(2 * math.sqrt(3) / 64)
+    assert geometry.floater_margin(r, exact_field(SCENE), None) == spacing
+    fn = NeuralField(*BOUNDS)
+    for res, want in ((16, 2.0 / 16), (128, spacing)):
+        cfg = FieldConfig(encoding="hashgrid", grid_levels=2, grid_max_res=res, grid_log2_size=12)
+        params = init(jax.random.PRNGKey(0), cfg)
+        assert geometry.floater_margin(r, fn, params) == pytest.approx(want)
 
 
 def test_planted_floater_scores_its_mass_share():
@@ -167,7 +233,8 @@ def test_run_metrics_measures_many_pixels_on_a_fixed_subset():
 def test_empty_samples_equal_the_unrolled_intervals(name):
     """``empty_samples`` loops over the stacked intervals (each family vmapped over its
     items, a small program for the detailed scene's ~100): the same samples as the
-    intervals of ``hard_intervals_soa`` tested one after another, on random grazing rays."""
+    intervals of ``hard_intervals_soa`` of the grown scene tested one after another, on
+    random grazing rays."""
     scene = load_scene(f"synthetic_scenes/{name}.toml")
     rng = np.random.default_rng(1)
     u = rng.normal(size=(300, 3))
@@ -178,11 +245,11 @@ def test_empty_samples_equal_the_unrolled_intervals(name):
         jnp.asarray(d / np.linalg.norm(d, axis=1, keepdims=True), jnp.float32),
     )
     s = jnp.asarray(np.sort(rng.uniform(0.0, 7.0, (300, 64)), axis=1), jnp.float32)
-    p = P.cast(scene.packed, jnp.float32)
+    p = P.cast(scene.dilated(0.03).packed, jnp.float32)
     lists = P.hard_intervals_soa(p, [o[:, i] for i in range(3)], [d[:, i] for i in range(3)])
     want = np.ones(s.shape, bool)
     for enter, exit_, hit, sigma, _ in lists:
-        inside = (s > (enter - 0.03)[:, None]) & (s < (exit_ + 0.03)[:, None])
+        inside = (s > enter[:, None]) & (s < exit_[:, None])
         want &= ~np.asarray(inside & (hit & (sigma > 0))[:, None])
     got = np.asarray(geometry.empty_samples(scene, o, d, s, 0.03))
     assert 0.05 < want.mean() < 0.99  # both kinds of sample present

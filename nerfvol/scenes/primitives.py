@@ -44,6 +44,7 @@ functions below take it and are pure, jittable and vmappable. Their dtype follow
 
 from __future__ import annotations
 
+import dataclasses
 from collections.abc import Callable, Iterator
 from dataclasses import dataclass
 from typing import ClassVar, NamedTuple
@@ -133,6 +134,12 @@ class Primitive:
 
     def sample(self, n: int, rng) -> np.ndarray:
         """``n`` points uniform by area on the boundary ``[n, 3]``."""
+        raise TypeError(f"no surface for {self!r}")
+
+    def dilated(self, margin: float) -> Primitive:
+        """The same kind grown so that it holds every point within ``margin >= 0`` of this
+        one (exactly that set for a sphere and a shell; a little more at a box's edges and
+        corners and along an ellipsoid's longer axes). ``nerfvol.geometry``'s margin."""
         raise TypeError(f"no surface for {self!r}")
 
 
@@ -337,6 +344,9 @@ class Sphere(Primitive):
             self.radius - margin
         )
 
+    def dilated(self, margin):
+        return dataclasses.replace(self, radius=self.radius + margin)
+
     def closest(self, x):
         return _sphere_closest(self.center, self.radius, np.asarray(x, np.float64))
 
@@ -384,6 +394,12 @@ class Ellipsoid(Primitive):
         y = (np.asarray(x, np.float64) - self.center) @ np.asarray(self.rotation)
         q = np.linalg.norm(y / np.asarray(self.radii), axis=-1)
         return q < 1.0 - margin / min(self.radii)
+
+    def dilated(self, margin):
+        # Scaled about its centre by k = 1 + margin / r_min: k E = E + (k - 1) E holds
+        # E + (k - 1) r_min B, every point within margin (and reaches margin r_max / r_min).
+        k = 1.0 + margin / min(self.radii)
+        return dataclasses.replace(self, radii=tuple(k * r for r in self.radii))
 
     def closest(self, x, iters: int = 200):
         """The one-dimensional root of ``sum_i (r_i y_i / (t + r_i^2))^2 = 1`` in local
@@ -526,6 +542,9 @@ class Box(Primitive):
         x = np.asarray(x, np.float64)
         return np.all((x > lo + margin) & (x < hi - margin), axis=-1)
 
+    def dilated(self, margin):  # each face out by margin: edges and corners up to sqrt(3) x
+        return dataclasses.replace(self, size=tuple(e + 2.0 * margin for e in self.size))
+
     def closest(self, x):
         x = np.asarray(x, np.float64)
         lo, hi = self.aabb()
@@ -652,6 +671,13 @@ class Shell(Primitive):
     def inside(self, x, margin=0.0):
         r = np.linalg.norm(np.asarray(x, np.float64) - self.center, axis=-1)
         return (r > self.inner_radius + margin) & (r < self.outer_radius - margin)
+
+    def dilated(self, margin):
+        if margin >= self.inner_radius:  # the hole closes: a ball
+            return Sphere(self.center, self.outer_radius + margin, self.sigma, self.color)
+        return dataclasses.replace(
+            self, inner_radius=self.inner_radius - margin, outer_radius=self.outer_radius + margin
+        )
 
     def closest(self, x):
         x = np.asarray(x, np.float64)

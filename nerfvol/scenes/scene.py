@@ -13,7 +13,7 @@ outside the box are not part of the image.
 
 from __future__ import annotations
 
-from dataclasses import dataclass, field
+from dataclasses import dataclass, field, replace
 from typing import NamedTuple
 
 import jax
@@ -107,6 +107,14 @@ class Scene:
     def emission(self, x: Array) -> Array:
         """True emitted radiance ``c(x) [..., 3]`` (linear RGB; 0 where density is 0)."""
         return P.emission(self.packed, jnp.asarray(x))
+
+    def dilated(self, margin: float) -> Scene:
+        """This scene with every hard primitive grown by ``margin >= 0`` (``Primitive.dilated``:
+        it holds every point within ``margin`` of the primitive); soft ones as they are."""
+        if not (np.isfinite(margin) and margin >= 0):
+            raise ValueError(f"dilated: margin must be a finite length >= 0, got {margin}")
+        prims = tuple(p.dilated(margin) if p.hard else p for p in self.primitives)
+        return replace(self, primitives=prims)
 
     def ray_bounds(self, origins: Array, directions: Array):
         """``(near, far, hit) [...]``: the part of each ray inside the bounds box (near >= 0).
