@@ -222,25 +222,72 @@ def field_mesh(
     colors: bool = True,
     spacing: float | None = None,
     cull=None,
+    seal: bool = False,
 ) -> tuple[Mesh, dict]:
     """Grid -> marching cubes -> colours; returns the mesh and ``{level, spacing, resolution,
     culled}``. ``level=None``: ``surface_level(..., opacity, spacing)`` (``spacing``: the
     field's own sample spacing, e.g. ``sample_spacing(renderer)`` for a trained model; None: the
     grid's). ``cull``: an occupancy grid (``nerfvol.occupancy.Grid``, e.g. the one a skipping
     run was trained and is rendered through): density in its empty cells is set to 0 first
-    (``cull_density``), so the mesh holds only what the renderer draws."""
+    (``cull_density``), so the mesh holds only what the renderer draws. ``seal``: fill the
+    hollows of the solids first (``seal_cavities``; for a trained field, whose dense solids
+    come out hollow)."""
     if level is None:
         level = surface_level(box_min, box_max, resolution, opacity, spacing)
     sigma, h = density_grid(field_fn, params, box_min, box_max, resolution)
     culled = 0
     if cull is not None:
         sigma, culled = cull_density(sigma, cull, box_min, box_max)
+    sealed = {}
+    if seal:
+        sigma, sealed = seal_cavities(sigma, level)
     mesh = extract_mesh(sigma, level, box_min, h)
     if colors:
         mesh = mesh._replace(colors=vertex_colors(field_fn, params, mesh, h))
     info = {"level": float(level), "spacing": float(np.max(h)), "resolution": int(resolution)}
     info["culled_points"] = int(culled)
+    info.update(sealed)
     return mesh, info
+
+
+def seal_cavities(sigma: np.ndarray, level: float) -> tuple[np.ndarray, dict]:
+    """``sigma [R, R, R]`` with the hollows of its solids filled (to ``2 level``), and what
+    was filled. A trained field leaves the inside of a dense solid hollow: no view sees there
+    (the first cells it crosses already absorb the light), so nothing makes the density
+    high, and marching cubes draws the hollow's walls as surfaces deep inside the matter (the
+    default scene's trained mesh: 97 % of its vertices farther than 1.5 cells from the true
+    surface lie inside a primitive). A hollow is a region below ``level`` that the
+    outside (through the grid's edges) cannot reach once openings one or two grid points wide
+    in its walls are closed (a morphological closing of the ``sigma > level`` points by one
+    step; what the closing adds is filled only where it does not touch the outside, so the
+    outer surface's creases stay); a hollow that holds matter of its own (a part of the solid surrounded by
+    it, as the shell scene's core is by its shell) is kept: that is a cavity the views see
+    into. Returns ``(sigma, {"sealed_points", "kept_cavities"})``."""
+    from scipy import ndimage
+
+    inside = np.asarray(sigma) > level
+    closed = ndimage.binary_closing(np.pad(inside, 2), iterations=1)[2:-2, 2:-2, 2:-2] | inside
+    filled = ndimage.binary_fill_holes(closed)
+    added, n = ndimage.label(closed & ~inside)  # what the closing added: openings, slits ...
+    outer = np.zeros(n + 1, bool)
+    outer[np.unique(added[ndimage.binary_dilation(~filled)])] = True
+    outer[0] = True  # ... but not the creases of the outer surface
+    hollow = (filled & ~closed) | ~outer[added]
+    kept = 0
+    if hollow.any():
+        cavities, n = ndimage.label(hollow)
+        parts, _ = ndimage.label(inside)
+        keep = np.zeros(n + 1, bool)
+        for k, box in enumerate(ndimage.find_objects(parts), start=1):
+            box = tuple(slice(max(b.start - 1, 0), b.stop + 1) for b in box)
+            border = ndimage.binary_dilation(parts[box] == k) & ~inside[box]
+            if border.any() and np.all(hollow[box][border]):  # this part floats in a cavity
+                keep[np.unique(cavities[box][border])] = True
+        keep[0] = False
+        kept = int(np.count_nonzero(keep))
+        hollow &= ~keep[cavities]
+    out = np.where(hollow, np.maximum(sigma, 2.0 * level), sigma).astype(np.asarray(sigma).dtype)
+    return out, {"sealed_points": int(np.count_nonzero(hollow)), "kept_cavities": kept}
 
 
 def cull_density(sigma: np.ndarray, grid, box_min, box_max) -> tuple[np.ndarray, int]:

@@ -11,8 +11,10 @@ opacity 0.5, ``floater_opacity`` (mean / p99 over the test pixels) and ``empty_s
 (``nerfvol.geometry``), steps/s, and the mesh at ``scripts/export_mesh.py``'s default level
 (128^3; 32^3 with ``--quick``): vertex -> true surface and true surface -> mesh distances in
 grid cells (``nerfvol.surface.mesh_accuracy``). Writes ``benchmarks/floaters.json``, ``.md``
-and ``floaters.png`` (the trained default scene's mesh for the colour loss alone and the last
-variant). Run it alone (``flock /work/bench.lock``): the json records the load average.
+and ``floaters.png`` (the trained default scene's mesh before, the colour loss with its hollows
+kept, and after, the main job's loss with them sealed). The mesh columns are export_mesh.py's
+default (hollows sealed, ``nerfvol.export.seal_cavities``) and ``--keep-cavities``. Run it
+alone (``flock /work/bench.lock``): the json records the load average.
 """
 
 from __future__ import annotations
@@ -36,6 +38,7 @@ devices.configure()
 # the default config's loss is.
 _COLOR = ["loss.color=1", "loss.random_background=0", "loss.opacity=0", "loss.distortion=0"]
 _RANDOM = ["loss.color=0", "loss.random_background=1", "loss.opacity=0", "loss.distortion=0"]
+DEFAULT_VARIANT = "random_background"  # the main job's [loss] (nerfvol.config.LossConfig)
 VARIANTS = {
     "color": _COLOR,
     "distortion": [*_COLOR, "loss.distortion=0.01"],
@@ -58,8 +61,9 @@ QUICK = [
 ]
 
 
-def mesh_row(loaded, resolution: int) -> dict:
-    """Distances of the mesh at export_mesh.py's default level (through the run's grid)."""
+def mesh_row(loaded, resolution: int, seal: bool) -> dict:
+    """Distances of the mesh at export_mesh.py's default level (through the run's grid;
+    ``seal``: its hollows filled, as export_mesh.py does by default)."""
     from nerfvol import export as E
     from nerfvol.surface import mesh_accuracy
 
@@ -68,13 +72,14 @@ def mesh_row(loaded, resolution: int) -> dict:
     try:
         mesh, info = E.field_mesh(
             su.field_fn, loaded.params, r.box_min, r.box_max, resolution, colors=False,
-            spacing=E.sample_spacing(r), cull=loaded.grid,
+            spacing=E.sample_spacing(r), cull=loaded.grid, seal=seal,
         )  # fmt: skip
     except ValueError as e:
         return {"error": str(e)}
     acc = mesh_accuracy(loaded.scene, mesh.vertices, mesh.faces, num_samples=20_000)
     h = info["spacing"]
     out = {"level": info["level"], "num_vertices": len(mesh.vertices), "mesh": mesh}
+    out.update({k: info[k] for k in ("sealed_points", "kept_cavities") if k in info})
     for key in ("vertex_to_surface", "surface_to_mesh"):
         out[key] = {k: acc[key][k] / h for k in ("mean", "p95")}
     return out
@@ -99,7 +104,8 @@ def run_variant(scene: str, variant: str, args, log) -> tuple[dict, object]:
     t0 = time.perf_counter()
     m = run(cfg, run_dir=run_dir, progress=False, write_images=False, log=lambda *_: None)
     loaded = load_run(run_dir)  # the final checkpoint
-    mesh = mesh_row(loaded, 32 if args.quick else 128)
+    mesh = mesh_row(loaded, 32 if args.quick else 128, seal=True)
+    raw = mesh_row(loaded, 32 if args.quick else 128, seal=False)
     row = {
         "scene": scene,
         "variant": variant,
@@ -123,6 +129,7 @@ def run_variant(scene: str, variant: str, args, log) -> tuple[dict, object]:
             )
         },
         "mesh": {k: v for k, v in mesh.items() if k != "mesh"},
+        "mesh_keep_cavities": {k: v for k, v in raw.items() if k != "mesh"},
     }
     fl = row["floater_opacity"] or {}
     log(
@@ -130,7 +137,7 @@ def run_variant(scene: str, variant: str, args, log) -> tuple[dict, object]:
         f"floater p99 {fl.get('p99')} mass {row['empty_space_mass']} "
         f"{row['steps_per_s'] or float('nan'):.2f} it/s"
     )
-    return row, mesh.get("mesh")
+    return row, (raw.get("mesh"), mesh.get("mesh"))
 
 
 def plot(meshes: list, path: Path) -> None:
@@ -168,8 +175,10 @@ def write_outputs(run, rows, variants, earlier=()) -> None:
         "rows": rows,
         "variants": {v: VARIANTS[v] for v in variants},
         "earlier": list(earlier),
-        "mesh": "export_mesh.py's default level, culled by the run's occupancy grid; distances "
-        "in grid cells of the mesh grid (nerfvol.surface.mesh_accuracy, 20 000 surface samples)",
+        "mesh": "export_mesh.py's default level, culled by the run's occupancy grid, hollows "
+        "sealed (nerfvol.export.seal_cavities, export_mesh.py's default; mesh_keep_cavities: "
+        "without, --keep-cavities); distances in grid cells of the mesh grid "
+        "(nerfvol.surface.mesh_accuracy, 20 000 surface samples)",
     }
     harness.write(run, result)
 
@@ -193,7 +202,7 @@ def main(argv=None) -> int:
     )
     args = p.parse_args(argv)
     scenes = args.scenes or (["default"] if args.quick else list(SCENES))
-    variants = args.variants or (["color", "combined"] if args.quick else list(VARIANTS))
+    variants = args.variants or (["color", DEFAULT_VARIANT] if args.quick else list(VARIANTS))
     run = harness.begin("floaters", args)
     out = run.out
     out.mkdir(parents=True, exist_ok=True)
@@ -208,10 +217,12 @@ def main(argv=None) -> int:
         variants = [*prev["variants"], *(v for v in variants if v not in prev["variants"])]
     for scene in scenes:
         for variant in variants:
-            row, mesh = run_variant(scene, variant, args, print)
+            row, (raw, sealed) = run_variant(scene, variant, args, print)
             rows.append(row)
-            if scene == "default" and variant in ("color", variants[-1]):
-                pictures.append((f"default scene, {variant}", mesh))
+            if scene == "default" and variant == "color":  # before: the old main job
+                pictures.insert(0, ("before: colour loss, mesh as it was", raw))
+            if scene == "default" and variant == DEFAULT_VARIANT:  # after: the main job now
+                pictures.append((f"after: {variant}, hollows sealed", sealed))
             write_outputs(run, rows, variants, earlier)  # after every row
     if pictures:
         plot(pictures, out / "floaters.png")

@@ -16,6 +16,10 @@ density levels:
 - ``half_min_sigma``: half the scene's smallest primitive density (below every primitive, so
   the true surface is the boundary of the union of all primitives for the exact field).
 
+The trained model is meshed as ``scripts/export_mesh.py`` meshes a run: through its occupancy
+grid, with its hollows sealed (``nerfvol.export.seal_cavities``); ``trained_keep_cavities``
+is the same at the default level with them kept (``--keep-cavities``).
+
 The true surface is the boundary of the union of the primitives (``nerfvol.surface``: closed
 forms for spheres and boxes, a float64 root for ellipsoids); distances from every vertex to it
 and from 100 k area-uniform surface samples to the mesh: mean and 95th percentile, in world
@@ -65,20 +69,23 @@ def train_run(scene_file: Path, quick: bool, run_dir: Path, cache_dir: str | Non
     return run_dir
 
 
-def measure(scene, field_fn, params, box, resolution: int, levels: dict, num_samples: int, spacing):
-    """``levels``: name -> (density level or None, surface opacity for a None level)."""
+def measure(scene, field, box, resolution: int, levels: dict, num_samples: int):
+    """``field``: ``(field_fn, params, spacing, cull, seal)`` (``field_mesh``'s arguments);
+    ``levels``: name -> (density level or None, surface opacity for a None level)."""
     import numpy as np
 
     from nerfvol import export as E
     from nerfvol.surface import mesh_accuracy
 
+    field_fn, params, spacing, cull, seal = field
     rows, meshes = [], {}
     for name, (level, opacity) in levels.items():
         t0 = time.perf_counter()
         try:
             mesh, info = E.field_mesh(
-                field_fn, params, *box, resolution, level=level, opacity=opacity, spacing=spacing
-            )
+                field_fn, params, *box, resolution, level=level, opacity=opacity,
+                spacing=spacing, cull=cull, seal=seal,
+            )  # fmt: skip
         except ValueError as e:  # the field never reaches the level
             lv = (
                 E.surface_level(*box, resolution, opacity, sample_spacing=spacing)
@@ -190,17 +197,15 @@ def main(argv=None) -> int:
             "test_psnr": metrics["test_psnr"],
             "config": str(run_dir / "config.toml"),
         }
-        fields = {
-            "exact": (exact_field(scene), None, None),
-            "trained": (
-                loaded.setup.field_fn,
-                loaded.params,
-                E.sample_spacing(loaded.setup.renderer),
-            ),
+        model = (loaded.setup.field_fn, loaded.params, E.sample_spacing(loaded.setup.renderer))
+        fields = {  # the trained field as export_mesh.py meshes it: culled, hollows sealed
+            "exact": ((exact_field(scene), None, None, None, False), levels),
+            "trained": ((*model, loaded.grid, True), levels),
+            "trained_keep_cavities": ((*model, loaded.grid, False), {"default": levels["default"]}),
         }
-        for field_name, (fn, params, spacing) in fields.items():
+        for field_name, (field, lv) in fields.items():
             print(f"{name} / {field_name}", flush=True)
-            r, meshes = measure(scene, fn, params, box, res, levels, samples, spacing)
+            r, meshes = measure(scene, field, box, res, lv, samples)
             rows += [{"scene": name, "field": field_name, **x} for x in r]
             pictures[(name, field_name)] = meshes
     _, h = E.grid_points(*load_scene(ROOT / "synthetic_scenes/solid.toml").bounds, res)

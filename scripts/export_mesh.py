@@ -12,6 +12,9 @@ grid spacing or, for a trained run, the spacing of its training samples where th
 ``nerfvol.export``). Matter more transparent than that needs an explicit ``--level``. Vertex colours are what a short ray along the inward normal sees through each
 vertex. A run trained with empty-space skipping is meshed through its occupancy grid
 (density in the cells it skips, which no render shows, is culled; ``--no-cull`` keeps it).
+A trained run's dense solids come out hollow (no view sees their inside): their hollows are
+filled first (``nerfvol.export.seal_cavities``; a cavity that holds matter of its own is
+kept; ``--keep-cavities`` keeps them all).
 ``--accuracy`` also prints the distances from the mesh to the scene's true surfaces.
 Bad input is one line on stderr and exit status 2.
 """
@@ -51,6 +54,12 @@ def build_parser() -> argparse.ArgumentParser:
         "never draws it; by default it is culled, so the mesh is what the renders show)",
     )
     p.add_argument(
+        "--keep-cavities",
+        action="store_true",
+        help="keep the hollows a trained field leaves inside its dense solids (by default "
+        "they are filled, nerfvol.export.seal_cavities: their walls are not surfaces)",
+    )
+    p.add_argument(
         "--accuracy",
         action="store_true",
         help="print mean / 95th percentile distances to the scene's true surface (hard "
@@ -78,6 +87,7 @@ def export(args) -> dict:
         scene = load_scene(args.exact)
         field_fn, params, (lo, hi), source = exact_field(scene), None, scene.bounds, "exact"
         spacing = cull = None
+        seal = False  # the exact field's cavities are the scene's own
     else:
         from nerfvol.experiment import load_run
 
@@ -88,6 +98,7 @@ def export(args) -> dict:
         source = f"{loaded.checkpoint}"
         spacing = E.sample_spacing(su.renderer)
         cull = None if args.no_cull else loaded.grid
+        seal = not args.keep_cavities
     mesh, info = E.field_mesh(
         field_fn,
         params,
@@ -99,6 +110,7 @@ def export(args) -> dict:
         colors=not args.no_colors,
         spacing=spacing,
         cull=cull,
+        seal=seal,
     )
     E.write_mesh(args.out, mesh)
     info.update(

@@ -489,6 +489,7 @@ def floaters_table(m: dict) -> str:
     for r in m["rows"]:
         fl = r["floater_opacity"] or {}
         v = r["mesh"].get("vertex_to_surface")
+        kept = r.get("mesh_keep_cavities", {}).get("vertex_to_surface")
         rows.append(
             [
                 f"{r['scene']} / {r['variant']}",
@@ -498,6 +499,7 @@ def floaters_table(m: dict) -> str:
                 f"{f(fl.get('p99'), '{:.1e}')} / {f(fl.get('mean'), '{:.1e}')}",
                 f(r["empty_space_mass"], "{:.1e}"),
                 f"{v['mean']:.2f} / {v['p95']:.2f}" if v else "no surface",
+                f"{kept['mean']:.2f} / {kept['p95']:.2f}" if kept else "—",
                 _f(r["steps_per_s"], "{:.1f}"),
             ]
         )
@@ -509,6 +511,7 @@ def floaters_table(m: dict) -> str:
         "floater opacity p99 / mean",
         "empty-space mass",
         "mesh vertex → surface mean / p95 (cells)",
+        "hollows kept",
         "steps/s",
     ]
     lo, hi = m["meta"]["load_average_before"][0], m["meta"]["load_average_after"][0]

@@ -51,8 +51,11 @@ def _adaptive(data, out):
 
 def _floaters(data, out):
     rows = {r["variant"]: r for r in data["rows"]}
-    assert set(rows) == {"color", "combined"}
+    assert set(rows) == {"color", "random_background"}
     for r in rows.values():
+        assert r["mesh_keep_cavities"].keys() - {"sealed_points", "kept_cavities"} == (
+            r["mesh"].keys() - {"sealed_points", "kept_cavities"}
+        )  # both meshes (or both "no surface" at 20 steps)
         assert r["scene"] == "default" and r["steps"] == 20
         fl = r["floater_opacity"]
         assert 0.0 <= fl["mean"] <= fl["p99"] <= fl["max"] <= 1.0
@@ -66,7 +69,11 @@ def _mesh(data, out):
     assert 0 < data["spacing"] < 0.2
     levels = ("default", "opacity_0.5", "half_min_sigma")
     keys = [(r["scene"], r["field"], r["level_name"]) for r in data["rows"]]
-    assert keys == [("default", f, lv) for f in ("exact", "trained") for lv in levels]
+    want = [("default", f, lv) for f in ("exact", "trained") for lv in levels]
+    assert keys == [*want, ("default", "trained_keep_cavities", "default")]
+    trained = {r["field"]: r for r in data["rows"] if r["level_name"] == "default"}
+    if "error" not in trained["trained"]:  # export_mesh.py's mesh: culled, hollows sealed
+        assert "sealed_points" in trained["trained"] and "culled_points" in trained["trained"]
     for r in data["rows"]:
         assert r["level"] > 0
         if r["field"] == "exact" or "error" not in r:  # the exact field reaches every level

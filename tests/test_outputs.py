@@ -252,6 +252,43 @@ def test_exact_sphere_mesh_lies_within_a_cell_of_the_sphere():
     assert acc["surface_to_mesh"]["p95"] < h
 
 
+def _radius_grid(n=41):
+    """Grid points over [-1, 1]^3 (``export.grid_points``) and their distance to the origin."""
+    pts, h = E.grid_points((-1.0, -1.0, -1.0), (1.0, 1.0, 1.0), n)
+    return pts, np.linalg.norm(pts, axis=-1), h
+
+
+def test_seal_cavities_fills_a_hollow_solid_and_keeps_a_cavity_that_holds_matter():
+    """A thick hollow ball (density 10 for 0.3 < r < 0.6, as a trained solid comes out): its
+    hollow is filled, even through a hole one grid point wide in its wall, so the mesh is the
+    outer sphere alone; a cup (a wide opening) stays open; the same shell around a core
+    (the shell scene) keeps its cavity, the views see into it; a slit in the outer wall that
+    the closing spans is a crease of the outside, not filled."""
+    pts, r, h = _radius_grid()
+    shell = np.where((r > 0.3) & (r < 0.6), 10.0, 0.0)
+    hollow = r <= 0.3
+    sealed, info = E.seal_cavities(shell, 1.0)
+    assert info == {"sealed_points": int(hollow.sum()), "kept_cavities": 0}
+    assert np.all(sealed[hollow] == 2.0) and np.array_equal(sealed[~hollow], shell[~hollow])
+    mesh = E.extract_mesh(sealed, 1.0, (-1.0, -1.0, -1.0), h)
+    assert np.all(np.linalg.norm(mesh.vertices, axis=-1) > 0.55)  # no wall inside
+    pierced = shell.copy()
+    pierced[20, 20, 26:] = 0.0  # one grid point wide, from the hollow through the wall
+    sealed, info = E.seal_cavities(pierced, 1.0)
+    assert info["sealed_points"] >= hollow.sum() and np.all(sealed[hollow] > 1.0)
+    groove = shell.copy()
+    groove[20, :, 31:] = 0.0  # a slit one point wide in the outer wall, not through it
+    sealed, _ = E.seal_cavities(groove, 1.0)
+    assert np.all(sealed[20, :, 31:] == 0.0)  # a crease of the outer surface stays open
+    cup = np.where(np.abs(pts[..., 0]) < 0.25, 0.0, shell)  # a slot 11 points wide: a cup
+    cup = np.where(pts[..., 2] > 0, cup, shell)
+    _, info = E.seal_cavities(cup, 1.0)
+    assert info["sealed_points"] < 0.05 * hollow.sum()
+    core = np.where(r < 0.15, 10.0, shell)
+    same, info = E.seal_cavities(core, 1.0)
+    assert info == {"sealed_points": 0, "kept_cavities": 1} and np.array_equal(same, core)
+
+
 def test_ellipsoid_and_box_distances_match_brute_force():
     rng = np.random.default_rng(3)
     e = Ellipsoid((0.1, 0.2, 0.3), (0.55, 0.2, 0.3), 1.0, (1, 1, 1), euler_xyz([10, 25, 40]))
