@@ -189,12 +189,15 @@ class LossConfig:
     """``[loss]``: the weight of each training-loss term (``nerfvol.losses``); 0 = off."""
 
     color: float = spec(
-        1.0, range=(0.0, 1e6), doc="squared colour error (both passes when hierarchical)"
-    )
-    random_background: float = spec(
         0.0,
         range=(0.0, 1e6),
-        doc="squared colour error on a random background per ray (needs the pixels' alpha)",
+        doc="squared colour error on the fixed background (both passes when hierarchical)",
+    )
+    random_background: float = spec(
+        1.0,
+        range=(0.0, 1e6),
+        doc="squared colour error on a random background per ray (needs the pixels' alpha; "
+        "data without alpha trains this weight on the fixed background instead)",
     )
     opacity: float = spec(
         0.0, range=(0.0, 1e6), doc="squared error of the opacity against the pixels' alpha"

@@ -9,10 +9,11 @@ and where the data has them the pixels' exact ``alpha [B]`` and the per-ray rand
 Terms (weights in ``[loss]``; 0 = off, and an off term is not even built, so a config with
 every weight but ``color`` at 0 trains exactly as the colour loss alone):
 
-- ``color``: squared colour error on the renderer's fixed background;
+- ``color``: squared colour error on the renderer's fixed background (default weight 0);
 - ``random_background``: squared colour error with target and prediction both composited
   onto a random colour per ray, ``c = c_premultiplied + (1 - alpha) b``: density whose colour
-  resembles the fixed background is no longer free (needs the pixels' exact ``alpha``);
+  resembles the fixed background is no longer free (needs the pixels' exact ``alpha``; the
+  default, weight 1: ``benchmarks/floaters.json``);
 - ``opacity``: squared error of the ray's opacity against the pixel's exact ``alpha``;
 - ``distortion``: mip-NeRF 360's distortion loss (Barron et al. 2022, eq. 15) in its O(n)
   prefix-sum form on the last pass's ``(t, w)``: pulls each ray's weights into one compact
@@ -161,11 +162,13 @@ class Loss:
 
 def from_config(cfg, hierarchical: bool = False) -> Loss:
     """The training loss of a ``[loss]`` section (``LossConfig``): colour MSE with weight
-    ``cfg.color`` (plus the coarse pass's, same weight, when ``hierarchical``) and each further
-    term whose weight is not 0 (terms at weight 0 are left out altogether)."""
+    ``cfg.color`` (plus the coarse pass's, weight ``cfg.color + cfg.random_background``, when
+    ``hierarchical``) and each further term whose weight is not 0 (terms at weight 0 are left
+    out altogether)."""
     terms = [("mse", cfg.color, color_mse)]
-    if hierarchical:
-        terms.append(("coarse_mse", cfg.color, coarse_color_mse))
+    if hierarchical:  # the coarse pass has no opacity of its own to recomposite with: it
+        # learns the colour on the fixed background, with random_background's weight too
+        terms.append(("coarse_mse", cfg.color + cfg.random_background, coarse_color_mse))
     extra = (
         ("random_background", random_background_mse),
         ("opacity", opacity_mse),

@@ -386,7 +386,8 @@ def make_step(
     if renderer.skip and grid_rule is None:
         raise ValueError("make_step: a skipping renderer needs grid_rule (occupancy.UpdateRule)")
     if loss is None:
-        loss = losses.from_config(LossConfig(), hierarchical=renderer.num_fine > 0)
+        colour = LossConfig(color=1.0, random_background=0.0)  # needs nothing but colours
+        loss = losses.from_config(colour, hierarchical=renderer.num_fine > 0)
     mesh = mesh if mesh is not None else data_mesh()
     n_dev = mesh.devices.size
     if batch_rays % n_dev:
@@ -908,17 +909,19 @@ class Setup:
 
 def _training_loss(cfg: Config, renderer: Renderer, train_split) -> losses.Loss:
     """``losses.from_config(cfg.loss)``; on data without alpha the terms that need it are
-    left out with a warning (such data keeps its fixed background)."""
+    left out with a warning: such data keeps its fixed background (``random_background``'s
+    weight goes to ``color``, the same colour error on that background)."""
     loss_cfg = cfg.loss
     if getattr(train_split, "opacity", None) is None:
         off = {k: 0.0 for k in ("random_background", "opacity") if getattr(loss_cfg, k)}
         if off:
             warnings.warn(
                 f"[loss] {', '.join(off)}: the training data has no alpha (exact opacity); "
-                "these terms are off and the fixed background is kept",
+                "these terms are off and the colour error on the fixed background is kept",
                 stacklevel=3,
             )
-            loss_cfg = dataclasses.replace(loss_cfg, **off)
+            color = loss_cfg.color + loss_cfg.random_background
+            loss_cfg = dataclasses.replace(loss_cfg, **off, color=color)
     return losses.from_config(loss_cfg, hierarchical=renderer.num_fine > 0)
 
 

@@ -331,7 +331,9 @@ def test_external_folder_trains_like_the_scene_file(tmp_path):
     rendered = data.ensure_dataset(scene_file, cache, progress=False, resolution=16)
     external = tmp_path / "external"
     _strip_to_external(rendered, external)
-    base = C.apply_overrides(C.Config(), TINY)
+    # The stripped folder's PNGs carry no alpha, so it trains the colour loss on its fixed
+    # background; the scene file is given the same loss (its default is random backgrounds).
+    base = C.apply_overrides(C.Config(), [*TINY, "loss.color=1", "loss.random_background=0"])
     scene_cfg = C.apply_overrides(
         base,
         [

@@ -196,14 +196,20 @@ def test_terms_needing_alpha_say_so():
 
 
 def test_zero_weight_terms_are_not_built():
-    base = losses.from_config(C.LossConfig())
+    base = losses.from_config(C.LossConfig(color=1.0, random_background=0.0))
     assert [n for n, _, _ in base.terms] == ["mse"] and base.needs == frozenset()
+    default = losses.from_config(C.LossConfig())  # random backgrounds, the colour term at 0
+    assert [(n, w) for n, w, _ in default.terms] == [("mse", 0.0), ("random_background", 1.0)]
+    assert default.needs == {"alpha", "random_background"}
+    coarse = losses.from_config(C.LossConfig(), hierarchical=True)  # the coarse pass still learns
+    assert ("coarse_mse", 1.0) in [(n, w) for n, w, _ in coarse.terms]
     full = losses.from_config(C.LossConfig(random_background=1.0, opacity=0.1, distortion=0.01))
     assert [n for n, _, _ in full.terms] == ["mse", "random_background", "opacity", "distortion"]
     assert full.needs == {"alpha", "random_background"}
 
 
 TINY = NT.tiny_config("sampling.skip=none")
+COLOUR_ONLY = C.apply_overrides(TINY, ["loss.color=1", "loss.random_background=0"])
 
 
 def _split(scene=SCENE, with_alpha=True):
@@ -232,17 +238,17 @@ def _train(cfg, split, steps=4):
 
 @pytest.mark.slow
 def test_every_new_weight_at_zero_trains_bit_for_bit_as_the_colour_loss():
-    """Setup with the [loss] section at its defaults (every new weight 0, data with alpha)
-    gives bitwise the parameters of the hard-wired colour MSE the step had before."""
+    """Setup with every new [loss] weight at 0 (colour 1, data with alpha) gives bitwise the
+    parameters of the hard-wired colour MSE the step had before."""
     split = _split()
-    su, state, _ = _train(TINY, split)
+    su, state, _ = _train(COLOUR_ONLY, split)
     assert su.data.alphas is None
     r = su.renderer
     old = T.make_step(
         su.field_fn, r, su.optimizer, TINY.train.batch_rays, su.mesh, grid_rule=su.grid_rule,
         loss=losses.Loss((("mse", 1.0, losses.color_mse),)),
     )  # fmt: skip
-    ref = T.setup(TINY, SCENE, split).state
+    ref = T.setup(COLOUR_ONLY, SCENE, split).state
     for _ in range(4):
         ref, _ = old(ref, su.data)
     la, lb = jax.tree_util.tree_leaves(state.params), jax.tree_util.tree_leaves(ref.params)
@@ -266,3 +272,6 @@ def test_new_terms_train_and_report_by_name():
     assert any("no alpha" in str(w.message) for w in caught)
     assert su2.data.alphas is None
     assert [n for n, _, _ in loss.terms] == ["mse", "distortion"]
+    # random_background's weight goes to the colour error on the fixed background: the
+    # default loss (colour 0, random backgrounds 1) still trains on such data.
+    assert loss.terms[0][1] == cfg.loss.color + cfg.loss.random_background
