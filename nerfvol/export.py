@@ -256,13 +256,13 @@ def seal_cavities(sigma: np.ndarray, level: float) -> tuple[np.ndarray, dict]:
     (the first cells it crosses already absorb the light), so nothing makes the density
     high, and marching cubes draws the hollow's walls as surfaces deep inside the matter (the
     default scene's trained mesh: 97 % of its vertices farther than 1.5 cells from the true
-    surface lie inside a primitive). A hollow is a region below ``level`` that the
-    outside (through the grid's edges) cannot reach once openings one or two grid points wide
-    in its walls are closed (a morphological closing of the ``sigma > level`` points by one
-    step; what the closing adds is filled only where it does not touch the outside, so the
-    outer surface's creases stay); a hollow that holds matter of its own (a part of the solid surrounded by
-    it, as the shell scene's core is by its shell) is kept: that is a cavity the views see
-    into. Returns ``(sigma, {"sealed_points", "kept_cavities"})``."""
+    surface lie inside a primitive). A hollow is a region below ``level`` that the outside
+    (through the grid's edges) cannot reach once openings one or two grid points wide in its
+    walls are closed (a morphological closing of the ``sigma > level`` points by one step;
+    what the closing adds is filled only where it does not touch the outside, so the outer
+    surface's creases stay). A hollow that holds matter of its own (a part of the solid
+    surrounded by it, as the shell scene's core is by its shell) is kept: that is a cavity the
+    views see into. Returns ``(sigma, {"sealed_points", "kept_cavities"})``."""
     from scipy import ndimage
 
     inside = np.asarray(sigma) > level
