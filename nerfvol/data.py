@@ -64,7 +64,10 @@ class Split(NamedTuple):
 
     ``color [N, H, W, 3]``, ``opacity``, ``depth [N, H, W]``: the exact float32 ground truth
     when the ``.npz`` files exist (our renders), else ``None``; ``depth_normalized`` is made
-    from them when asked for (not held: 128 MB for 200 views of 400 x 400).
+    from them when asked for (not held: 128 MB for 200 views of 400 x 400). ``alpha [N, H, W]``:
+    the images' own alpha channel (8-bit for a PNG, not exact) where every image of the split
+    has one, else ``None``: what a loss term that needs the pixels' opacity reads when there is
+    no exact ``opacity`` (``alphas``).
     """
 
     images: np.ndarray
@@ -74,10 +77,17 @@ class Split(NamedTuple):
     color: np.ndarray | None = None
     opacity: np.ndarray | None = None
     depth: np.ndarray | None = None
+    alpha: np.ndarray | None = None
 
     @property
     def has_exact(self) -> bool:
         return self.color is not None
+
+    @property
+    def alphas(self) -> np.ndarray | None:
+        """The pixels' opacity for training: the exact ``opacity`` where there is one, else the
+        images' ``alpha``, else ``None``."""
+        return self.opacity if self.opacity is not None else self.alpha
 
     @property
     def depth_normalized(self) -> np.ndarray | None:
@@ -310,9 +320,10 @@ def image_path(root: Path, file_path: str, where: str) -> Path:
     )
 
 
-def _read_image(path: Path, background: np.ndarray) -> np.ndarray:
-    """``[H, W, 3]`` float32: RGB as it is, grey repeated, RGBA / grey+alpha composited onto
-    ``background`` (straight alpha; premultiplied for OpenEXR, see ``composite_alpha``)."""
+def _read_image(path: Path, background: np.ndarray) -> tuple[np.ndarray, np.ndarray | None]:
+    """``([H, W, 3], alpha [H, W] or None)`` float32: RGB as it is, grey repeated, RGBA /
+    grey+alpha composited onto ``background`` (straight alpha; premultiplied for OpenEXR, see
+    ``composite_alpha``), and the alpha channel where the image has one."""
     exr = path.suffix.lower() == ".exr"
     try:
         img = iio.imread(path)
@@ -337,7 +348,9 @@ def _read_image(path: Path, background: np.ndarray) -> np.ndarray:
         raise DatasetError(f"{path}: expected a grey, RGB or RGBA image, got shape {img.shape}")
     if exr and not np.all(np.isfinite(x)):
         raise DatasetError(f"{path}: {int(np.sum(~np.isfinite(x)))} non-finite values (NaN/inf)")
+    alpha = None
     if x.shape[-1] in (2, 4):  # with alpha
+        alpha = np.ascontiguousarray(x[..., -1], dtype=np.float32)
         rgb = np.broadcast_to(x[..., :-1], (*x.shape[:2], 3))
         x = composite_alpha(
             np.concatenate([rgb, x[..., -1:]], axis=-1), background, premultiplied=exr
@@ -345,7 +358,7 @@ def _read_image(path: Path, background: np.ndarray) -> np.ndarray:
     x = np.broadcast_to(x, (*x.shape[:2], 3))
     if not np.all(np.isfinite(x)):
         raise DatasetError(f"{path}: image has NaN or inf pixels")
-    return np.ascontiguousarray(x, dtype=np.float32)
+    return np.ascontiguousarray(x, dtype=np.float32), alpha
 
 
 def area_downscale(x: np.ndarray, k: int) -> np.ndarray:
@@ -458,16 +471,17 @@ def read_split(
         npz = base.with_suffix(".npz") if has_ext else base.with_name(base.name + ".npz")
         npzs.append(npz if exact and npz.is_file() else None)
     with_exact = all(e is not None for e in npzs)
-    imgs, size = None, None
+    imgs, size, alphas = None, None, None
     for i, png in enumerate(pngs):
-        img = _read_image(png, bg)
+        img, alpha = _read_image(png, bg)
         if size is None:
             size = img.shape[:2]
             _check_size(png, jpath, doc, size, downscale)
+            shape = (len(pngs), size[0] // downscale, size[1] // downscale)
             if images or not with_exact:
-                imgs = np.empty(
-                    (len(pngs), size[0] // downscale, size[1] // downscale, 3), np.float32
-                )
+                imgs = np.empty((*shape, 3), np.float32)
+            if alpha is not None and not with_exact:
+                alphas = np.empty(shape, np.float32)
         elif img.shape[:2] != size:
             raise DatasetError(
                 f"{png}: image is {img.shape[1]} x {img.shape[0]}, the split's first image is "
@@ -475,13 +489,18 @@ def read_split(
             )
         if imgs is not None:
             imgs[i] = area_downscale(img, downscale)
+        if alphas is not None:  # all or none: one image without alpha drops them
+            alphas = None if alpha is None else alphas
+            if alphas is not None:
+                alphas[i] = area_downscale(alpha, downscale)
     try:
         fov = float(doc["camera_angle_x"])
         camera = Camera.from_fov(size[1] // downscale, size[0] // downscale, fov)
     except (TypeError, ValueError) as e:
         raise DatasetError(f"{jpath}: bad camera_angle_x: {_first_line(e)}") from None
     gt = _read_exact(npzs, size, downscale) if with_exact else {}
-    return Split(imgs, np.stack(poses).astype(np.float32), camera, tuple(paths), **gt)
+    poses = np.stack(poses).astype(np.float32)
+    return Split(imgs, poses, camera, tuple(paths), **gt, alpha=alphas)
 
 
 def _check_size(png: Path, jpath: Path, doc: dict, size, downscale: int) -> None:

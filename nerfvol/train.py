@@ -907,16 +907,24 @@ class Setup:
         return evaluate(*args, self.cfg.eval.chunk, keep_images=keep_images, grid=grid)
 
 
+def _split_alphas(split):
+    """The training pixels' opacity: the split's exact ``opacity``, else its images' own
+    ``alpha`` (an RGBA folder), else None."""
+    exact = getattr(split, "opacity", None)
+    return exact if exact is not None else getattr(split, "alpha", None)
+
+
 def _training_loss(cfg: Config, renderer: Renderer, train_split) -> losses.Loss:
     """``losses.from_config(cfg.loss)``; on data without alpha the terms that need it are
     left out with a warning: such data keeps its fixed background (``random_background``'s
     weight goes to ``color``, the same colour error on that background)."""
     loss_cfg = cfg.loss
-    if getattr(train_split, "opacity", None) is None:
+    if _split_alphas(train_split) is None:
         off = {k: 0.0 for k in ("random_background", "opacity") if getattr(loss_cfg, k)}
         if off:
             warnings.warn(
-                f"[loss] {', '.join(off)}: the training data has no alpha (exact opacity); "
+                f"[loss] {', '.join(off)}: the training data has no alpha (exact opacity or "
+                "an alpha channel in its images); "
                 "these terms are off and the colour error on the fixed background is kept",
                 stacklevel=3,
             )
@@ -945,7 +953,7 @@ def setup(cfg: Config, scene, train_split, test_split=None, *, mesh: Mesh | None
     )
     field_fn = field_lib.NeuralField(renderer.box_min, renderer.box_max)
     loss = _training_loss(cfg, renderer, train_split)
-    alphas = train_split.opacity if "alpha" in loss.needs else None
+    alphas = _split_alphas(train_split) if "alpha" in loss.needs else None
     n_proc, proc = jax.process_count(), jax.process_index()
     if mesh is None:
         # One process: as many of the host's devices as divide the batch (the step's result

@@ -112,6 +112,10 @@ def test_fixture_reads_with_every_quirk():
     np.testing.assert_allclose(blue.images[1], composited("train", 1, (0, 0, 1)), atol=1e-6)
     test = read_split(FIXTURE, "test", background=(0.0, 0.0, 1.0))  # RGB: used as it is
     np.testing.assert_allclose(test.images[0], composited("test", 0), atol=1e-6)
+    # RGBA keeps its alpha channel (what random backgrounds recomposite with); RGB has none.
+    for k in range(2):
+        np.testing.assert_allclose(train.alpha[k], pattern("train", k)[..., 3] / 255.0, atol=1e-7)
+    assert train.alphas is train.alpha and test.alpha is None and test.alphas is None
     rays = camera_rays(test.camera, test.poses[0])
     ref = camera_rays(test.camera, true_pose("test", 0).astype(np.float32))
     np.testing.assert_allclose(rays.directions, ref.directions, atol=1e-6)
@@ -123,6 +127,10 @@ def test_fixture_downscale_is_the_block_mean():
     full = composited("train", 0)
     expect = full.reshape(SIZE // k, k, SIZE // k, k, 3).mean(axis=(1, 3))
     np.testing.assert_allclose(half.images[0], expect, atol=1e-6)
+    alpha = pattern("train", 0)[..., 3] / 255.0
+    np.testing.assert_allclose(
+        half.alpha[0], alpha.reshape(SIZE // k, k, SIZE // k, k).mean(axis=(1, 3)), atol=1e-6
+    )
     assert (half.camera.width, half.camera.height) == (SIZE // k, SIZE // k)
     assert half.camera.fov_x == pytest.approx(FOV_X)  # same view, fewer pixels
     # Pixel (j, i) of the small image is the block whose centre is (k (i + 1/2), k (j + 1/2))
@@ -144,6 +152,24 @@ def test_fixture_as_a_folder_uses_camera_bounds_and_config_defaults():
     assert np.all(lo < 0) and np.all(hi > 0)  # both cameras look at the origin
     np.testing.assert_array_equal(train.color, train.images)
     assert test.depth is None and test.opacity is None
+
+
+def test_rgba_folder_trains_random_backgrounds_from_its_alpha():
+    """The default loss on the RGBA fixture: random backgrounds recomposited with the images'
+    own alpha (no warning, the term is there, the training rays carry the alpha)."""
+    import warnings
+
+    from nerfvol import train as T
+    from nerfvol.resolve import resolve
+
+    scene, train, _ = open_folder(FIXTURE)
+    cfg = C.apply_overrides(C.Config(), [f"data.path={json.dumps(str(FIXTURE))}"])
+    renderer, _ = resolve(cfg, scene)
+    with warnings.catch_warnings():
+        warnings.simplefilter("error")  # no "the training data has no alpha"
+        loss = T._training_loss(cfg, renderer, train)
+    assert [(n, w) for n, w, _ in loss.terms] == [("mse", 0.0), ("random_background", 1.0)]
+    assert T._split_alphas(train) is train.alpha and train.alpha.shape == (2, SIZE, SIZE)
 
 
 # ----------------------------------------------------------------------------- bad folders
