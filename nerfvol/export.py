@@ -254,9 +254,9 @@ def seal_cavities(sigma: np.ndarray, level: float) -> tuple[np.ndarray, dict]:
     """``sigma [R, R, R]`` with the hollows of its solids filled (to ``2 level``), and what
     was filled. A trained field leaves the inside of a dense solid hollow: no view sees there
     (the first cells it crosses already absorb the light), so nothing makes the density
-    high, and marching cubes draws the hollow's walls as surfaces deep inside the matter (the
-    default scene's trained mesh: 97 % of its vertices farther than 1.5 cells from the true
-    surface lie inside a primitive). A hollow is a region below ``level`` that the outside
+    high, and marching cubes draws the hollow's walls as surfaces deep inside the matter
+    (nearly all of the default scene's trained mesh vertices farther than 1.5 cells from the
+    true surface lie inside a primitive). A hollow is a region below ``level`` that the outside
     (through the grid's edges) cannot reach once openings one or two grid points wide in its
     walls are closed (a morphological closing of the ``sigma > level`` points by one step;
     what the closing adds is filled only where it does not touch the outside, so the outer
