@@ -67,7 +67,7 @@ class Split(NamedTuple):
     from them when asked for (not held: 128 MB for 200 views of 400 x 400). ``alpha [N, H, W]``:
     the images' own alpha channel (8-bit for a PNG, not exact) where every image of the split
     has one, else ``None``: what a loss term that needs the pixels' opacity reads when there is
-    no exact ``opacity`` (``alphas``).
+    no exact ``opacity`` (:func:`training_alphas`).
     """
 
     images: np.ndarray
@@ -82,12 +82,6 @@ class Split(NamedTuple):
     @property
     def has_exact(self) -> bool:
         return self.color is not None
-
-    @property
-    def alphas(self) -> np.ndarray | None:
-        """The pixels' opacity for training: the exact ``opacity`` where there is one, else the
-        images' ``alpha``, else ``None``."""
-        return self.opacity if self.opacity is not None else self.alpha
 
     @property
     def depth_normalized(self) -> np.ndarray | None:
@@ -489,10 +483,10 @@ def read_split(
             )
         if imgs is not None:
             imgs[i] = area_downscale(img, downscale)
-        if alphas is not None:  # all or none: one image without alpha drops them
-            alphas = None if alpha is None else alphas
-            if alphas is not None:
-                alphas[i] = area_downscale(alpha, downscale)
+        if alphas is not None and alpha is None:  # all or none
+            alphas = None
+        elif alphas is not None:
+            alphas[i] = area_downscale(alpha, downscale)
     try:
         fov = float(doc["camera_angle_x"])
         camera = Camera.from_fov(size[1] // downscale, size[0] // downscale, fov)
@@ -501,6 +495,14 @@ def read_split(
     gt = _read_exact(npzs, size, downscale) if with_exact else {}
     poses = np.stack(poses).astype(np.float32)
     return Split(imgs, poses, camera, tuple(paths), **gt, alpha=alphas)
+
+
+def training_alphas(split) -> np.ndarray | None:
+    """The training pixels' opacity of a split (anything with ``opacity`` and ``alpha``
+    attributes, either may be missing): the exact ``opacity`` where there is one, else the
+    images' own ``alpha`` (an RGBA folder), else ``None``."""
+    exact = getattr(split, "opacity", None)
+    return exact if exact is not None else getattr(split, "alpha", None)
 
 
 def _check_size(png: Path, jpath: Path, doc: dict, size, downscale: int) -> None:

@@ -33,6 +33,7 @@ from jax.sharding import Mesh, NamedSharding, PartitionSpec
 
 from nerfvol import checkpoint as ckpt
 from nerfvol import compile_cache, footprint, geometry, losses, metrics, native, occupancy, optim
+from nerfvol import data as data_lib
 from nerfvol import field as field_lib
 from nerfvol import render as render_lib
 from nerfvol.config import Config, ConfigError, LossConfig
@@ -907,19 +908,12 @@ class Setup:
         return evaluate(*args, self.cfg.eval.chunk, keep_images=keep_images, grid=grid)
 
 
-def _split_alphas(split):
-    """The training pixels' opacity: the split's exact ``opacity``, else its images' own
-    ``alpha`` (an RGBA folder), else None."""
-    exact = getattr(split, "opacity", None)
-    return exact if exact is not None else getattr(split, "alpha", None)
-
-
 def _training_loss(cfg: Config, renderer: Renderer, train_split) -> losses.Loss:
     """``losses.from_config(cfg.loss)``; on data without alpha the terms that need it are
     left out with a warning: such data keeps its fixed background (``random_background``'s
     weight goes to ``color``, the same colour error on that background)."""
     loss_cfg = cfg.loss
-    if _split_alphas(train_split) is None:
+    if data_lib.training_alphas(train_split) is None:
         off = {k: 0.0 for k in ("random_background", "opacity") if getattr(loss_cfg, k)}
         if off:
             warnings.warn(
@@ -953,7 +947,7 @@ def setup(cfg: Config, scene, train_split, test_split=None, *, mesh: Mesh | None
     )
     field_fn = field_lib.NeuralField(renderer.box_min, renderer.box_max)
     loss = _training_loss(cfg, renderer, train_split)
-    alphas = _split_alphas(train_split) if "alpha" in loss.needs else None
+    alphas = data_lib.training_alphas(train_split) if "alpha" in loss.needs else None
     n_proc, proc = jax.process_count(), jax.process_index()
     if mesh is None:
         # One process: as many of the host's devices as divide the batch (the step's result

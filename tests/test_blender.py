@@ -115,7 +115,8 @@ def test_fixture_reads_with_every_quirk():
     # RGBA keeps its alpha channel (what random backgrounds recomposite with); RGB has none.
     for k in range(2):
         np.testing.assert_allclose(train.alpha[k], pattern("train", k)[..., 3] / 255.0, atol=1e-7)
-    assert train.alphas is train.alpha and test.alpha is None and test.alphas is None
+    assert data.training_alphas(train) is train.alpha
+    assert test.alpha is None and data.training_alphas(test) is None
     rays = camera_rays(test.camera, test.poses[0])
     ref = camera_rays(test.camera, true_pose("test", 0).astype(np.float32))
     np.testing.assert_allclose(rays.directions, ref.directions, atol=1e-6)
@@ -169,7 +170,7 @@ def test_rgba_folder_trains_random_backgrounds_from_its_alpha():
         warnings.simplefilter("error")  # no "the training data has no alpha"
         loss = T._training_loss(cfg, renderer, train)
     assert [(n, w) for n, w, _ in loss.terms] == [("mse", 0.0), ("random_background", 1.0)]
-    assert T._split_alphas(train) is train.alpha and train.alpha.shape == (2, SIZE, SIZE)
+    assert data.training_alphas(train) is train.alpha and train.alpha.shape == (2, SIZE, SIZE)
 
 
 # ----------------------------------------------------------------------------- bad folders
