@@ -227,14 +227,19 @@ def apply(params: dict, x: jax.Array, d: jax.Array | None = None) -> tuple[jax.A
 def decode(params: dict, h: jax.Array, d: jax.Array | None = None) -> tuple[jax.Array, jax.Array]:
     """The MLP part of :func:`apply`: density and radiance from encoded positions ``h [..., E]``
     (and directions ``d [..., 3]`` for a view branch); ``apply`` checks the shapes."""
-    has_view = "view" in params
     for layer in params["trunk"]:
         h = jax.nn.relu(_dense(layer, h))
+    if "view" not in params:
+        # Both heads read the same features: one [width, 4] product instead of [width, 1]
+        # and [width, 3] (one pass over h forward and backward; benchmarks/hashgrid.json's
+        # decoder columns time both forms).
+        heads = {k: jnp.concatenate([params["sigma"][k], params["rgb"][k]], -1) for k in "wb"}
+        out = _dense(heads, h)
+        return density_activation(out[..., 0], bias=0.0), color_activation(out[..., 1:])
     sigma = density_activation(_dense(params["sigma"], h)[..., 0], bias=0.0)  # shift: head bias
-    if has_view:
-        b = _dense(params["bottleneck"], h)
-        n_dir = _freqs_from_fan_in(params["view"]["w"].shape[0] - b.shape[-1])
-        h = jax.nn.relu(_dense(params["view"], jnp.concatenate([b, encode(d, n_dir)], axis=-1)))
+    b = _dense(params["bottleneck"], h)
+    n_dir = _freqs_from_fan_in(params["view"]["w"].shape[0] - b.shape[-1])
+    h = jax.nn.relu(_dense(params["view"], jnp.concatenate([b, encode(d, n_dir)], axis=-1)))
     rgb = color_activation(_dense(params["rgb"], h))
     return sigma, rgb
 

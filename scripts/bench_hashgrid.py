@@ -131,7 +131,7 @@ def case(name, overrides, splits) -> tuple[dict, dict]:
         # Both gradients, the parameters' and the encoded points' (training needs both).
         for key, decode in (
             ("decoder_fwd_bwd_ms", F.decode),
-            ("decoder_one_product_ms", _one_product),
+            ("decoder_two_products_ms", _two_products),
         ):
             loss = lambda m, h, f=decode: sum(jnp.sum(o) for o in f(m, h))  # noqa: E731
             calls[key] = functools.partial(jax.jit(jax.grad(loss, (0, 1))), mlp, h)
@@ -142,15 +142,15 @@ def case(name, overrides, splits) -> tuple[dict, dict]:
     return row, calls
 
 
-def _one_product(params, h):
-    """The decoder of a field without a view branch with its density and colour heads in one
-    product (one [width, 4] matrix instead of [width, 1] and [width, 3]): the same function
-    as ``field.decode``, its alternative, timed as ``decoder_one_product_ms``."""
+def _two_products(params, h):
+    """The decoder of a field without a view branch with its density and colour heads in two
+    products ([width, 1] and [width, 3]), the form ``field.decode`` had before it joined them
+    into one [width, 4] product: the same function, timed as ``decoder_two_products_ms``."""
     for layer in params["trunk"]:
         h = jax.nn.relu(h @ layer["w"] + layer["b"])
-    w, b = (jnp.concatenate([params["sigma"][k], params["rgb"][k]], -1) for k in ("w", "b"))
-    out = h @ w + b
-    return F.density_activation(out[..., 0], 0.0), F.color_activation(out[..., 1:])
+    sigma = h @ params["sigma"]["w"] + params["sigma"]["b"]
+    rgb = h @ params["rgb"]["w"] + params["rgb"]["b"]
+    return F.density_activation(sigma[..., 0], 0.0), F.color_activation(rgb)
 
 
 def _batch_table_grad(su, params):

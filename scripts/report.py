@@ -587,7 +587,7 @@ def hashgrid_profile() -> str:
             f"{r['field_fwd_bwd_ms']:.0f}",
             _s(r.get("encode_grad_ms"), "{:.0f}"),
             _s(r.get("decoder_fwd_bwd_ms"), "{:.1f}"),
-            _s(r.get("decoder_one_product_ms"), "{:.1f}"),
+            _s(r.get("decoder_two_products_ms"), "{:.1f}"),
             _s(r.get("decoder_fraction_of_matmul_ceiling"), "{:.0%}"),
         ]
         for name, r in h["profile"].items()
@@ -602,7 +602,7 @@ def hashgrid_profile() -> str:
         "field fwd+bwd ms",
         "encoding grad ms",
         "decoder fwd+bwd ms",
-        "heads in one product",
+        "heads in two products",
         "decoder / matmul ceiling",
     ]
     return "\n".join(_table(head, rows) + ["", _src("hashgrid.json")])
