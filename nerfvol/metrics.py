@@ -9,7 +9,6 @@
 from __future__ import annotations
 
 import numpy as np
-from skimage.metrics import structural_similarity
 
 
 def mse(pred, target) -> float:
@@ -35,6 +34,10 @@ def ssim(pred, target) -> float:
         raise ValueError(
             f"ssim needs two [H, W, C] images of one shape, got {pred.shape} and {target.shape}"
         )
+    # Imported here: scikit-image's metrics pull in scipy.ndimage (0.3-0.5 s), which a job
+    # that never evaluates should not pay at start-up.
+    from skimage.metrics import structural_similarity
+
     win = min(7, *pred.shape[:2])
     win -= 1 - win % 2  # odd window no larger than the image
     return float(structural_similarity(pred, target, channel_axis=-1, data_range=1.0, win_size=win))

@@ -25,6 +25,7 @@ import os
 import subprocess
 import sys
 import textwrap
+from pathlib import Path
 
 SCRUBBED = ("XLA_FLAGS", "CXX", "NERFVOL_HOST_DEVICES", "NERFVOL_TEST_FAULT")
 
@@ -117,10 +118,40 @@ def pytest_sessionstart(session):
     )
 
 
+# Test modules that never use the fused kernels (nor start a job that does): they run first, so
+# that the xdist workers have work while the controller builds the kernels on a cold machine
+# instead of waiting on its build lock (the build takes about 12-25 s of the 2 cores).
+KERNEL_FREE = {
+    "test_config",
+    "test_data",
+    "test_geometry",
+    "test_house",
+    "test_rays",
+    "test_readme",
+    "test_scenes",
+    "test_solver",
+}
+
+
+def pytest_collection_modifyitems(session, config, items):
+    """The KERNEL_FREE modules first, the rest in their order (``--dist loadfile`` hands the
+    files out in this order)."""
+    items.sort(key=lambda item: item.module.__name__.rsplit(".", 1)[-1] not in KERNEL_FREE)
+
+
 def pytest_sessionfinish(session):
     build = getattr(session.config, "_nerfvol_build", None)
     if build is not None:
         build.wait()
+
+
+@pytest.fixture(scope="session")
+def dataset_cache() -> str:
+    """The rendered-dataset cache the whole run shares (the repository's ``.cache/datasets``,
+    the configs' default): a test that only needs a scene's views renders them once per machine,
+    not once per test. ``data.ensure_dataset`` renders to a temporary folder and renames it,
+    so workers that render the same views at once each end with a complete copy."""
+    return str(Path(__file__).resolve().parents[1] / ".cache" / "datasets")
 
 
 @pytest.fixture

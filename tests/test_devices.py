@@ -74,11 +74,11 @@ def test_bad_request_is_a_clear_error(monkeypatch):
 
 
 @pytest.mark.slow
-def test_resume_on_another_device_count_is_refused(tmp_path):
+def test_resume_on_another_device_count_is_refused(tmp_path, dataset_cache):
     cfg = C.load(
         ROOT / "configs/quick.toml",
         [
-            f"scene.cache_dir={json.dumps(str(tmp_path / 'cache'))}",
+            f"scene.cache_dir={json.dumps(dataset_cache)}",
             "train.steps=4",
             "eval.gif_frames=0",
             "field.width=8",

@@ -14,25 +14,22 @@ from nerfvol.experiment import run
 ROOT = Path(__file__).resolve().parents[1]
 
 
-def _quick(tmp_path, *overrides):
-    """configs/quick.toml on the default scene, its dataset cached under ``tmp_path``."""
-    cfg = C.load(
-        ROOT / "configs/quick.toml",
-        [f"scene.cache_dir={json.dumps(str(tmp_path / 'cache'))}", *overrides],
-    )
+def _quick(cache, *overrides):
+    """configs/quick.toml on the default scene, its dataset in the shared ``cache``."""
+    cfg = C.load(ROOT / "configs/quick.toml", [f"scene.cache_dir={json.dumps(cache)}", *overrides])
     scene = json.dumps(str(ROOT / "synthetic_scenes/default.toml"))
     return C.apply_overrides(cfg, [f"scene.file={scene}"])
 
 
 @pytest.mark.slow
 @pytest.mark.convergence
-def test_quick_config_converges_on_default_scene(tmp_path):
+def test_quick_config_converges_on_default_scene(tmp_path, dataset_cache):
     """configs/quick.toml: 32 x 32 render of the default scene, fixed seed, 400 steps.
 
     Measured here: ~27 dB test PSNR, depth RMSE ~0.2 (world units; the scene is ~2.5 across).
     Asserted with margin: >= 25 dB, depth RMSE < 0.35, opacity RMSE < 0.12, loss falls 5x.
     """
-    cfg = _quick(tmp_path, "train.steps=400", "eval.gif_frames=4")
+    cfg = _quick(dataset_cache, "train.steps=400", "eval.gif_frames=4")
     out = run(cfg, run_dir=tmp_path / "run", progress=False, log=lambda *_: None)
     assert out["steps"] == 400
     assert out["test_psnr"] >= 25.0, out
@@ -58,8 +55,8 @@ def test_quick_config_converges_on_default_scene(tmp_path):
 
 
 @pytest.mark.slow
-def test_reusing_a_run_folder_and_resume_checks(tmp_path):
-    base = _quick(tmp_path, "train.steps=12", "train.checkpoint_every=4", "eval.gif_frames=0")
+def test_reusing_a_run_folder_and_resume_checks(tmp_path, dataset_cache):
+    base = _quick(dataset_cache, "train.steps=12", "train.checkpoint_every=4", "eval.gif_frames=0")
     quiet = {"progress": False, "write_images": False, "log": lambda *_: None}
     run_dir = tmp_path / "run"
     run(base, run_dir=run_dir, **quiet)

@@ -33,12 +33,12 @@ import render as render_script  # noqa: E402
 
 
 @pytest.fixture(scope="module")
-def run_dir(tmp_path_factory):
+def run_dir(tmp_path_factory, dataset_cache):
     tmp = tmp_path_factory.mktemp("outputs")
     cfg = C.load(
         ROOT / "configs/quick.toml",
         [
-            f"scene.cache_dir={json.dumps(str(tmp / 'cache'))}",
+            f"scene.cache_dir={json.dumps(dataset_cache)}",
             f"scene.file={json.dumps(str(ROOT / 'synthetic_scenes/default.toml'))}",
             "scene.resolution=16",
             "train.steps=60",
