@@ -21,6 +21,7 @@ pytest plugin are loaded here (also an installed ``pytest11`` entry point of the
 which pytest then loads only once).
 """
 
+import collections
 import os
 import subprocess
 import sys
@@ -134,9 +135,17 @@ KERNEL_FREE = {
 
 
 def pytest_collection_modifyitems(session, config, items):
-    """The KERNEL_FREE modules first, the rest in their order (``--dist loadfile`` hands the
-    files out in this order)."""
-    items.sort(key=lambda item: item.module.__name__.rsplit(".", 1)[-1] not in KERNEL_FREE)
+    """Modules in the order the workers take them (``--dist loadfile
+    --no-loadscope-reorder``): the KERNEL_FREE ones first, then the rest; within each group the
+    modules with more tests first (xdist's own order, which alone would start with the kernels'
+    tests and wait on the build)."""
+    counts = collections.Counter(item.module.__name__ for item in items)
+
+    def key(item):
+        name = item.module.__name__
+        return name.rsplit(".", 1)[-1] not in KERNEL_FREE, -counts[name], name
+
+    items.sort(key=key)  # stable: a module's tests keep their order
 
 
 def pytest_sessionfinish(session):
