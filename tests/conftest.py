@@ -95,10 +95,13 @@ def _compile_options(*args, env_options_overrides=None, **kwargs):
 _jax_compiler.get_compile_options = _compile_options
 
 
-@pytest.fixture(autouse=True)
+@pytest.fixture(scope="module", autouse=True)
 def _xla_optimisation(request):
     """Full optimisation for the modules in FULLY_OPTIMISED, the fast compile elsewhere; on a
-    switch the in-memory compiled programs are dropped (they were built the other way)."""
+    switch the in-memory compiled programs are dropped (they were built the other way).
+    Module-scoped, so that it switches before a module's own module-scoped fixtures run
+    (pytest sets up an autouse fixture before the other fixtures of its scope): a trained run
+    of a fixture and the test that evaluates it again compile alike."""
     full = request.module.__name__.rsplit(".", 1)[-1] in FULLY_OPTIMISED
     if jax.config.read("jax_disable_most_optimizations") == full:
         jax.clear_caches()
