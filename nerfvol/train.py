@@ -140,7 +140,7 @@ def _check_poses(poses) -> np.ndarray:
 
 @functools.partial(jax.jit, static_argnums=(0, 2, 3))
 def _view_hits(camera, pose, box_min, box_max):
-    """Which pixels' rays of the view ``pose`` hit the box (``[H W]`` bool): one program for
+    """Which pixels' rays of the view ``pose`` hit the box (``[H * W]`` bool): one program for
     every view, not a dozen small ones per view."""
     r = camera_rays(camera, pose)
     return intersect_box(r.origins.reshape(-1, 3), r.directions.reshape(-1, 3), box_min, box_max)[2]
