@@ -140,7 +140,7 @@ class Primitive:
         """The same kind grown so that it holds every point within ``margin >= 0`` of this
         one (exactly that set for a sphere and a shell; a little more at a box's edges and
         corners and along an ellipsoid's longer axes). ``nerfvol.geometry``'s margin."""
-        raise TypeError(f"no surface for {self!r}")
+        raise TypeError(f"{self!r} has no surface to grow (Scene.dilated grows hard ones only)")
 
 
 KINDS: dict[str, type[Primitive]] = {}  # TOML name -> class, in registration order
