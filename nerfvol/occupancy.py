@@ -147,9 +147,10 @@ def cell_index(grid: Grid, x: Array) -> tuple[Array, Array]:
     return jnp.clip(ijk, 0, r - 1), inside
 
 
+@jax.jit
 def occupied(grid: Grid, x: Array) -> Array:
     """``bool [...]``: whether points ``x [..., 3]`` lie in occupied cells (outside the box:
-    False)."""
+    False). Jitted: one program per shape when called eagerly."""
     x = jnp.asarray(x)
     if x.shape[-1:] != (3,):
         raise ValueError(f"occupancy.occupied: x must have shape [..., 3], got {x.shape}")

@@ -14,6 +14,7 @@ Shapes: ``origins, directions [..., 3]``; ``near, far, hit [...]``.
 
 from __future__ import annotations
 
+import functools
 from typing import NamedTuple
 
 import jax
@@ -139,8 +140,14 @@ def rays_through(camera: Camera, c2w: Array, pixels: Array) -> Rays:
 
 
 def camera_rays(camera: Camera, c2w: Array) -> Rays:
-    """Rays through every pixel centre: ``origins, directions [H, W, 3]``."""
-    c2w = jnp.asarray(c2w)
+    """Rays through every pixel centre: ``origins, directions [H, W, 3]``.
+
+    One compiled program per camera (the pose is checked here, eagerly, first)."""
+    return _camera_rays(camera, _check_pose(c2w))
+
+
+@functools.partial(jax.jit, static_argnums=0)
+def _camera_rays(camera: Camera, c2w: Array) -> Rays:
     return rays_through(camera, c2w, pixel_centers(camera, c2w.dtype))
 
 
@@ -198,6 +205,7 @@ def orbit_poses(
     return np.stack([look_at(e, target) for e in eyes])
 
 
+@jax.jit
 def intersect_box(
     origins: Array, directions: Array, box_min, box_max
 ) -> tuple[Array, Array, Array]:
@@ -209,6 +217,7 @@ def intersect_box(
     box being closed). A zero direction is a miss. Where ``hit`` is False, ``near = far = 0``.
     Direction components equal to 0 are handled exactly: such a ray is inside that slab for
     all ``t`` iff its origin is.
+    Jitted: called eagerly (set-up, evaluation) it is one program per shape, not twenty.
     """
     o, d = jnp.asarray(origins), jnp.asarray(directions)
     lo = jnp.broadcast_to(jnp.asarray(box_min, o.dtype), o.shape)

@@ -332,6 +332,15 @@ def _warn_if_grid(opt: optax.GradientTransformation) -> optax.GradientTransforma
 
 
 def init_state(seed: int, field_cfg: FieldConfig, optimizer) -> TrainState:
+    """A fresh training state: the field's parameters and their optimiser state from ``seed``,
+    step 0 and the training key. One compiled program (not a dozen small eager ones per
+    layer: their compiles were most of a short run's set-up); the values are those of the
+    eager computation, bit for bit, as users compile it (XLA's default optimisation)."""
+    return _init_state(int(seed), field_cfg, optimizer)
+
+
+@functools.partial(jax.jit, static_argnums=(0, 1, 2))
+def _init_state(seed: int, field_cfg: FieldConfig, optimizer) -> TrainState:
     key = jax.random.PRNGKey(seed)
     k_init, k_train = jax.random.split(key)
     params = field_lib.init(k_init, field_cfg)

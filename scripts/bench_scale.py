@@ -79,7 +79,8 @@ def row_config(args, scene: str, size: int):
 
 def step_probe(args) -> dict:
     """The scene config's training step at each of ``--step-sizes``, set up in this one
-    process and timed interleaved (``harness.time_rounds``: 40 rounds after 3 warm-up calls):
+    process and timed interleaved (``harness.time_rounds``: 40 rounds after 3 warm-up calls, 5
+    in a quick run):
     median and minimum ms a step, and each size's median over the smallest size's."""
     from nerfvol import devices
 
@@ -96,7 +97,7 @@ def step_probe(args) -> dict:
         derived = derived_choices(su)
         grids[str(size)] = {k: derived.get(k) for k in ("grid_levels", "grid_max_res")}
         del train, su
-    times = harness.time_rounds(steps, 40, 3)
+    times = harness.time_rounds(steps, 5 if args.quick else 40, 3)  # quick: a smoke run
     base = float(np.median(times[str(args.step_sizes[0])]))
     return {
         size: {
@@ -126,7 +127,8 @@ def probe(args) -> dict:
     dataset_s = time.perf_counter() - t0
     rss_data = _rss_mb()
     su = T.setup(cfg, scene, train, test)
-    rate, _ = step_rate(su.step, T.setup(cfg, scene, train, test).state, su.data, n=20, warmup=2)
+    n = 5 if args.quick else 20
+    rate, _ = step_rate(su.step, T.setup(cfg, scene, train, test).state, su.data, n=n, warmup=2)
     res, final, final_s, periodic, curve = train_and_evaluate(su, rate, args.budget)
     derived = derived_choices(su)
     return {

@@ -37,6 +37,7 @@ from nerfvol import devices  # before jax starts: the training runs use every co
 
 devices.configure()
 
+import jax
 import jax.numpy as jnp
 import numpy as np
 
@@ -81,8 +82,8 @@ def grid_report(su, state, scene, test_split) -> dict:
     o, d = o[keep], d[keep]
     dense = dataclasses.replace(su.renderer, num_samples=su.renderer.skip_candidates)
     field = exact_field(scene)
-    ref = render_rays(field, None, dense, o, d, grid=exact)
-    lrn = render_rays(field, None, dense, o, d, grid=learned)
+    render = jax.jit(lambda grid: render_rays(field, None, dense, o, d, grid=grid))
+    ref, lrn = render(exact), render(learned)  # one program (grids of one shape)
     err = jnp.abs(lrn.color - ref.color)
     return {
         "resolution": res,
