@@ -23,8 +23,10 @@ tasks owning levels, or partial tables per task) against XLA's (``native.disable
 training configurations by ``scripts/bench_training.py``.
 
 ``main_job`` (not with ``--quick``): the main job (``scripts/train.py``, the default config) as
-shipped and with ``NERFVOL_NATIVE=0``, two fresh processes one after the other: test PSNR,
-training seconds and time to 25 / 30 / 35 dB of each, and the ratio of their times to 35 dB.
+shipped and with ``NERFVOL_NATIVE=0``, fresh processes one after the other, for ``train.seed``
+0 (the main job itself) to ``--seeds`` - 1: test PSNR, training seconds and time to 25 / 30 /
+35 dB of each, the ratio of their times to 35 dB, and the means over the seeds.
+``--main-job-only`` reruns that section alone into an existing hashgrid.json.
 """
 
 from __future__ import annotations
@@ -264,18 +266,38 @@ def profile(names, splits, log, rounds=5, extra=()):
     return rows
 
 
-def main_job(log) -> dict:
-    """The main job as shipped and with the fused kernels off (``NERFVOL_NATIVE=0``)."""
+def main_job(log, seeds: int = 3) -> dict:
+    """The main job as shipped and with the fused kernels off (``NERFVOL_NATIVE=0``), for
+    ``train.seed`` = 0 (the main job itself: ``runs``) to ``seeds - 1``, the two variants of
+    a seed one after the other. Training at the main job's level is chaotic: the two kernels
+    round differently, and their final PSNRs differ by a few hundredths of a dB either way,
+    so "ends no lower" is also compared as the mean over the seeds."""
     import tempfile
 
-    runs = {}
+    names = ("as shipped", "NERFVOL_NATIVE=0")
+    per_seed = []
     with tempfile.TemporaryDirectory() as d:
-        for name, env in (("as shipped", None), ("NERFVOL_NATIVE=0", {native.ENV: "0"})):
-            runs[name] = bench_presets.run_one(name, [], Path(d), env)
-    t = {k: r.get("time_to_psnr", {}).get("35") for k, r in runs.items()}
-    ratio = t["NERFVOL_NATIVE=0"] / t["as shipped"] if all(t.values()) else None
-    log(f"time to 35 dB {t}; kernels off / as shipped {ratio}")
-    return {"runs": runs, "time_to_35_db_ratio": ratio}
+        for seed in range(seeds):
+            args = [] if seed == 0 else ["--set", f"train.seed={seed}"]
+            runs = {}
+            for name, env in zip(names, (None, {native.ENV: "0"}), strict=True):
+                runs[name] = bench_presets.run_one(f"{name} seed {seed}", args, Path(d), env)
+            t = {k: r.get("time_to_psnr", {}).get("35") for k, r in runs.items()}
+            ratio = t[names[1]] / t[names[0]] if all(t.values()) else None
+            per_seed.append({"seed": seed, "runs": runs, "time_to_35_db_ratio": ratio})
+            log(f"seed {seed}: time to 35 dB {t}; kernels off / as shipped {ratio}")
+
+    def mean(values):
+        values = [v for v in values if v is not None]
+        return sum(values) / len(values) if values else None
+
+    return {
+        "runs": per_seed[0]["runs"],  # the main job (seed 0)
+        "time_to_35_db_ratio": per_seed[0]["time_to_35_db_ratio"],
+        "seeds": per_seed,
+        "mean_test_psnr": {n: mean([s["runs"][n]["test_psnr"] for s in per_seed]) for n in names},
+        "mean_time_to_35_db_ratio": mean([s["time_to_35_db_ratio"] for s in per_seed]),
+    }
 
 
 def main(argv=None):
@@ -283,8 +305,16 @@ def main(argv=None):
     ap.add_argument("--settings", nargs="*", help="names from SETTINGS (default: all)")
     ap.add_argument("--rounds", type=int, default=5, help="interleaved timing rounds")
     ap.add_argument("--no-profile", action="store_true", help="the encoding section only")
-    ap.add_argument("--no-main-job", action="store_true", help="skip the main job's two runs")
+    ap.add_argument("--no-main-job", action="store_true", help="skip the main job's runs")
+    ap.add_argument("--seeds", type=int, default=3, help="main-job seeds, each run twice")
+    ap.add_argument(
+        "--main-job-only",
+        action="store_true",
+        help="only the main job's runs; the other sections are kept from the json in --out",
+    )
     args = ap.parse_args(argv)
+    if args.main_job_only:
+        return main_job_only(args)
     names = args.settings or (QUICK if args.quick else list(SETTINGS))
     names = [BASELINE, *[n for n in names if n != BASELINE]]  # the baseline first, always
     extra = harness.quick_data_overrides() if args.quick else []
@@ -300,8 +330,24 @@ def main(argv=None):
         2**10 if quick else 2**15, print, rounds,
     )  # fmt: skip
     if not (quick or args.no_main_job):
-        result["main_job"] = main_job(print)
+        result["main_job"] = main_job(print, args.seeds)
     harness.write(run, result, timing=harness.timing_note(rounds, "one device"))
+
+
+def main_job_only(args):
+    """``--main-job-only``: a new ``main_job`` section in an existing hashgrid.json (its other
+    sections, and their run's metadata under ``earlier_run``, kept)."""
+    import json
+
+    run = harness.begin("hashgrid", args)
+    path = run.out / "hashgrid.json"
+    if not path.is_file():
+        raise SystemExit(f"--main-job-only needs an earlier {path}")
+    earlier = json.loads(path.read_text())
+    result = {k: v for k, v in earlier.items() if k not in ("meta", "earlier_run")}
+    result["earlier_run"] = earlier.get("earlier_run") or earlier["meta"]
+    result["main_job"] = main_job(print, args.seeds)
+    harness.write(run, result, timing=earlier["meta"].get("timing"))
 
 
 if __name__ == "__main__":

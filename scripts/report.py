@@ -630,6 +630,19 @@ def hashgrid_kernel() -> str:
                              "to 35 dB"], jrows)]  # fmt: skip
         out += ["", f"Time to 35 dB, kernels off / as shipped: "
                     f"{_f(job['time_to_35_db_ratio'], '{:.2f}x')}."]  # fmt: skip
+    if job and job.get("seeds"):
+        off, on = "NERFVOL_NATIVE=0", "as shipped"
+        srows = [
+            [s["seed"], _f(s["runs"][on]["test_psnr"]), _f(s["runs"][off]["test_psnr"]),
+             _f(s["runs"][on]["test_psnr"] - s["runs"][off]["test_psnr"], "{:+.2f}"),
+             _f(s["time_to_35_db_ratio"], "{:.2f}x")]
+            for s in job["seeds"]
+        ]  # fmt: skip
+        m = job["mean_test_psnr"]
+        srows.append(["mean", _f(m[on]), _f(m[off]), _f(m[on] - m[off], "{:+.2f}"),
+                      _f(job["mean_time_to_35_db_ratio"], "{:.2f}x")])  # fmt: skip
+        out += ["", *_table(["train.seed", "test PSNR as shipped", "kernels off", "difference",
+                             "time to 35 dB, off / shipped"], srows)]  # fmt: skip
     return "\n".join(out + ["", _src("hashgrid.json")])
 
 
