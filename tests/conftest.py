@@ -50,8 +50,16 @@ scrub(os.environ)
 # as users compile them: full optimisation and the fusion emitters (``_compile_options``).
 # tests/test_native.py is not: the fused kernel is C++ built at -O3 whatever XLA's setting,
 # and its pure-JAX reference is the better reference for not sharing LLVM's optimised code.
+# In every module, a program's machine code is generated as one LLVM module, not split into
+# parts compiled in parallel threads: the two workers keep both cores busy already, and the
+# parts cost CPU of their own (tests/test_native.py and test_numerics.py, compile cache off,
+# runs alternated: 53.5 -> 43.2 s and 76.3 -> 68.6 s of CPU). It changes how the code is
+# compiled, not what it computes; for the main job (full optimisation) it changed nothing
+# measurable (first step 2.3-2.7 s either way), so nerfvol leaves it to users.
 os.environ["JAX_DISABLE_MOST_OPTIMIZATIONS"] = "1"
-os.environ["XLA_FLAGS"] = "--xla_cpu_use_fusion_emitters=false"
+os.environ["XLA_FLAGS"] = (
+    "--xla_cpu_use_fusion_emitters=false --xla_cpu_parallel_codegen_split_count=1"
+)
 FULLY_OPTIMISED = {
     "test_extremes",
     "test_numerics",
