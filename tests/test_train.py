@@ -163,3 +163,36 @@ def test_nan_camera_pose_is_a_clear_error():
     poses[1, 0, 3] = np.nan
     with pytest.raises(T.TrainingError, match=r"pose\(s\) \[1\] contain NaN"):
         T.rays_from_views(cam, poses, np.zeros((3, cam.height, cam.width, 3)))
+
+
+def test_set_up_is_one_program_each_with_the_eager_values():
+    """init_state and camera_rays are one compiled program each (a set-up of a dozen eager
+    programs per layer was most of a short run's compile), with the values of their eager
+    form (the same code run eagerly, or with jax.disable_jit). Bitwise for the rays and the
+    box test; to rounding for the state under the suite's fast compile (bitwise under XLA's
+    default optimisation, where the main job's state was compared by hand)."""
+    from nerfvol import compile_cache
+    from nerfvol.field import FieldConfig
+    from nerfvol.rays import camera_rays, intersect_box
+
+    fc = FieldConfig(width=8, viewdirs=False, grid_levels=2, grid_max_res=16, grid_log2_size=8)
+    opt = T.make_optimizer(C.Config().optim, 10, fc)
+    before = compile_cache.stats()["requests"]
+    state = T.init_state(12345, fc, opt)  # a seed no other test uses: a new program
+    assert compile_cache.stats()["requests"] - before == 1
+    eager = T._init_state.__wrapped__(12345, fc, opt)  # the same code, run eagerly
+    a, b = jax.tree_util.tree_leaves(state), jax.tree_util.tree_leaves(eager)
+    assert len(a) == len(b) > 4
+    for x, y in zip(a, b, strict=True):  # a multiply-add fused or not: an ulp of the range
+        x, y = np.asarray(x), np.asarray(y)
+        ulp = np.finfo(np.float32).eps * np.max(np.abs(y)) if y.dtype.kind == "f" else 0
+        np.testing.assert_allclose(x, y, rtol=0, atol=2 * ulp)
+
+    cam, pose = SCENE.rig.camera(), jnp.asarray(SCENE.rig.poses("test")[0], jnp.float32)
+    rays = camera_rays(cam, pose)
+    with jax.disable_jit():
+        ref = camera_rays(cam, pose)
+        ref_box = intersect_box(ref.origins, ref.directions, *SCENE.bounds)
+    for x, y in zip((*rays, *intersect_box(rays.origins, rays.directions, *SCENE.bounds)),
+                    (*ref, *ref_box), strict=True):  # fmt: skip
+        np.testing.assert_array_equal(np.asarray(x), np.asarray(y))
