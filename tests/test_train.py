@@ -171,15 +171,21 @@ def test_set_up_is_one_program_each_with_the_eager_values():
     form (the same code run eagerly, or with jax.disable_jit). Bitwise for the rays and the
     box test; to rounding for the state under the suite's fast compile (bitwise under XLA's
     default optimisation, where the main job's state was compared by hand)."""
-    from nerfvol import compile_cache
     from nerfvol.field import FieldConfig
     from nerfvol.rays import camera_rays, intersect_box
 
     fc = FieldConfig(width=8, viewdirs=False, grid_levels=2, grid_max_res=16, grid_log2_size=8)
     opt = T.make_optimizer(C.Config().optim, 10, fc)
-    before = compile_cache.stats()["requests"]
+    compiled = []  # XLA compiles from here on (a listener stays registered: harmless)
+    jax.monitoring.register_event_duration_secs_listener(
+        lambda event, seconds, **_: (
+            compiled.append(event)
+            if event == "/jax/core/compile/backend_compile_duration"
+            else None
+        )
+    )
     state = T.init_state(12345, fc, opt)  # a seed no other test uses: a new program
-    assert compile_cache.stats()["requests"] - before == 1
+    assert len(compiled) == 1
     eager = T._init_state.__wrapped__(12345, fc, opt)  # the same code, run eagerly
     a, b = jax.tree_util.tree_leaves(state), jax.tree_util.tree_leaves(eager)
     assert len(a) == len(b) > 4
