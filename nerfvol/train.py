@@ -138,14 +138,6 @@ def _check_poses(poses) -> np.ndarray:
     return poses
 
 
-@functools.partial(jax.jit, static_argnums=(0, 2, 3))
-def _view_hits(camera, pose, box_min, box_max):
-    """Which pixels' rays of the view ``pose`` hit the box (``[H * W]`` bool): one program for
-    every view, not a dozen small ones per view."""
-    r = camera_rays(camera, pose)
-    return intersect_box(r.origins.reshape(-1, 3), r.directions.reshape(-1, 3), box_min, box_max)[2]
-
-
 def pixels_from_views(
     camera, poses, images, renderer: Renderer | None = None, alphas=None
 ) -> PixelData:
@@ -164,7 +156,9 @@ def pixels_from_views(
     else:
         keep = []
         for i, pose in enumerate(poses):
-            hit = _view_hits(camera, jnp.asarray(pose), renderer.box_min, renderer.box_max)
+            r = camera_rays(camera, pose)  # both jitted: two programs for every view
+            o, d = r.origins.reshape(-1, 3), r.directions.reshape(-1, 3)
+            _, _, hit = intersect_box(o, d, renderer.box_min, renderer.box_max)
             keep.append(np.flatnonzero(np.asarray(hit)) + i * h * w)
         pixels = np.concatenate(keep) if keep else np.zeros(0, np.int64)
     if pixels.size == 0:

@@ -202,3 +202,12 @@ def test_set_up_is_one_program_each_with_the_eager_values():
     for x, y in zip((*rays, *intersect_box(rays.origins, rays.directions, *SCENE.bounds)),
                     (*ref, *ref_box), strict=True):  # fmt: skip
         np.testing.assert_array_equal(np.asarray(x), np.asarray(y))
+    # Random rays too: origins inside and outside the box, a tenth of the components 0.
+    rng = np.random.default_rng(0)
+    o = (3 * rng.normal(size=(4096, 3))).astype(np.float32)
+    d = np.where(rng.uniform(size=(4096, 3)) < 0.1, 0, rng.normal(size=(4096, 3)))
+    d = d.astype(np.float32)
+    with jax.disable_jit():
+        ref_box = intersect_box(o, d, *SCENE.bounds)
+    for x, y in zip(intersect_box(o, d, *SCENE.bounds), ref_box, strict=True):
+        np.testing.assert_array_equal(np.asarray(x), np.asarray(y))
