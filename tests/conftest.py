@@ -171,7 +171,9 @@ def dataset_cache() -> str:
     the configs' default): a test that only needs a scene's views renders them once per machine,
     not once per test. ``data.ensure_dataset`` renders to a temporary folder and renames it,
     so workers that render the same views at once each end with a complete copy."""
-    return str(Path(__file__).resolve().parents[1] / ".cache" / "datasets")
+    from nerfvol.config import Config
+
+    return str(Path(__file__).resolve().parents[1] / Config().scene.cache_dir)
 
 
 @pytest.fixture
