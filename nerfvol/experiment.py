@@ -591,8 +591,9 @@ def write_test_images(
 
 class LoadedRun(NamedTuple):
     """A trained run rebuilt from its folder: the ``Setup`` (renderer, field, test split), the
-    scene, the checkpoint's parameters, its step and path, and the occupancy grid it was
-    trained through (None without skipping)."""
+    scene, the checkpoint's parameters, its step and path, the occupancy grid it was
+    trained through (None without skipping) and its training ``views``: ``(camera, poses
+    [N, 4, 4])``, what the data saw of the scene."""
 
     setup: T.Setup
     scene: object
@@ -600,6 +601,7 @@ class LoadedRun(NamedTuple):
     step: int
     checkpoint: Path
     grid: object = None
+    views: tuple | None = None
 
 
 def load_run(run_dir: str | Path, step: int | None = None) -> LoadedRun:
@@ -626,7 +628,8 @@ def load_run(run_dir: str | Path, step: int | None = None) -> LoadedRun:
     scene, train_split, test_split = load_data(cfg, progress=False)
     su = T.setup(cfg, scene, train_split, test_split)
     state, _ = T.restore(path, su)
-    return LoadedRun(su, scene, state.params, int(state.step), path, state.grid)
+    views = (train_split.camera, np.asarray(train_split.poses))
+    return LoadedRun(su, scene, state.params, int(state.step), path, state.grid, views)
 
 
 def run(

@@ -40,6 +40,7 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
+from nerfvol.rays import camera_rays, intersect_box
 from nerfvol.render import Renderer, render_rays
 
 
@@ -223,6 +224,8 @@ def field_mesh(
     spacing: float | None = None,
     cull=None,
     seal: bool = False,
+    views=None,
+    min_transmittance: float = 0.5,
 ) -> tuple[Mesh, dict]:
     """Grid -> marching cubes -> colours; returns the mesh and ``{level, spacing, resolution,
     culled}``. ``level=None``: ``surface_level(..., opacity, spacing)`` (``spacing``: the
@@ -231,7 +234,9 @@ def field_mesh(
     run was trained and is rendered through): density in its empty cells is set to 0 first
     (``cull_density``), so the mesh holds only what the renderer draws. ``seal``: fill the
     hollows of the solids first (``seal_cavities``; for a trained field, whose dense solids
-    come out hollow)."""
+    come out hollow). ``views``: ``(camera, poses)``, the views the field was trained on: the
+    faces none of them sees with at least ``min_transmittance`` of the light are removed
+    (``view_transmittance``, ``hide_unseen``)."""
     if level is None:
         level = surface_level(box_min, box_max, resolution, opacity, spacing)
     sigma, h = density_grid(field_fn, params, box_min, box_max, resolution)
@@ -242,12 +247,49 @@ def field_mesh(
     if seal:
         sigma, sealed = seal_cavities(sigma, level)
     mesh = extract_mesh(sigma, level, box_min, h)
+    hidden = {}
+    if views is not None:
+        seen = view_transmittance(sigma, box_min, h, *views)
+        mesh, n = hide_unseen(mesh, seen, box_min, h, min_transmittance)
+        hidden = {"hidden_faces": n, "min_transmittance": float(min_transmittance)}
     if colors:
         mesh = mesh._replace(colors=vertex_colors(field_fn, params, mesh, h))
     info = {"level": float(level), "spacing": float(np.max(h)), "resolution": int(resolution)}
     info["culled_points"] = int(culled)
     info.update(sealed)
+    info.update(hidden)
     return mesh, info
+
+
+def run_mesh(
+    loaded,
+    resolution: int = 128,
+    level: float | None = None,
+    opacity: float = 0.1,
+    colors: bool = True,
+    cull: bool = True,
+    seal: bool = True,
+    hide: bool = True,
+) -> tuple[Mesh, dict]:
+    """The mesh of a trained run (``nerfvol.experiment.load_run``'s ``LoadedRun``), as
+    ``scripts/export_mesh.py`` exports it: at the level of its training sample spacing, through
+    its occupancy grid (``cull``), hollows filled (``seal``), the faces its training views do
+    not see removed (``hide``). ``field_mesh``'s other arguments as there."""
+    su = loaded.setup
+    return field_mesh(
+        su.field_fn,
+        loaded.params,
+        su.renderer.box_min,
+        su.renderer.box_max,
+        resolution,
+        level=level,
+        opacity=opacity,
+        colors=colors,
+        spacing=sample_spacing(su.renderer),
+        cull=loaded.grid if cull else None,
+        seal=seal,
+        views=loaded.views if hide else None,
+    )
 
 
 def seal_cavities(sigma: np.ndarray, level: float) -> tuple[np.ndarray, dict]:
@@ -288,6 +330,93 @@ def seal_cavities(sigma: np.ndarray, level: float) -> tuple[np.ndarray, dict]:
         hollow &= ~keep[cavities]
     out = np.where(hollow, np.maximum(sigma, 2.0 * level), sigma).astype(np.asarray(sigma).dtype)
     return out, {"sealed_points": int(np.count_nonzero(hollow)), "kept_cavities": kept}
+
+
+@functools.partial(jax.jit, static_argnums=(5,))
+def _march_views(seen, sigma, box_min, spacing, rays, steps):
+    """``seen [R^3 + 1]`` with, at each grid point a ray of ``rays`` passes, the largest
+    transmittance from the ray's origin to it (the grid read at its nearest point, steps of the
+    smallest spacing); the extra slot takes the steps outside the grid."""
+    r = sigma.shape[0]
+    o, d = rays
+    near, far, hit = intersect_box(o, d, box_min, box_min + spacing * (r - 1))
+    dt = jnp.min(spacing)
+    t = near[:, None] + dt * (jnp.arange(steps, dtype=o.dtype) + 0.5)[None, :]
+    inside = hit[:, None] & (t < far[:, None])
+    x = o[:, None, :] + t[..., None] * d[:, None, :]
+    idx = jnp.round((x - box_min[None, None, :]) / spacing[None, None, :]).astype(jnp.int32)
+    idx = jnp.clip(idx, 0, r - 1)
+    flat = jnp.where(inside, (idx[..., 0] * r + idx[..., 1]) * r + idx[..., 2], r**3)
+    tau = jnp.where(inside, sigma.reshape(-1)[jnp.minimum(flat, r**3 - 1)], 0.0) * dt
+    before = jnp.exp(-(jnp.cumsum(tau, axis=1) - tau))  # transmittance up to each step
+    return seen.at[flat].max(before)
+
+
+def view_transmittance(sigma, box_min, spacing, camera, poses, chunk: int = 1 << 13):
+    """``[R, R, R]`` float32: for each point of the density grid ``sigma [R, R, R]`` (at
+    ``grid_points``), the largest share of the light leaving it that reaches one of the
+    cameras ``camera`` at ``poses [N, 4, 4]`` (the training views: what the data saw), 0 where
+    no view looks. Each view is marched through the grid with rays about one grid spacing
+    apart at the box's centre (the camera rescaled to that, whatever its image size), in steps
+    of the spacing; the result is max-filtered over the 3 x 3 x 3 neighbours, so that a point
+    between two rays takes the better of them (it errs towards seen)."""
+    from scipy import ndimage
+
+    sigma = np.asarray(sigma, np.float32)
+    r = sigma.shape[0]
+    if sigma.shape != (r, r, r):
+        raise ValueError(f"density grid must be [R, R, R], got {sigma.shape}")
+    poses = np.asarray(poses, np.float64)
+    if poses.ndim != 3 or poses.shape[1:] != (4, 4) or len(poses) == 0:
+        raise ValueError(f"poses must be [N, 4, 4] with N >= 1, got {poses.shape}")
+    h = np.broadcast_to(np.asarray(spacing, np.float64), (3,))
+    lo = np.asarray(box_min, np.float64)
+    centre = lo + 0.5 * (r - 1) * h
+    dist = float(np.median(np.linalg.norm(poses[:, :3, 3] - centre, axis=-1)))
+    cam = camera.scaled(dist / (camera.focal * float(np.min(h))))
+    steps = int(np.ceil(np.linalg.norm(h * (r - 1)) / np.min(h))) + 1
+    seen = jnp.zeros(r**3 + 1, jnp.float32)
+    grid, lo32, h32 = (jnp.asarray(a, jnp.float32) for a in (sigma, lo, h))
+    for pose in poses:
+        rays = camera_rays(cam, jnp.asarray(pose, jnp.float32))
+        o, d = (np.asarray(a).reshape(-1, 3) for a in rays)
+        pad = (-len(o)) % chunk
+        o, d = (np.concatenate([a, np.broadcast_to(a[:1], (pad, 3))]) for a in (o, d))
+        for i in range(0, len(o), chunk):
+            part = (jnp.asarray(o[i : i + chunk]), jnp.asarray(d[i : i + chunk]))
+            seen = _march_views(seen, grid, lo32, h32, part, steps)
+    seen = np.asarray(seen[:-1]).reshape(r, r, r)
+    return ndimage.maximum_filter(seen, size=3, mode="nearest")
+
+
+def hide_unseen(
+    mesh: Mesh, seen: np.ndarray, box_min, spacing, min_transmittance: float = 0.5
+) -> tuple[Mesh, int]:
+    """``mesh`` without the faces no view sees: a face stays when each of its vertices has,
+    at one of the 8 grid points around it, a ``seen`` (``view_transmittance``) of at least
+    ``min_transmittance``. Returns the mesh (unused vertices dropped) and the number of faces
+    removed. A trained field's dense solids come out with walls inside them that no training
+    view sees through the matter in front (hollows open to the outside, which
+    ``seal_cavities`` cannot fill): the data never placed those walls."""
+    if not 0.0 <= min_transmittance <= 1.0:
+        raise ValueError(f"min_transmittance must be in [0, 1], got {min_transmittance}")
+    seen = np.asarray(seen)
+    r = seen.shape[0]
+    g = (mesh.vertices - np.asarray(box_min, np.float64)) / np.asarray(spacing, np.float64)
+    i0 = np.clip(np.floor(g).astype(np.int64), 0, r - 2)
+    best = np.zeros(len(g))
+    for corner in np.ndindex(2, 2, 2):
+        i = i0 + np.asarray(corner)
+        best = np.maximum(best, seen[i[:, 0], i[:, 1], i[:, 2]])
+    keep = np.all(best[mesh.faces] >= min_transmittance, axis=1)
+    used, faces = np.unique(mesh.faces[keep], return_inverse=True)
+    out = Mesh(
+        mesh.vertices[used],
+        faces.reshape(-1, 3),
+        mesh.normals[used],
+        None if mesh.colors is None else mesh.colors[used],
+    )
+    return out, int(np.count_nonzero(~keep))
 
 
 def cull_density(sigma: np.ndarray, grid, box_min, box_max) -> tuple[np.ndarray, int]:

@@ -12,8 +12,10 @@ opacity 0.5, ``floater_opacity`` (mean / p99 over the test pixels) and ``empty_s
 (128^3; 32^3 with ``--quick``): vertex -> true surface and true surface -> mesh distances in
 grid cells (``nerfvol.surface.mesh_accuracy``). Writes ``benchmarks/floaters.json``, ``.md``
 and ``floaters.png`` (the trained default scene's mesh before, the colour loss with its hollows
-kept, and after, the main job's loss with them sealed). The mesh columns are export_mesh.py's
-default (hollows sealed, ``nerfvol.export.seal_cavities``) and ``--keep-cavities``. Run it
+kept, and after, the main job's loss as export_mesh.py exports it). The mesh columns are
+export_mesh.py's default (hollows sealed, ``nerfvol.export.seal_cavities``; faces no training
+view sees removed, ``nerfvol.export.hide_unseen``) and the field's level set as it is
+(``--keep-cavities --keep-hidden``). Run it
 alone (``flock /work/bench.lock``): the json records the load average.
 """
 
@@ -61,25 +63,23 @@ QUICK = [
 ]
 
 
-def mesh_row(loaded, resolution: int, seal: bool) -> dict:
-    """Distances of the mesh at export_mesh.py's default level (through the run's grid;
-    ``seal``: its hollows filled, as export_mesh.py does by default)."""
+def mesh_row(loaded, resolution: int, exported: bool) -> dict:
+    """Distances of the mesh at export_mesh.py's default level, through the run's grid;
+    ``exported``: as export_mesh.py exports it (hollows sealed, faces the training views do
+    not see removed), else the field's level set as it is (``--keep-cavities --keep-hidden``)."""
     from nerfvol import export as E
     from nerfvol.surface import mesh_accuracy
 
-    su = loaded.setup
-    r = su.renderer
     try:
-        mesh, info = E.field_mesh(
-            su.field_fn, loaded.params, r.box_min, r.box_max, resolution, colors=False,
-            spacing=E.sample_spacing(r), cull=loaded.grid, seal=seal,
-        )  # fmt: skip
+        mesh, info = E.run_mesh(loaded, resolution, colors=False, seal=exported, hide=exported)
     except ValueError as e:
         return {"error": str(e)}
     acc = mesh_accuracy(loaded.scene, mesh.vertices, mesh.faces, num_samples=20_000)
     h = info["spacing"]
     out = {"level": info["level"], "num_vertices": len(mesh.vertices), "mesh": mesh}
-    out.update({k: info[k] for k in ("sealed_points", "kept_cavities") if k in info})
+    out.update(
+        {k: info[k] for k in ("sealed_points", "kept_cavities", "hidden_faces") if k in info}
+    )
     for key in ("vertex_to_surface", "surface_to_mesh"):
         out[key] = {k: acc[key][k] / h for k in ("mean", "p95")}
     return out
@@ -104,8 +104,8 @@ def run_variant(scene: str, variant: str, args, log) -> tuple[dict, object]:
     t0 = time.perf_counter()
     m = run(cfg, run_dir=run_dir, progress=False, write_images=False, log=lambda *_: None)
     loaded = load_run(run_dir)  # the final checkpoint
-    mesh = mesh_row(loaded, 32 if args.quick else 128, seal=True)
-    raw = mesh_row(loaded, 32 if args.quick else 128, seal=False)
+    mesh = mesh_row(loaded, 32 if args.quick else 128, exported=True)
+    raw = mesh_row(loaded, 32 if args.quick else 128, exported=False)
     row = {
         "scene": scene,
         "variant": variant,
@@ -129,7 +129,7 @@ def run_variant(scene: str, variant: str, args, log) -> tuple[dict, object]:
             )
         },
         "mesh": {k: v for k, v in mesh.items() if k != "mesh"},
-        "mesh_keep_cavities": {k: v for k, v in raw.items() if k != "mesh"},
+        "mesh_as_is": {k: v for k, v in raw.items() if k != "mesh"},
     }
     fl = row["floater_opacity"] or {}
     log(
@@ -175,10 +175,11 @@ def write_outputs(run, rows, variants, earlier=()) -> None:
         "rows": rows,
         "variants": {v: VARIANTS[v] for v in variants},
         "earlier": list(earlier),
-        "mesh": "export_mesh.py's default level, culled by the run's occupancy grid, hollows "
-        "sealed (nerfvol.export.seal_cavities, export_mesh.py's default; mesh_keep_cavities: "
-        "without, --keep-cavities); distances in grid cells of the mesh grid "
-        "(nerfvol.surface.mesh_accuracy, 20 000 surface samples)",
+        "mesh": "export_mesh.py's default level, culled by the run's occupancy grid, as "
+        "export_mesh.py exports it: hollows sealed (nerfvol.export.seal_cavities), faces no "
+        "training view sees with half its light removed (nerfvol.export.hide_unseen); "
+        "mesh_as_is: neither (--keep-cavities --keep-hidden); distances in grid cells of the "
+        "mesh grid (nerfvol.surface.mesh_accuracy, 20 000 surface samples)",
     }
     harness.write(run, result)
 
@@ -222,7 +223,7 @@ def main(argv=None) -> int:
             if scene == "default" and variant == "color":  # before: the old main job
                 pictures.insert(0, ("before: colour loss, mesh as it was", raw))
             if scene == "default" and variant == DEFAULT_VARIANT:  # after: the main job now
-                pictures.append((f"after: {variant}, hollows sealed", sealed))
+                pictures.append((f"after: {variant}, as exported", sealed))
             write_outputs(run, rows, variants, earlier)  # after every row
     if pictures:
         plot(pictures, out / "floaters.png")

@@ -17,8 +17,11 @@ density levels:
   the true surface is the boundary of the union of all primitives for the exact field).
 
 The trained model is meshed as ``scripts/export_mesh.py`` meshes a run: through its occupancy
-grid, with its hollows sealed (``nerfvol.export.seal_cavities``); ``trained_keep_cavities``
-is the same at the default level with them kept (``--keep-cavities``).
+grid, with its hollows sealed (``nerfvol.export.seal_cavities``) and the faces that none of its
+training views sees with half its light removed (``nerfvol.export.hide_unseen``);
+``trained_keep_hidden`` is the same at the default level with those faces kept
+(``--keep-hidden``), ``trained_keep_cavities`` with the hollows kept too (``--keep-cavities
+--keep-hidden``: the field's level set as it is).
 
 The true surface is the boundary of the union of the primitives (``nerfvol.surface``: closed
 forms for spheres and boxes, a float64 root for ellipsoids); distances from every vertex to it
@@ -70,21 +73,22 @@ def train_run(scene_file: Path, quick: bool, run_dir: Path, cache_dir: str | Non
 
 
 def measure(scene, field, box, resolution: int, levels: dict, num_samples: int):
-    """``field``: ``(field_fn, params, spacing, cull, seal)`` (``field_mesh``'s arguments);
+    """``field``: ``(field_fn, params, spacing, cull, seal, views)`` (``field_mesh``'s
+    arguments);
     ``levels``: name -> (density level or None, surface opacity for a None level)."""
     import numpy as np
 
     from nerfvol import export as E
     from nerfvol.surface import mesh_accuracy
 
-    field_fn, params, spacing, cull, seal = field
+    field_fn, params, spacing, cull, seal, views = field
     rows, meshes = [], {}
     for name, (level, opacity) in levels.items():
         t0 = time.perf_counter()
         try:
             mesh, info = E.field_mesh(
                 field_fn, params, *box, resolution, level=level, opacity=opacity,
-                spacing=spacing, cull=cull, seal=seal,
+                spacing=spacing, cull=cull, seal=seal, views=views,
             )  # fmt: skip
         except ValueError as e:  # the field never reaches the level
             lv = (
@@ -198,10 +202,12 @@ def main(argv=None) -> int:
             "config": str(run_dir / "config.toml"),
         }
         model = (loaded.setup.field_fn, loaded.params, E.sample_spacing(loaded.setup.renderer))
-        fields = {  # the trained field as export_mesh.py meshes it: culled, hollows sealed
-            "exact": ((exact_field(scene), None, None, None, False), levels),
-            "trained": ((*model, loaded.grid, True), levels),
-            "trained_keep_cavities": ((*model, loaded.grid, False), {"default": levels["default"]}),
+        default = {"default": levels["default"]}
+        fields = {  # the trained field as export_mesh.py meshes it: culled, sealed, hidden
+            "exact": ((exact_field(scene), None, None, None, False, None), levels),
+            "trained": ((*model, loaded.grid, True, loaded.views), levels),
+            "trained_keep_hidden": ((*model, loaded.grid, True, None), default),
+            "trained_keep_cavities": ((*model, loaded.grid, False, None), default),
         }
         for field_name, (field, lv) in fields.items():
             print(f"{name} / {field_name}", flush=True)

@@ -14,7 +14,9 @@ vertex. A run trained with empty-space skipping is meshed through its occupancy 
 (density in the cells it skips, which no render shows, is culled; ``--no-cull`` keeps it).
 A trained run's dense solids come out hollow (no view sees their inside): their hollows are
 filled first (``nerfvol.export.seal_cavities``; a cavity that holds matter of its own is
-kept; ``--keep-cavities`` keeps them all).
+kept; ``--keep-cavities`` keeps them all), and the faces that none of the run's training views
+sees with at least half of its light are removed (``nerfvol.export.hide_unseen``: the walls of
+hollows that open to the outside, which sealing cannot fill; ``--keep-hidden`` keeps them).
 ``--accuracy`` also prints the distances from the mesh to the scene's true surfaces.
 Bad input is one line on stderr and exit status 2.
 """
@@ -60,6 +62,13 @@ def build_parser() -> argparse.ArgumentParser:
         "they are filled, nerfvol.export.seal_cavities: their walls are not surfaces)",
     )
     p.add_argument(
+        "--keep-hidden",
+        action="store_true",
+        help="keep the faces no training view sees with half its light (by default they are "
+        "removed, nerfvol.export.hide_unseen: walls inside the matter that the data never "
+        "placed)",
+    )
+    p.add_argument(
         "--accuracy",
         action="store_true",
         help="print mean / 95th percentile distances to the scene's true surface (hard "
@@ -81,37 +90,28 @@ def export(args) -> dict:
         raise ValueError(f"--level must be a finite density > 0, got {args.level}")
     if not 0.0 < args.surface_opacity < 1.0:
         raise ValueError(f"--surface-opacity must be in (0, 1), got {args.surface_opacity}")
+    common = dict(level=args.level, opacity=args.surface_opacity, colors=not args.no_colors)
     if args.exact:
         from nerfvol.scenes import exact_field, load_scene
 
         scene = load_scene(args.exact)
-        field_fn, params, (lo, hi), source = exact_field(scene), None, scene.bounds, "exact"
-        spacing = cull = None
-        seal = False  # the exact field's cavities are the scene's own
+        source = "exact"  # its cavities are the scene's own, every face of it is the truth
+        mesh, info = E.field_mesh(
+            exact_field(scene), None, *scene.bounds, args.resolution, **common
+        )
     else:
         from nerfvol.experiment import load_run
 
         loaded = load_run(args.run_dir, args.step)
-        su, scene = loaded.setup, loaded.scene
-        field_fn, params = su.field_fn, loaded.params
-        lo, hi = su.renderer.box_min, su.renderer.box_max
-        source = f"{loaded.checkpoint}"
-        spacing = E.sample_spacing(su.renderer)
-        cull = None if args.no_cull else loaded.grid
-        seal = not args.keep_cavities
-    mesh, info = E.field_mesh(
-        field_fn,
-        params,
-        lo,
-        hi,
-        args.resolution,
-        level=args.level,
-        opacity=args.surface_opacity,
-        colors=not args.no_colors,
-        spacing=spacing,
-        cull=cull,
-        seal=seal,
-    )
+        scene, source = loaded.scene, f"{loaded.checkpoint}"
+        mesh, info = E.run_mesh(
+            loaded,
+            args.resolution,
+            cull=not args.no_cull,
+            seal=not args.keep_cavities,
+            hide=not args.keep_hidden,
+            **common,
+        )
     E.write_mesh(args.out, mesh)
     info.update(
         source=source,

@@ -489,7 +489,7 @@ def floaters_table(m: dict) -> str:
     for r in m["rows"]:
         fl = r["floater_opacity"] or {}
         v = r["mesh"].get("vertex_to_surface")
-        kept = r.get("mesh_keep_cavities", {}).get("vertex_to_surface")
+        kept = r.get("mesh_as_is", {}).get("vertex_to_surface")
         rows.append(
             [
                 f"{r['scene']} / {r['variant']}",
@@ -511,7 +511,7 @@ def floaters_table(m: dict) -> str:
         "floater opacity p99 / mean",
         "empty-space mass",
         "mesh vertex → surface mean / p95 (cells)",
-        "hollows kept",
+        "level set as is",
         "steps/s",
     ]
     lo, hi = m["meta"]["load_average_before"][0], m["meta"]["load_average_after"][0]

@@ -53,9 +53,10 @@ def _floaters(data, out):
     rows = {r["variant"]: r for r in data["rows"]}
     assert set(rows) == {"color", "random_background"}
     for r in rows.values():
-        assert r["mesh_keep_cavities"].keys() - {"sealed_points", "kept_cavities"} == (
-            r["mesh"].keys() - {"sealed_points", "kept_cavities"}
-        )  # both meshes (or both "no surface" at 20 steps)
+        extra = {"sealed_points", "kept_cavities", "hidden_faces"}
+        assert r["mesh_as_is"].keys() - extra == r["mesh"].keys() - extra  # both, or neither
+        if "error" not in r["mesh"]:  # as exported: sealed, the unseen faces counted
+            assert r["mesh"]["hidden_faces"] >= 0 and "hidden_faces" not in r["mesh_as_is"]
         assert r["scene"] == "default" and r["steps"] == 20
         fl = r["floater_opacity"]
         assert 0.0 <= fl["mean"] <= fl["p99"] <= fl["max"] <= 1.0
@@ -70,10 +71,13 @@ def _mesh(data, out):
     levels = ("default", "opacity_0.5", "half_min_sigma")
     keys = [(r["scene"], r["field"], r["level_name"]) for r in data["rows"]]
     want = [("default", f, lv) for f in ("exact", "trained") for lv in levels]
-    assert keys == [*want, ("default", "trained_keep_cavities", "default")]
+    kept = [("default", f"trained_keep_{k}", "default") for k in ("hidden", "cavities")]
+    assert keys == [*want, *kept]
     trained = {r["field"]: r for r in data["rows"] if r["level_name"] == "default"}
-    if "error" not in trained["trained"]:  # export_mesh.py's mesh: culled, hollows sealed
-        assert "sealed_points" in trained["trained"] and "culled_points" in trained["trained"]
+    if "error" not in trained["trained"]:  # export_mesh.py's mesh: culled, sealed, hidden
+        assert {"sealed_points", "culled_points", "hidden_faces"} <= trained["trained"].keys()
+        assert "hidden_faces" not in trained["trained_keep_hidden"]
+        assert trained["trained"]["num_faces"] <= trained["trained_keep_hidden"]["num_faces"]
     for r in data["rows"]:
         assert r["level"] > 0
         if r["field"] == "exact" or "error" not in r:  # the exact field reaches every level

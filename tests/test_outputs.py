@@ -21,7 +21,7 @@ from nerfvol import export as E
 from nerfvol import surface as S
 from nerfvol import video as V
 from nerfvol.experiment import CAPTION_PX, load_run, run
-from nerfvol.rays import Camera
+from nerfvol.rays import Camera, look_at
 from nerfvol.render import Renderer, render_image
 from nerfvol.scenes import Box, Ellipsoid, Scene, Sphere, euler_xyz, exact_field
 
@@ -287,6 +287,67 @@ def test_seal_cavities_fills_a_hollow_solid_and_keeps_a_cavity_that_holds_matter
     core = np.where(r < 0.15, 10.0, shell)
     same, info = E.seal_cavities(core, 1.0)
     assert info == {"sealed_points": 0, "kept_cavities": 1} and np.array_equal(same, core)
+
+
+def test_view_transmittance_is_the_closed_form_through_a_slab():
+    """One camera on the +x axis looking at a slab of density 2 (0.4 thick, |x| < 0.2): the
+    light of a point behind it arrives with exp(-2 * 0.4) = 0.449 (to within a grid step of
+    the slab's thickness, the grid read at its nearest point), in front of it with 1; two
+    opposite cameras see both sides with 1."""
+    pts, _, h = _radius_grid()
+    slab = np.where(np.abs(pts[..., 0]) < 0.2, 2.0, 0.0)
+    cam = Camera.from_fov(32, 32, np.deg2rad(40.0))
+    right = look_at((3.0, 0.0, 0.0))
+    seen = E.view_transmittance(slab, (-1.0, -1.0, -1.0), h, cam, right[None])
+    assert seen.shape == slab.shape and seen.dtype == np.float32
+    axis = (np.abs(pts[..., 1]) < 0.3) & (np.abs(pts[..., 2]) < 0.3)
+    behind, front = axis & (pts[..., 0] < -0.35), axis & (pts[..., 0] > 0.35)
+    lo, hi = np.exp(-2.0 * (0.4 + 2 * h[0])), np.exp(-2.0 * (0.4 - 2 * h[0]))
+    assert np.all((seen[behind] >= lo) & (seen[behind] <= hi)), (seen[behind].min(), lo, hi)
+    assert np.allclose(seen[front], 1.0)
+    both = E.view_transmittance(
+        slab, (-1.0, -1.0, -1.0), h, cam, np.stack([right, look_at((-3.0, 0.0, 0.0))])
+    )
+    assert np.allclose(both[behind | front], 1.0)
+    with pytest.raises(ValueError, match=r"poses must be \[N, 4, 4\]"):
+        E.view_transmittance(slab, (-1.0, -1.0, -1.0), h, cam, right)
+
+
+def test_hide_unseen_removes_the_walls_behind_opaque_matter_and_keeps_those_seen_through():
+    """A hollow ball (walls 0.3 < r < 0.6) with a wide opening, so that sealing cannot fill
+    it, seen by six cameras around it: with opaque walls (density 20: the light of the inner
+    wall leaves with exp(-6) through the wall) the inner wall is removed and every face of
+    the outer one stays; with faint walls (density 1: exp(-0.3) = 0.74 > 0.5) nothing is
+    removed; a threshold above what any face gets removes them all."""
+    pts, r, h = _radius_grid()
+    lo = (-1.0, -1.0, -1.0)
+    poses = np.stack([look_at(3.0 * e) for e in np.vstack([np.eye(3), -np.eye(3)])])
+    cam = Camera.from_fov(32, 32, np.deg2rad(40.0))
+    walls = (
+        (r > 0.3) & (r < 0.6) & ~((pts[..., 2] > 0.4) & (np.hypot(pts[..., 0], pts[..., 1]) < 0.15))
+    )
+    for sigma, inner_kept in ((20.0, False), (1.0, True)):
+        ball = np.where(walls, sigma, 0.0)
+        level = 0.5 * sigma
+        mesh = E.extract_mesh(ball, level, lo, h)
+        rad = np.linalg.norm(mesh.vertices, axis=-1)
+        inner = rad < 0.45
+        assert inner.sum() > 100 and (~inner).sum() > 100
+        seen = E.view_transmittance(ball, lo, h, cam, poses)
+        out, removed = E.hide_unseen(mesh, seen, lo, h)
+        kept_r = np.linalg.norm(out.vertices, axis=-1)
+        # near the opening the inner wall is seen through it: judge the rest of the ball
+        low, kept_low = mesh.vertices[:, 2] < 0.2, out.vertices[:, 2] < 0.2
+        if inner_kept:
+            assert removed == 0 and len(out.vertices) == len(mesh.vertices)
+        else:
+            assert removed > 0 and not np.any((kept_r < 0.45) & kept_low)
+            assert np.sum((kept_r >= 0.45) & kept_low) == np.sum(~inner & low)  # outer intact
+        assert len(out.faces) == len(mesh.faces) - removed and out.faces.max() < len(out.vertices)
+        everything, n = E.hide_unseen(mesh, seen, lo, h, min_transmittance=0.0)
+        assert n == 0 and len(everything.faces) == len(mesh.faces)
+    with pytest.raises(ValueError, match="min_transmittance"):
+        E.hide_unseen(mesh, seen, lo, h, min_transmittance=1.5)
 
 
 def test_ellipsoid_and_box_distances_match_brute_force():
