@@ -174,17 +174,73 @@ def _stats(d: np.ndarray) -> dict:
     return {"mean": float(np.mean(d)), "p95": float(np.percentile(d, 95)), "max": float(d.max())}
 
 
-def mesh_accuracy(scene, vertices, faces, num_samples: int = 100_000, seed: int = 0) -> dict:
+def seen_points(scene, points, camera, poses, min_transmittance: float = 0.5) -> np.ndarray:
+    """Whether each point ``points [N, 3]`` (on the scene's surface) is seen by one of the
+    cameras ``camera`` at ``poses [C, 4, 4]`` ``[N]``: it projects inside that camera's image,
+    in front of it, and at least ``min_transmittance`` of its light reaches the camera (the
+    scene's exact transmittance from the camera centre to the point, stopped 1e-9 of the way
+    short, so that the point's own primitive does not count). The surface a set of training
+    views saw: what their data can place (DTU's evaluation masks out unobserved parts the
+    same way, with an observation mask)."""
+    import jax
+
+    from nerfvol.rays import project
+    from nerfvol.scenes import solve
+
+    x = np.asarray(points, np.float64)
+    poses = np.asarray(poses, np.float64)
+    seen = np.zeros(len(x), bool)
+    if len(x) == 0:
+        return seen
+    for pose in poses:
+        centre = pose[:3, 3]
+        with jax.enable_x64(True):
+            uv = np.asarray(project(camera, pose, x))
+        ahead = np.einsum("ij,j->i", x - centre, -pose[:3, 2]) > 0
+        frame = ahead & (uv[:, 0] >= 0) & (uv[:, 0] <= camera.width)
+        frame &= (uv[:, 1] >= 0) & (uv[:, 1] <= camera.height)
+        todo = frame & ~seen
+        if not todo.any():
+            continue
+        v = x[todo] - centre
+        length = np.linalg.norm(v, axis=-1)
+        o = np.broadcast_to(centre, v.shape).copy()
+        gt = solve(scene, o, v / length[:, None], np.zeros(len(v)), length * (1 - 1e-9))
+        seen[np.flatnonzero(todo)] = 1.0 - np.asarray(gt.opacity) >= min_transmittance
+    return seen
+
+
+def mesh_accuracy(
+    scene, vertices, faces, num_samples: int = 100_000, seed: int = 0, views=None
+) -> dict:
     """Mesh against the scene's true surface: ``vertex_to_surface`` (every mesh vertex to
     ``dU``) and ``surface_to_mesh`` (``num_samples`` area-uniform points of ``dU`` to the mesh),
-    each with ``mean``, ``p95`` and ``max`` in world units."""
+    each with ``mean``, ``p95`` and ``max`` in world units. ``views``: ``(camera, poses)``, a
+    model's training views; adds the same two over the surface they saw (``seen_points``):
+    ``seen_vertex_to_surface`` over the vertices whose nearest surface sample was seen,
+    ``seen_surface_to_mesh`` over the seen samples, and ``seen_share``, the share of the
+    surface's area that was seen."""
+    from scipy.spatial import cKDTree
+
     rng = np.random.default_rng(seed)
     dense = sample_surface(scene, 400_000, rng)
     truth = sample_surface(scene, num_samples, rng)
-    return {
-        "vertex_to_surface": _stats(surface_distance(scene, vertices, dense)),
-        "surface_to_mesh": _stats(mesh_distance(vertices, faces, truth)),
+    to_surface = surface_distance(scene, vertices, dense)
+    to_mesh = mesh_distance(vertices, faces, truth)
+    out = {
+        "vertex_to_surface": _stats(to_surface),
+        "surface_to_mesh": _stats(to_mesh),
         "num_vertices": int(len(vertices)),
         "num_faces": int(len(faces)),
         "num_surface_samples": int(len(truth)),
     }
+    if views is not None:
+        seen = seen_points(scene, truth, *views)
+        _, nearest = cKDTree(truth).query(np.asarray(vertices, np.float64))
+        near_seen = seen[nearest]
+        if near_seen.any():
+            out["seen_vertex_to_surface"] = _stats(to_surface[near_seen])
+        if seen.any():
+            out["seen_surface_to_mesh"] = _stats(to_mesh[seen])
+        out["seen_share"] = float(np.mean(seen))
+    return out

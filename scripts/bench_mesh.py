@@ -52,6 +52,7 @@ devices.configure()
 
 
 SCENES = ("solid", "default")
+SEEN = ("seen_vertex_to_surface", "seen_surface_to_mesh")
 QUICK = [*harness.quick_data_overrides(), "train.steps=20", "train.log_every=10"]
 
 
@@ -72,10 +73,12 @@ def train_run(scene_file: Path, quick: bool, run_dir: Path, cache_dir: str | Non
     return run_dir
 
 
-def measure(scene, field, box, resolution: int, levels: dict, num_samples: int):
+def measure(scene, field, box, resolution: int, levels: dict, num_samples: int, seen_by):
     """``field``: ``(field_fn, params, spacing, cull, seal, views)`` (``field_mesh``'s
     arguments);
-    ``levels``: name -> (density level or None, surface opacity for a None level)."""
+    ``levels``: name -> (density level or None, surface opacity for a None level);
+    ``seen_by``: the training views ``(camera, poses)``, for the distances over the surface
+    they saw (``mesh_accuracy``'s ``seen_*``)."""
     import numpy as np
 
     from nerfvol import export as E
@@ -99,9 +102,11 @@ def measure(scene, field, box, resolution: int, levels: dict, num_samples: int):
             rows.append({"level_name": name, "level": lv, "error": str(e)})
             continue
         t1 = time.perf_counter()
-        acc = mesh_accuracy(scene, mesh.vertices, mesh.faces, num_samples=num_samples)
+        acc = mesh_accuracy(
+            scene, mesh.vertices, mesh.faces, num_samples=num_samples, views=seen_by
+        )
         h = info["spacing"]
-        for key in ("vertex_to_surface", "surface_to_mesh"):
+        for key in ("vertex_to_surface", "surface_to_mesh", *(k for k in SEEN if k in acc)):
             acc[key].update({f"{k}_cells": acc[key][k] / h for k in ("mean", "p95")})
         rows.append(
             {
@@ -211,7 +216,7 @@ def main(argv=None) -> int:
         }
         for field_name, (field, lv) in fields.items():
             print(f"{name} / {field_name}", flush=True)
-            r, meshes = measure(scene, field, box, res, lv, samples)
+            r, meshes = measure(scene, field, box, res, lv, samples, loaded.views)
             rows += [{"scene": name, "field": field_name, **x} for x in r]
             pictures[(name, field_name)] = meshes
     _, h = E.grid_points(*load_scene(ROOT / "synthetic_scenes/solid.toml").bounds, res)
@@ -228,6 +233,10 @@ def main(argv=None) -> int:
             "default level": "-log(0.9) / l: one cell absorbs a tenth of the light crossing it; l = grid spacing h, or a trained model's sample spacing (box edge / samples per ray) where coarser",
             "opacity_0.5": "log(2) / l: one cell absorbs half the light crossing it",
             "half_min_sigma": "half the scene's smallest primitive density",
+            "seen_*": "the same over the part of the true surface the training views saw "
+            "(nerfvol.surface.seen_points: in a view's image, at least half its light reaching "
+            "the camera through the exact scene); seen_vertex_to_surface over the vertices whose "
+            "nearest surface sample was seen; seen_share: the share of the surface's area seen",
         },
     }
     harness.write(run, result, timing="mesh_seconds: wall clock of one field_mesh call each")

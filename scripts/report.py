@@ -459,16 +459,29 @@ def mesh() -> str:
         if r["level_name"] not in ("default", "half_min_sigma") or "error" in r:
             continue
         v, s = r["vertex_to_surface"], r["surface_to_mesh"]
+        seen = r.get("seen_vertex_to_surface")
         rows.append(
             [
                 f"{r['scene']} / {r['field']}",
                 f"{r['level']:.2f} ({r['level_name']})",
                 f"{v['mean_cells']:.2f} / {v['p95_cells']:.2f}",
                 f"{s['mean_cells']:.2f} / {s['p95_cells']:.2f}",
+                f"{seen['mean_cells']:.2f} / {seen['p95_cells']:.2f}" if seen else "—",
+                _f(r.get("seen_share"), "{:.0%}"),
             ]
         )
-    head = ["scene / field", "density level", "vertex → surface mean / p95", "surface → mesh"]
-    note = f"Distances in grid cells ({m['resolution']}^3 grid, cell {m['spacing']:.3f})."
+    head = [
+        "scene / field",
+        "density level",
+        "vertex → surface mean / p95",
+        "surface → mesh",
+        "seen surface: vertex → surface",
+        "surface seen",
+    ]
+    note = (
+        f"Distances in grid cells ({m['resolution']}^3 grid, cell {m['spacing']:.3f}); "
+        '"seen": over the part of the true surface the training views saw.'
+    )
     return "\n".join(_table(head, rows) + ["", note + " " + _src("mesh.json")])
 
 

@@ -86,6 +86,8 @@ def _mesh(data, out):
                 assert 0 <= r[k]["mean"] < 1 and r[k]["mean_cells"] * r["spacing"] == (
                     pytest.approx(r[k]["mean"])
                 )
+            # the training views see most of the default scene's surface, not all of it
+            assert 0.5 < r["seen_share"] < 1 and "p95_cells" in r["seen_vertex_to_surface"]
     for f in ("exact", "trained"):  # log(2) / l above -log(0.9) / l, reached or not
         lv = {r["level_name"]: r["level"] for r in data["rows"] if r["field"] == f}
         assert lv["opacity_0.5"] == pytest.approx(lv["default"] * math.log(2) / -math.log(0.9))

@@ -396,6 +396,45 @@ def test_union_surface_excludes_the_parts_inside_other_primitives():
     np.testing.assert_allclose(d, [0.4, 0.4], atol=2e-3)
 
 
+def test_seen_points_are_the_closed_form_cap_of_a_sphere():
+    """A camera at distance D = 3 on the +x axis sees of an opaque ball of radius 0.5 the cap
+    x > r^2 / D, a share (1 - r / D) / 2 = 0.417 of its area; through a faint ball
+    (sigma 0.5, exp(-0.5 chord) > 0.5 for chords < 1.386: the whole ball) it sees all of it,
+    through a denser one (sigma 2) only the points whose chord is below log(2) / 2; a camera
+    looking away sees nothing. ``mesh_accuracy`` reports the share and the seen distances."""
+    rng = np.random.default_rng(0)
+    r, dist = 0.5, 3.0
+    cam = Camera.from_fov(64, 64, np.deg2rad(40.0))
+    pose = look_at((dist, 0.0, 0.0))[None]
+    opaque = Scene([Sphere((0.0, 0.0, 0.0), r, 1e4, (1, 1, 1))])
+    x = S.sample_surface(opaque, 20_000, rng)
+    seen = S.seen_points(opaque, x, cam, pose)
+    assert np.array_equal(
+        seen[np.abs(x[:, 0] - r * r / dist) > 1e-3],
+        (x[:, 0] > r * r / dist)[np.abs(x[:, 0] - r * r / dist) > 1e-3],
+    )
+    assert np.mean(seen) == pytest.approx((1 - r / dist) / 2, abs=0.01)
+    faint = Scene([Sphere((0.0, 0.0, 0.0), r, 0.5, (1, 1, 1))])
+    assert np.all(S.seen_points(faint, x, cam, pose))
+    dense = Scene([Sphere((0.0, 0.0, 0.0), r, 2.0, (1, 1, 1))])
+    c = np.asarray(pose[0, :3, 3])
+    v = x - c
+    u = v / np.linalg.norm(v, axis=-1, keepdims=True)
+    b = np.sum(u * c, axis=-1)  # |c + t u|^2 = r^2: chord = the distance between the roots
+    chord = 2 * np.sqrt(np.maximum(b * b - (dist * dist - r * r), 0.0))
+    behind = np.einsum("ij,ij->i", x, c[None] / dist) < r * r / dist  # the far side: chord in
+    clear = np.exp(-2.0 * chord) >= 0.5
+    sure = np.abs(np.exp(-2.0 * chord) - 0.5) > 1e-3
+    got = S.seen_points(dense, x, cam, pose)
+    assert np.array_equal(got[behind & sure], clear[behind & sure]) and np.all(got[~behind])
+    away = look_at((dist, 0.0, 0.0), target=(2 * dist, 0.0, 0.0))[None]
+    assert not np.any(S.seen_points(opaque, x, cam, away))
+    mesh, _ = E.field_mesh(exact_field(opaque), None, (-1, -1, -1), (1, 1, 1), 41, colors=False)
+    acc = S.mesh_accuracy(opaque, mesh.vertices, mesh.faces, 5000, views=(cam, pose))
+    assert acc["seen_share"] == pytest.approx((1 - r / dist) / 2, abs=0.02)
+    assert acc["seen_vertex_to_surface"]["max"] <= acc["vertex_to_surface"]["max"]
+
+
 def test_point_to_mesh_distance_matches_brute_force():
     rng = np.random.default_rng(1)
     a, b, c = rng.normal(size=(3, 3))
