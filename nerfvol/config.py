@@ -202,8 +202,13 @@ class LossConfig:
     opacity: float = spec(
         0.0, range=(0.0, 1e6), doc="squared error of the opacity against the pixels' alpha"
     )
-    distortion: float = spec(
-        0.0, range=(0.0, 1e6), doc="mip-NeRF 360 distortion of each ray's weights (per length)"
+    distortion: float | str = spec(
+        "auto",
+        range=(0.0, 1e6),
+        choices=("auto",),
+        doc="mip-NeRF 360 distortion of each ray's weights (per length); auto = "
+        "SURFACE_DISTORTION (0.01) where the training data shows opaque surfaces only "
+        "(nerfvol.data.opaque_surfaces: no pixel part-transparent), else 0",
     )
 
 
@@ -308,11 +313,17 @@ def _check_value(where: str, f: dataclasses.Field, value):
     if f.metadata.get("vector"):
         return _check_vector(where, f.metadata["vector"], choices, rng, value)
     if choices is not None:
-        if not any(value == c and type(value) is type(c) for c in choices):
+        if any(value == c and type(value) is type(c) for c in choices):
+            return value
+        allowed = ", ".join(json.dumps(c) for c in choices)
+        if rng is None:
+            raise ConfigError(f"{where}: {value!r} is not allowed; allowed: {allowed}")
+        if not isinstance(value, int | float) or isinstance(value, bool):  # a choice or a number
             raise ConfigError(
-                f"{where}: {value!r} is not allowed; allowed: {', '.join(json.dumps(c) for c in choices)}"
+                f"{where}: {_short(value)} is not allowed; allowed: {allowed} or a number "
+                f"{rng[0]} <= value <= {rng[1]}"
             )
-        return value
+        default = 0.0
     if isinstance(default, bool):
         if not isinstance(value, bool):
             raise ConfigError(f"{where}: expected true or false, got {value!r}")

@@ -505,6 +505,29 @@ def training_alphas(split) -> np.ndarray | None:
     return exact if exact is not None else getattr(split, "alpha", None)
 
 
+# The pixels of a data set of opaque surfaces are covered or not: an alpha strictly between
+# PART_ALPHA and 1 - PART_ALPHA is part-transparent (semi-transparent matter, or an edge a pixel
+# averages: an RGBA folder's anti-aliasing, a downscale's blocks). Nerfvol's renders of the
+# solid scene have none such pixels, of the default, shell, mixed and bricks scenes 19-76 % of
+# their covered pixels.
+PART_ALPHA = 0.02
+PART_SHARE = 0.005  # the share of covered pixels that may be part-transparent (rounding, 8 bit)
+
+
+def opaque_surfaces(alphas) -> bool:
+    """Whether training pixels of opacity ``alphas [...]`` (``training_alphas``) show opaque
+    surfaces only: at most ``PART_SHARE`` of the pixels with alpha > ``PART_ALPHA`` are below
+    ``1 - PART_ALPHA``. Then each ray ends at one point, the prior of the distortion loss
+    (``[loss] distortion = "auto"``); any semi-transparency in the data turns it off. False
+    without alphas or without a covered pixel."""
+    if alphas is None:
+        return False
+    a = np.asarray(alphas)
+    covered = np.count_nonzero(a > PART_ALPHA)
+    part = np.count_nonzero((a > PART_ALPHA) & (a < 1.0 - PART_ALPHA))
+    return covered > 0 and part <= PART_SHARE * covered
+
+
 def _check_size(png: Path, jpath: Path, doc: dict, size, downscale: int) -> None:
     """The first image's ``size`` (height, width) against the json's ``w`` / ``h`` and the
     downscale factor."""

@@ -543,6 +543,7 @@ def derived_choices(su: T.Setup) -> dict:
         "skip_candidates": r.skip_candidates,
         "field_evaluations_per_ray": r.samples_per_ray,
         **_grid_shape(su),
+        **({"loss_distortion": su.loss_cfg.distortion} if su.loss_cfg else {}),
     }
 
 

@@ -165,6 +165,11 @@ def from_config(cfg, hierarchical: bool = False) -> Loss:
     ``cfg.color`` (plus the coarse pass's, weight ``cfg.color + cfg.random_background``, when
     ``hierarchical``) and each further term whose weight is not 0 (terms at weight 0 are left
     out altogether)."""
+    if cfg.distortion == "auto":
+        raise ValueError(
+            'losses.from_config: distortion = "auto" is decided from the training data '
+            "(nerfvol.train.training_loss_config); pass a number"
+        )
     terms = [("mse", cfg.color, color_mse)]
     if hierarchical:  # the coarse pass has no opacity of its own to recomposite with: it
         # learns the colour on the fixed background, with random_background's weight too

@@ -397,7 +397,7 @@ def make_step(
     if renderer.skip and grid_rule is None:
         raise ValueError("make_step: a skipping renderer needs grid_rule (occupancy.UpdateRule)")
     if loss is None:
-        colour = LossConfig(color=1.0, random_background=0.0)  # needs nothing but colours
+        colour = LossConfig(color=1.0, random_background=0.0, distortion=0.0)  # colours only
         loss = losses.from_config(colour, hierarchical=renderer.num_fine > 0)
     mesh = mesh if mesh is not None else data_mesh()
     n_dev = mesh.devices.size
@@ -882,6 +882,7 @@ class Setup:
     grid_rule: occupancy.UpdateRule | None = None
     field_sizing: dict = dataclasses.field(default_factory=dict)  # footprint.size_field's
     build_seconds: float = 0.0  # building the fused kernel (first use on this machine)
+    loss_cfg: LossConfig | None = None  # the [loss] trained, "auto" decided by the data
 
     def eval_grid(self, params) -> occupancy.Grid | None:
         """The occupancy grid of ``params`` now (4 jittered points per cell, max; None without
@@ -918,11 +919,29 @@ class Setup:
         return evaluate(*args, self.cfg.eval.chunk, keep_images=keep_images, grid=grid)
 
 
-def _training_loss(cfg: Config, renderer: Renderer, train_split) -> losses.Loss:
-    """``losses.from_config(cfg.loss)``; on data without alpha the terms that need it are
-    left out with a warning: such data keeps its fixed background (``random_background``'s
-    weight goes to ``color``, the same colour error on that background)."""
+SURFACE_DISTORTION = 0.01  # [loss] distortion = "auto" on opaque surfaces (bench_floaters)
+
+
+def training_loss_config(cfg: Config, train_split) -> LossConfig:
+    """``cfg.loss`` with ``distortion = "auto"`` decided from the training data:
+    ``SURFACE_DISTORTION`` where its pixels show opaque surfaces only
+    (``data.opaque_surfaces``; benchmarks/floaters.json: on the solid scene it gains 1.2 dB
+    and removes the hollows' walls and floaters that random backgrounds leave), else 0 (on
+    semi-transparent matter it pulls the weights of each ray into one cluster, which is wrong:
+    -1.0 dB on the default scene)."""
     loss_cfg = cfg.loss
+    if loss_cfg.distortion == "auto":
+        opaque = data_lib.opaque_surfaces(data_lib.training_alphas(train_split))
+        loss_cfg = dataclasses.replace(loss_cfg, distortion=SURFACE_DISTORTION if opaque else 0.0)
+    return loss_cfg
+
+
+def _training_loss(cfg: Config, renderer: Renderer, train_split) -> losses.Loss:
+    """``losses.from_config`` of :func:`training_loss_config`; on data without alpha the terms
+    that need it are left out with a warning: such data keeps its fixed background
+    (``random_background``'s weight goes to ``color``, the same colour error on that
+    background)."""
+    loss_cfg = training_loss_config(cfg, train_split)
     if data_lib.training_alphas(train_split) is None:
         off = {k: 0.0 for k in ("random_background", "opacity") if getattr(loss_cfg, k)}
         if off:
@@ -956,6 +975,7 @@ def setup(cfg: Config, scene, train_split, test_split=None, *, mesh: Mesh | None
         field_cfg, train_split.camera, train_split.poses, renderer.box_min, renderer.box_max
     )
     field_fn = field_lib.NeuralField(renderer.box_min, renderer.box_max)
+    loss_cfg = training_loss_config(cfg, train_split)
     loss = _training_loss(cfg, renderer, train_split)
     alphas = data_lib.training_alphas(train_split) if "alpha" in loss.needs else None
     n_proc, proc = jax.process_count(), jax.process_index()
@@ -1004,4 +1024,5 @@ def setup(cfg: Config, scene, train_split, test_split=None, *, mesh: Mesh | None
         rule,
         sizing,
         build_seconds,
+        loss_cfg,
     )

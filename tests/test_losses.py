@@ -196,12 +196,14 @@ def test_terms_needing_alpha_say_so():
 
 
 def test_zero_weight_terms_are_not_built():
-    base = losses.from_config(C.LossConfig(color=1.0, random_background=0.0))
+    base = losses.from_config(C.LossConfig(color=1.0, random_background=0.0, distortion=0.0))
     assert [n for n, _, _ in base.terms] == ["mse"] and base.needs == frozenset()
-    default = losses.from_config(C.LossConfig())  # random backgrounds, the colour term at 0
+    default = losses.from_config(C.LossConfig(distortion=0.0))  # random backgrounds alone
     assert [(n, w) for n, w, _ in default.terms] == [("mse", 0.0), ("random_background", 1.0)]
     assert default.needs == {"alpha", "random_background"}
-    coarse = losses.from_config(C.LossConfig(), hierarchical=True)  # the coarse pass still learns
+    coarse = losses.from_config(
+        C.LossConfig(distortion=0.0), hierarchical=True
+    )  # the coarse pass still learns
     assert ("coarse_mse", 1.0) in [(n, w) for n, w, _ in coarse.terms]
     full = losses.from_config(C.LossConfig(random_background=1.0, opacity=0.1, distortion=0.01))
     assert [n for n, _, _ in full.terms] == ["mse", "random_background", "opacity", "distortion"]
@@ -209,7 +211,9 @@ def test_zero_weight_terms_are_not_built():
 
 
 TINY = NT.tiny_config("sampling.skip=none")
-COLOUR_ONLY = C.apply_overrides(TINY, ["loss.color=1", "loss.random_background=0"])
+COLOUR_ONLY = C.apply_overrides(
+    TINY, ["loss.color=1", "loss.random_background=0", "loss.distortion=0"]
+)
 
 
 def _split(scene=SCENE, with_alpha=True):
@@ -275,3 +279,43 @@ def test_new_terms_train_and_report_by_name():
     # random_background's weight goes to the colour error on the fixed background: the
     # default loss (colour 0, random backgrounds 1) still trains on such data.
     assert loss.terms[0][1] == cfg.loss.color + cfg.loss.random_background
+
+
+OPAQUE = dataclasses.replace(  # SCENE's shapes as opaque surfaces
+    SCENE, primitives=[dataclasses.replace(p, sigma=1e4) for p in SCENE.primitives]
+)
+
+
+def test_auto_distortion_is_on_for_opaque_surfaces_only():
+    """``[loss] distortion = "auto"`` (the default) trains the distortion loss, at
+    ``SURFACE_DISTORTION``, exactly where the training pixels show opaque surfaces only: the
+    exact renders of SCENE's ball and box at sigma 1e4 have no part-transparent pixel, those
+    of SCENE (a sigma-4 ball) many; data without alpha, or a number given, decide it too.
+    ``data.opaque_surfaces`` tolerates one part-transparent pixel in 200 covered ones, not two."""
+    from nerfvol import data as D
+
+    assert TINY.loss.distortion == "auto" == C.Config().loss.distortion
+    opaque, soft = _split(OPAQUE), _split()
+    assert D.opaque_surfaces(opaque.opacity) and not D.opaque_surfaces(soft.opacity)
+    assert T.training_loss_config(TINY, opaque).distortion == T.SURFACE_DISTORTION == 0.01
+    assert T.training_loss_config(TINY, soft).distortion == 0.0
+    assert T.training_loss_config(TINY, _split(OPAQUE, with_alpha=False)).distortion == 0.0
+    given = C.apply_overrides(TINY, ["loss.distortion=0.5"])
+    assert T.training_loss_config(given, opaque).distortion == 0.5
+    assert (
+        T.training_loss_config(C.apply_overrides(TINY, ["loss.distortion=0"]), opaque).distortion
+        == 0.0
+    )
+    a = np.zeros(400)
+    a[:200], a[0] = 1.0, 0.5
+    assert D.opaque_surfaces(a)
+    a[1] = 0.97  # part-transparent too: above 1 - PART_ALPHA only counts as covered
+    assert not D.opaque_surfaces(a)
+    assert not D.opaque_surfaces(None) and not D.opaque_surfaces(np.zeros(10))
+    su = T.setup(TINY, OPAQUE, opaque)
+    assert su.loss_cfg.distortion == 0.01 and T.setup(TINY, SCENE, soft).loss_cfg.distortion == 0.0
+    with pytest.raises(ValueError, match="auto"):
+        losses.from_config(C.LossConfig())
+    for bad, msg in (("fast", r'allowed: "auto" or a number'), ("-1", "out of range")):
+        with pytest.raises(C.ConfigError, match=msg):
+            C.apply_overrides(TINY, [f"loss.distortion={bad}"])
