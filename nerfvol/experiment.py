@@ -8,8 +8,9 @@ config or the cameras (``nerfvol.data.open_folder``).
 
 - ``config.toml``: the resolved config (every key, "auto" values decided),
 - ``metrics.jsonl``: one line per log step and per periodic evaluation,
-- ``metrics.json``: final ``test_psnr``, ``test_ssim``, ``depth_rmse`` (and its split at
-  exact opacity 0.5, ``depth_rmse_opaque`` / ``_clear``), ``opacity_rmse``, for a scene file
+- ``metrics.json``: final ``test_psnr``, ``test_ssim``, ``depth_rmse`` (and its splits at
+  exact opacity 0.5, ``depth_rmse_opaque`` / ``_clear``, and at the exact silhouette,
+  ``depth_rmse_edge`` / ``_off_edge``), ``opacity_rmse``, for a scene file
   ``floater_opacity`` (mean, p99, max) and ``empty_space_mass`` (``nerfvol.geometry``),
   ``train_seconds``, ``steps`` (+ the derived model choices and time-to-PSNR);
   ``ground_truth`` says what each metric is measured against (``exact``: true / false /
@@ -422,10 +423,11 @@ def timing_docs(cfg: config_lib.Config) -> dict:
 
 
 def geometry_metrics(su: T.Setup, scene, params, final: dict, grid=None) -> dict:
-    """The depth RMSE split at exact opacity 0.5 (from ``final``, an evaluation) and, for a
+    """The depth RMSE split at exact opacity 0.5 and at the exact silhouette (from ``final``,
+    an evaluation) and, for a
     scene file, the floater metrics of ``nerfvol.geometry`` on the evaluated test views
     (``{}`` for a folder: no exact empty space to measure against)."""
-    out = {k: final.get(k) for k in ("depth_rmse_opaque", "depth_rmse_clear")}
+    out = {k: final.get(k) for k in geometry.DEPTH_SPLIT_KEYS}
     if isinstance(scene, data_lib.FolderScene):
         return out
     n = len(final["per_view_psnr"])

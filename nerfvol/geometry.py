@@ -195,34 +195,63 @@ def empty_space_mass(
     return inside / total if total > 0 else 0.0
 
 
+def silhouette(true_opacity, split: float = 0.5) -> np.ndarray:
+    """Boolean mask of the pixels within one pixel of the exact silhouette: those whose 3 x 3
+    neighbourhood (over the last two axes, an image's rows and columns; clipped at its border)
+    holds exact opacities both ``> split`` and ``<= split``. Arrays of fewer than two axes have
+    no neighbourhood: all False."""
+    a = np.asarray(true_opacity) > split
+    if a.ndim < 2:
+        return np.zeros(a.shape, bool)
+    pad = [(0, 0)] * (a.ndim - 2) + [(1, 1), (1, 1)]
+    p = np.pad(a, pad, mode="edge")
+    h, w = a.shape[-2:]
+    shifts = [p[..., i : i + h, j : j + w] for i in range(3) for j in range(3)]
+    return np.logical_or.reduce(shifts) & ~np.logical_and.reduce(shifts)
+
+
 def depth_split_sums(depth, true_depth, true_opacity, split: float = 0.5) -> np.ndarray:
-    """``[4]`` float64: the squared depth error summed over pixels whose exact opacity is
-    ``> split``, their count, the same over the pixels ``<= split`` and their count (any shape;
-    sums of views add up, so that evaluation keeps no view's depth)."""
+    """``[8]`` float64: the squared depth error summed, and the pixels counted, over four
+    parts: exact opacity ``> split``, ``<= split``, on the exact :func:`silhouette` and off it
+    (sums of views add up, so that evaluation keeps no view's depth). Any shape; the
+    silhouette is taken over the last two axes (an image's, or each view's of a stack)."""
     err = (np.asarray(depth, np.float64) - np.asarray(true_depth, np.float64)) ** 2
     opaque = np.asarray(true_opacity) > split
     if err.shape != opaque.shape:
         raise ValueError(
             f"depth_split: depth {err.shape} and true_opacity {opaque.shape} differ in shape"
         )
-    n = int(np.count_nonzero(opaque))
-    return np.array([err[opaque].sum(), n, err[~opaque].sum(), err.size - n], np.float64)
+    out = []
+    for part in (opaque, silhouette(true_opacity, split)):
+        n = int(np.count_nonzero(part))
+        out += [err[part].sum(), n, err[~part].sum(), err.size - n]
+    return np.array(out, np.float64)
+
+
+DEPTH_SPLIT_KEYS = (
+    "depth_rmse_opaque",
+    "depth_rmse_clear",
+    "depth_rmse_edge",
+    "depth_rmse_off_edge",
+)
 
 
 def depth_split_rmse(sums) -> dict:
-    """``{"depth_rmse_opaque", "depth_rmse_clear"}`` of :func:`depth_split_sums` (summed over
+    """``{key: RMSE}`` for :data:`DEPTH_SPLIT_KEYS` of :func:`depth_split_sums` (summed over
     views); ``None`` where a part has no pixel."""
     s = np.asarray(sums, np.float64)
 
     def rmse(total, count):
         return float(np.sqrt(total / count)) if count > 0 else None
 
-    return {"depth_rmse_opaque": rmse(s[0], s[1]), "depth_rmse_clear": rmse(s[2], s[3])}
+    return {k: rmse(s[2 * i], s[2 * i + 1]) for i, k in enumerate(DEPTH_SPLIT_KEYS)}
 
 
 def depth_split(depth, true_depth, true_opacity, split: float = 0.5) -> dict:
     """Depth RMSE over pixels whose exact opacity is ``> split`` (``"depth_rmse_opaque"``) and
-    ``<= split`` (``"depth_rmse_clear"``); ``None`` where a part has no pixel. Any shape."""
+    ``<= split`` (``"depth_rmse_clear"``), on the exact :func:`silhouette`
+    (``"depth_rmse_edge"``) and off it (``"depth_rmse_off_edge"``); ``None`` where a part has
+    no pixel. Any shape."""
     return depth_split_rmse(depth_split_sums(depth, true_depth, true_opacity, split))
 
 
@@ -319,4 +348,6 @@ GEOMETRY_DOC = {
     "empty_space_mass": "share of the trained field's density, summed at the centres of a "
     "128^3 grid, in cells the exact occupancy (threshold 0, dilated by one cell) calls empty",
     "depth_rmse_opaque": "depth RMSE over pixels of exact opacity > 0.5 (_clear: <= 0.5)",
+    "depth_rmse_edge": "depth RMSE over pixels within one pixel of the exact silhouette (their "
+    "3 x 3 neighbourhood holds exact opacities on both sides of 0.5; _off_edge: the others)",
 }

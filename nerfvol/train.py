@@ -609,7 +609,7 @@ def evaluate(
     keep = len(poses) if keep_images is True else int(keep_images)
     h, w = camera.height, camera.width
     psnrs, ssims, d_err, a_err, images = [], [], [], [], []
-    split = np.zeros(4)  # depth error sums of the opaque and clear pixels (no view kept)
+    split = np.zeros(2 * len(geometry.DEPTH_SPLIT_KEYS))  # sums of depth_split_sums (no view kept)
     for i, pose in enumerate(poses):
         rays = camera_rays(camera, jnp.asarray(pose, jnp.float32))
         o, d = rays.origins.reshape(-1, 3), rays.directions.reshape(-1, 3)
@@ -640,7 +640,7 @@ def evaluate(
     }
     result["depth_rmse"] = float(np.sqrt(np.mean(d_err))) if d_err else None
     result["opacity_rmse"] = float(np.sqrt(np.mean(a_err))) if a_err else None
-    if d_err and a_err:  # depth RMSE split at exact opacity 0.5
+    if d_err and a_err:  # depth RMSE split at exact opacity 0.5 and at the silhouette
         result.update(geometry.depth_split_rmse(split))
     if keep:
         result["images"] = images

@@ -183,9 +183,35 @@ def test_depth_split():
     summed = geometry.depth_split_rmse(
         sum(geometry.depth_split_sums(d[i], t[i], a[i], split=1.5) for i in range(5))
     )
-    assert summed.keys() == whole.keys()
+    assert summed.keys() == whole.keys() == set(geometry.DEPTH_SPLIT_KEYS)
     for k in whole:
         assert summed[k] == pytest.approx(whole[k], rel=1e-12)
+
+
+def test_silhouette_split_is_the_band_one_pixel_either_side_of_the_exact_edge():
+    # A disc of exact opacity 1 on a clear image: the silhouette is the pixels whose 3 x 3
+    # neighbourhood straddles the disc's boundary, checked against a brute-force loop.
+    yy, xx = np.mgrid[:20, :24]
+    opacity = ((yy - 9.3) ** 2 + (xx - 11.6) ** 2 < 6.2**2).astype(float)
+    edge = geometry.silhouette(opacity)
+    inside = opacity > 0.5
+    brute = np.zeros_like(edge)
+    for i in range(20):
+        for j in range(24):
+            nb = inside[max(i - 1, 0) : i + 2, max(j - 1, 0) : j + 2]
+            brute[i, j] = nb.any() and not nb.all()
+    assert np.array_equal(edge, brute) and 0 < edge.sum() < 0.4 * edge.size
+    # Each view of a stack has its own silhouette (no neighbourhood across views).
+    stack = np.stack([opacity, np.ones_like(opacity)])
+    assert np.array_equal(geometry.silhouette(stack), np.stack([edge, np.zeros_like(edge)]))
+    assert not geometry.silhouette(np.array([0.0, 1.0])).any()  # no image: no silhouette
+    # Depth wrong by 2 on the silhouette and by 0.1 elsewhere: each part gets its own error.
+    true = np.full(opacity.shape, 3.0)
+    depth = true + np.where(edge, 2.0, 0.1)
+    out = geometry.depth_split(depth, true, opacity)
+    assert out["depth_rmse_edge"] == pytest.approx(2.0)
+    assert out["depth_rmse_off_edge"] == pytest.approx(0.1)
+    assert geometry.depth_split(depth, true, np.ones_like(opacity))["depth_rmse_edge"] is None
 
 
 @pytest.mark.slow

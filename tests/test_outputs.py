@@ -18,6 +18,7 @@ from scipy.spatial import cKDTree
 
 from nerfvol import config as C
 from nerfvol import export as E
+from nerfvol import geometry
 from nerfvol import surface as S
 from nerfvol import video as V
 from nerfvol.experiment import CAPTION_PX, load_run, run
@@ -74,7 +75,7 @@ def test_eval_reproduces_the_training_runs_metrics(run_dir, tmp_path, capsys):
     again = json.loads((run_dir / "eval.json").read_text())
     for key in ("test_psnr", "test_ssim", "depth_rmse", "opacity_rmse", "per_view_psnr"):
         assert again[key] == trained[key], key
-    for key in ("depth_rmse_opaque", "depth_rmse_clear", "floater_opacity", "empty_space_mass"):
+    for key in (*geometry.DEPTH_SPLIT_KEYS, "floater_opacity", "empty_space_mass"):
         assert again[key] == trained[key] and trained[key] is not None, (
             key
         )  # same checkpoint, same renderer: same numbers
