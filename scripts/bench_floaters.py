@@ -43,9 +43,9 @@ _RANDOM = ["loss.color=0", "loss.random_background=1", "loss.opacity=0", "loss.d
 DEFAULT_VARIANT = "random_background"  # the main job's [loss] (nerfvol.config.LossConfig)
 VARIANTS = {
     "color": _COLOR,
+    "random_background": _RANDOM,
     "distortion": [*_COLOR, "loss.distortion=0.01"],
     "opacity": [*_COLOR, "loss.opacity=0.1"],
-    "random_background": _RANDOM,
     "combined": [*_RANDOM, "loss.distortion=0.01"],
 }
 SCENES = ("default", "solid", "shell", "mixed")
@@ -85,11 +85,35 @@ def mesh_row(loaded, resolution: int, exported: bool) -> dict:
     return out
 
 
-def run_variant(scene: str, variant: str, args, log) -> tuple[dict, object]:
-    from nerfvol import config as C
-    from nerfvol.experiment import load_run, run
+def step_times(scene: str, variants, args, rounds: int) -> dict:
+    """Each variant's training step on ``scene``, timed interleaved in one process
+    (``harness.time_variants``: the minimum over ``rounds`` rotated rounds), and its ratio to
+    the colour loss's: what each loss adds to a step, free of the drift between the rows'
+    runs (a row's steps/s is its own run's, minutes apart from the next)."""
+    import jax
 
-    over = [
+    from nerfvol import config as C
+    from nerfvol import train as T
+    from nerfvol.experiment import load_data
+
+    calls = {}
+    for variant in variants:
+        cfg = C.load(ROOT / "configs/default.toml", _overrides(scene, variant, args))
+        sc, train, _ = load_data(cfg, progress=False)
+        su = T.setup(cfg, sc, train, mesh=T.data_mesh(jax.devices()))
+        calls[variant] = harness.stepper(su.step, su.state, su.data)
+    ms = {k: 1e3 * v for k, v in harness.time_variants(calls, rounds).items()}
+    base = ms.get("color")
+    return {
+        "scene": scene,
+        "rounds": rounds,
+        "step_ms": ms,
+        "vs_color": {k: v / base for k, v in ms.items()} if base else None,
+    }
+
+
+def _overrides(scene: str, variant: str, args) -> list[str]:
+    return [
         f"scene.file={json.dumps(str(ROOT / 'synthetic_scenes' / (scene + '.toml')))}",
         "eval.gif_frames=0",
         "train.eval_every_seconds=0",  # no time-to-PSNR curve: evaluation only at the end
@@ -99,7 +123,14 @@ def run_variant(scene: str, variant: str, args, log) -> tuple[dict, object]:
         *([f"train.steps={args.steps}"] if args.steps else []),
         *([f"scene.cache_dir={json.dumps(args.cache_dir)}"] if args.cache_dir else []),
     ]
-    cfg = C.load(ROOT / "configs/default.toml", over)
+
+
+def run_variant(scene: str, variant: str, args, log) -> tuple[dict, object]:
+    from nerfvol import config as C
+    from nerfvol import geometry
+    from nerfvol.experiment import load_run, run
+
+    cfg = C.load(ROOT / "configs/default.toml", _overrides(scene, variant, args))
     run_dir = Path(args.runs) / f"{scene}_{variant}"
     t0 = time.perf_counter()
     m = run(cfg, run_dir=run_dir, progress=False, write_images=False, log=lambda *_: None)
@@ -113,6 +144,8 @@ def run_variant(scene: str, variant: str, args, log) -> tuple[dict, object]:
         "steps": m["steps"],
         "train_seconds": m["train_seconds"],
         "steps_per_s": m["steps"] / m["train_seconds"],
+        # the steps after the first (which compiles): the run's warm rate
+        "warm_steps_per_s": (m["steps"] - 1) / (m["train_seconds"] - m["first_step_seconds"]),
         "wall_seconds": time.perf_counter() - t0,
         **{
             k: m.get(k)
@@ -120,8 +153,7 @@ def run_variant(scene: str, variant: str, args, log) -> tuple[dict, object]:
                 "test_psnr",
                 "test_ssim",
                 "depth_rmse",
-                "depth_rmse_opaque",
-                "depth_rmse_clear",
+                *geometry.DEPTH_SPLIT_KEYS,
                 "opacity_rmse",
                 "floater_opacity",
                 "empty_space_mass",
@@ -170,9 +202,10 @@ def plot(meshes: list, path: Path) -> None:
     plt.close(fig)
 
 
-def write_outputs(run, rows, variants, earlier=()) -> None:
+def write_outputs(run, rows, variants, earlier=(), timed=None) -> None:
     result = {
         "rows": rows,
+        "step_time": timed,
         "variants": {v: VARIANTS[v] for v in variants},
         "earlier": list(earlier),
         "mesh": "export_mesh.py's default level, culled by the run's occupancy grid, as "
@@ -181,7 +214,11 @@ def write_outputs(run, rows, variants, earlier=()) -> None:
         "mesh_as_is: neither (--keep-cavities --keep-hidden); distances in grid cells of the "
         "mesh grid (nerfvol.surface.mesh_accuracy, 20 000 surface samples)",
     }
-    harness.write(run, result)
+    rounds = timed and timed["rounds"]
+    note = rounds and harness.timing_note(
+        rounds, f"step_time: one training step on {timed['scene']}"
+    )
+    harness.write(run, result, timing=note or None)
 
 
 def main(argv=None) -> int:
@@ -201,7 +238,15 @@ def main(argv=None) -> int:
         help="add the rows to OUT/floaters.json's (a later run of more variants; its command "
         "and load averages are kept beside)",
     )
+    p.add_argument(
+        "--time-rounds",
+        type=int,
+        help="rounds of the interleaved step timing on the first scene (default 30; --quick 3; "
+        "0: none)",
+    )
     args = p.parse_args(argv)
+    if args.time_rounds is None:
+        args.time_rounds = 3 if args.quick else 30
     scenes = args.scenes or (["default"] if args.quick else list(SCENES))
     variants = args.variants or (["color", DEFAULT_VARIANT] if args.quick else list(VARIANTS))
     run = harness.begin("floaters", args)
@@ -225,6 +270,10 @@ def main(argv=None) -> int:
             if scene == "default" and variant == DEFAULT_VARIANT:  # after: the main job now
                 pictures.append((f"after: {variant}, as exported", sealed))
             write_outputs(run, rows, variants, earlier)  # after every row
+    timed = None
+    if args.time_rounds and not args.append:
+        timed = step_times(scenes[0], variants, args, args.time_rounds)
+        write_outputs(run, rows, variants, earlier, timed)
     if pictures:
         plot(pictures, out / "floaters.png")
     print((out / "floaters.md").read_text())

@@ -509,6 +509,7 @@ def floaters_table(m: dict) -> str:
                 r["steps"],
                 f"{r['test_psnr']:.2f} dB",
                 f"{f(r['depth_rmse'])} ({f(r['depth_rmse_opaque'])} / {f(r['depth_rmse_clear'])})",
+                f"{f(r.get('depth_rmse_edge'))} / {f(r.get('depth_rmse_off_edge'))}",
                 f"{f(fl.get('p99'), '{:.1e}')} / {f(fl.get('mean'), '{:.1e}')}",
                 f(r["empty_space_mass"], "{:.1e}"),
                 f"{v['mean']:.2f} / {v['p95']:.2f}" if v else "no surface",
@@ -521,6 +522,7 @@ def floaters_table(m: dict) -> str:
         "steps",
         "test PSNR",
         "depth RMSE (opaque / clear)",
+        "depth RMSE on / off the silhouette",
         "floater opacity p99 / mean",
         "empty-space mass",
         "mesh vertex → surface mean / p95 (cells)",
@@ -529,6 +531,16 @@ def floaters_table(m: dict) -> str:
     ]
     lo, hi = m["meta"]["load_average_before"][0], m["meta"]["load_average_after"][0]
     note = f"Load average {lo:.1f} before, {hi:.1f} after."
+    t = m.get("step_time")
+    if t:  # the rows' steps/s come from runs minutes apart; this is timed side by side
+        parts = [
+            f"{k} {ms:.1f} ms" + (f" ({t['vs_color'][k]:.2f}x)" if t["vs_color"] else "")
+            for k, ms in t["step_ms"].items()
+        ]
+        note += (
+            f" One training step on the {t['scene']} scene, timed interleaved in one process "
+            f"(minimum of {t['rounds']} rounds; x the colour loss's): " + ", ".join(parts) + "."
+        )
     return "\n".join(_table(head, rows) + ["", note + " " + _src("floaters.json")])
 
 

@@ -61,7 +61,13 @@ def _floaters(data, out):
         fl = r["floater_opacity"]
         assert 0.0 <= fl["mean"] <= fl["p99"] <= fl["max"] <= 1.0
         assert 0.0 <= r["empty_space_mass"] <= 1.0
-        assert r["depth_rmse_opaque"] is not None and r["depth_rmse_clear"] is not None
+        splits = ("depth_rmse_opaque", "depth_rmse_clear", "depth_rmse_edge", "depth_rmse_off_edge")
+        assert all(r[k] is not None for k in splits), r
+    t = data["step_time"]  # the variants' steps timed side by side, against the colour loss
+    assert t["scene"] == "default" and t["rounds"] >= 1 and t["vs_color"]["color"] == 1.0
+    assert t["step_ms"].keys() == {"color", "random_background"}
+    assert all(math.isfinite(v) and v > 0 for v in t["step_ms"].values())
+    assert data["meta"]["timing"].startswith("harness.time_variants")
     assert (out / "floaters.png").is_file()
 
 
