@@ -423,10 +423,9 @@ def timing_docs(cfg: config_lib.Config) -> dict:
 
 
 def geometry_metrics(su: T.Setup, scene, params, final: dict, grid=None) -> dict:
-    """The depth RMSE split at exact opacity 0.5 and at the exact silhouette (from ``final``,
-    an evaluation) and, for a
-    scene file, the floater metrics of ``nerfvol.geometry`` on the evaluated test views
-    (``{}`` for a folder: no exact empty space to measure against)."""
+    """The depth RMSE splits at exact opacity 0.5 and at the exact silhouette (from ``final``,
+    an evaluation) and, for a scene file, the floater metrics of ``nerfvol.geometry`` on the
+    evaluated test views (a folder has no exact empty space to measure against)."""
     out = {k: final.get(k) for k in geometry.DEPTH_SPLIT_KEYS}
     if isinstance(scene, data_lib.FolderScene):
         return out

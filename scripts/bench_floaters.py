@@ -214,11 +214,8 @@ def write_outputs(run, rows, variants, earlier=(), timed=None) -> None:
         "mesh_as_is: neither (--keep-cavities --keep-hidden); distances in grid cells of the "
         "mesh grid (nerfvol.surface.mesh_accuracy, 20 000 surface samples)",
     }
-    rounds = timed and timed["rounds"]
-    note = rounds and harness.timing_note(
-        rounds, f"step_time: one training step on {timed['scene']}"
-    )
-    harness.write(run, result, timing=note or None)
+    what = timed and f"step_time: one training step on {timed['scene']}"
+    harness.write(run, result, timing=timed and harness.timing_note(timed["rounds"], what))
 
 
 def main(argv=None) -> int:
