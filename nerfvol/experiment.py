@@ -264,9 +264,11 @@ _FIXED_ON_RESUME = ("scene", "data", "sampling", "field", "optim", "loss")
 _FIXED_TRAIN_KEYS = ("batch_rays", "seed")
 
 
-def check_resumable(run_dir: Path, cfg: config_lib.Config) -> None:
+def check_resumable(run_dir: Path, cfg: config_lib.Config, train_split=None) -> None:
     """Raise ``ConfigError`` if ``cfg`` changes what the newest checkpoint in ``run_dir`` was
-    trained as (``train.steps`` and the other loop/evaluation settings may change)."""
+    trained as (``train.steps`` and the other loop/evaluation settings may change). With the
+    training split, ``[loss] distortion = "auto"`` compares as the weight it decides on that
+    data (a run trained before "auto" was the default, with 0, resumes where "auto" decides 0)."""
     latest = ckpt.latest(run_dir)
     if latest is None:
         raise FileNotFoundError(f"--resume: no checkpoint in {run_dir / 'checkpoints'}")
@@ -276,21 +278,26 @@ def check_resumable(run_dir: Path, cfg: config_lib.Config) -> None:
     fixed += [("train", k) for k in _FIXED_TRAIN_KEYS]
     default = config_lib.to_dict(config_lib.Config())  # a key older checkpoints did not have
 
-    def was(sec, k):
-        return saved.get(sec, {}).get(k, default[sec][k])
+    def decided(sec, k, value):
+        if (sec, k) == ("loss", "distortion") and value == "auto" and train_split is not None:
+            return T.auto_distortion(train_split)
+        return value
 
-    changed = [f"{sec}.{k}" for sec, k in fixed if was(sec, k) != now[sec][k]]
+    def was(sec, k):
+        return decided(sec, k, saved.get(sec, {}).get(k, default[sec][k]))
+
+    changed = [f"{sec}.{k}" for sec, k in fixed if was(sec, k) != decided(sec, k, now[sec][k])]
     if changed:
         raise config_lib.ConfigError(
             f"--resume: {latest} was trained with different {', '.join(changed)}; start a new run (--out) instead"
         )
 
 
-def prepare_run_dir(cfg: config_lib.Config, run_dir: Path, resume: bool) -> None:
+def prepare_run_dir(cfg: config_lib.Config, run_dir: Path, resume: bool, train_split=None) -> None:
     """Create ``run_dir`` for a fresh run (old checkpoints and metrics cleared) or check that
-    ``cfg`` may resume the run in it."""
+    ``cfg`` may resume the run in it (:func:`check_resumable`)."""
     if resume:
-        check_resumable(run_dir, cfg)
+        check_resumable(run_dir, cfg, train_split)
     else:
         # A fresh run in a used folder: the old run's checkpoints must not mix with this one's.
         if (run_dir / "checkpoints").exists():
@@ -544,7 +551,7 @@ def derived_choices(su: T.Setup) -> dict:
         "skip_candidates": r.skip_candidates,
         "field_evaluations_per_ray": r.samples_per_ray,
         **_grid_shape(su),
-        **({"loss_distortion": su.loss_cfg.distortion} if su.loss_cfg else {}),
+        **({"loss_distortion": su.loss_cfg.distortion} if su.loss_cfg is not None else {}),
     }
 
 
@@ -681,7 +688,10 @@ def _run_in(cfg, data, run_dir, resume, progress, write_images, log, writer, wal
     scene, train_split, test_split = data
     data.clear()
     if writer or resume:
-        prepare_run_dir(cfg, run_dir, resume) if writer else check_resumable(run_dir, cfg)
+        if writer:
+            prepare_run_dir(cfg, run_dir, resume, train_split)
+        else:
+            check_resumable(run_dir, cfg, train_split)
     su = T.setup(cfg, scene, train_split, test_split)
     log(
         f"scene {scene.name}: {len(train_split.poses)} train / {len(test_split.poses)} test views "

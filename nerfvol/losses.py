@@ -22,8 +22,9 @@ A :class:`Loss` is a static, hashable value (a jit static argument of the traini
 a tuple of ``(name, weight, term)``; its value is the weighted sum of the terms whose weight
 is not 0, and it reports every active term by name beside the total.
 
-``from_config(cfg.loss, renderer)`` builds the training loss from the ``[loss]`` section;
-a new term is one function here plus one key there.
+``from_config(loss_cfg, hierarchical)`` builds the training loss from a ``[loss]`` section
+whose "auto" values are decided (``nerfvol.train.training_loss_config(cfg, train_split)``
+decides them from the training data); a new term is one function here plus one key there.
 """
 
 from __future__ import annotations

@@ -882,7 +882,7 @@ class Setup:
     grid_rule: occupancy.UpdateRule | None = None
     field_sizing: dict = dataclasses.field(default_factory=dict)  # footprint.size_field's
     build_seconds: float = 0.0  # building the fused kernel (first use on this machine)
-    loss_cfg: LossConfig | None = None  # the [loss] trained, "auto" decided by the data
+    loss_cfg: LossConfig | None = None  # the [loss] trained (training_loss_config)
 
     def eval_grid(self, params) -> occupancy.Grid | None:
         """The occupancy grid of ``params`` now (4 jittered points per cell, max; None without
@@ -922,26 +922,25 @@ class Setup:
 SURFACE_DISTORTION = 0.01  # [loss] distortion = "auto" on opaque surfaces (bench_floaters)
 
 
+def auto_distortion(train_split) -> float:
+    """What ``[loss] distortion = "auto"`` trains on ``train_split``: ``SURFACE_DISTORTION``
+    where its pixels show opaque surfaces only (``data.opaque_surfaces``;
+    benchmarks/floaters.json: with random backgrounds on the solid scene it gains 1.2 dB, cuts
+    the floater p99 from 0.33 to 0.058 and gives the best mesh), else 0 (on semi-transparent
+    matter it pulls the weights of each ray into one cluster, which is wrong: -1.0 dB on the
+    default scene); 0 for data without alpha."""
+    opaque = data_lib.opaque_surfaces(data_lib.training_alphas(train_split))
+    return SURFACE_DISTORTION if opaque else 0.0
+
+
 def training_loss_config(cfg: Config, train_split) -> LossConfig:
-    """``cfg.loss`` with ``distortion = "auto"`` decided from the training data:
-    ``SURFACE_DISTORTION`` where its pixels show opaque surfaces only
-    (``data.opaque_surfaces``; benchmarks/floaters.json: on the solid scene it gains 1.2 dB
-    and removes the hollows' walls and floaters that random backgrounds leave), else 0 (on
-    semi-transparent matter it pulls the weights of each ray into one cluster, which is wrong:
-    -1.0 dB on the default scene)."""
+    """The ``[loss]`` that ``cfg`` trains on ``train_split``: ``distortion = "auto"`` decided
+    by :func:`auto_distortion`; on data without alpha the terms that need it are left out with
+    a warning: such data keeps its fixed background (``random_background``'s weight goes to
+    ``color``, the same colour error on that background)."""
     loss_cfg = cfg.loss
     if loss_cfg.distortion == "auto":
-        opaque = data_lib.opaque_surfaces(data_lib.training_alphas(train_split))
-        loss_cfg = dataclasses.replace(loss_cfg, distortion=SURFACE_DISTORTION if opaque else 0.0)
-    return loss_cfg
-
-
-def _training_loss(cfg: Config, renderer: Renderer, train_split) -> losses.Loss:
-    """``losses.from_config`` of :func:`training_loss_config`; on data without alpha the terms
-    that need it are left out with a warning: such data keeps its fixed background
-    (``random_background``'s weight goes to ``color``, the same colour error on that
-    background)."""
-    loss_cfg = training_loss_config(cfg, train_split)
+        loss_cfg = dataclasses.replace(loss_cfg, distortion=auto_distortion(train_split))
     if data_lib.training_alphas(train_split) is None:
         off = {k: 0.0 for k in ("random_background", "opacity") if getattr(loss_cfg, k)}
         if off:
@@ -953,7 +952,7 @@ def _training_loss(cfg: Config, renderer: Renderer, train_split) -> losses.Loss:
             )
             color = loss_cfg.color + loss_cfg.random_background
             loss_cfg = dataclasses.replace(loss_cfg, **off, color=color)
-    return losses.from_config(loss_cfg, hierarchical=renderer.num_fine > 0)
+    return loss_cfg
 
 
 def setup(cfg: Config, scene, train_split, test_split=None, *, mesh: Mesh | None = None) -> Setup:
@@ -976,7 +975,7 @@ def setup(cfg: Config, scene, train_split, test_split=None, *, mesh: Mesh | None
     )
     field_fn = field_lib.NeuralField(renderer.box_min, renderer.box_max)
     loss_cfg = training_loss_config(cfg, train_split)
-    loss = _training_loss(cfg, renderer, train_split)
+    loss = losses.from_config(loss_cfg, hierarchical=renderer.num_fine > 0)
     alphas = data_lib.training_alphas(train_split) if "alpha" in loss.needs else None
     n_proc, proc = jax.process_count(), jax.process_index()
     if mesh is None:

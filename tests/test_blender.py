@@ -160,6 +160,7 @@ def test_rgba_folder_trains_random_backgrounds_from_its_alpha():
     own alpha (no warning, the term is there, the training rays carry the alpha)."""
     import warnings
 
+    from nerfvol import losses
     from nerfvol import train as T
     from nerfvol.resolve import resolve
 
@@ -168,7 +169,7 @@ def test_rgba_folder_trains_random_backgrounds_from_its_alpha():
     renderer, _ = resolve(cfg, scene)
     with warnings.catch_warnings():
         warnings.simplefilter("error")  # no "the training data has no alpha"
-        loss = T._training_loss(cfg, renderer, train)
+        loss = losses.from_config(T.training_loss_config(cfg, train), renderer.num_fine > 0)
     assert [(n, w) for n, w, _ in loss.terms] == [("mse", 0.0), ("random_background", 1.0)]
     assert data.training_alphas(train) is train.alpha and train.alpha.shape == (2, SIZE, SIZE)
 

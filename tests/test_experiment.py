@@ -80,8 +80,19 @@ def test_reusing_a_run_folder_and_resume_checks(tmp_path, dataset_cache):
             **quiet,
         )
     assert (run_dir / "config.toml").read_text() == before
-    out = run(C.apply_overrides(base, ["train.steps=8"]), run_dir=run_dir, resume=True, **quiet)
-    assert out["steps"] == 8
+    # [loss] distortion = "auto" compares as what it decides on the data (0: the default
+    # scene has part-transparent pixels), so a run trained with 0 (before "auto" was the
+    # default) resumes under "auto", and a run trained under "auto" resumes with 0 but not
+    # with another weight.
+    assert base.loss.distortion == "auto"
+    with pytest.raises(C.ConfigError, match="loss.distortion"):
+        run(C.apply_overrides(base, ["train.steps=8", "loss.distortion=0.01"]), run_dir=run_dir,
+            resume=True, **quiet)  # fmt: skip
+    zero = C.apply_overrides(base, ["loss.distortion=0"])
+    out = run(C.apply_overrides(zero, ["train.steps=8"]), run_dir=run_dir, resume=True, **quiet)
+    assert out["steps"] == 8 and out["derived"]["loss_distortion"] == 0.0
+    out = run(C.apply_overrides(base, ["train.steps=10"]), run_dir=run_dir, resume=True, **quiet)
+    assert out["steps"] == 10
 
 
 def _cli(*args):

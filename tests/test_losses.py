@@ -272,13 +272,16 @@ def test_new_terms_train_and_report_by_name():
     with warnings.catch_warnings(record=True) as caught:
         warnings.simplefilter("always")
         su2 = T.setup(cfg, SCENE, _split(with_alpha=False))
-        loss = T._training_loss(cfg, su2.renderer, _split(with_alpha=False))
     assert any("no alpha" in str(w.message) for w in caught)
     assert su2.data.alphas is None
+    # The setup's loss_cfg is the loss it trains: random_background's weight goes to the
+    # colour error on the fixed background (the default loss, colour 0 and random
+    # backgrounds 1, still trains on such data), the opacity term is off.
+    trained = su2.loss_cfg
+    assert (trained.random_background, trained.opacity) == (0.0, 0.0)
+    assert trained.color == cfg.loss.color + cfg.loss.random_background
+    loss = losses.from_config(trained, hierarchical=su2.renderer.num_fine > 0)
     assert [n for n, _, _ in loss.terms] == ["mse", "distortion"]
-    # random_background's weight goes to the colour error on the fixed background: the
-    # default loss (colour 0, random backgrounds 1) still trains on such data.
-    assert loss.terms[0][1] == cfg.loss.color + cfg.loss.random_background
 
 
 OPAQUE = dataclasses.replace(  # SCENE's shapes as opaque surfaces
