@@ -90,8 +90,6 @@ def step_times(scene: str, variants, args, rounds: int) -> dict:
     (``harness.time_variants``: the minimum over ``rounds`` rotated rounds), and its ratio to
     the colour loss's: what each loss adds to a step, free of the drift between the rows'
     runs (a row's steps/s is its own run's, minutes apart from the next)."""
-    import jax
-
     from nerfvol import config as C
     from nerfvol import train as T
     from nerfvol.experiment import load_data
@@ -100,7 +98,7 @@ def step_times(scene: str, variants, args, rounds: int) -> dict:
     for variant in variants:
         cfg = C.load(ROOT / "configs/default.toml", _overrides(scene, variant, args))
         sc, train, _ = load_data(cfg, progress=False)
-        su = T.setup(cfg, sc, train, mesh=T.data_mesh(jax.devices()))
+        su = T.setup(cfg, sc, train)  # the devices the rows' runs train on
         calls[variant] = harness.stepper(su.step, su.state, su.data)
     ms = {k: 1e3 * v for k, v in harness.time_variants(calls, rounds).items()}
     base = ms.get("color")
@@ -239,7 +237,7 @@ def main(argv=None) -> int:
         "--time-rounds",
         type=int,
         help="rounds of the interleaved step timing on the first scene (default 30; --quick 3; "
-        "0: none)",
+        "0: none; --append keeps the earlier run's)",
     )
     args = p.parse_args(argv)
     if args.time_rounds is None:
@@ -249,10 +247,10 @@ def main(argv=None) -> int:
     run = harness.begin("floaters", args)
     out = run.out
     out.mkdir(parents=True, exist_ok=True)
-    rows, pictures, earlier = [], [], []
+    rows, pictures, earlier, timed = [], [], [], None
     if args.append and (out / "floaters.json").is_file():
         prev = json.loads((out / "floaters.json").read_text())
-        rows = prev["rows"]
+        rows, timed = prev["rows"], prev.get("step_time")  # the earlier run's timing stays
         earlier = [
             *prev.get("earlier", []),
             {k: prev["meta"][k] for k in ("command", "load_average_before", "load_average_after")},
@@ -266,8 +264,7 @@ def main(argv=None) -> int:
                 pictures.insert(0, ("before: colour loss, mesh as it was", raw))
             if scene == "default" and variant == DEFAULT_VARIANT:  # after: the main job now
                 pictures.append((f"after: {variant}, as exported", sealed))
-            write_outputs(run, rows, variants, earlier)  # after every row
-    timed = None
+            write_outputs(run, rows, variants, earlier, timed)  # after every row
     if args.time_rounds and not args.append:
         timed = step_times(scenes[0], variants, args, args.time_rounds)
         write_outputs(run, rows, variants, earlier, timed)

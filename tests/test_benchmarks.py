@@ -64,9 +64,11 @@ def _floaters(data, out):
         splits = ("depth_rmse_opaque", "depth_rmse_clear", "depth_rmse_edge", "depth_rmse_off_edge")
         assert all(r[k] is not None for k in splits), r
     t = data["step_time"]  # the variants' steps timed side by side, against the colour loss
-    assert t["scene"] == "default" and t["rounds"] >= 1 and t["vs_color"]["color"] == 1.0
-    assert t["step_ms"].keys() == {"color", "random_background"}
+    assert t["scene"] == "default" and t["rounds"] == 3  # --quick's rounds
+    assert t["step_ms"].keys() == t["vs_color"].keys() == {"color", "random_background"}
     assert all(math.isfinite(v) and v > 0 for v in t["step_ms"].values())
+    ratio = t["step_ms"]["random_background"] / t["step_ms"]["color"]
+    assert t["vs_color"]["random_background"] == pytest.approx(ratio)
     assert data["meta"]["timing"].startswith("harness.time_variants")
     assert (out / "floaters.png").is_file()
 

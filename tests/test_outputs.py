@@ -319,7 +319,8 @@ def test_hide_unseen_removes_the_walls_behind_opaque_matter_and_keeps_those_seen
     it, seen by six cameras around it: with opaque walls (density 20: the light of the inner
     wall leaves with exp(-6) through the wall) the inner wall is removed and every face of
     the outer one stays; with faint walls (density 1: exp(-0.3) = 0.74 > 0.5) nothing is
-    removed; a threshold above what any face gets removes them all."""
+    removed; a threshold of 0 keeps every face, even one no light reaches (the test is
+    ``>=``), and one outside [0, 1] is refused."""
     pts, r, h = _radius_grid()
     lo = (-1.0, -1.0, -1.0)
     poses = np.stack([look_at(3.0 * e) for e in np.vstack([np.eye(3), -np.eye(3)])])
