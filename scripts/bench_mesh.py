@@ -36,6 +36,7 @@ it).
 from __future__ import annotations
 
 import dataclasses
+import functools
 import json
 import sys
 import time
@@ -73,32 +74,24 @@ def train_run(scene_file: Path, quick: bool, run_dir: Path, cache_dir: str | Non
     return run_dir
 
 
-def measure(scene, field, box, resolution: int, levels: dict, num_samples: int, seen_by):
-    """``field``: ``(field_fn, params, spacing, cull, seal, views)`` (``field_mesh``'s
-    arguments);
+def measure(scene, mesher, fallback, levels: dict, num_samples: int, seen_by):
+    """``mesher(level=, opacity=)``: the field's mesh and its info (``export.field_mesh`` or,
+    for a trained run, ``export.run_mesh``, as export_mesh.py calls it); ``fallback(opacity)``:
+    the density level of a None level, for the row of a field that never reaches it;
     ``levels``: name -> (density level or None, surface opacity for a None level);
     ``seen_by``: the training views ``(camera, poses)``, for the distances over the surface
     they saw (``mesh_accuracy``'s ``seen_*``)."""
     import numpy as np
 
-    from nerfvol import export as E
     from nerfvol.surface import mesh_accuracy
 
-    field_fn, params, spacing, cull, seal, views = field
     rows, meshes = [], {}
     for name, (level, opacity) in levels.items():
         t0 = time.perf_counter()
         try:
-            mesh, info = E.field_mesh(
-                field_fn, params, *box, resolution, level=level, opacity=opacity,
-                spacing=spacing, cull=cull, seal=seal, views=views,
-            )  # fmt: skip
+            mesh, info = mesher(level=level, opacity=opacity)
         except ValueError as e:  # the field never reaches the level
-            lv = (
-                E.surface_level(*box, resolution, opacity, sample_spacing=spacing)
-                if level is None
-                else level
-            )
+            lv = fallback(opacity) if level is None else level
             rows.append({"level_name": name, "level": lv, "error": str(e)})
             continue
         t1 = time.perf_counter()
@@ -206,17 +199,24 @@ def main(argv=None) -> int:
             "test_psnr": metrics["test_psnr"],
             "config": str(run_dir / "config.toml"),
         }
-        model = (loaded.setup.field_fn, loaded.params, E.sample_spacing(loaded.setup.renderer))
+        exact = functools.partial(E.field_mesh, exact_field(scene), None, *box, res, seal=False)
+        trained_at = functools.partial(E.run_mesh, loaded, res)  # culled, sealed, hidden
+        spacing = E.sample_spacing(loaded.setup.renderer)
+        at_spacing = functools.partial(E.surface_level, *box, res, sample_spacing=spacing)
         default = {"default": levels["default"]}
-        fields = {  # the trained field as export_mesh.py meshes it: culled, sealed, hidden
-            "exact": ((exact_field(scene), None, None, None, False, None), levels),
-            "trained": ((*model, loaded.grid, True, loaded.views), levels),
-            "trained_keep_hidden": ((*model, loaded.grid, True, None), default),
-            "trained_keep_cavities": ((*model, loaded.grid, False, None), default),
+        fields = {  # name: (mesher, level of a None level, levels)
+            "exact": (exact, functools.partial(E.surface_level, *box, res), levels),
+            "trained": (trained_at, at_spacing, levels),
+            "trained_keep_hidden": (functools.partial(trained_at, hide=False), at_spacing, default),
+            "trained_keep_cavities": (
+                functools.partial(trained_at, seal=False, hide=False),
+                at_spacing,
+                default,
+            ),
         }
-        for field_name, (field, lv) in fields.items():
+        for field_name, (mesher, fallback, lv) in fields.items():
             print(f"{name} / {field_name}", flush=True)
-            r, meshes = measure(scene, field, box, res, lv, samples, loaded.views)
+            r, meshes = measure(scene, mesher, fallback, lv, samples, loaded.views)
             rows += [{"scene": name, "field": field_name, **x} for x in r]
             pictures[(name, field_name)] = meshes
     _, h = E.grid_points(*load_scene(ROOT / "synthetic_scenes/solid.toml").bounds, res)
