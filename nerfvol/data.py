@@ -506,26 +506,42 @@ def training_alphas(split) -> np.ndarray | None:
 
 
 # The pixels of a data set of opaque surfaces are covered or not: an alpha strictly between
-# PART_ALPHA and 1 - PART_ALPHA is part-transparent (semi-transparent matter, or an edge a pixel
-# averages: an RGBA folder's anti-aliasing, a downscale's blocks). Nerfvol's renders of the
-# solid scene have none such pixels, of the default, shell, mixed and bricks scenes 19-76 % of
-# their covered pixels.
+# PART_ALPHA and 1 - PART_ALPHA is part-transparent. Within EDGE_PX pixels of both a clear
+# pixel (alpha <= PART_ALPHA) and an opaque one (>= 1 - PART_ALPHA) that is an edge a pixel
+# averages (an RGBA folder's anti-aliasing, a downscale's blocks: nerfvol's solid scene
+# rendered 2 or 4 times finer and averaged down has 8-12 % of its covered pixels
+# part-transparent, 0.04-0.09 % of them off such edges); anywhere else it is semi-transparent
+# matter (the default scene: 30 % of its covered pixels, the shell, mixed and bricks scenes
+# 19-69 %). Nerfvol's own renders sample each pixel at its centre: the solid scene has no
+# part-transparent pixel at all.
 PART_ALPHA = 0.02
 PART_SHARE = 0.005  # the share of covered pixels that may be part-transparent (rounding, 8 bit)
+EDGE_PX = 2
 
 
 def opaque_surfaces(alphas) -> bool:
-    """Whether training pixels of opacity ``alphas [...]`` (``training_alphas``) show opaque
-    surfaces only: at most ``PART_SHARE`` of the pixels with alpha > ``PART_ALPHA`` are below
-    ``1 - PART_ALPHA``. Then each ray ends at one point, the prior of the distortion loss
-    (``[loss] distortion = "auto"``); any semi-transparency in the data turns it off. False
-    without alphas or without a covered pixel."""
+    """Whether training pixels of opacity ``alphas [..., H, W]`` (``training_alphas``: views
+    of H x W pixels) show opaque surfaces only: at most ``PART_SHARE`` of the pixels with alpha
+    > ``PART_ALPHA`` are below ``1 - PART_ALPHA`` off the edges (pixels within ``EDGE_PX`` of
+    both a clear and an opaque pixel; an array of fewer than two axes has no edges). Then each ray ends at one point, the
+    prior of the distortion loss (``[loss] distortion = "auto"``); semi-transparency in the
+    data turns it off. False without alphas or without a covered pixel."""
     if alphas is None:
         return False
     a = np.asarray(alphas)
-    covered = np.count_nonzero(a > PART_ALPHA)
-    part = np.count_nonzero((a > PART_ALPHA) & (a < 1.0 - PART_ALPHA))
-    return covered > 0 and part <= PART_SHARE * covered
+    covered = a > PART_ALPHA
+    part = covered & (a < 1.0 - PART_ALPHA)
+    if a.ndim >= 2:
+        from scipy import ndimage
+
+        square = np.ones((1,) * (a.ndim - 2) + (2 * EDGE_PX + 1,) * 2, bool)
+
+        def near(mask):
+            return ndimage.binary_dilation(mask, structure=square)
+
+        part &= ~(near(~covered) & near(a >= 1.0 - PART_ALPHA))
+    n = np.count_nonzero(covered)
+    return n > 0 and np.count_nonzero(part) <= PART_SHARE * n
 
 
 def _check_size(png: Path, jpath: Path, doc: dict, size, downscale: int) -> None:

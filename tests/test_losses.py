@@ -315,6 +315,19 @@ def test_auto_distortion_is_on_for_opaque_surfaces_only():
     a[1] = 0.97  # part-transparent too: above 1 - PART_ALPHA only counts as covered
     assert not D.opaque_surfaces(a)
     assert not D.opaque_surfaces(None) and not D.opaque_surfaces(np.zeros(10))
+    # An anti-aliased image (a disc sampled 4 x 4 per pixel and averaged, as an RGBA folder
+    # or a downscale gives it): its part-transparent pixels are the edge, not matter.
+    yy, xx = (np.mgrid[: 4 * 48, : 4 * 48] + 0.5) / 4.0
+    disc = ((yy - 23.7) ** 2 + (xx - 25.2) ** 2 < 15.3**2).astype(float)
+    aa = disc.reshape(48, 4, 48, 4).mean(axis=(1, 3))
+    views = np.stack([aa, aa.T])
+    part = (aa > D.PART_ALPHA) & (aa < 1 - D.PART_ALPHA)
+    assert part.sum() > 10 * D.PART_SHARE * (aa > D.PART_ALPHA).sum()  # many edge pixels
+    assert D.opaque_surfaces(views)
+    assert not D.opaque_surfaces(0.6 * views)  # the same disc semi-transparent
+    inner = views.copy()
+    inner[:, 20:26, 20:26] = 0.5  # a semi-transparent patch inside, away from every edge
+    assert not D.opaque_surfaces(inner)
     su = T.setup(TINY, OPAQUE, opaque)
     assert su.loss_cfg.distortion == 0.01 and T.setup(TINY, SCENE, soft).loss_cfg.distortion == 0.0
     with pytest.raises(ValueError, match="auto"):
