@@ -264,9 +264,10 @@ _FIXED_ON_RESUME = ("scene", "data", "sampling", "field", "optim", "loss")
 _FIXED_TRAIN_KEYS = ("batch_rays", "seed")
 
 
-def check_resumable(run_dir: Path, cfg: config_lib.Config, train_split=None) -> None:
-    """Raise ``ConfigError`` if ``cfg`` changes what the newest checkpoint in ``run_dir`` was
-    trained as (``train.steps`` and the other loop/evaluation settings may change). With the
+def check_resumable(run_dir: Path, cfg: config_lib.Config, train_split=None) -> Path:
+    """The newest intact checkpoint in ``run_dir``, to resume from; ``ConfigError`` if ``cfg``
+    changes what it was trained as (``train.steps`` and the other loop/evaluation settings may
+    change). Looked up once per run, so that a damaged newer one is reported once. With the
     training split, ``[loss] distortion = "auto"`` compares as the weight it decides on that
     data (a run trained before "auto" was the default, with 0, resumes where "auto" decides 0)."""
     latest = ckpt.latest(run_dir)
@@ -291,14 +292,16 @@ def check_resumable(run_dir: Path, cfg: config_lib.Config, train_split=None) -> 
         raise config_lib.ConfigError(
             f"--resume: {latest} was trained with different {', '.join(changed)}; start a new run (--out) instead"
         )
+    return latest
 
 
-def prepare_run_dir(cfg: config_lib.Config, run_dir: Path, resume: bool, train_split=None) -> None:
-    """Create ``run_dir`` for a fresh run (old checkpoints and metrics cleared) or check that
-    ``cfg`` may resume the run in it (:func:`check_resumable`)."""
-    if resume:
-        check_resumable(run_dir, cfg, train_split)
-    else:
+def prepare_run_dir(
+    cfg: config_lib.Config, run_dir: Path, resume: bool, train_split=None
+) -> Path | None:
+    """Create ``run_dir`` for a fresh run (old checkpoints and metrics cleared; returns None) or
+    check that ``cfg`` may resume the run in it (returns :func:`check_resumable`'s checkpoint)."""
+    start = check_resumable(run_dir, cfg, train_split) if resume else None
+    if not resume:
         # A fresh run in a used folder: the old run's checkpoints must not mix with this one's.
         if (run_dir / "checkpoints").exists():
             shutil.rmtree(run_dir / "checkpoints")
@@ -306,26 +309,29 @@ def prepare_run_dir(cfg: config_lib.Config, run_dir: Path, resume: bool, train_s
             (run_dir / "metrics.jsonl").unlink()
     run_dir.mkdir(parents=True, exist_ok=True)
     (run_dir / "config.toml").write_text(config_lib.to_toml(cfg))
+    return start
 
 
-def fit_run(su: T.Setup, run_dir: Path, *, resume: bool, progress: bool, writer: bool, log):
-    """Train ``su`` (resuming from the newest checkpoint if asked), logging to
-    ``run_dir/metrics.jsonl`` and checkpointing; returns ``(FitResult, Logger, EvalSchedule)``."""
+def fit_run(
+    su: T.Setup, run_dir: Path, *, resume_from: Path | None, progress: bool, writer: bool, log
+):
+    """Train ``su`` (from the checkpoint ``resume_from``, :func:`check_resumable`'s, if given),
+    logging to ``run_dir/metrics.jsonl`` and checkpointing; returns ``(FitResult, Logger,
+    EvalSchedule)``."""
     cfg = su.cfg
     state = su.state
     n_dev = int(su.mesh.devices.size)
-    if resume:
-        latest = ckpt.latest(run_dir)
-        trained_on = ckpt.meta(latest).get("mesh_devices")
+    if resume_from is not None:
+        trained_on = ckpt.meta(resume_from).get("mesh_devices")
         if trained_on is not None and trained_on != n_dev:
             raise config_lib.ConfigError(
-                f"--resume: {latest} was trained on a mesh of {trained_on} device(s), this "
+                f"--resume: {resume_from} was trained on a mesh of {trained_on} device(s), this "
                 f"process has {n_dev}; the result would not be bit-exact (the gradient "
                 f"reduction order changes). Resume with --host-devices {trained_on} (or "
                 f"NERFVOL_HOST_DEVICES={trained_on}), or start a new run"
             )
-        state, _ = T.restore(latest, su)
-        log(f"resumed from {latest} at step {int(state.step)}")
+        state, _ = T.restore(resume_from, su)
+        log(f"resumed from {resume_from} at step {int(state.step)}")
     metrics_log = run_dir / "metrics.jsonl"
 
     def sink(rec):
@@ -687,11 +693,11 @@ def _run_in(cfg, data, run_dir, resume, progress, write_images, log, writer, wal
     has made the training pixels from them."""
     scene, train_split, test_split = data
     data.clear()
-    if writer or resume:
-        if writer:
-            prepare_run_dir(cfg, run_dir, resume, train_split)
-        else:
-            check_resumable(run_dir, cfg, train_split)
+    start = None
+    if writer:
+        start = prepare_run_dir(cfg, run_dir, resume, train_split)
+    elif resume:
+        start = check_resumable(run_dir, cfg, train_split)
     su = T.setup(cfg, scene, train_split, test_split)
     log(
         f"scene {scene.name}: {len(train_split.poses)} train / {len(test_split.poses)} test views "
@@ -705,7 +711,7 @@ def _run_in(cfg, data, run_dir, resume, progress, write_images, log, writer, wal
         f"{su.mesh.devices.size} device(s) in {jax.process_count()} process(es)"
     )
     result, _, evals = fit_run(
-        su, run_dir, resume=resume, progress=progress, writer=writer, log=log
+        su, run_dir, resume_from=start, progress=progress, writer=writer, log=log
     )
     if not writer:
         return {"steps": int(result.state.step), "train_seconds": result.train_seconds}
