@@ -48,6 +48,7 @@ import imageio.v3 as iio
 import jax
 import numpy as np
 
+from nerfvol import metrics
 from nerfvol.rays import Camera, Rays, camera_rays
 
 SPLITS = ("train", "val", "test")
@@ -531,15 +532,7 @@ def opaque_surfaces(alphas) -> bool:
     a = np.asarray(alphas)
     covered = a > PART_ALPHA
     part = covered & (a < 1.0 - PART_ALPHA)
-    if a.ndim >= 2:
-        from scipy import ndimage
-
-        square = np.ones((1,) * (a.ndim - 2) + (2 * EDGE_PX + 1,) * 2, bool)
-
-        def near(mask):
-            return ndimage.binary_dilation(mask, structure=square)
-
-        part &= ~(near(~covered) & near(a >= 1.0 - PART_ALPHA))
+    part &= ~metrics.near_both(~covered, a >= 1.0 - PART_ALPHA, EDGE_PX)  # edges
     n = np.count_nonzero(covered)
     return n > 0 and np.count_nonzero(part) <= PART_SHARE * n
 

@@ -36,7 +36,7 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
-from nerfvol import occupancy
+from nerfvol import metrics, occupancy
 from nerfvol.scenes import primitives as P
 
 __all__ = [
@@ -198,16 +198,10 @@ def empty_space_mass(
 def silhouette(true_opacity, split: float = 0.5) -> np.ndarray:
     """Boolean mask of the pixels within one pixel of the exact silhouette: those whose 3 x 3
     neighbourhood (over the last two axes, an image's rows and columns; clipped at its border)
-    holds exact opacities both ``> split`` and ``<= split``. Arrays of fewer than two axes have
-    no neighbourhood: all False."""
-    a = np.asarray(true_opacity) > split
-    if a.ndim < 2:
-        return np.zeros(a.shape, bool)
-    pad = [(0, 0)] * (a.ndim - 2) + [(1, 1), (1, 1)]
-    p = np.pad(a, pad, mode="edge")
-    h, w = a.shape[-2:]
-    shifts = [p[..., i : i + h, j : j + w] for i in range(3) for j in range(3)]
-    return np.logical_or.reduce(shifts) & ~np.logical_and.reduce(shifts)
+    holds exact opacities both ``> split`` and ``<= split`` (``metrics.near_both``). Arrays of
+    fewer than two axes have no neighbourhood: all False."""
+    inside = np.asarray(true_opacity) > split
+    return metrics.near_both(inside, ~inside)
 
 
 def depth_split_sums(depth, true_depth, true_opacity, split: float = 0.5) -> np.ndarray:

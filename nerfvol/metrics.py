@@ -4,6 +4,8 @@
 - ``ssim``: scikit-image's structural similarity (Gaussian-free 7x7 window, colour channels
   averaged), data range 1.
 - ``rmse``: root-mean-square error, used for depth (world units) and opacity.
+- ``near_both``: the pixels of an image close to two kinds of pixel at once (an edge between
+  them), for the depth split at the silhouette and the edges of ``data.opaque_surfaces``.
 """
 
 from __future__ import annotations
@@ -45,3 +47,23 @@ def ssim(pred, target) -> float:
 
 def rmse(pred, target) -> float:
     return float(np.sqrt(mse(pred, target)))
+
+
+def near_both(a, b, px: int = 1) -> np.ndarray:
+    """Boolean ``[..., H, W]``: the pixels that have a pixel of mask ``a`` and one of mask
+    ``b`` within ``px`` pixels (a ``2 px + 1`` square over the last two axes, an image's rows
+    and columns, clipped at its border; no neighbourhood across views of a stack). Masks of
+    fewer than two axes have no neighbourhood: all False."""
+    a, b = np.asarray(a, bool), np.asarray(b, bool)
+    if a.shape != b.shape:
+        raise ValueError(f"near_both: masks {a.shape} and {b.shape} differ in shape")
+    if a.ndim < 2:
+        return np.zeros(a.shape, bool)
+    from scipy import ndimage
+
+    size = (1,) * (a.ndim - 2) + (2 * px + 1,) * 2
+
+    def near(m):
+        return ndimage.maximum_filter(m, size=size, mode="constant", cval=False)
+
+    return near(a) & near(b)

@@ -8,7 +8,7 @@ import jax.numpy as jnp
 import numpy as np
 import pytest
 
-from nerfvol import geometry
+from nerfvol import geometry, metrics
 from nerfvol.rays import camera_rays
 from nerfvol.scenes import Box, GaussianBlob, Scene, Sphere, exact_field, load_scene
 from nerfvol.scenes import primitives as P
@@ -205,6 +205,14 @@ def test_silhouette_split_is_the_band_one_pixel_either_side_of_the_exact_edge():
     stack = np.stack([opacity, np.ones_like(opacity)])
     assert np.array_equal(geometry.silhouette(stack), np.stack([edge, np.zeros_like(edge)]))
     assert not geometry.silhouette(np.array([0.0, 1.0])).any()  # no image: no silhouette
+    # metrics.near_both's reach: two pixels 4 apart; only the one midway is within 2 of both,
+    # none is within 1 of both.
+    a, b = np.zeros((1, 7)), np.zeros((1, 7))
+    a[0, 1], b[0, 5] = 1, 1
+    assert np.flatnonzero(metrics.near_both(a, b, 1)[0]).tolist() == []
+    assert np.flatnonzero(metrics.near_both(a, b, 2)[0]).tolist() == [3]
+    with pytest.raises(ValueError, match="shape"):
+        metrics.near_both(np.zeros((2, 2)), np.zeros((2, 3)))
     # Depth wrong by 2 on the silhouette and by 0.1 elsewhere: each part gets its own error.
     true = np.full(opacity.shape, 3.0)
     depth = true + np.where(edge, 2.0, 0.1)
