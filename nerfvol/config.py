@@ -208,7 +208,7 @@ class LossConfig:
         choices=("auto",),
         doc="mip-NeRF 360 distortion of each ray's weights (per length); auto = "
         "SURFACE_DISTORTION (0.01) where the training data shows opaque surfaces only "
-        "(nerfvol.data.opaque_surfaces: no pixel part-transparent), else 0",
+        "(nerfvol.data.opaque_surfaces: no pixel part-transparent off the edges), else 0",
     )
 
 

@@ -49,6 +49,9 @@ VARIANTS = {
     "combined": [*_RANDOM, "loss.distortion=0.01"],
 }
 SCENES = ("default", "solid", "shell", "mixed")
+# The step timing: the main job's scene (32 views of 64 x 64) and the size users train on
+# (bricks: 100 views of 400 x 400, a finer field for the finer pixels).
+TIME_SCENES = ("default", "bricks")
 QUICK = [
     "scene.resolution=16",
     "train.steps=20",
@@ -94,16 +97,19 @@ def step_times(scene: str, variants, args, rounds: int) -> dict:
     from nerfvol import train as T
     from nerfvol.experiment import load_data
 
+    cfgs = {v: C.load(ROOT / "configs/default.toml", _overrides(scene, v, args)) for v in variants}
+    sc, train, _ = load_data(cfgs[variants[0]], progress=False)  # the losses share the data
     calls = {}
-    for variant in variants:
-        cfg = C.load(ROOT / "configs/default.toml", _overrides(scene, variant, args))
-        sc, train, _ = load_data(cfg, progress=False)
+    for variant, cfg in cfgs.items():
         su = T.setup(cfg, sc, train)  # the devices the rows' runs train on
         calls[variant] = harness.stepper(su.step, su.state, su.data)
     ms = {k: 1e3 * v for k, v in harness.time_variants(calls, rounds).items()}
     base = ms.get("color")
     return {
         "scene": scene,
+        "size": f"{train.camera.width} x {train.camera.height}",
+        "views": len(train.poses),
+        "samples_per_ray": su.renderer.samples_per_ray,
         "rounds": rounds,
         "step_ms": ms,
         "vs_color": {k: v / base for k, v in ms.items()} if base else None,
@@ -200,10 +206,10 @@ def plot(meshes: list, path: Path) -> None:
     plt.close(fig)
 
 
-def write_outputs(run, rows, variants, earlier=(), timed=None) -> None:
+def write_outputs(run, rows, variants, earlier=(), timed=()) -> None:
     result = {
         "rows": rows,
-        "step_time": timed,
+        "step_time": list(timed),
         "variants": {v: VARIANTS[v] for v in variants},
         "earlier": list(earlier),
         "mesh": "export_mesh.py's default level, culled by the run's occupancy grid, as "
@@ -212,8 +218,9 @@ def write_outputs(run, rows, variants, earlier=(), timed=None) -> None:
         "mesh_as_is: neither (--keep-cavities --keep-hidden); distances in grid cells of the "
         "mesh grid (nerfvol.surface.mesh_accuracy, 20 000 surface samples)",
     }
-    what = timed and f"step_time: one training step on {timed['scene']}"
-    harness.write(run, result, timing=timed and harness.timing_note(timed["rounds"], what))
+    what = "step_time: one training step on " + ", ".join(t["scene"] for t in timed)
+    note = harness.timing_note(timed[0]["rounds"], what) if timed else None
+    harness.write(run, result, timing=note)
 
 
 def main(argv=None) -> int:
@@ -234,29 +241,37 @@ def main(argv=None) -> int:
         "and load averages are kept beside)",
     )
     p.add_argument(
+        "--time-only",
+        action="store_true",
+        help="train nothing: keep OUT/floaters.json's rows and time the steps again",
+    )
+    p.add_argument(
         "--time-rounds",
         type=int,
-        help="rounds of the interleaved step timing on the first scene (default 30; --quick 3; "
-        "0: none; --append keeps the earlier run's)",
+        help="rounds of the interleaved step timing on "
+        f"{' and '.join(TIME_SCENES)} (--quick: 3 on default; default 100; 0: none; --append "
+        "keeps the earlier run's)",
     )
     args = p.parse_args(argv)
     if args.time_rounds is None:
-        args.time_rounds = 3 if args.quick else 30
+        args.time_rounds = 3 if args.quick else 100
     scenes = args.scenes or (["default"] if args.quick else list(SCENES))
     variants = args.variants or (["color", DEFAULT_VARIANT] if args.quick else list(VARIANTS))
     run = harness.begin("floaters", args)
     out = run.out
     out.mkdir(parents=True, exist_ok=True)
-    rows, pictures, earlier, timed = [], [], [], None
-    if args.append and (out / "floaters.json").is_file():
+    rows, pictures, earlier, timed = [], [], [], []
+    if args.time_only and not (out / "floaters.json").is_file():
+        raise SystemExit(f"--time-only: no {out / 'floaters.json'} to keep the rows of")
+    if (args.append or args.time_only) and (out / "floaters.json").is_file():
         prev = json.loads((out / "floaters.json").read_text())
-        rows, timed = prev["rows"], prev.get("step_time")  # the earlier run's timing stays
+        rows, timed = prev["rows"], prev.get("step_time") or []  # kept unless timed again
         earlier = [
             *prev.get("earlier", []),
             {k: prev["meta"][k] for k in ("command", "load_average_before", "load_average_after")},
         ]
         variants = [*prev["variants"], *(v for v in variants if v not in prev["variants"])]
-    for scene in scenes:
+    for scene in [] if args.time_only else scenes:
         for variant in variants:
             row, (raw, sealed) = run_variant(scene, variant, args, print)
             rows.append(row)
@@ -266,7 +281,8 @@ def main(argv=None) -> int:
                 pictures.append((f"after: {variant}, as exported", sealed))
             write_outputs(run, rows, variants, earlier, timed)  # after every row
     if args.time_rounds and not args.append:
-        timed = step_times(scenes[0], variants, args, args.time_rounds)
+        on = ["default"] if args.quick else TIME_SCENES
+        timed = [step_times(scene, variants, args, args.time_rounds) for scene in on]
         write_outputs(run, rows, variants, earlier, timed)
     if pictures:
         plot(pictures, out / "floaters.png")

@@ -531,15 +531,17 @@ def floaters_table(m: dict) -> str:
     ]
     lo, hi = m["meta"]["load_average_before"][0], m["meta"]["load_average_after"][0]
     note = f"Load average {lo:.1f} before, {hi:.1f} after."
-    t = m.get("step_time")
-    if t:  # the rows' steps/s come from runs minutes apart; this is timed side by side
+    for t in m.get("step_time") or []:  # the rows' steps/s come from runs minutes apart
         parts = [
             f"{k} {ms:.1f} ms" + (f" ({t['vs_color'][k]:.2f}x)" if t["vs_color"] else "")
             for k, ms in t["step_ms"].items()
         ]
+        size = f", {t['views']} views of {t['size']}" if t.get("size") else ""
         note += (
-            f" One training step on the {t['scene']} scene, timed interleaved in one process "
-            f"(minimum of {t['rounds']} rounds; x the colour loss's): " + ", ".join(parts) + "."
+            f" One training step on the {t['scene']} scene{size}, timed interleaved in one "
+            f"process (minimum of {t['rounds']} rounds; x the colour loss's): "
+            + ", ".join(parts)
+            + "."
         )
     return "\n".join(_table(head, rows) + ["", note + " " + _src("floaters.json")])
 

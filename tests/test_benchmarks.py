@@ -63,8 +63,9 @@ def _floaters(data, out):
         assert 0.0 <= r["empty_space_mass"] <= 1.0
         splits = ("depth_rmse_opaque", "depth_rmse_clear", "depth_rmse_edge", "depth_rmse_off_edge")
         assert all(r[k] is not None for k in splits), r
-    t = data["step_time"]  # the variants' steps timed side by side, against the colour loss
-    assert t["scene"] == "default" and t["rounds"] == 3  # --quick's rounds
+    (t,) = data["step_time"]  # the variants' steps timed side by side, against the colour loss
+    assert t["scene"] == "default" and t["rounds"] == 3  # --quick's rounds, on default only
+    assert t["size"] == "16 x 16" and t["views"] > 0
     assert t["step_ms"].keys() == t["vs_color"].keys() == {"color", "random_background"}
     assert all(math.isfinite(v) and v > 0 for v in t["step_ms"].values())
     ratio = t["step_ms"]["random_background"] / t["step_ms"]["color"]
