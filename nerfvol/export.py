@@ -40,7 +40,6 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
-from nerfvol.rays import camera_rays, intersect_box
 from nerfvol.render import Renderer, render_rays
 
 
@@ -236,7 +235,7 @@ def field_mesh(
     hollows of the solids first (``seal_cavities``; for a trained field, whose dense solids
     come out hollow). ``views``: ``(camera, poses)``, the views the field was trained on: the
     faces none of them sees with at least ``min_transmittance`` of the light are removed
-    (``view_transmittance``, ``hide_unseen``)."""
+    (``vertex_transmittance``, ``hide_unseen``)."""
     if level is None:
         level = surface_level(box_min, box_max, resolution, opacity, spacing)
     sigma, h = density_grid(field_fn, params, box_min, box_max, resolution)
@@ -249,8 +248,8 @@ def field_mesh(
     mesh = extract_mesh(sigma, level, box_min, h)
     hidden = {}
     if views is not None:
-        seen = view_transmittance(sigma, box_min, h, *views)
-        mesh, n = hide_unseen(mesh, seen, box_min, h, min_transmittance)
+        seen = vertex_transmittance(sigma, box_min, h, mesh.vertices, *views)
+        mesh, n = hide_unseen(mesh, seen, min_transmittance)
         hidden = {"hidden_faces": n, "min_transmittance": float(min_transmittance)}
     if colors:
         mesh = mesh._replace(colors=vertex_colors(field_fn, params, mesh, h))
@@ -332,35 +331,53 @@ def seal_cavities(sigma: np.ndarray, level: float) -> tuple[np.ndarray, dict]:
     return out, {"sealed_points": int(np.count_nonzero(hollow)), "kept_cavities": kept}
 
 
-@functools.partial(jax.jit, static_argnums=(5,))
-def _march_views(seen, sigma, box_min, spacing, rays, steps):
-    """``seen [R^3 + 1]`` with, at each grid point a ray of ``rays`` passes, the largest
-    transmittance from the ray's origin to it (the grid read at its nearest point, steps of the
-    smallest spacing); the extra slot takes the steps outside the grid."""
+def _trilinear(sigma, g):
+    """``sigma [R, R, R]`` read at grid coordinates ``g [..., 3]`` (in ``[0, R - 1]``)."""
     r = sigma.shape[0]
-    o, d = rays
-    near, far, hit = intersect_box(o, d, box_min, box_min + spacing * (r - 1))
+    i0 = jnp.clip(jnp.floor(g).astype(jnp.int32), 0, r - 2)
+    f = g - i0
+    out = jnp.zeros(g.shape[:-1], sigma.dtype)
+    for corner in np.ndindex(2, 2, 2):
+        w = functools.reduce(
+            jnp.multiply, [f[..., k] if c else 1 - f[..., k] for k, c in enumerate(corner)]
+        )
+        i = [i0[..., k] + c for k, c in enumerate(corner)]
+        out = out + w * sigma[i[0], i[1], i[2]]
+    return out
+
+
+@functools.partial(jax.jit, static_argnames="steps")
+def _towards(sigma, box_min, spacing, x, centre, steps: int):
+    """``[P]``: the transmittance from each point ``x [P, 3]`` to the camera centre
+    ``centre [3]`` through the grid ``sigma`` (trilinear reads at ``(k + 1/2) dt``, ``k <
+    steps``, ``dt`` the smallest spacing, inside the grid and short of the centre)."""
+    r = sigma.shape[0]
+    v = centre[None, :] - x
+    length = jnp.linalg.norm(v, axis=-1)
+    d = v / jnp.maximum(length, 1e-12)[:, None]
     dt = jnp.min(spacing)
-    t = near[:, None] + dt * (jnp.arange(steps, dtype=o.dtype) + 0.5)[None, :]
-    inside = hit[:, None] & (t < far[:, None])
-    x = o[:, None, :] + t[..., None] * d[:, None, :]
-    idx = jnp.round((x - box_min[None, None, :]) / spacing[None, None, :]).astype(jnp.int32)
-    idx = jnp.clip(idx, 0, r - 1)
-    flat = jnp.where(inside, (idx[..., 0] * r + idx[..., 1]) * r + idx[..., 2], r**3)
-    tau = jnp.where(inside, sigma.reshape(-1)[jnp.minimum(flat, r**3 - 1)], 0.0) * dt
-    before = jnp.exp(-(jnp.cumsum(tau, axis=1) - tau))  # transmittance up to each step
-    return seen.at[flat].max(before)
+    t = dt * (jnp.arange(steps, dtype=x.dtype) + 0.5)
+    g = (x[:, None, :] + t[None, :, None] * d[:, None, :] - box_min[None, None]) / spacing[
+        None, None
+    ]
+    inside = jnp.all((g >= 0) & (g <= r - 1), axis=-1) & (t[None, :] < length[:, None])
+    s = jnp.where(inside, _trilinear(sigma, jnp.clip(g, 0, r - 1)), 0.0)
+    return jnp.exp(-jnp.sum(s, axis=-1) * dt)
 
 
-def view_transmittance(sigma, box_min, spacing, camera, poses, chunk: int = 1 << 13):
-    """``[R, R, R]`` float32: for each point of the density grid ``sigma [R, R, R]`` (at
-    ``grid_points``), the largest share of the light leaving it that reaches one of the
-    cameras ``camera`` at ``poses [N, 4, 4]`` (the training views: what the data saw), 0 where
-    no view looks. Each view is marched through the grid with rays about one grid spacing
-    apart at the box's centre (the camera rescaled to that, whatever its image size), in steps
-    of the spacing; the result is max-filtered over the 3 x 3 x 3 neighbours, so that a point
-    between two rays takes the better of them (it errs towards seen)."""
-    from scipy import ndimage
+def vertex_transmittance(
+    sigma, box_min, spacing, points, camera, poses, chunk: int = 1 << 12
+) -> np.ndarray:
+    """``[P]`` float32: for each point ``points [P, 3]`` (a mesh's vertices) the largest share
+    of the light leaving it that reaches one of the cameras ``camera`` at ``poses [N, 4, 4]``
+    (the training views: what the data saw) through the density grid ``sigma [R, R, R]`` (at
+    ``grid_points``), among the views in whose image it lies, in front of the camera; 0 where
+    no view looks. The march starts at the point itself and goes straight to each camera
+    centre in steps of the spacing, the grid read trilinearly: a face on a solid's underside
+    is judged by the light it sends up into the solid, not by the empty space below it that
+    low cameras see past it (``nerfvol.surface.seen_points`` asks the same of the exact
+    scene)."""
+    from nerfvol.rays import project
 
     sigma = np.asarray(sigma, np.float32)
     r = sigma.shape[0]
@@ -369,46 +386,50 @@ def view_transmittance(sigma, box_min, spacing, camera, poses, chunk: int = 1 <<
     poses = np.asarray(poses, np.float64)
     if poses.ndim != 3 or poses.shape[1:] != (4, 4) or len(poses) == 0:
         raise ValueError(f"poses must be [N, 4, 4] with N >= 1, got {poses.shape}")
+    x = np.asarray(points, np.float64).reshape(-1, 3)
     h = np.broadcast_to(np.asarray(spacing, np.float64), (3,))
-    lo = np.asarray(box_min, np.float64)
-    centre = lo + 0.5 * (r - 1) * h
-    dist = float(np.median(np.linalg.norm(poses[:, :3, 3] - centre, axis=-1)))
-    cam = camera.scaled(dist / (camera.focal * float(np.min(h))))
-    steps = int(np.ceil(np.linalg.norm(h * (r - 1)) / np.min(h))) + 1
-    seen = jnp.zeros(r**3 + 1, jnp.float32)
-    grid, lo32, h32 = (jnp.asarray(a, jnp.float32) for a in (sigma, lo, h))
+    steps = int(np.ceil(np.linalg.norm(h * (r - 1)) / np.min(h))) + 1  # the grid's diagonal
+    grid, lo32, h32 = (jnp.asarray(a, jnp.float32) for a in (sigma, box_min, h))
+    best = np.zeros(len(x), np.float32)
+    pad = (-len(x)) % chunk  # fixed-size chunks: one compilation
+    xs = np.concatenate([x, np.broadcast_to(x[:1], (pad, 3))]) if len(x) else x
     for pose in poses:
-        rays = camera_rays(cam, jnp.asarray(pose, jnp.float32))
-        o, d = (np.asarray(a).reshape(-1, 3) for a in rays)
-        pad = (-len(o)) % chunk
-        o, d = (np.concatenate([a, np.broadcast_to(a[:1], (pad, 3))]) for a in (o, d))
-        for i in range(0, len(o), chunk):
-            part = (jnp.asarray(o[i : i + chunk]), jnp.asarray(d[i : i + chunk]))
-            seen = _march_views(seen, grid, lo32, h32, part, steps)
-    seen = np.asarray(seen[:-1]).reshape(r, r, r)
-    return ndimage.maximum_filter(seen, size=3, mode="nearest")
+        uv = np.asarray(project(camera, jnp.asarray(pose), jnp.asarray(x)))
+        ahead = (x - pose[:3, 3]) @ -pose[:3, 2] > 0
+        frame = ahead & (uv[:, 0] >= 0) & (uv[:, 0] <= camera.width)
+        frame &= (uv[:, 1] >= 0) & (uv[:, 1] <= camera.height)
+        if not frame.any():
+            continue
+        centre = jnp.asarray(pose[:3, 3], jnp.float32)
+        seen = np.concatenate(
+            [
+                np.asarray(
+                    _towards(
+                        grid, lo32, h32, jnp.asarray(xs[i : i + chunk], jnp.float32), centre, steps
+                    )
+                )
+                for i in range(0, len(xs), chunk)
+            ]
+        )[: len(x)]
+        best = np.maximum(best, np.where(frame, seen, 0.0))
+    return best
 
 
-def hide_unseen(
-    mesh: Mesh, seen: np.ndarray, box_min, spacing, min_transmittance: float = 0.5
-) -> tuple[Mesh, int]:
-    """``mesh`` without the faces no view sees: a face stays when each of its vertices has,
-    at one of the 8 grid points around it, a ``seen`` (``view_transmittance``) of at least
-    ``min_transmittance``. Returns the mesh (unused vertices dropped) and the number of faces
-    removed. A trained field's dense solids come out with walls inside them that no training
-    view sees through the matter in front (hollows open to the outside, which
-    ``seal_cavities`` cannot fill): the data never placed those walls."""
+def hide_unseen(mesh: Mesh, seen: np.ndarray, min_transmittance: float = 0.5) -> tuple[Mesh, int]:
+    """``mesh`` without the faces no view sees: a face stays when each of its vertices has a
+    ``seen [V]`` (``vertex_transmittance``) of at least ``min_transmittance``. Returns the mesh
+    (unused vertices dropped) and the number of faces removed. A trained field's dense solids
+    come out with walls inside them that no training view sees through the matter in front
+    (hollows open to the outside, which ``seal_cavities`` cannot fill), and with faces where
+    no view looks (a solid's underside, for cameras above it): the data never placed those."""
     if not 0.0 <= min_transmittance <= 1.0:
         raise ValueError(f"min_transmittance must be in [0, 1], got {min_transmittance}")
     seen = np.asarray(seen)
-    r = seen.shape[0]
-    g = (mesh.vertices - np.asarray(box_min, np.float64)) / np.asarray(spacing, np.float64)
-    i0 = np.clip(np.floor(g).astype(np.int64), 0, r - 2)
-    best = np.zeros(len(g))
-    for corner in np.ndindex(2, 2, 2):
-        i = i0 + np.asarray(corner)
-        best = np.maximum(best, seen[i[:, 0], i[:, 1], i[:, 2]])
-    keep = np.all(best[mesh.faces] >= min_transmittance, axis=1)
+    if seen.shape != (len(mesh.vertices),):
+        raise ValueError(
+            f"seen must hold one value per vertex, [{len(mesh.vertices)}], got {seen.shape}"
+        )
+    keep = np.all(seen[mesh.faces] >= min_transmittance, axis=1)
     used, faces = np.unique(mesh.faces[keep], return_inverse=True)
     out = Mesh(
         mesh.vertices[used],

@@ -290,28 +290,62 @@ def test_seal_cavities_fills_a_hollow_solid_and_keeps_a_cavity_that_holds_matter
     assert info == {"sealed_points": 0, "kept_cavities": 1} and np.array_equal(same, core)
 
 
-def test_view_transmittance_is_the_closed_form_through_a_slab():
+def test_vertex_transmittance_is_the_closed_form_through_a_slab():
     """One camera on the +x axis looking at a slab of density 2 (0.4 thick, |x| < 0.2): the
     light of a point behind it arrives with exp(-2 * 0.4) = 0.449 (to within a grid step of
-    the slab's thickness, the grid read at its nearest point), in front of it with 1; two
-    opposite cameras see both sides with 1."""
+    the slab's thickness: the grid read trilinearly), of a point in front of it with 1; two
+    opposite cameras see both sides with 1; a point outside the camera's image, or behind
+    it, is seen by no view (0)."""
     pts, _, h = _radius_grid()
     slab = np.where(np.abs(pts[..., 0]) < 0.2, 2.0, 0.0)
     cam = Camera.from_fov(32, 32, np.deg2rad(40.0))
     right = look_at((3.0, 0.0, 0.0))
-    seen = E.view_transmittance(slab, (-1.0, -1.0, -1.0), h, cam, right[None])
-    assert seen.shape == slab.shape and seen.dtype == np.float32
-    axis = (np.abs(pts[..., 1]) < 0.3) & (np.abs(pts[..., 2]) < 0.3)
-    behind, front = axis & (pts[..., 0] < -0.35), axis & (pts[..., 0] > 0.35)
-    lo, hi = np.exp(-2.0 * (0.4 + 2 * h[0])), np.exp(-2.0 * (0.4 - 2 * h[0]))
-    assert np.all((seen[behind] >= lo) & (seen[behind] <= hi)), (seen[behind].min(), lo, hi)
-    assert np.allclose(seen[front], 1.0)
-    both = E.view_transmittance(
-        slab, (-1.0, -1.0, -1.0), h, cam, np.stack([right, look_at((-3.0, 0.0, 0.0))])
+    rng = np.random.default_rng(0)
+    yz = rng.uniform(-0.3, 0.3, (200, 2))
+    behind = np.column_stack([rng.uniform(-0.9, -0.35, 200), yz])
+    front = np.column_stack([rng.uniform(0.35, 0.9, 200), yz])
+    lo = (-1.0, -1.0, -1.0)
+    seen = E.vertex_transmittance(slab, lo, h, np.vstack([behind, front]), cam, right[None])
+    assert seen.shape == (400,) and seen.dtype == np.float32
+    low, high = np.exp(-2.0 * (0.4 + 2 * h[0])), np.exp(-2.0 * (0.4 - 2 * h[0]))
+    assert np.all((seen[:200] >= low) & (seen[:200] <= high)), (seen[:200].min(), low, high)
+    assert np.allclose(seen[200:], 1.0)
+    both = E.vertex_transmittance(
+        slab, lo, h, np.vstack([behind, front]), cam, np.stack([right, look_at((-3.0, 0.0, 0.0))])
     )
-    assert np.allclose(both[behind | front], 1.0)
+    assert np.allclose(both, 1.0)
+    narrow = Camera.from_fov(32, 32, np.deg2rad(10.0))
+    away = np.array([[0.5, 0.9, 0.9], [3.5, 0.0, 0.0]])  # outside the image; behind the camera
+    assert np.all(E.vertex_transmittance(slab, lo, h, away, narrow, right[None]) == 0.0)
     with pytest.raises(ValueError, match=r"poses must be \[N, 4, 4\]"):
-        E.view_transmittance(slab, (-1.0, -1.0, -1.0), h, cam, right)
+        E.vertex_transmittance(slab, lo, h, behind, cam, right)
+
+
+def test_hide_unseen_removes_a_solid_underside_that_low_cameras_see_past():
+    """An opaque cube (density 20, |x|, |y|, |z| < 0.3) seen by cameras above it, some at an
+    elevation of 3 degrees: they see the empty space just under the cube past its edges, but
+    no light of its underside reaches them (it goes up into the cube). The underside is
+    removed (all of it more than two cells from its edges; the rim within about a cell, whose
+    light crosses a sliver of the grid's ramp, may stay), its top and sides stay whole. (A
+    rule that let a face borrow the light of grid points two cells away kept all of the
+    underside: the solid scene's box bottom, in benchmarks/mesh.json before.)"""
+    pts, _, h = _radius_grid()
+    lo = (-1.0, -1.0, -1.0)
+    cube = np.where(np.all(np.abs(pts) < 0.3, axis=-1), 20.0, 0.0)
+    mesh = E.extract_mesh(cube, 10.0, lo, h)
+    el, az = np.meshgrid(np.deg2rad([3.0, 30.0]), np.deg2rad(np.arange(8) * 45.0 + 10.0))
+    eyes = np.stack([np.cos(el) * np.cos(az), np.cos(el) * np.sin(az), np.sin(el)], -1)
+    poses = np.stack([look_at(3.0 * e) for e in eyes.reshape(-1, 3)])
+    cam = Camera.from_fov(32, 32, np.deg2rad(40.0))
+    seen = E.vertex_transmittance(cube, lo, h, mesh.vertices, cam, poses)
+    out, removed = E.hide_unseen(mesh, seen, 0.5)
+    fv = mesh.vertices[mesh.faces]
+    bottom, top = np.all(fv[..., 2] < -0.25, axis=1), np.all(fv[..., 2] > 0.25, axis=1)
+    inner = bottom & np.all(np.abs(fv[..., :2]) < 0.3 - 2 * h[0], axis=(1, 2))
+    kept = np.all(seen[mesh.faces] >= 0.5, axis=1)
+    assert inner.sum() > 50 and not kept[inner].any()
+    assert kept[~bottom].all() and top.sum() > 100
+    assert removed == np.count_nonzero(~kept) and len(out.faces) == kept.sum()
 
 
 def test_hide_unseen_removes_the_walls_behind_opaque_matter_and_keeps_those_seen_through():
@@ -335,8 +369,8 @@ def test_hide_unseen_removes_the_walls_behind_opaque_matter_and_keeps_those_seen
         rad = np.linalg.norm(mesh.vertices, axis=-1)
         inner = rad < 0.45
         assert inner.sum() > 100 and (~inner).sum() > 100
-        seen = E.view_transmittance(ball, lo, h, cam, poses)
-        out, removed = E.hide_unseen(mesh, seen, lo, h)
+        seen = E.vertex_transmittance(ball, lo, h, mesh.vertices, cam, poses)
+        out, removed = E.hide_unseen(mesh, seen)
         kept_r = np.linalg.norm(out.vertices, axis=-1)
         # near the opening the inner wall is seen through it: judge the rest of the ball
         low, kept_low = mesh.vertices[:, 2] < 0.2, out.vertices[:, 2] < 0.2
@@ -346,10 +380,12 @@ def test_hide_unseen_removes_the_walls_behind_opaque_matter_and_keeps_those_seen
             assert removed > 0 and not np.any((kept_r < 0.45) & kept_low)
             assert np.sum((kept_r >= 0.45) & kept_low) == np.sum(~inner & low)  # outer intact
         assert len(out.faces) == len(mesh.faces) - removed and out.faces.max() < len(out.vertices)
-        everything, n = E.hide_unseen(mesh, seen, lo, h, min_transmittance=0.0)
+        everything, n = E.hide_unseen(mesh, seen, min_transmittance=0.0)
         assert n == 0 and len(everything.faces) == len(mesh.faces)
     with pytest.raises(ValueError, match="min_transmittance"):
-        E.hide_unseen(mesh, seen, lo, h, min_transmittance=1.5)
+        E.hide_unseen(mesh, seen, min_transmittance=1.5)
+    with pytest.raises(ValueError, match="one value per vertex"):
+        E.hide_unseen(mesh, seen[:-1])
 
 
 def test_ellipsoid_and_box_distances_match_brute_force():
