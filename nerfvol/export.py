@@ -40,6 +40,7 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
+from nerfvol.rays import project
 from nerfvol.render import Renderer, render_rays
 
 
@@ -377,8 +378,6 @@ def vertex_transmittance(
     is judged by the light it sends up into the solid, not by the empty space below it that
     low cameras see past it (``nerfvol.surface.seen_points`` asks the same of the exact
     scene)."""
-    from nerfvol.rays import project
-
     sigma = np.asarray(sigma, np.float32)
     r = sigma.shape[0]
     if sigma.shape != (r, r, r):
@@ -401,16 +400,11 @@ def vertex_transmittance(
         if not frame.any():
             continue
         centre = jnp.asarray(pose[:3, 3], jnp.float32)
-        seen = np.concatenate(
-            [
-                np.asarray(
-                    _towards(
-                        grid, lo32, h32, jnp.asarray(xs[i : i + chunk], jnp.float32), centre, steps
-                    )
-                )
-                for i in range(0, len(xs), chunk)
-            ]
-        )[: len(x)]
+        seen = np.zeros(len(xs), np.float32)
+        for i in range(0, len(xs), chunk):
+            part = jnp.asarray(xs[i : i + chunk], jnp.float32)
+            seen[i : i + chunk] = np.asarray(_towards(grid, lo32, h32, part, centre, steps))
+        seen = seen[: len(x)]
         best = np.maximum(best, np.where(frame, seen, 0.0))
     return best
 
