@@ -15,8 +15,9 @@ vertex. A run trained with empty-space skipping is meshed through its occupancy 
 A trained run's dense solids come out hollow (no view sees their inside): their hollows are
 filled first (``nerfvol.export.seal_cavities``; a cavity that holds matter of its own is
 kept; ``--keep-cavities`` keeps them all), and the faces that none of the run's training views
-sees with at least half of its light are removed (``nerfvol.export.hide_unseen``: the walls of
-hollows that open to the outside, which sealing cannot fill; ``--keep-hidden`` keeps them).
+sees with at least half of its light are removed (``nerfvol.export.hide_unseen``, each vertex
+marched to each training camera: the walls of hollows that open to the outside, which sealing
+cannot fill, and the undersides no camera looks at; ``--keep-hidden`` keeps them).
 ``--accuracy`` also prints the distances from the mesh to the scene's true surfaces.
 Bad input is one line on stderr and exit status 2.
 """
@@ -65,8 +66,8 @@ def build_parser() -> argparse.ArgumentParser:
         "--keep-hidden",
         action="store_true",
         help="keep the faces no training view sees with half its light (by default they are "
-        "removed, nerfvol.export.hide_unseen: walls inside the matter that the data never "
-        "placed)",
+        "removed, nerfvol.export.hide_unseen: walls inside the matter and undersides that "
+        "the data never placed)",
     )
     p.add_argument(
         "--accuracy",
