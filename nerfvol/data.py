@@ -524,9 +524,10 @@ def opaque_surfaces(alphas) -> bool:
     """Whether training pixels of opacity ``alphas [..., H, W]`` (``training_alphas``: views
     of H x W pixels) show opaque surfaces only: at most ``PART_SHARE`` of the pixels with alpha
     > ``PART_ALPHA`` are below ``1 - PART_ALPHA`` off the edges (pixels within ``EDGE_PX`` of
-    both a clear and an opaque pixel; an array of fewer than two axes has no edges). Then each ray ends at one point, the
-    prior of the distortion loss (``[loss] distortion = "auto"``); semi-transparency in the
-    data turns it off. False without alphas or without a covered pixel."""
+    both a clear and an opaque pixel; an array of fewer than two axes has no edges). Then each
+    ray ends at one point, the prior of the distortion loss (``[loss] distortion = "auto"``);
+    semi-transparency in the data turns it off. False without alphas or without a covered
+    pixel."""
     if alphas is None:
         return False
     a = np.asarray(alphas)

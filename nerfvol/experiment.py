@@ -33,6 +33,7 @@ from __future__ import annotations
 
 import contextlib
 import dataclasses
+import functools
 import json
 import shutil
 import time
@@ -279,9 +280,13 @@ def check_resumable(run_dir: Path, cfg: config_lib.Config, train_split=None) -> 
     fixed += [("train", k) for k in _FIXED_TRAIN_KEYS]
     default = config_lib.to_dict(config_lib.Config())  # a key older checkpoints did not have
 
+    @functools.cache
+    def auto():  # decided once: it reads every training pixel
+        return T.auto_distortion(train_split)
+
     def decided(sec, k, value):
         if (sec, k) == ("loss", "distortion") and value == "auto" and train_split is not None:
-            return T.auto_distortion(train_split)
+            return auto()
         return value
 
     def was(sec, k):
