@@ -42,6 +42,12 @@ class ConfigError(ValueError):
 class SceneConfig:
     file: str = spec("synthetic_scenes/default.toml", doc="scene TOML file")
     resolution: int = spec(0, range=(0, 4096), doc="image width/height; 0 = the scene rig's")
+    train_views: int = spec(
+        0,
+        range=(0, 100_000),
+        doc="training views to render; 0 = the scene rig's (its val and test views stay as "
+        "they are: the same test set for any count)",
+    )
     cache_dir: str = spec(".cache/datasets", doc="where rendered ground-truth datasets are cached")
 
 

@@ -36,6 +36,7 @@ Conventions:
 
 from __future__ import annotations
 
+import dataclasses
 import hashlib
 import json
 import os
@@ -168,14 +169,22 @@ def write_split(out_dir: Path, split: str, camera: Camera, poses, gt, extra: dic
     (out_dir / f"transforms_{split}.json").write_text(json.dumps(doc, indent=1))
 
 
-def render_dataset(scene, out_dir, progress: bool = True, resolution: int | None = None) -> Path:
+def render_dataset(
+    scene,
+    out_dir,
+    progress: bool = True,
+    resolution: int | None = None,
+    train_views: int | None = None,
+) -> Path:
     """Render all splits of ``scene``'s rig with the exact solver (float64) into ``out_dir``.
 
-    ``resolution`` overrides the rig's width and height (square). Returns ``out_dir``.
+    ``resolution`` overrides the rig's width and height (square), ``train_views`` its number of
+    training views (the orbit's poses depend on the count, the other splits' do not). Returns
+    ``out_dir``.
     """
     from tqdm import tqdm
 
-    rig = scene.rig
+    rig = scene.rig if train_views is None else dataclasses.replace(scene.rig, train=train_views)
     camera = rig.camera()
     if resolution is not None:
         camera = Camera.from_fov(resolution, resolution, camera.fov_x)
@@ -217,10 +226,15 @@ def render_dataset(scene, out_dir, progress: bool = True, resolution: int | None
     return out_dir
 
 
-def dataset_key(scene_file: str | Path, resolution: int | None = None) -> str:
-    """Cache key: hash of the scene file's bytes, the resolution override, the render version."""
+def dataset_key(
+    scene_file: str | Path, resolution: int | None = None, train_views: int | None = None
+) -> str:
+    """Cache key: hash of the scene file's bytes, the resolution and view-count overrides, the
+    render version."""
     h = hashlib.sha256(Path(scene_file).read_bytes())
     h.update(f"|res={resolution}|v={RENDER_VERSION}".encode())
+    if train_views is not None:  # absent from keys made before the override existed
+        h.update(f"|train={train_views}".encode())
     return h.hexdigest()[:16]
 
 
@@ -229,8 +243,10 @@ def ensure_dataset(
     root: str | Path = Path(".cache/datasets"),
     progress: bool = True,
     resolution: int | None = None,
+    train_views: int | None = None,
 ) -> Path:
-    """Path of the rendered dataset of ``scene_file``, rendering it once per file content.
+    """Path of the rendered dataset of ``scene_file``, rendering it once per file content
+    (and per ``resolution`` / ``train_views`` override, see ``render_dataset``).
 
     The directory is ``root / "<name>-<key>"`` with ``key = dataset_key(...)``: an unchanged
     scene file reuses the cache, any edit renders anew. Rendering goes to a temporary
@@ -240,12 +256,12 @@ def ensure_dataset(
     from nerfvol.scenes.loader import load_scene
 
     scene = load_scene(scene_file)
-    out = Path(root) / f"{scene.name}-{dataset_key(scene_file, resolution)}"
+    out = Path(root) / f"{scene.name}-{dataset_key(scene_file, resolution, train_views)}"
     if (out / "meta.json").is_file():
         return out
     tmp = out.with_name(f"{out.name}.tmp-{os.getpid()}")
     shutil.rmtree(tmp, ignore_errors=True)
-    render_dataset(scene, tmp, progress=progress, resolution=resolution)
+    render_dataset(scene, tmp, progress=progress, resolution=resolution, train_views=train_views)
     try:
         os.replace(tmp, out)
     except OSError:  # someone else finished first

@@ -211,6 +211,7 @@ def load_data(cfg: config_lib.Config, progress: bool = True):
         cfg.scene.file,
         cfg.scene.cache_dir,
         resolution=cfg.scene.resolution or None,
+        train_views=cfg.scene.train_views or None,
         progress=progress,
     )
     # Train and evaluate on the exact float radiance where it exists, else on the images: one
@@ -232,6 +233,11 @@ def load_folder(cfg: config_lib.Config):
         raise config_lib.ConfigError(
             f"scene.resolution = {cfg.scene.resolution} renders a scene file; with data.path "
             "use data.downscale = k instead (or remove data.path)"
+        )
+    if cfg.scene.train_views:
+        raise config_lib.ConfigError(
+            f"scene.train_views = {cfg.scene.train_views} renders a scene file; a data.path "
+            "folder trains on the views it holds (remove one of the two)"
         )
     given = d.box_min != (0.0, 0.0, 0.0) or d.box_max != (0.0, 0.0, 0.0)
     if d.bounds == "box":

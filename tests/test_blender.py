@@ -296,6 +296,7 @@ def test_data_section_validates_and_round_trips(tmp_path):
     path = f"data.path={json.dumps(str(FIXTURE))}"
     for extra, msg in [
         (["scene.resolution=16"], "use data.downscale"),
+        (["scene.train_views=64"], "trains on the views it holds"),
         (["data.box_max=[1, 1, 1]"], 'only used with data.bounds = "box"'),
         (['data.bounds="box"', "data.box_min=[1, 0, 0]", "data.box_max=[1, 1, 1]"], "box_min < "),
     ]:

@@ -95,6 +95,20 @@ def test_cache_reuses_unchanged_and_rerenders_changed(tiny, monkeypatch):
     assert not [p for p in os.listdir(root) if ".tmp-" in p]
 
 
+def test_train_views_override_keeps_the_test_set(tiny):
+    """``train_views`` renders more training views into their own cache folder; the test split
+    is the same, pixel for pixel, and the override left out keeps the original key."""
+    scene_file, path = tiny
+    more = ensure_dataset(scene_file, path.parent, progress=False, train_views=5)
+    assert more != path
+    assert data.dataset_key(scene_file) == path.name.split("-")[-1]
+    a, b = read_dataset(path), read_dataset(more)
+    assert b.train.poses.shape == (5, 4, 4) and a.train.poses.shape == (2, 4, 4)
+    assert b.meta["views"]["train"] == 5
+    np.testing.assert_array_equal(a.test.poses, b.test.poses)
+    np.testing.assert_array_equal(a.test.color, b.test.color)
+
+
 def test_rgba_pngs_are_composited_onto_the_background(tmp_path):
     rgba = np.zeros((4, 5, 4), dtype=np.uint8)
     rgba[..., 0] = 255  # red
