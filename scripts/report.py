@@ -546,6 +546,52 @@ def floaters_table(m: dict) -> str:
     return "\n".join(_table(head, rows) + ["", note + " " + _src("floaters.json")])
 
 
+def views() -> str:
+    return views_table(_load("views.json"))
+
+
+def views_md(v: dict) -> str:
+    return _doc("Training views against the depth error at the silhouettes", v["meta"],
+                [views_table(v)])  # fmt: skip
+
+
+def views_table(v: dict) -> str:
+    rows = []
+    for r in v["rows"]:
+        fl = r["floater_opacity"] or {}
+        grid = f"{r['grid_max_res']}" + (
+            " (sized by the pixels)" if r["grid_sized_by_data"] else ""
+        )
+        rows.append(
+            [
+                r["train_views"],
+                grid,
+                f"{r['test_psnr']:.2f} dB",
+                f"{r['depth_rmse']:.4f}",
+                f"{r['depth_rmse_edge']:.3f} / {r['depth_rmse_off_edge']:.4f}",
+                _f(fl.get("p99"), "{:.1e}"),
+                f"{r['train_seconds']:.0f} s",
+                f"{r['dataset_render_seconds']:.1f} s",
+            ]
+        )
+    head = [
+        "training views",
+        "finest grid resolution",
+        "test PSNR",
+        "depth RMSE",
+        "on / off the silhouette",
+        "floater p99",
+        "training time",
+        "dataset render",
+    ]
+    r0 = v["rows"][0]
+    note = (
+        f"The main job ({r0['steps']} steps, {r0['image_size'][0]} x {r0['image_size'][1]} px) "
+        f"with `scene.train_views` set; the same {r0['test_views']} test views in every row."
+    )
+    return "\n".join(_table(head, rows) + ["", note + " " + _src("views.json")])
+
+
 def depth() -> str:
     q = _load("quadrature.json")
     rows = []
@@ -1200,6 +1246,7 @@ MARKDOWN = {  # benchmarks/<name>.md from <name>.json, one function each
     "skipping": skipping_md,
     "solver": solver_md,
     "training": training_md,
+    "views": views_md,
 }
 
 

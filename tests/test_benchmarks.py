@@ -123,6 +123,18 @@ def _scale(data, out):
     )
 
 
+def _views(data, out):
+    rows = data["rows"]
+    assert data["scene"] == "default" and [r["train_views"] for r in rows] == [4, 8]
+    assert all(r["steps"] == 20 and r["grid_sized_by_data"] for r in rows)
+    assert rows[0]["test_views"] == rows[1]["test_views"] == 2  # one test set for every count
+    assert all(r["image_size"] == [16, 16] and r["dataset_render_seconds"] > 0 for r in rows)
+    for r in rows:
+        assert r["depth_rmse_edge"] is not None and r["depth_rmse_off_edge"] is not None
+        assert 0 < r["depth_rmse"] and 5 < r["test_psnr"] < 60 and r["steps_per_s"] > 0
+    assert (out / "views.md").is_file()
+
+
 # What a quick run needs besides --quick --out (its runs and datasets kept in tmp_path), and
 # what its json must hold. Each script runs in its own process: each configures its devices
 # before jax starts (bench_adaptive one device, the others all), and the metadata block
@@ -131,8 +143,15 @@ EXTRA_ARGS = {
     "floaters": ["--runs", "{tmp}/runs", "--cache-dir", "{tmp}/cache"],
     "mesh": ["--runs", "{tmp}/runs", "--cache-dir", "{tmp}/cache"],
     "scale": ["--cache", "{tmp}/cache"],
+    "views": ["--runs", "{tmp}/runs", "--cache-dir", "{tmp}/cache"],
 }
-CONTENT = {"adaptive": _adaptive, "floaters": _floaters, "mesh": _mesh, "scale": _scale}
+CONTENT = {
+    "adaptive": _adaptive,
+    "floaters": _floaters,
+    "mesh": _mesh,
+    "scale": _scale,
+    "views": _views,
+}
 
 
 @pytest.mark.slow

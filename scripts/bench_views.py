@@ -1,0 +1,116 @@
+"""Training views against the depth error at the silhouettes: the main job with more views.
+
+    python scripts/bench_views.py             # 32 (the main job) .. 512 views, ~12 min, alone
+    python scripts/bench_views.py --quick     # seconds: 16 px, 20 steps (a test runs it)
+
+Each row is the main job (``configs/default.toml``, the same budget of steps) with
+``scene.train_views = N``: N orbit views of the default scene rendered by the exact solver,
+and the same 8 test views for every N (the test split's poses do not depend on the training
+count). A row reports the test PSNR, the depth RMSE over all test pixels, on the exact
+silhouette and off it (``nerfvol.geometry``), the floater opacity p99, the training time and
+steps/s, and how long the exact solver took to render the dataset. ``--grid`` rows repeat the
+largest counts with a finer grid field (``field.grid_max_res``; the main job sizes it by the
+pixel footprint, which more views do not change). Writes ``benchmarks/views.json`` and
+``views.md``; ``python scripts/report.py`` writes the README's table from it.
+"""
+
+from __future__ import annotations
+
+import json
+import sys
+import time
+from pathlib import Path
+
+sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
+ROOT = Path(__file__).resolve().parents[1]
+
+import harness
+
+from nerfvol import devices  # before jax starts: the runs train on every core
+
+devices.configure()
+
+VIEWS = (32, 64, 128, 256, 512)
+GRID_ROWS = ((128, 128), (256, 128), (512, 128))  # (views, field.grid_max_res)
+QUICK = [*harness.quick_data_overrides(), "train.steps=20", "train.log_every=10"]
+
+
+def run_row(views: int, grid_max_res: int, args, log) -> dict:
+    from nerfvol import config as C
+    from nerfvol import geometry
+    from nerfvol.data import ensure_dataset
+    from nerfvol.experiment import run
+
+    overrides = [
+        f"scene.train_views={views}",
+        "eval.gif_frames=0",
+        "train.eval_every_seconds=0",  # evaluation only at the end: the budget is the steps
+        "train.eval_every=0",
+        *([f"field.grid_max_res={grid_max_res}"] if grid_max_res else []),
+        *(QUICK if args.quick else []),
+        *([f"scene.cache_dir={json.dumps(args.cache_dir)}"] if args.cache_dir else []),
+    ]
+    cfg = C.load(ROOT / "configs/default.toml", overrides)
+    run_dir = Path(args.runs) / f"views_{views}_grid_{grid_max_res or 'auto'}"
+    t0 = time.perf_counter()
+    dataset = ensure_dataset(  # the path run() renders to or reuses, with its render time
+        cfg.scene.file,
+        cfg.scene.cache_dir,
+        progress=False,
+        resolution=cfg.scene.resolution or None,
+        train_views=views,
+    )
+    meta = json.loads((dataset / "meta.json").read_text())
+    m = run(cfg, run_dir=run_dir, progress=False, write_images=False, log=lambda *_: None)
+    row = {
+        "train_views": views,
+        "test_views": len(m["per_view_psnr"]),
+        "image_size": meta["resolution"],
+        "grid_max_res": m["derived"]["grid_max_res"],
+        "grid_sized_by_data": not grid_max_res,
+        "steps": m["steps"],
+        "train_seconds": m["train_seconds"],
+        "steps_per_s": m["steps"] / m["train_seconds"],
+        "dataset_render_seconds": meta["render_seconds"],
+        "wall_seconds": time.perf_counter() - t0,
+        **{
+            k: m.get(k)
+            for k in (
+                "test_psnr",
+                "test_ssim",
+                "depth_rmse",
+                *geometry.DEPTH_SPLIT_KEYS,
+                "opacity_rmse",
+                "floater_opacity",
+            )
+        },
+    }
+    log(
+        f"{views:4d} views grid {row['grid_max_res']:4d}: {row['test_psnr']:.2f} dB, depth "
+        f"{row['depth_rmse']:.4f} (edge {row['depth_rmse_edge']:.4f}, off "
+        f"{row['depth_rmse_off_edge']:.4f}), {row['train_seconds']:.1f} s"
+    )
+    return row
+
+
+def main(argv=None) -> int:
+    p = harness.parser(__doc__)
+    p.add_argument("--views", type=int, nargs="*", help=f"training view counts (default {VIEWS})")
+    p.add_argument(
+        "--no-grid", action="store_true", help=f"leave out the finer-grid rows {GRID_ROWS}"
+    )
+    p.add_argument("--runs", default=str(ROOT / "runs" / "views_bench"))
+    p.add_argument("--cache-dir", help="dataset cache (default: the config's)")
+    args = p.parse_args(argv)
+    views = args.views or ((4, 8) if args.quick else VIEWS)
+    grid = [] if args.no_grid or args.quick else list(GRID_ROWS)
+    run = harness.begin("views", args)
+    rows = []
+    for n, res in [*((n, 0) for n in views), *grid]:
+        rows.append(run_row(n, res, args, print))
+        harness.write(run, {"scene": "default", "rows": rows})  # after every row
+    return 0
+
+
+if __name__ == "__main__":
+    raise SystemExit(main())
