@@ -256,6 +256,8 @@ def ensure_dataset(
     from nerfvol.scenes.loader import load_scene
 
     scene = load_scene(scene_file)
+    if train_views == scene.rig.train:  # the rig's own count: the rig's own dataset
+        train_views = None
     out = Path(root) / f"{scene.name}-{dataset_key(scene_file, resolution, train_views)}"
     if (out / "meta.json").is_file():
         return out

@@ -8,7 +8,8 @@ Each row is the main job (``configs/default.toml``, the same budget of steps) wi
 and the same 8 test views for every N (the test split's poses do not depend on the training
 count). A row reports the test PSNR, the depth RMSE over all test pixels, on the exact
 silhouette and off it (``nerfvol.geometry``), the floater opacity p99, the training time and
-steps/s, and how long the exact solver took to render the dataset. ``--grid`` rows repeat the
+steps/s, and how long the exact solver took to render the dataset; ``step_time``: one step
+with the fewest and with the most views' data, timed interleaved in one process. ``--grid`` rows repeat the
 largest counts with a finer grid field (``field.grid_max_res``; the main job sizes it by the
 pixel footprint, which more views do not change). Writes ``benchmarks/views.json`` and
 ``views.md``; ``python scripts/report.py`` writes the README's table from it.
@@ -32,6 +33,7 @@ devices.configure()
 
 VIEWS = (32, 64, 128, 256, 512)
 GRID_ROWS = ((128, 128), (256, 128), (512, 128))  # (views, field.grid_max_res)
+TIMING = harness.timing_note(60, "step_time only; a row's training time is its own run's")
 QUICK = [*harness.quick_data_overrides(), "train.steps=20", "train.log_every=10"]
 
 
@@ -93,6 +95,27 @@ def run_row(views: int, grid_max_res: int, args, log) -> dict:
     return row
 
 
+def step_times(views, args, rounds: int) -> dict:
+    """One training step with each view count's data, timed interleaved in one process
+    (``harness.time_variants``): what the data's size adds to a step, free of the drift
+    between the rows' runs."""
+    from nerfvol import config as C
+    from nerfvol import train as T
+    from nerfvol.experiment import load_data
+
+    calls = {}
+    for n in views:
+        overrides = [f"scene.train_views={n}", *(QUICK if args.quick else [])]
+        if args.cache_dir:
+            overrides.append(f"scene.cache_dir={json.dumps(args.cache_dir)}")
+        cfg = C.load(ROOT / "configs/default.toml", overrides)
+        scene, train, _ = load_data(cfg, progress=False)
+        su = T.setup(cfg, scene, train)
+        calls[str(n)] = harness.stepper(su.step, su.state, su.data)
+    ms = {k: 1e3 * v for k, v in harness.time_variants(calls, rounds).items()}
+    return {"rounds": rounds, "step_ms": ms}
+
+
 def main(argv=None) -> int:
     p = harness.parser(__doc__)
     p.add_argument("--views", type=int, nargs="*", help=f"training view counts (default {VIEWS})")
@@ -109,6 +132,8 @@ def main(argv=None) -> int:
     for n, res in [*((n, 0) for n in views), *grid]:
         rows.append(run_row(n, res, args, print))
         harness.write(run, {"scene": "default", "rows": rows})  # after every row
+    timed = step_times((min(views), max(views)), args, 3 if args.quick else 60)
+    harness.write(run, {"scene": "default", "rows": rows, "step_time": timed}, TIMING)
     return 0
 
 

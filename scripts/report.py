@@ -587,8 +587,16 @@ def views_table(v: dict) -> str:
     r0 = v["rows"][0]
     note = (
         f"The main job ({r0['steps']} steps, {r0['image_size'][0]} x {r0['image_size'][1]} px) "
-        f"with `scene.train_views` set; the same {r0['test_views']} test views in every row."
+        f"with `scene.train_views` set; the same {r0['test_views']} test views in every row. "
+        "A row's training time is its own run's."
     )
+    t = v.get("step_time")
+    if t:
+        ms = ", ".join(f"{k} views {x:.1f} ms" for k, x in t["step_ms"].items())
+        note += (
+            f" One training step, timed interleaved in one process (minimum of {t['rounds']} "
+            f"rounds): {ms}."
+        )
     return "\n".join(_table(head, rows) + ["", note + " " + _src("views.json")])
 
 

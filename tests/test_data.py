@@ -102,6 +102,7 @@ def test_train_views_override_keeps_the_test_set(tiny):
     more = ensure_dataset(scene_file, path.parent, progress=False, train_views=5)
     assert more != path
     assert data.dataset_key(scene_file) == path.name.split("-")[-1]
+    assert ensure_dataset(scene_file, path.parent, progress=False, train_views=2) == path
     a, b = read_dataset(path), read_dataset(more)
     assert b.train.poses.shape == (5, 4, 4) and a.train.poses.shape == (2, 4, 4)
     assert b.meta["views"]["train"] == 5
