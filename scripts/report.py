@@ -829,6 +829,7 @@ TABLES = {
     "mesh": mesh,
     "compile": compile_costs,
     "floaters": floaters,
+    "views": views,
     "scale": scale,
 }
 
