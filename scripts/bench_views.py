@@ -8,11 +8,12 @@ Each row is the main job (``configs/default.toml``, the same budget of steps) wi
 and the same 8 test views for every N (the test split's poses do not depend on the training
 count). A row reports the test PSNR, the depth RMSE over all test pixels, on the exact
 silhouette and off it (``nerfvol.geometry``), the floater opacity p99, the training time and
-steps/s, and how long the exact solver took to render the dataset; ``step_time``: one step
-with the fewest and with the most views' data, timed interleaved in one process. ``--grid`` rows repeat the
-largest counts with a finer grid field (``field.grid_max_res``; the main job sizes it by the
-pixel footprint, which more views do not change). Writes ``benchmarks/views.json`` and
-``views.md``; ``python scripts/report.py`` writes the README's table from it.
+steps/s, and how long the exact solver took to render the dataset. The last rows
+(``GRID_ROWS``; ``--no-grid`` leaves them out) repeat the larger counts with a finer grid field
+(``field.grid_max_res = 128``; the main job sizes it by the pixel footprint, which more views
+do not change). ``step_time``: one step with the fewest and with the most views' data, timed
+interleaved in one process. Writes ``benchmarks/views.json`` and ``views.md``; ``python
+scripts/report.py`` writes the README's table from it.
 """
 
 from __future__ import annotations
