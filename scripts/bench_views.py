@@ -9,9 +9,9 @@ and the same 8 test views for every N (the test split's poses do not depend on t
 count). A row reports the test PSNR, the depth RMSE over all test pixels, on the exact
 silhouette and off it (``nerfvol.geometry``), the floater opacity p99, the training time and
 steps/s, and how long the exact solver took to render the dataset. The last rows
-(``GRID_ROWS``; ``--no-grid`` leaves them out) repeat the larger counts with a finer grid field
-(``field.grid_max_res = 128``; the main job sizes it by the pixel footprint, which more views
-do not change). ``step_time``: one step with the fewest and with the most views' data, timed
+(``MORE_ROWS``; ``--views-only`` leaves them out) repeat the larger counts with a finer grid
+field (``field.grid_max_res = 128``; the main job sizes it by the pixel footprint, which more
+views do not change), and with twice the steps. ``step_time``: one step with the fewest and with the most views' data, timed
 interleaved in one process. Writes ``benchmarks/views.json`` and ``views.md``; ``python
 scripts/report.py`` writes the README's table from it.
 """
@@ -33,12 +33,13 @@ from nerfvol import devices  # before jax starts: the runs train on every core
 devices.configure()
 
 VIEWS = (32, 64, 128, 256, 512)
-GRID_ROWS = ((128, 128), (256, 128), (512, 128))  # (views, field.grid_max_res)
+# (views, field.grid_max_res, train.steps); 0 = the main job's
+MORE_ROWS = ((128, 128, 0), (256, 128, 0), (512, 128, 0), (32, 0, 5000), (256, 128, 5000))
 TIMING = harness.timing_note(60, "step_time only; a row's training time is its own run's")
 QUICK = [*harness.quick_data_overrides(), "train.steps=20", "train.log_every=10"]
 
 
-def run_row(views: int, grid_max_res: int, args, log) -> dict:
+def run_row(views: int, grid_max_res: int, steps: int, args, log) -> dict:
     from nerfvol import config as C
     from nerfvol import geometry
     from nerfvol.data import ensure_dataset
@@ -50,11 +51,12 @@ def run_row(views: int, grid_max_res: int, args, log) -> dict:
         "train.eval_every_seconds=0",  # evaluation only at the end: the budget is the steps
         "train.eval_every=0",
         *([f"field.grid_max_res={grid_max_res}"] if grid_max_res else []),
+        *([f"train.steps={steps}"] if steps else []),
         *(QUICK if args.quick else []),
         *([f"scene.cache_dir={json.dumps(args.cache_dir)}"] if args.cache_dir else []),
     ]
     cfg = C.load(ROOT / "configs/default.toml", overrides)
-    run_dir = Path(args.runs) / f"views_{views}_grid_{grid_max_res or 'auto'}"
+    run_dir = Path(args.runs) / f"views_{views}_grid_{grid_max_res or 'auto'}_{steps or 'steps'}"
     t0 = time.perf_counter()
     dataset = ensure_dataset(  # the path run() renders to or reuses, with its render time
         cfg.scene.file,
@@ -72,6 +74,7 @@ def run_row(views: int, grid_max_res: int, args, log) -> dict:
         "grid_max_res": m["derived"]["grid_max_res"],
         "grid_sized_by_data": not grid_max_res,
         "steps": m["steps"],
+        "batch_rays": cfg.train.batch_rays,
         "train_seconds": m["train_seconds"],
         "steps_per_s": m["steps"] / m["train_seconds"],
         "dataset_render_seconds": meta["render_seconds"],
@@ -89,7 +92,8 @@ def run_row(views: int, grid_max_res: int, args, log) -> dict:
         },
     }
     log(
-        f"{views:4d} views grid {row['grid_max_res']:4d}: {row['test_psnr']:.2f} dB, depth "
+        f"{views:4d} views grid {row['grid_max_res']:4d} {row['steps']} steps: "
+        f"{row['test_psnr']:.2f} dB, depth "
         f"{row['depth_rmse']:.4f} (edge {row['depth_rmse_edge']:.4f}, off "
         f"{row['depth_rmse_off_edge']:.4f}), {row['train_seconds']:.1f} s"
     )
@@ -121,17 +125,19 @@ def main(argv=None) -> int:
     p = harness.parser(__doc__)
     p.add_argument("--views", type=int, nargs="*", help=f"training view counts (default {VIEWS})")
     p.add_argument(
-        "--no-grid", action="store_true", help=f"leave out the finer-grid rows {GRID_ROWS}"
+        "--views-only",
+        action="store_true",
+        help=f"leave out the rows with a finer grid or more steps {MORE_ROWS}",
     )
     p.add_argument("--runs", default=str(ROOT / "runs" / "views_bench"))
     p.add_argument("--cache-dir", help="dataset cache (default: the config's)")
     args = p.parse_args(argv)
     views = args.views or ((4, 8) if args.quick else VIEWS)
-    grid = [] if args.no_grid or args.quick else list(GRID_ROWS)
+    more = [] if args.views_only or args.quick else list(MORE_ROWS)
     run = harness.begin("views", args)
     rows = []
-    for n, res in [*((n, 0) for n in views), *grid]:
-        rows.append(run_row(n, res, args, print))
+    for n, res, steps in [*((n, 0, 0) for n in views), *more]:
+        rows.append(run_row(n, res, steps, args, print))
         harness.write(run, {"scene": "default", "rows": rows})  # after every row
     timed = step_times((min(views), max(views)), args, 3 if args.quick else 60)
     harness.write(run, {"scene": "default", "rows": rows, "step_time": timed}, TIMING)

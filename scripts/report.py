@@ -566,6 +566,7 @@ def views_table(v: dict) -> str:
             [
                 r["train_views"],
                 grid,
+                r["steps"],
                 f"{r['test_psnr']:.2f} dB",
                 f"{r['depth_rmse']:.4f}",
                 f"{r['depth_rmse_edge']:.3f} / {r['depth_rmse_off_edge']:.4f}",
@@ -577,6 +578,7 @@ def views_table(v: dict) -> str:
     head = [
         "training views",
         "finest grid resolution",
+        "steps",
         "test PSNR",
         "depth RMSE",
         "on / off the silhouette",
@@ -586,7 +588,7 @@ def views_table(v: dict) -> str:
     ]
     r0 = v["rows"][0]
     note = (
-        f"The main job ({r0['steps']} steps, {r0['image_size'][0]} x {r0['image_size'][1]} px) "
+        f"The main job ({r0['image_size'][0]} x {r0['image_size'][1]} px, {r0['batch_rays']} rays a step) "
         f"with `scene.train_views` set; the same {r0['test_views']} test views in every row. "
         "A row's training time is its own run's."
     )
