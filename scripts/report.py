@@ -551,8 +551,8 @@ def views() -> str:
 
 
 def views_md(v: dict) -> str:
-    return _doc("Training views against the depth error at the silhouettes", v["meta"],
-                [views_table(v)])  # fmt: skip
+    title = "Training views against the depth error at the silhouettes"
+    return _doc(title, v["meta"], [views_table(v)])
 
 
 def views_table(v: dict) -> str:
@@ -588,8 +588,8 @@ def views_table(v: dict) -> str:
     ]
     r0 = v["rows"][0]
     note = (
-        f"The main job ({r0['image_size'][0]} x {r0['image_size'][1]} px, {r0['batch_rays']} rays a step) "
-        f"with `scene.train_views` set; the same {r0['test_views']} test views in every row. "
+        f"The main job ({r0['image_size'][0]} x {r0['image_size'][1]} px, "
+        f"{r0['batch_rays']} rays a step) with `scene.train_views` set; the same {r0['test_views']} test views in every row. "
         "A row's training time is its own run's."
     )
     t = v.get("step_time")
