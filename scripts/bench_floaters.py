@@ -131,7 +131,6 @@ def _overrides(scene: str, variant: str, args) -> list[str]:
 
 def run_variant(scene: str, variant: str, args, log) -> tuple[dict, object]:
     from nerfvol import config as C
-    from nerfvol import geometry
     from nerfvol.experiment import load_run, run
 
     cfg = C.load(ROOT / "configs/default.toml", _overrides(scene, variant, args))
@@ -151,19 +150,7 @@ def run_variant(scene: str, variant: str, args, log) -> tuple[dict, object]:
         # the steps after the first (which compiles): the run's warm rate
         "warm_steps_per_s": (m["steps"] - 1) / (m["train_seconds"] - m["first_step_seconds"]),
         "wall_seconds": time.perf_counter() - t0,
-        **{
-            k: m.get(k)
-            for k in (
-                "test_psnr",
-                "test_ssim",
-                "depth_rmse",
-                *geometry.DEPTH_SPLIT_KEYS,
-                "opacity_rmse",
-                "floater_opacity",
-                "empty_space_mass",
-                "floater_margin",
-            )
-        },
+        **harness.run_quality(m, "empty_space_mass", "floater_margin"),
         "mesh": {k: v for k, v in mesh.items() if k != "mesh"},
         "mesh_as_is": {k: v for k, v in raw.items() if k != "mesh"},
     }

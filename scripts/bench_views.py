@@ -41,7 +41,6 @@ QUICK = [*harness.quick_data_overrides(), "train.steps=20", "train.log_every=10"
 
 def run_row(views: int, grid_max_res: int, steps: int, args, log) -> dict:
     from nerfvol import config as C
-    from nerfvol import geometry
     from nerfvol.data import ensure_dataset
     from nerfvol.experiment import run
 
@@ -79,17 +78,7 @@ def run_row(views: int, grid_max_res: int, steps: int, args, log) -> dict:
         "steps_per_s": m["steps"] / m["train_seconds"],
         "dataset_render_seconds": meta["render_seconds"],
         "wall_seconds": time.perf_counter() - t0,
-        **{
-            k: m.get(k)
-            for k in (
-                "test_psnr",
-                "test_ssim",
-                "depth_rmse",
-                *geometry.DEPTH_SPLIT_KEYS,
-                "opacity_rmse",
-                "floater_opacity",
-            )
-        },
+        **harness.run_quality(m),
     }
     log(
         f"{views:4d} views grid {row['grid_max_res']:4d} {row['steps']} steps: "

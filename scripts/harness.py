@@ -436,3 +436,13 @@ def quick_data_overrides() -> list[str]:
     """Overrides that make a training benchmark's --quick run small: 16 x 16 views, 64 rays
     a batch, two test views."""
     return ["scene.resolution=16", "train.batch_rays=64", "eval.num_views=2"]
+
+
+def run_quality(metrics: dict, *extra: str) -> dict:
+    """A finished run's quality figures from its ``metrics.json`` dict (``experiment.run``'s
+    return): test PSNR and SSIM, depth RMSE and its splits, opacity RMSE, floater opacity, then
+    the ``extra`` keys; None for a figure the run did not measure."""
+    from nerfvol import geometry  # here, not at import: the scripts configure devices first
+
+    keys = ("test_psnr", "test_ssim", "depth_rmse", *geometry.DEPTH_SPLIT_KEYS, "opacity_rmse")
+    return {k: metrics.get(k) for k in (*keys, "floater_opacity", *extra)}
