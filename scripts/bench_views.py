@@ -1,6 +1,6 @@
 """Training views against the depth error at the silhouettes: the main job with more views.
 
-    python scripts/bench_views.py             # 32 (the main job) .. 512 views, ~12 min, alone
+    python scripts/bench_views.py             # 32 (the main job) .. 512 views, ~20 min, alone
     python scripts/bench_views.py --quick     # seconds: 16 px, 20 steps (a test runs it)
 
 Each row is the main job (``configs/default.toml``, the same budget of steps) with
@@ -11,9 +11,9 @@ silhouette and off it (``nerfvol.geometry``), the floater opacity p99, the train
 steps/s, and how long the exact solver took to render the dataset. The last rows
 (``MORE_ROWS``; ``--views-only`` leaves them out) repeat the larger counts with a finer grid
 field (``field.grid_max_res = 128``; the main job sizes it by the pixel footprint, which more
-views do not change), and with twice the steps. ``step_time``: one step with the fewest and with the most views' data, timed
-interleaved in one process. Writes ``benchmarks/views.json`` and ``views.md``; ``python
-scripts/report.py`` writes the README's table from it.
+views do not change), and with twice the steps. ``step_time``: one step with the fewest and
+with the most views' data, timed interleaved in one process. Writes ``benchmarks/views.json``
+and ``views.md``; ``python scripts/report.py`` writes the README's table from it.
 """
 
 from __future__ import annotations
@@ -35,26 +35,35 @@ devices.configure()
 VIEWS = (32, 64, 128, 256, 512)
 # (views, field.grid_max_res, train.steps); 0 = the main job's
 MORE_ROWS = ((128, 128, 0), (256, 128, 0), (512, 128, 0), (32, 0, 5000), (256, 128, 5000))
-TIMING = harness.timing_note(60, "step_time only; a row's training time is its own run's")
 QUICK = [*harness.quick_data_overrides(), "train.steps=20", "train.log_every=10"]
 
 
-def run_row(views: int, grid_max_res: int, steps: int, args, log) -> dict:
+def _config(views: int, args, *extra: str):
+    """The main job's config with ``views`` training views, ``extra`` overrides and --quick's."""
     from nerfvol import config as C
-    from nerfvol.data import ensure_dataset
-    from nerfvol.experiment import run
 
     overrides = [
         f"scene.train_views={views}",
+        *extra,
+        *(QUICK if args.quick else []),
+        *([f"scene.cache_dir={json.dumps(args.cache_dir)}"] if args.cache_dir else []),
+    ]
+    return C.load(ROOT / "configs/default.toml", overrides)
+
+
+def run_row(views: int, grid_max_res: int, steps: int, args, log) -> dict:
+    from nerfvol.data import ensure_dataset
+    from nerfvol.experiment import run
+
+    cfg = _config(
+        views,
+        args,
         "eval.gif_frames=0",
         "train.eval_every_seconds=0",  # evaluation only at the end: the budget is the steps
         "train.eval_every=0",
         *([f"field.grid_max_res={grid_max_res}"] if grid_max_res else []),
         *([f"train.steps={steps}"] if steps else []),
-        *(QUICK if args.quick else []),
-        *([f"scene.cache_dir={json.dumps(args.cache_dir)}"] if args.cache_dir else []),
-    ]
-    cfg = C.load(ROOT / "configs/default.toml", overrides)
+    )
     run_dir = Path(args.runs) / f"views_{views}_grid_{grid_max_res or 'auto'}_{steps or 'steps'}"
     t0 = time.perf_counter()
     dataset = ensure_dataset(  # the path run() renders to or reuses, with its render time
@@ -93,16 +102,12 @@ def step_times(views, args, rounds: int) -> dict:
     """One training step with each view count's data, timed interleaved in one process
     (``harness.time_variants``): what the data's size adds to a step, free of the drift
     between the rows' runs."""
-    from nerfvol import config as C
     from nerfvol import train as T
     from nerfvol.experiment import load_data
 
     calls = {}
     for n in views:
-        overrides = [f"scene.train_views={n}", *(QUICK if args.quick else [])]
-        if args.cache_dir:
-            overrides.append(f"scene.cache_dir={json.dumps(args.cache_dir)}")
-        cfg = C.load(ROOT / "configs/default.toml", overrides)
+        cfg = _config(n, args)
         scene, train, _ = load_data(cfg, progress=False)
         su = T.setup(cfg, scene, train)
         calls[str(n)] = harness.stepper(su.step, su.state, su.data)
@@ -128,8 +133,10 @@ def main(argv=None) -> int:
     for n, res, steps in [*((n, 0, 0) for n in views), *more]:
         rows.append(run_row(n, res, steps, args, print))
         harness.write(run, {"scene": "default", "rows": rows})  # after every row
-    timed = step_times((min(views), max(views)), args, 3 if args.quick else 60)
-    harness.write(run, {"scene": "default", "rows": rows, "step_time": timed}, TIMING)
+    rounds = 3 if args.quick else 60
+    timed = step_times((min(views), max(views)), args, rounds)
+    timing = harness.timing_note(rounds, "step_time only; a row's training time is its own run's")
+    harness.write(run, {"scene": "default", "rows": rows, "step_time": timed}, timing)
     return 0
 
 
