@@ -311,8 +311,10 @@ def prepare_run_dir(
 ) -> Path | None:
     """Create ``run_dir`` for a fresh run (old checkpoints and metrics cleared; returns None) or
     check that ``cfg`` may resume the run in it (returns :func:`check_resumable`'s checkpoint)."""
-    start = check_resumable(run_dir, cfg, train_split) if resume else None
-    if not resume:
+    start = None
+    if resume:
+        start = check_resumable(run_dir, cfg, train_split)
+    else:
         # A fresh run in a used folder: the old run's checkpoints must not mix with this one's.
         if (run_dir / "checkpoints").exists():
             shutil.rmtree(run_dir / "checkpoints")

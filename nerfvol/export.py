@@ -40,7 +40,7 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
-from nerfvol.rays import project
+from nerfvol.rays import in_image
 from nerfvol.render import Renderer, render_rays
 
 
@@ -393,10 +393,7 @@ def vertex_transmittance(
     pad = (-len(x)) % chunk  # fixed-size chunks: one compilation
     xs = np.concatenate([x, np.broadcast_to(x[:1], (pad, 3))]) if len(x) else x
     for pose in poses:
-        uv = np.asarray(project(camera, jnp.asarray(pose), jnp.asarray(x)))
-        ahead = (x - pose[:3, 3]) @ -pose[:3, 2] > 0
-        frame = ahead & (uv[:, 0] >= 0) & (uv[:, 0] <= camera.width)
-        frame &= (uv[:, 1] >= 0) & (uv[:, 1] <= camera.height)
+        frame = np.asarray(in_image(camera, jnp.asarray(pose), jnp.asarray(x)))
         if not frame.any():
             continue
         centre = jnp.asarray(pose[:3, 3], jnp.float32)

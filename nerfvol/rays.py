@@ -163,6 +163,18 @@ def project(camera: Camera, c2w: Array, points: Array) -> Array:
     return jnp.stack([u, v], axis=-1)
 
 
+def in_image(camera: Camera, c2w: Array, points: Array) -> Array:
+    """Boolean ``[...]``: whether each world point ``points [..., 3]`` lies in front of the
+    camera at ``c2w`` and projects inside its image (``0 <= u <= width``, ``0 <= v <=
+    height``, the border included)."""
+    c2w = _check_pose(c2w)
+    points = jnp.asarray(points)
+    ahead = (points - jnp.broadcast_to(c2w[:3, 3], points.shape)) @ -c2w[:3, 2] > 0
+    uv = project(camera, c2w, points)
+    u, v = uv[..., 0], uv[..., 1]
+    return ahead & (u >= 0) & (u <= camera.width) & (v >= 0) & (v <= camera.height)
+
+
 def look_at(eye, target=(0.0, 0.0, 0.0), up=(0.0, 0.0, 1.0)) -> np.ndarray:
     """Camera-to-world ``[4, 4]`` (float64 numpy) for a camera at ``eye`` looking at ``target``."""
     eye, target, up = (np.asarray(a, dtype=np.float64) for a in (eye, target, up))

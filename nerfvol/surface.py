@@ -184,7 +184,7 @@ def seen_points(scene, points, camera, poses, min_transmittance: float = 0.5) ->
     same way, with an observation mask)."""
     import jax
 
-    from nerfvol.rays import project
+    from nerfvol.rays import in_image
     from nerfvol.scenes import solve
 
     x = np.asarray(points, np.float64)
@@ -195,10 +195,7 @@ def seen_points(scene, points, camera, poses, min_transmittance: float = 0.5) ->
     for pose in poses:
         centre = pose[:3, 3]
         with jax.enable_x64(True):
-            uv = np.asarray(project(camera, pose, x))
-        ahead = np.einsum("ij,j->i", x - centre, -pose[:3, 2]) > 0
-        frame = ahead & (uv[:, 0] >= 0) & (uv[:, 0] <= camera.width)
-        frame &= (uv[:, 1] >= 0) & (uv[:, 1] <= camera.height)
+            frame = np.asarray(in_image(camera, pose, x))
         todo = frame & ~seen
         if not todo.any():
             continue

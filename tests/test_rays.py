@@ -9,6 +9,7 @@ from nerfvol.rays import (
     Camera,
     camera_rays,
     check_directions,
+    in_image,
     intersect_box,
     intersect_sphere,
     look_at,
@@ -68,6 +69,23 @@ def test_projection_roundtrip_lands_on_pixel_centre():
         j, i = np.meshgrid(np.arange(12), np.arange(16), indexing="ij")
         np.testing.assert_allclose(uv[..., 0], i + 0.5, atol=1e-9)
         np.testing.assert_allclose(uv[..., 1], j + 0.5, atol=1e-9)
+
+
+def test_in_image_is_in_front_and_inside_the_frame():
+    """Points along every pixel's ray are in the image; the same points mirrored behind the
+    camera, and points just past the frame's edge, are not."""
+    cam = Camera.from_fov(16, 12, 0.9)
+    c2w = jnp.asarray(look_at([2.0, 3.0, 1.0], [0.1, -0.2, 0.3]), jnp.float32)
+    rays = camera_rays(cam, c2w)
+    assert bool(jnp.all(in_image(cam, c2w, rays.origins + 2.7 * rays.directions)))
+    assert not bool(jnp.any(in_image(cam, c2w, rays.origins - 2.7 * rays.directions)))
+    beyond = rays_through(cam, c2w, jnp.array([[-0.5, 6.0], [16.5, 6.0], [8.0, -0.5], [8.0, 12.5]]))
+    inside = rays_through(
+        cam, c2w, jnp.array([[0.01, 6.0], [15.99, 6.0], [8.0, 0.01], [8.0, 11.99]])
+    )
+    for r, want in ((beyond, False), (inside, True)):
+        got = in_image(cam, c2w, r.origins + 3.0 * r.directions)
+        np.testing.assert_array_equal(np.asarray(got), want)
 
 
 @pytest.mark.slow
