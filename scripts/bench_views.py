@@ -11,9 +11,11 @@ silhouette and off it (``nerfvol.geometry``), the floater opacity p99, the train
 steps/s, and how long the exact solver took to render the dataset. The last rows
 (``MORE_ROWS``; ``--views-only`` leaves them out) repeat the larger counts with a finer grid
 field (``field.grid_max_res = 128``; the main job sizes it by the pixel footprint, which more
-views do not change), and with twice the steps. ``step_time``: one step with the fewest and
-with the most views' data, timed interleaved in one process. Writes ``benchmarks/views.json``
-and ``views.md``; ``python scripts/report.py`` writes the README's table from it.
+views do not change), and with twice the steps. ``step_time``: one step on the fewest and on
+the most views' data, timed interleaved in one process, here and at the size users train on
+(``configs/bricks.toml``: 12 and 100 views of 400 x 400); ``--time-only`` reruns just that.
+Writes ``benchmarks/views.json`` and ``views.md``; ``python scripts/report.py`` writes the
+README's table from it.
 """
 
 from __future__ import annotations
@@ -98,21 +100,35 @@ def run_row(views: int, grid_max_res: int, steps: int, args, log) -> dict:
     return row
 
 
-def step_times(views, args, rounds: int) -> dict:
-    """One training step with each view count's data, timed interleaved in one process
-    (``harness.time_variants``): what the data's size adds to a step, free of the drift
-    between the rows' runs."""
+def _first_views(split, n: int):
+    """The first ``n`` views of a data split (every per-view array cut alike)."""
+    per_view = ("images", "poses", "color", "opacity", "depth", "alpha", "file_paths")
+    return split._replace(
+        **{k: getattr(split, k)[:n] for k in per_view if getattr(split, k) is not None}
+    )
+
+
+def step_times(config: Path, views, args, rounds: int, *extra: str) -> dict:
+    """One training step of ``config`` on the first ``n`` of its training views for each ``n``
+    in ``views``, timed interleaved in one process (``harness.time_variants``): what the
+    data's size adds to a step, free of the drift between the rows' runs. The data are
+    rendered once, for the most views."""
+    from nerfvol import config as C
     from nerfvol import train as T
     from nerfvol.experiment import load_data
 
+    overrides = [*extra, *(QUICK if args.quick else [])]
+    if args.cache_dir:
+        overrides.append(f"scene.cache_dir={json.dumps(args.cache_dir)}")
+    cfg = C.load(config, overrides)
+    scene, train, _ = load_data(cfg, progress=False)
     calls = {}
     for n in views:
-        cfg = _config(n, args)
-        scene, train, _ = load_data(cfg, progress=False)
-        su = T.setup(cfg, scene, train)
+        su = T.setup(cfg, scene, _first_views(train, n))
         calls[str(n)] = harness.stepper(su.step, su.state, su.data)
     ms = {k: 1e3 * v for k, v in harness.time_variants(calls, rounds).items()}
-    return {"rounds": rounds, "step_ms": ms}
+    size = f"{train.camera.width} x {train.camera.height}"
+    return {"config": config.name, "size": size, "rounds": rounds, "step_ms": ms}
 
 
 def main(argv=None) -> int:
@@ -123,6 +139,11 @@ def main(argv=None) -> int:
         action="store_true",
         help=f"leave out the rows with a finer grid or more steps {MORE_ROWS}",
     )
+    p.add_argument(
+        "--time-only",
+        action="store_true",
+        help="train nothing: keep OUT/views.json's rows and time the steps again",
+    )
     p.add_argument("--runs", default=str(ROOT / "runs" / "views_bench"))
     p.add_argument("--cache-dir", help="dataset cache (default: the config's)")
     args = p.parse_args(argv)
@@ -130,11 +151,19 @@ def main(argv=None) -> int:
     more = [] if args.views_only or args.quick else list(MORE_ROWS)
     run = harness.begin("views", args)
     rows = []
-    for n, res, steps in [*((n, 0, 0) for n in views), *more]:
-        rows.append(run_row(n, res, steps, args, print))
-        harness.write(run, {"scene": "default", "rows": rows})  # after every row
+    if args.time_only:
+        rows = json.loads((run.out / "views.json").read_text())["rows"]
+    else:
+        for n, res, steps in [*((n, 0, 0) for n in views), *more]:
+            rows.append(run_row(n, res, steps, args, print))
+            harness.write(run, {"scene": "default", "rows": rows})  # after every row
     rounds = 3 if args.quick else 60
-    timed = step_times((min(views), max(views)), args, rounds)
+    lo, hi = min(views), max(views)
+    timed = [
+        step_times(ROOT / "configs/default.toml", (lo, hi), args, rounds, f"scene.train_views={hi}")
+    ]
+    if not args.quick:  # the size users train on: bricks, 100 views of 400 x 400, and 12 of them
+        timed.append(step_times(ROOT / "configs/bricks.toml", (12, 100), args, rounds))
     timing = harness.timing_note(rounds, "step_time only; a row's training time is its own run's")
     harness.write(run, {"scene": "default", "rows": rows, "step_time": timed}, timing)
     return 0

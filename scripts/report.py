@@ -592,12 +592,11 @@ def views_table(v: dict) -> str:
         f"{r0['batch_rays']} rays a step) with `scene.train_views` set; the same {r0['test_views']} test views in every row. "
         "A row's training time is its own run's."
     )
-    t = v.get("step_time")
-    if t:
+    for t in v.get("step_time") or []:
         ms = ", ".join(f"{k} views {x:.1f} ms" for k, x in t["step_ms"].items())
         note += (
-            f" One training step, timed interleaved in one process (minimum of {t['rounds']} "
-            f"rounds): {ms}."
+            f" One training step of `configs/{t['config']}` at {t['size']} px on its first N "
+            f"views, timed interleaved in one process (minimum of {t['rounds']} rounds): {ms}."
         )
     return "\n".join(_table(head, rows) + ["", note + " " + _src("views.json")])
 

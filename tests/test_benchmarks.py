@@ -132,8 +132,9 @@ def _views(data, out):
     for r in rows:
         assert r["depth_rmse_edge"] is not None and r["depth_rmse_off_edge"] is not None
         assert 0 < r["depth_rmse"] and 5 < r["test_psnr"] < 60 and r["steps_per_s"] > 0
-    t = data["step_time"]  # the smallest and the largest data, timed side by side
-    assert t["rounds"] == 3 and t["step_ms"].keys() == {"4", "8"}
+    (t,) = data["step_time"]  # the smallest and the largest data, timed side by side
+    assert (t["config"], t["size"], t["rounds"]) == ("default.toml", "16 x 16", 3)
+    assert t["step_ms"].keys() == {"4", "8"}
     assert all(math.isfinite(v) and v > 0 for v in t["step_ms"].values())
     assert (out / "views.md").is_file()
 
