@@ -150,9 +150,14 @@ def main(argv=None) -> int:
     views = args.views or ((4, 8) if args.quick else VIEWS)
     more = [] if args.views_only or args.quick else list(MORE_ROWS)
     run = harness.begin("views", args)
-    rows = []
-    if args.time_only:
-        rows = json.loads((run.out / "views.json").read_text())["rows"]
+    rows, rows_from = [], None
+    if args.time_only:  # the rows stay, and so does the record of the run that measured them
+        prev = json.loads((run.out / "views.json").read_text())
+        rows = prev["rows"]
+        rows_from = prev.get("rows_from") or {
+            k: prev["meta"][k]
+            for k in ("command", "date", "git_commit", "load_average_before", "load_average_after")
+        }
     else:
         for n, res, steps in [*((n, 0, 0) for n in views), *more]:
             rows.append(run_row(n, res, steps, args, print))
@@ -165,7 +170,8 @@ def main(argv=None) -> int:
     if not args.quick:  # the size users train on: bricks, 100 views of 400 x 400, and 12 of them
         timed.append(step_times(ROOT / "configs/bricks.toml", (12, 100), args, rounds))
     timing = harness.timing_note(rounds, "step_time only; a row's training time is its own run's")
-    harness.write(run, {"scene": "default", "rows": rows, "step_time": timed}, timing)
+    result = {"scene": "default", "rows": rows, "step_time": timed}
+    harness.write(run, {**result, **({"rows_from": rows_from} if rows_from else {})}, timing)
     return 0
 
 
