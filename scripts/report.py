@@ -552,7 +552,13 @@ def views() -> str:
 
 def views_md(v: dict) -> str:
     title = "Training views against the depth error at the silhouettes"
-    return _doc(title, v["meta"], [views_table(v)])
+    f = v.get("rows_from")
+    rows_from = [] if not f else [
+        f"The rows were measured by `{f['command']}`, {f['date']}, commit {f['git_commit'][:12]}, "
+        f"load average before {_la(f['load_average_before'])}, after "
+        f"{_la(f['load_average_after'])}; the run above timed the steps again."
+    ]  # fmt: skip
+    return _doc(title, v["meta"], rows_from, [views_table(v)])
 
 
 def views_table(v: dict) -> str:
