@@ -175,7 +175,12 @@ class SamplingConfig:
 
 @dataclasses.dataclass(frozen=True)
 class OptimConfig:
-    lr: float = spec(1e-2, range=(0.0, 1.0), doc="peak Adam learning rate")
+    lr: float = spec(
+        0.0,
+        range=(0.0, 1.0),
+        doc="peak Adam learning rate; 0 = the field's own (4e-2 for the grid field, whose "
+        "tables train at grid_lr_scale times it; 1e-2 for the frequency MLP)",
+    )
     lr_final: float = spec(5e-4, range=(0.0, 1.0), doc="learning rate at the last step")
     warmup_steps: int = spec(100, range=(0, 10**7))
     grad_clip: float = spec(1.0, range=(0.0, 1e6), doc="global-norm clip; 0 = off")

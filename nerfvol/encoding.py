@@ -305,6 +305,8 @@ class Encoding(NamedTuple):
     - ``finest(static, state) -> float``: how many of its finest features span the box
       [-1, 1] (the grid's finest resolution, ``2^num_freqs`` for the PE; ``NeuralField.
       finest_scale``); None: one.
+    - ``lr``: the peak Adam learning rate a field with this encoding trains at when
+      ``optim.lr = 0`` (the default; ``nerfvol.train.learning_rate``).
     """
 
     keys: tuple[str, ...]
@@ -314,6 +316,7 @@ class Encoding(NamedTuple):
     state_key: str | None = None
     table_optim: tuple[str, str] | None = None
     finest: Callable | None = None
+    lr: float = 1e-2
 
 
 def _frequency_init(key, cfg, dtype):
@@ -350,6 +353,7 @@ def _hashgrid_finest(static, grid):
 
 ENCODINGS: dict[str, Encoding] = {
     # NeRF's positional encoding and a trunk of ``depth`` layers: no parameters of its own.
+    # Learning rate 1e-2 (the presets in configs/ set their own).
     "frequency": Encoding(
         ("num_freqs", "depth"),
         "depth",
@@ -357,7 +361,9 @@ ENCODINGS: dict[str, Encoding] = {
         _frequency_apply,
         finest=_frequency_finest,
     ),
-    # The multiresolution grid and a tiny decoder of ``grid_depth`` layers.
+    # The multiresolution grid and a tiny decoder of ``grid_depth`` layers. Learning rate 4e-2
+    # for the decoder (the tables: x grid_lr_scale): on the main job it ends at a lower depth
+    # error than 1e-2, 2e-2, 3e-2 or 6e-2 in the same steps (benchmarks/views.json, "lr").
     "hashgrid": Encoding(
         (
             "grid_levels",
@@ -376,6 +382,7 @@ ENCODINGS: dict[str, Encoding] = {
         state_key="grid",
         table_optim=("grid_lr_scale", "grid_eps"),
         finest=_hashgrid_finest,
+        lr=4e-2,
     ),
 }
 

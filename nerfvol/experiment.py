@@ -569,6 +569,7 @@ def derived_choices(su: T.Setup) -> dict:
         "skip": bool(r.skip_candidates),
         "skip_candidates": r.skip_candidates,
         "field_evaluations_per_ray": r.samples_per_ray,
+        "lr": T.learning_rate(su.cfg.optim, su.field_cfg),
         **_grid_shape(su),
         **({"loss_distortion": su.loss_cfg.distortion} if su.loss_cfg is not None else {}),
     }

@@ -239,9 +239,19 @@ def _draw(data, idx):
 # ----------------------------------------------------------------------------- optimisation
 
 
+def learning_rate(cfg, field: FieldConfig | None = None) -> float:
+    """The peak learning rate of ``cfg`` (an ``OptimConfig``): ``cfg.lr``, or where that is 0
+    the field's own (``Encoding.lr`` of ``field``'s encoding; the frequency MLP's without a
+    field)."""
+    if cfg.lr > 0:
+        return float(cfg.lr)
+    return field_lib.encoding_of(field or FieldConfig(encoding="frequency")).lr
+
+
 def make_optimizer(cfg, steps: int, field: FieldConfig | None = None):
-    """Adam with linear warm-up then log-linear (exponential) decay to ``lr_final``, and
-    global-norm clipping at ``grad_clip`` (0: off) over every parameter.
+    """Adam with linear warm-up to the peak :func:`learning_rate` then log-linear
+    (exponential) decay to ``lr_final``, and global-norm clipping at ``grad_clip`` (0: off)
+    over every parameter.
 
     When the field's encoding has tables (``Encoding.table_optim``: the grid's) they get
     their own Adam settings: learning rate ``lr * field.grid_lr_scale`` on the same schedule
@@ -256,32 +266,31 @@ def make_optimizer(cfg, steps: int, field: FieldConfig | None = None):
     """
     warm = min(cfg.warmup_steps, max(steps - 1, 0))
     decay_steps = max(steps - warm, 1)
+    peak = learning_rate(cfg, field)
 
     def schedule_for(lr):
         return optax.join_schedules(
             [
                 optax.linear_schedule(lr * 1e-2, lr, max(warm, 1)),
-                optax.exponential_decay(
-                    lr, decay_steps, max(cfg.lr_final, 1e-12) / cfg.lr if cfg.lr > 0 else 1.0
-                ),
+                optax.exponential_decay(lr, decay_steps, max(cfg.lr_final, 1e-12) / peak),
             ],
             [warm],
         )
 
     tables_optim = None if field is None else field_lib.table_optim(field)
     parts = [optim.clip_by_global_norm(cfg.grad_clip)] if cfg.grad_clip > 0 else []
-    adam = optax.adam(schedule_for(cfg.lr), b1=cfg.b1, b2=cfg.b2)
+    adam = optax.adam(schedule_for(peak), b1=cfg.b1, b2=cfg.b2)
     if tables_optim is None:
         return optax.chain(*parts, _warn_if_grid(adam) if field is None else adam)
     lr_scale, eps = tables_optim
     label = lambda path: "grid" if field_lib.is_grid_table(path) else "mlp"  # noqa: E731
     if cfg.update == "optax":
-        tables = optax.adam(schedule_for(cfg.lr * lr_scale), b1=cfg.b1, b2=cfg.b2, eps=eps)
+        tables = optax.adam(schedule_for(peak * lr_scale), b1=cfg.b1, b2=cfg.b2, eps=eps)
         labels = lambda params: jax.tree_util.tree_map_with_path(lambda p, _: label(p), params)  # noqa: E731
         return optax.chain(*parts, optax.multi_transform({"grid": tables, "mlp": adam}, labels))
     groups = {
-        "grid": optim.Group(schedule_for(cfg.lr * lr_scale), eps),
-        "mlp": optim.Group(schedule_for(cfg.lr), 1e-8),  # optax.adam's eps
+        "grid": optim.Group(schedule_for(peak * lr_scale), eps),
+        "mlp": optim.Group(schedule_for(peak), 1e-8),  # optax.adam's eps
     }
     return optim.field_adam(groups, label, b1=cfg.b1, b2=cfg.b2, grad_clip=cfg.grad_clip,
                             fused=frozenset({"grid"}))  # fmt: skip

@@ -49,7 +49,7 @@ VARIANTS = {
     "combined": [*_RANDOM, "loss.distortion=0.01"],
 }
 SCENES = ("default", "solid", "shell", "mixed")
-# The step timing: the main job's scene (32 views of 64 x 64) and the size users train on
+# The step timing: the main job's scene (256 views of 64 x 64) and the size users train on
 # (bricks: 100 views of 400 x 400, a finer field for the finer pixels).
 TIME_SCENES = ("default", "bricks")
 QUICK = [

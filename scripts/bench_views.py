@@ -1,6 +1,6 @@
-"""Training views against the depth error at the silhouettes: the main job with more views.
+"""Training views and learning rate against the depth error at the silhouettes.
 
-    python scripts/bench_views.py             # 32 (the main job) .. 512 views, ~20 min, alone
+    python scripts/bench_views.py             # 32 .. 512 views, the rates, ~20 min, alone
     python scripts/bench_views.py --quick     # seconds: 16 px, 20 steps (a test runs it)
 
 Each row is the main job (``configs/default.toml``, the same budget of steps) with
@@ -8,14 +8,15 @@ Each row is the main job (``configs/default.toml``, the same budget of steps) wi
 and the same 8 test views for every N (the test split's poses do not depend on the training
 count). A row reports the test PSNR, the depth RMSE over all test pixels, on the exact
 silhouette and off it (``nerfvol.geometry``), the floater opacity p99, the training time and
-steps/s, and how long the exact solver took to render the dataset. The last rows
-(``MORE_ROWS``; ``--views-only`` leaves them out) repeat the larger counts with a finer grid
-field (``field.grid_max_res = 128``; the main job sizes it by the pixel footprint, which more
-views do not change), and with twice the steps. ``step_time``: one step on the fewest and on
-the most views' data, timed interleaved in one process, here and at the size users train on
-(``configs/bricks.toml``: 12 and 100 views of 400 x 400); ``--time-only`` reruns just that.
-Writes ``benchmarks/views.json`` and ``views.md``; ``python scripts/report.py`` writes the
-README's table from it.
+steps/s, and how long the exact solver took to render the dataset. The rows after the view
+counts (``MORE_ROWS``; ``--views-only`` leaves them out) change one more setting each: the
+learning rate that chose the grid field's own (``optim.lr``; the main job's 0 is 4e-2), the
+seed (how far the figures move with it), a finer grid field (``field.grid_max_res = 128``; the
+main job sizes it by the pixel footprint, which more views do not change) and twice the
+steps. ``step_time``: one step on the fewest and on the most views' data, timed interleaved
+in one process, here and at the size users train on (``configs/bricks.toml``: 12 and 100
+views of 400 x 400); ``--time-only`` reruns just that. Writes ``benchmarks/views.json`` and
+``views.md``; ``python scripts/report.py`` writes the README's table from it.
 """
 
 from __future__ import annotations
@@ -35,9 +36,18 @@ from nerfvol import devices  # before jax starts: the runs train on every core
 devices.configure()
 
 VIEWS = (32, 64, 128, 256, 512)
-# (views, field.grid_max_res, train.steps); 0 = the main job's
-MORE_ROWS = ((128, 128, 0), (256, 128, 0), (512, 128, 0), (32, 0, 5000), (256, 128, 5000))
+# (views, overrides of the main job): the learning rates around the grid field's own 4e-2 (and
+# 32 views at the 1e-2 the main job had before), other seeds, a finer grid, twice the steps
+MORE_ROWS = (
+    (32, ("optim.lr=1e-2",)),
+    *((256, (f"optim.lr={lr}",)) for lr in ("1e-2", "2e-2", "3e-2", "6e-2")),
+    *((256, (f"train.seed={seed}",)) for seed in (1, 2)),
+    (256, ("field.grid_max_res=128",)),
+    (256, ("train.steps=5000",)),
+)
 QUICK = [*harness.quick_data_overrides(), "train.steps=20", "train.log_every=10"]
+# The main job's step as issue 26 found it: 32 views, the colour loss alone, lr 1e-2
+AS_FOUND = (32, ("loss.color=1", "loss.random_background=0", "optim.lr=1e-2"))
 
 
 def _config(views: int, args, *extra: str):
@@ -53,7 +63,7 @@ def _config(views: int, args, *extra: str):
     return C.load(ROOT / "configs/default.toml", overrides)
 
 
-def run_row(views: int, grid_max_res: int, steps: int, args, log) -> dict:
+def run_row(views: int, overrides: tuple[str, ...], args, log) -> dict:
     from nerfvol.data import ensure_dataset
     from nerfvol.experiment import run
 
@@ -63,10 +73,10 @@ def run_row(views: int, grid_max_res: int, steps: int, args, log) -> dict:
         "eval.gif_frames=0",
         "train.eval_every_seconds=0",  # evaluation only at the end: the budget is the steps
         "train.eval_every=0",
-        *([f"field.grid_max_res={grid_max_res}"] if grid_max_res else []),
-        *([f"train.steps={steps}"] if steps else []),
+        *overrides,
     )
-    run_dir = Path(args.runs) / f"views_{views}_grid_{grid_max_res or 'auto'}_{steps or 'steps'}"
+    slug = "_".join(o.replace("=", "-") for o in overrides) or "main"
+    run_dir = Path(args.runs) / f"views_{views}_{slug}"
     t0 = time.perf_counter()
     dataset = ensure_dataset(  # the path run() renders to or reuses, with its render time
         cfg.scene.file,
@@ -79,10 +89,13 @@ def run_row(views: int, grid_max_res: int, steps: int, args, log) -> dict:
     m = run(cfg, run_dir=run_dir, progress=False, write_images=False, log=lambda *_: None)
     row = {
         "train_views": views,
+        "overrides": list(overrides),
         "test_views": len(m["per_view_psnr"]),
         "image_size": meta["resolution"],
+        "lr": m["derived"]["lr"],
+        "seed": cfg.train.seed,
         "grid_max_res": m["derived"]["grid_max_res"],
-        "grid_sized_by_data": not grid_max_res,
+        "grid_sized_by_data": "grid_sized_by_data" in m["derived"],
         "steps": m["steps"],
         "batch_rays": cfg.train.batch_rays,
         "train_seconds": m["train_seconds"],
@@ -92,7 +105,7 @@ def run_row(views: int, grid_max_res: int, steps: int, args, log) -> dict:
         **harness.run_quality(m),
     }
     log(
-        f"{views:4d} views grid {row['grid_max_res']:4d} {row['steps']} steps: "
+        f"{views:4d} views {' '.join(overrides) or 'main job':22s}: "
         f"{row['test_psnr']:.2f} dB, depth "
         f"{row['depth_rmse']:.4f} (edge {row['depth_rmse_edge']:.4f}, off "
         f"{row['depth_rmse_off_edge']:.4f}), {row['train_seconds']:.1f} s"
@@ -108,24 +121,24 @@ def _first_views(split, n: int):
     )
 
 
-def step_times(config: Path, views, args, rounds: int, *extra: str) -> dict:
-    """One training step of ``config`` on the first ``n`` of its training views for each ``n``
-    in ``views``, timed interleaved in one process (``harness.time_variants``): what the
-    data's size adds to a step, free of the drift between the rows' runs. The data are
-    rendered once, for the most views."""
+def step_times(config: Path, steps: dict, args, rounds: int, *common: str) -> dict:
+    """One training step for each entry ``label: (n, extra)`` of ``steps``: ``config`` with the
+    ``common`` and ``extra`` overrides, on the first ``n`` of its training views, all timed
+    interleaved in one process (``harness.time_variants``): what the data's size (and an
+    entry's other settings) add to a step, free of the drift between the rows' runs. The data
+    are rendered once, with ``common``."""
     from nerfvol import config as C
     from nerfvol import train as T
     from nerfvol.experiment import load_data
 
-    overrides = [*extra, *(QUICK if args.quick else [])]
+    quick = [*(QUICK if args.quick else [])]
     if args.cache_dir:
-        overrides.append(f"scene.cache_dir={json.dumps(args.cache_dir)}")
-    cfg = C.load(config, overrides)
-    scene, train, _ = load_data(cfg, progress=False)
+        quick.append(f"scene.cache_dir={json.dumps(args.cache_dir)}")
+    scene, train, _ = load_data(C.load(config, [*common, *quick]), progress=False)
     calls = {}
-    for n in views:
-        su = T.setup(cfg, scene, _first_views(train, n))
-        calls[str(n)] = harness.stepper(su.step, su.state, su.data)
+    for label, (n, extra) in steps.items():
+        su = T.setup(C.load(config, [*common, *extra, *quick]), scene, _first_views(train, n))
+        calls[label] = harness.stepper(su.step, su.state, su.data)
     ms = {k: 1e3 * v for k, v in harness.time_variants(calls, rounds).items()}
     size = f"{train.camera.width} x {train.camera.height}"
     return {"config": config.name, "size": size, "rounds": rounds, "step_ms": ms}
@@ -159,16 +172,20 @@ def main(argv=None) -> int:
             for k in ("command", "date", "git_commit", "load_average_before", "load_average_after")
         }
     else:
-        for n, res, steps in [*((n, 0, 0) for n in views), *more]:
-            rows.append(run_row(n, res, steps, args, print))
+        for n, overrides in [*((n, ()) for n in views), *more]:
+            rows.append(run_row(n, overrides, args, print))
             harness.write(run, {"scene": "default", "rows": rows})  # after every row
     rounds = 3 if args.quick else 60
     lo, hi = min(views), max(views)
+    default = {f"{lo} views": (lo, ()), f"{hi} views": (hi, ())}
+    if not args.quick:  # and the main job as issue 26 found it: the colour loss, lr 1e-2
+        default[f"{AS_FOUND[0]} views, as found"] = AS_FOUND
     timed = [
-        step_times(ROOT / "configs/default.toml", (lo, hi), args, rounds, f"scene.train_views={hi}")
+        step_times(ROOT / "configs/default.toml", default, args, rounds, f"scene.train_views={hi}")
     ]
     if not args.quick:  # the size users train on: bricks, 100 views of 400 x 400, and 12 of them
-        timed.append(step_times(ROOT / "configs/bricks.toml", (12, 100), args, rounds))
+        bricks = {"12 views": (12, ()), "100 views": (100, ())}
+        timed.append(step_times(ROOT / "configs/bricks.toml", bricks, args, rounds))
     timing = harness.timing_note(rounds, "step_time only; a row's training time is its own run's")
     result = {"scene": "default", "rows": rows, "step_time": timed}
     harness.write(run, {**result, **({"rows_from": rows_from} if rows_from else {})}, timing)

@@ -571,6 +571,9 @@ def views_table(v: dict) -> str:
         rows.append(
             [
                 r["train_views"],
+                ", ".join(f"`{o}`" for o in r["overrides"]) or "—",
+                f"{r['lr']:g}",
+                r["seed"],
                 grid,
                 r["steps"],
                 f"{r['test_psnr']:.2f} dB",
@@ -583,6 +586,9 @@ def views_table(v: dict) -> str:
         )
     head = [
         "training views",
+        "also set",
+        "lr",
+        "seed",
         "finest grid resolution",
         "steps",
         "test PSNR",
@@ -599,7 +605,7 @@ def views_table(v: dict) -> str:
         "A row's training time is its own run's."
     )
     for t in v.get("step_time") or []:
-        ms = ", ".join(f"{k} views {x:.1f} ms" for k, x in t["step_ms"].items())
+        ms = ", ".join(f"{k} {x:.1f} ms" for k, x in t["step_ms"].items())
         note += (
             f" One training step of `configs/{t['config']}` at {t['size']} px on its first N "
             f"views, timed interleaved in one process (minimum of {t['rounds']} rounds): {ms}."

@@ -127,6 +127,7 @@ def _views(data, out):
     rows = data["rows"]
     assert data["scene"] == "default" and [r["train_views"] for r in rows] == [4, 8]
     assert all(r["steps"] == 20 and r["grid_sized_by_data"] for r in rows)
+    assert all(r["overrides"] == [] and r["lr"] == 4e-2 and r["seed"] == 0 for r in rows)
     assert rows[0]["test_views"] == rows[1]["test_views"] == 2  # one test set for every count
     assert all(r["image_size"] == [16, 16] and r["dataset_render_seconds"] > 0 for r in rows)
     for r in rows:
@@ -134,7 +135,7 @@ def _views(data, out):
         assert 0 < r["depth_rmse"] and 5 < r["test_psnr"] < 60 and r["steps_per_s"] > 0
     (t,) = data["step_time"]  # the smallest and the largest data, timed side by side
     assert (t["config"], t["size"], t["rounds"]) == ("default.toml", "16 x 16", 3)
-    assert t["step_ms"].keys() == {"4", "8"}
+    assert t["step_ms"].keys() == {"4 views", "8 views"}
     assert all(math.isfinite(v) and v > 0 for v in t["step_ms"].values())
     assert (out / "views.md").is_file()
 

@@ -348,7 +348,8 @@ def _strip_to_external(src: Path, dst: Path) -> None:
 @pytest.mark.slow
 @pytest.mark.convergence
 def test_external_folder_trains_like_the_scene_file(tmp_path):
-    """One render of synthetic_scenes/default.toml at 16 x 16 (32 train / 8 test views),
+    """One render of synthetic_scenes/default.toml at 16 x 16 (32 of its orbit's training
+    views, ``scene.train_views = 32``, and its 8 test views),
     trained for 300 steps at width 16 (a) from the scene file and (b) as an external folder
     stripped of every nerfvol extra, with the scene's box, background and isotropy given in
     [data]. Measured: 19.53 vs 19.58 dB (b trains on 8-bit PNGs and is scored against them, a
@@ -357,7 +358,7 @@ def test_external_folder_trains_like_the_scene_file(tmp_path):
     noise, measured -0.7 .. +0.65 dB over 4 seeds at 600 steps, so this test gives the box.)"""
     scene_file = ROOT / "synthetic_scenes/default.toml"
     cache = tmp_path / "cache"
-    rendered = data.ensure_dataset(scene_file, cache, progress=False, resolution=16)
+    rendered = data.ensure_dataset(scene_file, cache, progress=False, resolution=16, train_views=32)
     external = tmp_path / "external"
     _strip_to_external(rendered, external)
     # The stripped folder's PNGs carry no alpha, so it trains the colour loss on its fixed
@@ -369,6 +370,7 @@ def test_external_folder_trains_like_the_scene_file(tmp_path):
             f"scene.file={json.dumps(str(scene_file))}",
             f"scene.cache_dir={json.dumps(str(cache))}",
             "scene.resolution=16",
+            "scene.train_views=32",
         ],
     )
     a = run(scene_cfg, run_dir=tmp_path / "a", **QUIET)  # reuses the render above

@@ -82,7 +82,7 @@ def test_field_adam_is_optax_s_chain(dtype):
     JAX here: the kernel's own test is below), float32 and float64."""
     with jax.enable_x64(dtype == jnp.float64), native.disabled():
         params = _params(dtype)
-        ocfg = OptimConfig(warmup_steps=3, grad_clip=1.0)
+        ocfg = OptimConfig(lr=1e-2, warmup_steps=3, grad_clip=1.0)
         ours = T.make_optimizer(ocfg, 20, FCFG)
         ref = T.make_optimizer(dataclasses.replace(ocfg, update="optax"), 20, FCFG)
         assert isinstance(ours, optim.FieldAdam) and not hasattr(ref, "apply")
@@ -236,3 +236,23 @@ def test_a_checkpoint_with_optax_s_state_resumes_with_the_same_moments(tmp_path)
     after_old, _ = old.step(state, old.data)
     after_new, _ = new.step(restored, new.data)
     _close(after_new.params, after_old.params, rtol=1e-5, atol=1e-7)
+
+
+def test_learning_rate_zero_is_the_field_s_own():
+    """``optim.lr = 0`` (the default) trains each field at its encoding's rate: the grid
+    field at 4e-2 (its tables at ``grid_lr_scale`` times that), the frequency MLP at 1e-2; an
+    explicit rate wins. The optimiser built at 0 moves the parameters exactly as one built
+    with the field's rate written out."""
+    mlp = FieldConfig(encoding="frequency")
+    assert T.learning_rate(OptimConfig(), FCFG) == 4e-2
+    assert T.learning_rate(OptimConfig(), mlp) == T.learning_rate(OptimConfig()) == 1e-2
+    assert T.learning_rate(OptimConfig(lr=3e-3), FCFG) == 3e-3
+    with native.disabled():
+        params = _params()
+        auto = T.make_optimizer(OptimConfig(warmup_steps=3), 20, FCFG)
+        spelled = T.make_optimizer(OptimConfig(lr=4e-2, warmup_steps=3), 20, FCFG)
+        slow = T.make_optimizer(OptimConfig(lr=1e-2, warmup_steps=3), 20, FCFG)
+        got, want, other = (_run(o, params, True)[0][-1] for o in (auto, spelled, slow))
+    _close(got, want, 0, 0)
+    moved = lambda p: np.abs(np.asarray(p["grid"].table) - np.asarray(params["grid"].table))  # noqa: E731
+    assert moved(got).max() > 2 * moved(other).max()  # the rate is not the old 1e-2
