@@ -13,8 +13,8 @@ counts (``MORE_ROWS``; ``--views-only`` leaves them out) change one more setting
 learning rate that chose the grid field's own (``optim.lr``; the main job's 0 is 4e-2), the
 seed (how far the figures move with it), a finer grid field (``field.grid_max_res = 128``; the
 main job sizes it by the pixel footprint, which more views do not change) and twice the
-steps. ``step_time``: one step on the fewest and on the most views' data, timed interleaved
-in one process, here and at the size users train on (``configs/bricks.toml``: 12 and 100
+steps. ``step_time``: one step on each count's data (and the main job's step as issue 26
+found it), timed interleaved in one process, here and at the size users train on (``configs/bricks.toml``: 12 and 100
 views of 400 x 400); ``--time-only`` reruns just that. Writes ``benchmarks/views.json`` and
 ``views.md``; ``python scripts/report.py`` writes the README's table from it.
 """
@@ -176,8 +176,8 @@ def main(argv=None) -> int:
             rows.append(run_row(n, overrides, args, print))
             harness.write(run, {"scene": "default", "rows": rows})  # after every row
     rounds = 3 if args.quick else 60
-    lo, hi = min(views), max(views)
-    default = {f"{lo} views": (lo, ()), f"{hi} views": (hi, ())}
+    hi = max(views)
+    default = {f"{n} views": (n, ()) for n in sorted(views)}
     if not args.quick:  # and the main job as issue 26 found it: the colour loss, lr 1e-2
         default[f"{AS_FOUND[0]} views, as found"] = AS_FOUND
     timed = [
