@@ -54,6 +54,7 @@ SCENES = ("default", "solid", "shell", "mixed")
 TIME_SCENES = ("default", "bricks")
 QUICK = [
     "scene.resolution=16",
+    "scene.train_views=8",  # the rigs' 32 to 256 views would make the smoke run's mesh slow
     "train.steps=20",
     "train.log_every=10",
     "train.eval_every=0",

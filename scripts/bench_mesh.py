@@ -29,7 +29,7 @@ and from 100 k area-uniform surface samples to the mesh: mean and 95th percentil
 units and in grid cells ``h``. Writes ``benchmarks/mesh.json`` (``scripts/harness.py``),
 ``benchmarks/mesh.md`` (``scripts/report.py``) and ``benchmarks/mesh.png`` (the meshes, shaded
 with their vertex colours). ``--quick``: the default scene alone, configs/quick.toml at 16 x 16
-px for 20 steps, 32^3 grids, 2000 surface samples, written to a temporary folder (runs under
+px on 8 training views for 20 steps, 32^3 grids, 2000 surface samples, written to a temporary folder (runs under
 it).
 """
 
@@ -54,7 +54,12 @@ devices.configure()
 
 SCENES = ("solid", "default")
 SEEN = ("seen_vertex_to_surface", "seen_surface_to_mesh")
-QUICK = [*harness.quick_data_overrides(), "train.steps=20", "train.log_every=10"]
+QUICK = [  # 8 training views: the smoke run's mesh marches to every one
+    *harness.quick_data_overrides(),
+    "scene.train_views=8",
+    "train.steps=20",
+    "train.log_every=10",
+]
 
 
 def train_run(scene_file: Path, quick: bool, run_dir: Path, cache_dir: str | None = None) -> Path:

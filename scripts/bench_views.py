@@ -14,9 +14,10 @@ learning rate that chose the grid field's own (``optim.lr``; the main job's 0 is
 seed (how far the figures move with it), a finer grid field (``field.grid_max_res = 128``; the
 main job sizes it by the pixel footprint, which more views do not change) and twice the
 steps. ``step_time``: one step on each count's data (and the main job's step as issue 26
-found it), timed interleaved in one process, here and at the size users train on (``configs/bricks.toml``: 12 and 100
-views of 400 x 400); ``--time-only`` reruns just that. Writes ``benchmarks/views.json`` and
-``views.md``; ``python scripts/report.py`` writes the README's table from it.
+found it), timed interleaved in one process, here and at the size users train on
+(``configs/bricks.toml``: 12 and 100 views of 400 x 400); ``--time-only`` reruns just that.
+Writes ``benchmarks/views.json`` and ``views.md``; ``python scripts/report.py`` writes the
+README's table from it.
 """
 
 from __future__ import annotations
@@ -95,7 +96,7 @@ def run_row(views: int, overrides: tuple[str, ...], args, log) -> dict:
         "lr": m["derived"]["lr"],
         "seed": cfg.train.seed,
         "grid_max_res": m["derived"]["grid_max_res"],
-        "grid_sized_by_data": "grid_sized_by_data" in m["derived"],
+        "grid_sized_by_data": cfg.field.grid_max_res == 0,
         "steps": m["steps"],
         "batch_rays": cfg.train.batch_rays,
         "train_seconds": m["train_seconds"],

@@ -610,6 +610,11 @@ def views_table(v: dict) -> str:
             f" One training step of `configs/{t['config']}` at {t['size']} px on its first N "
             f"views, timed interleaved in one process (minimum of {t['rounds']} rounds): {ms}."
         )
+        if any(k.endswith("as found") for k in t["step_ms"]):
+            note += (
+                ' "As found": the main job\'s step as the floaters issue found it (32 views, the '
+                "colour loss alone, lr 1e-2)."
+            )
     return "\n".join(_table(head, rows) + ["", note + " " + _src("views.json")])
 
 

@@ -3,6 +3,7 @@ other tools' folders (extensions, grey/16-bit, downscale, scaled poses) and came
 
 from __future__ import annotations
 
+import dataclasses
 import json
 import os
 from pathlib import Path
@@ -347,7 +348,8 @@ def test_camera_bounds_against_brute_force_projection():
     camera projects them inside its image (``rays.project``, not the half-spaces) all lie in the
     box, and reach its faces (the box is tight)."""
     scene = load_scene(Path(__file__).resolve().parents[1] / "synthetic_scenes/default.toml")
-    cam, poses = scene.rig.camera(), scene.rig.poses("train")
+    rig = dataclasses.replace(scene.rig, train=32)  # 32 of its orbit's views (it has 256)
+    cam, poses = rig.camera(), rig.poses("train")
     lo, hi = map(np.asarray, data.camera_bounds(cam, poses, pad=0.0))
     pts = np.random.default_rng(2).uniform(-2.0, 2.0, size=(400_000, 3))
     inside = np.ones(len(pts), bool)
