@@ -162,7 +162,8 @@ def training_scenes() -> str:
 def presets() -> str:
     m = _load("main_job.json")
     p = _load("presets.json")
-    runs = {"default (the main job, above)": m, **p["runs"]}
+    series = {("default, in this series" if n == "default" else n): r for n, r in p["runs"].items()}
+    runs = {"default (the main job, above)": m, **series}
     rows = []
     for name, r in runs.items():
         rows.append(
