@@ -245,7 +245,7 @@ def learning_rate(cfg, field: FieldConfig | None = None) -> float:
     field)."""
     if cfg.lr > 0:
         return float(cfg.lr)
-    return field_lib.encoding_of(field or FieldConfig(encoding="frequency")).lr
+    return field_lib.encoding_of(field).lr if field else field_lib.ENCODINGS["frequency"].lr
 
 
 def make_optimizer(cfg, steps: int, field: FieldConfig | None = None):

@@ -29,8 +29,8 @@ and from 100 k area-uniform surface samples to the mesh: mean and 95th percentil
 units and in grid cells ``h``. Writes ``benchmarks/mesh.json`` (``scripts/harness.py``),
 ``benchmarks/mesh.md`` (``scripts/report.py``) and ``benchmarks/mesh.png`` (the meshes, shaded
 with their vertex colours). ``--quick``: the default scene alone, configs/quick.toml at 16 x 16
-px on 8 training views for 20 steps, 32^3 grids, 2000 surface samples, written to a temporary folder (runs under
-it).
+px on 8 training views for 20 steps, 32^3 grids, 2000 surface samples, written to a temporary
+folder (runs under it).
 """
 
 from __future__ import annotations

@@ -132,7 +132,7 @@ def step_times(config: Path, steps: dict, args, rounds: int, *common: str) -> di
     from nerfvol import train as T
     from nerfvol.experiment import load_data
 
-    quick = [*(QUICK if args.quick else [])]
+    quick = list(QUICK) if args.quick else []
     if args.cache_dir:
         quick.append(f"scene.cache_dir={json.dumps(args.cache_dir)}")
     scene, train, _ = load_data(C.load(config, [*common, *quick]), progress=False)
@@ -151,7 +151,8 @@ def main(argv=None) -> int:
     p.add_argument(
         "--views-only",
         action="store_true",
-        help=f"leave out the rows with a finer grid or more steps {MORE_ROWS}",
+        help="only the view counts: leave out the rows that change one more setting "
+        "(MORE_ROWS: the learning rates, seeds, a finer grid, twice the steps)",
     )
     p.add_argument(
         "--time-only",
